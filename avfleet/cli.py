@@ -1,0 +1,47 @@
+"""The ``avfleet`` command line: one entry point, one subcommand per job.
+
+Each subcommand lives in the module that owns its job and exposes ``register(subparsers)``;
+heavy imports (torch, libsumo, rclpy) happen inside the command, so ``avfleet --help`` is fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Modules that contribute subcommands, in the order `avfleet --help` lists them.
+COMMAND_MODULES = [
+    "avfleet.doctor",
+]
+
+
+class CommandError(Exception):
+    """A user-facing failure: printed as one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="avfleet",
+        description="Decentralised attention-policy control of AVs on the merge benchmark.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CommandError as e:
+        print(f"avfleet {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"avfleet {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,135 @@
+"""The one place that prepares the ROS 2 environment for every avfleet entry point.
+
+Every process that starts rclpy (the CLI, the bridge, each controller, the tests) calls
+``prepare()`` before ``rclpy.init``. It guarantees loopback-only discovery: a user's explicit
+loopback setting (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``/``OFF``, or their own Fast DDS
+profile) is kept; anything that would fall back to the default range (multicast on the outside
+interface) is replaced by avfleet's shipped Fast DDS profile, which binds discovery and data to
+127.0.0.1 and shared memory and has room for 120 participants per domain (LOCALHOST mode stops
+at 32).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+PROFILE_PATH = Path(__file__).with_name("fastdds_loopback.xml")
+RMW = "rmw_fastrtps_cpp"
+MAX_DOMAIN_ID = 232
+_LOOPBACK_RANGES = {"LOCALHOST", "OFF"}
+
+
+class RosEnvError(ValueError):
+    """A ROS setting that avfleet cannot run with."""
+
+
+@dataclass(frozen=True)
+class RosSettings:
+    discovery: str  # human-readable description of how discovery is confined
+    discovery_range: str
+    profile: str | None
+    domain_id: int
+    log_dir: str
+    rmw: str
+    notes: tuple[str, ...] = ()
+
+
+def default_log_dir() -> Path:
+    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(state) / "avfleet" / "ros_log"
+
+
+def prepare(
+    environ: dict | None = None,
+    *,
+    domain_id: int | None = None,
+    log_dir: str | os.PathLike | None = None,
+) -> RosSettings:
+    """Make ``environ`` (default ``os.environ``) safe and complete for rclpy, in place.
+
+    ``domain_id`` and ``log_dir`` are the product's choice (e.g. a command-line option); a value
+    the user already set in the environment wins over them.
+    """
+    env = os.environ if environ is None else environ
+    notes: list[str] = []
+
+    env.setdefault("RMW_IMPLEMENTATION", RMW)
+    if env["RMW_IMPLEMENTATION"] != RMW:
+        raise RosEnvError(
+            f"RMW_IMPLEMENTATION={env['RMW_IMPLEMENTATION']!r}: only {RMW} is installed"
+        )
+
+    requested = env.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "").strip().upper()
+    if not requested and env.get("ROS_LOCALHOST_ONLY") == "1":
+        requested = "LOCALHOST"  # the pre-Jazzy spelling of the same request
+    user_profile = env.get("FASTRTPS_DEFAULT_PROFILES_FILE")
+
+    if requested in _LOOPBACK_RANGES:
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = requested
+        profile = user_profile
+        discovery = f"ROS_AUTOMATIC_DISCOVERY_RANGE={requested} (user setting)"
+    elif user_profile and requested in ("", "SYSTEM_DEFAULT"):
+        # The user's own Fast DDS profile: SYSTEM_DEFAULT makes rmw_fastrtps keep its settings.
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT"
+        profile = user_profile
+        discovery = f"user's Fast DDS profile {user_profile}"
+    else:
+        if requested:
+            notes.append(
+                f"ROS_AUTOMATIC_DISCOVERY_RANGE={requested} would leave loopback; "
+                "replaced by avfleet's loopback-only Fast DDS profile"
+            )
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT"
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(PROFILE_PATH)
+        profile = str(PROFILE_PATH)
+        discovery = "avfleet Fast DDS profile: 127.0.0.1 + shared memory, 120 participants"
+
+    if "ROS_DOMAIN_ID" not in env:
+        env["ROS_DOMAIN_ID"] = str(0 if domain_id is None else domain_id)
+    try:
+        domain = int(env["ROS_DOMAIN_ID"])
+    except ValueError:
+        raise RosEnvError(f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']!r} is not an integer") from None
+    if not 0 <= domain <= MAX_DOMAIN_ID:
+        raise RosEnvError(f"ROS_DOMAIN_ID={domain} is outside 0..{MAX_DOMAIN_ID}")
+
+    if "ROS_LOG_DIR" not in env:
+        env["ROS_LOG_DIR"] = str(log_dir if log_dir is not None else default_log_dir())
+    Path(env["ROS_LOG_DIR"]).mkdir(parents=True, exist_ok=True)
+
+    for note in notes:
+        print(f"avfleet: {note}", file=sys.stderr)
+    return RosSettings(
+        discovery=discovery,
+        discovery_range=env["ROS_AUTOMATIC_DISCOVERY_RANGE"],
+        profile=profile,
+        domain_id=domain,
+        log_dir=env["ROS_LOG_DIR"],
+        rmw=env["RMW_IMPLEMENTATION"],
+        notes=tuple(notes),
+    )
+
+
+def child_env(**overrides: str) -> dict[str, str]:
+    """An environment for a child process of this venv: prepared, plus ``overrides``."""
+    env = dict(os.environ)
+    env.update(overrides)
+    prepare(env)
+    return env
+
+
+def init(args: list[str] | None = None, **prepare_kwargs):
+    """Prepare the environment, then ``rclpy.init``; returns the rclpy Context."""
+    prepare(**prepare_kwargs)
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    context = Context()
+    # rclpy installs its SIGINT/SIGTERM handlers only for the default context unless asked;
+    # they turn a signal into a clean shutdown (ExternalShutdownException in spin).
+    rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.ALL)
+    return context

@@ -1,0 +1,16 @@
+# An acceleration command from the controller of one slot, published on /av/<slot>/accel_cmd.
+
+# The control step whose observation this command answers.
+uint64 step
+# SUMO vehicle id the controller believes is bound to its slot.
+string vehicle_id
+# Controller slot that produced the command.
+uint32 slot
+# Requested longitudinal acceleration (m/s^2); the bridge rejects non-finite values and clips to the action bounds.
+float64 accel
+# Content hash of the policy checkpoint that produced the command.
+string policy_hash
+# Number of neighbour observations (excluding the vehicle's own) that entered the attention.
+uint32 neighbours_used
+# Per-node sequence number, incremented for every command the node publishes.
+uint64 seq

@@ -1,0 +1,10 @@
+# Which AV is bound to which controller slot at one control step, published on /fleet/roster.
+
+# Control step the roster belongs to.
+uint64 step
+# Simulation time at the start of that step.
+builtin_interfaces/Time stamp
+# Bound slots; a slot absent from the list is free.
+RosterEntry[] entries
+# AVs on the road that found no free slot and are driven by SUMO's IDM.
+string[] unbound_vehicle_ids

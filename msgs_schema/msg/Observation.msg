@@ -1,0 +1,22 @@
+# One AV's observation at one control step, published by the bridge on /av/<slot>/observation.
+
+# Control step this observation belongs to (0 = first step after reset).
+uint64 step
+# Simulation time at the start of that step.
+builtin_interfaces/Time stamp
+# SUMO vehicle id of the AV bound to this slot.
+string vehicle_id
+# Controller slot the vehicle is bound to.
+uint32 slot
+# Distance along the road to the network exit (m); smaller is further ahead.
+float64 position
+# Speed (m/s).
+float64 speed
+# SUMO edge id the vehicle is on (internal edges start with ':').
+string edge_id
+# Lane index on that edge (0 = rightmost).
+int32 lane_index
+# Policy feature vector, in the order of feature_names (normalised, dimensionless).
+float32[] features
+# Names of the features, same length as features.
+string[] feature_names

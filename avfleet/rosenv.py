@@ -37,8 +37,8 @@ class RosSettings:
     notes: tuple[str, ...] = ()
 
 
-def default_log_dir() -> Path:
-    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+def default_log_dir(environ=os.environ) -> Path:
+    state = environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
     return Path(state) / "avfleet" / "ros_log"
 
 
@@ -97,7 +97,7 @@ def prepare(
         raise RosEnvError(f"ROS_DOMAIN_ID={domain} is outside 0..{MAX_DOMAIN_ID}")
 
     if "ROS_LOG_DIR" not in env:
-        env["ROS_LOG_DIR"] = str(log_dir if log_dir is not None else default_log_dir())
+        env["ROS_LOG_DIR"] = str(log_dir if log_dir is not None else default_log_dir(env))
     Path(env["ROS_LOG_DIR"]).mkdir(parents=True, exist_ok=True)
 
     for note in notes:

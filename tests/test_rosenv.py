@@ -1,0 +1,103 @@
+"""The ROS environment is loopback-only whatever the user set, and user settings otherwise win."""
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from avfleet import rosenv
+
+
+def test_defaults_use_the_shipped_loopback_profile(tmp_path):
+    env = {"XDG_STATE_HOME": str(tmp_path)}
+    s = rosenv.prepare(env, domain_id=17)
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SYSTEM_DEFAULT"
+    assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(rosenv.PROFILE_PATH)
+    assert "127.0.0.1" in rosenv.PROFILE_PATH.read_text()
+    assert env["RMW_IMPLEMENTATION"] == "rmw_fastrtps_cpp"
+    assert s.domain_id == 17 and env["ROS_DOMAIN_ID"] == "17"
+    assert Path(env["ROS_LOG_DIR"]).is_dir() and env["ROS_LOG_DIR"].startswith(str(tmp_path))
+    assert s.notes == ()
+
+
+@pytest.mark.parametrize("value", ["LOCALHOST", "localhost", "OFF"])
+def test_user_loopback_range_is_kept(value, tmp_path):
+    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": value, "ROS_LOG_DIR": str(tmp_path)}
+    rosenv.prepare(env)
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == value.upper()
+    assert "FASTRTPS_DEFAULT_PROFILES_FILE" not in env
+
+
+def test_legacy_localhost_only_counts_as_localhost(tmp_path):
+    env = {"ROS_LOCALHOST_ONLY": "1", "ROS_LOG_DIR": str(tmp_path)}
+    rosenv.prepare(env)
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+
+
+@pytest.mark.parametrize("value", ["SUBNET", "SYSTEM_DEFAULT", "bogus"])
+def test_ranges_that_leave_loopback_are_replaced(value, tmp_path, capsys):
+    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": value, "ROS_LOG_DIR": str(tmp_path)}
+    s = rosenv.prepare(env)
+    assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(rosenv.PROFILE_PATH)
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SYSTEM_DEFAULT"
+    assert s.notes and value.upper() in s.notes[0]
+    assert "replaced" in capsys.readouterr().err
+
+
+def test_user_profile_domain_and_log_dir_win(tmp_path):
+    profile = tmp_path / "mine.xml"
+    profile.write_text("<dds/>")
+    env = {"FASTRTPS_DEFAULT_PROFILES_FILE": str(profile), "ROS_DOMAIN_ID": "5",
+           "ROS_LOG_DIR": str(tmp_path / "logs")}
+    s = rosenv.prepare(env, domain_id=99, log_dir=tmp_path / "other")
+    assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(profile)
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SYSTEM_DEFAULT"
+    assert s.domain_id == 5
+    assert env["ROS_LOG_DIR"] == str(tmp_path / "logs")
+
+
+@pytest.mark.parametrize("value, message", [("abc", "not an integer"), ("233", "outside"),
+                                            ("-1", "outside")])
+def test_bad_domain_id_is_refused(value, message, tmp_path):
+    with pytest.raises(rosenv.RosEnvError, match=message):
+        rosenv.prepare({"ROS_DOMAIN_ID": value, "ROS_LOG_DIR": str(tmp_path)})
+
+
+def test_other_rmw_is_refused(tmp_path):
+    with pytest.raises(rosenv.RosEnvError, match="rmw_cyclonedds_cpp"):
+        rosenv.prepare({"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp", "ROS_LOG_DIR": str(tmp_path)})
+
+
+def _udp_sockets(pid: int) -> list[tuple[str, int]]:
+    """(local address hex, port) of every UDP socket the process holds."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = []
+    for table in ("udp", "udp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            cols = line.split()
+            if cols[9] in inodes:
+                addr, port = cols[1].split(":")
+                found.append((addr, int(port, 16)))
+    return found
+
+
+@pytest.mark.ros
+def test_a_ros_process_binds_only_loopback(spawn):
+    echo = spawn("avfleet.ros_echo", "--prefix", "/sockets")
+    deadline = time.monotonic() + 20
+    socks = []
+    while time.monotonic() < deadline and not socks:
+        time.sleep(0.3)
+        assert echo.poll() is None, echo.log_path.read_text()
+        if "echoing" in echo.log_path.read_text():
+            socks = _udp_sockets(echo.pid)
+    assert socks, "the echo process opened no UDP socket"
+    assert {addr for addr, _ in socks} == {"0100007F"}, f"non-loopback sockets: {socks}"

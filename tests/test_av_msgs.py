@@ -15,16 +15,16 @@ def _samples():
 
     return {
         "Observation": Observation(
-            step=123456789012, stamp=Time(sec=61, nanosec=500_000_000), vehicle_id="av_3.7",
+            episode=3, step=123456789012, stamp=Time(sec=61, nanosec=500_000_000), vehicle_id="av_3.7",
             slot=4, position=812.25, speed=13.5, edge_id=":center_0", lane_index=0,
             features=[0.45, -0.01, 0.02, 0.1, 1.0],
             feature_names=["speed", "lead_rel_speed", "lead_gap", "follow_rel_speed", "follow_gap"],
         ),
-        "AccelCmd": AccelCmd(step=7, vehicle_id="av_3.7", slot=4, accel=-1.25,
+        "AccelCmd": AccelCmd(episode=3, step=7, vehicle_id="av_3.7", slot=4, accel=-1.25,
                              policy_hash="ab" * 32, neighbours_used=3, seq=2**40),
         "RosterEntry": RosterEntry(slot=2, vehicle_id="av_0.1"),
         "FleetRoster": FleetRoster(
-            step=9, stamp=Time(sec=9), entries=[RosterEntry(slot=0, vehicle_id="a"),
+            episode=3, step=9, stamp=Time(sec=9), entries=[RosterEntry(slot=0, vehicle_id="a"),
                                                 RosterEntry(slot=5, vehicle_id="b")],
             unbound_vehicle_ids=["c", "d"],
         ),

@@ -1,5 +1,7 @@
 # An acceleration command from the controller of one slot, published on /av/<slot>/accel_cmd.
 
+# Episode index within the run (0-based); steps restart at 0 each episode.
+uint32 episode
 # The control step whose observation this command answers.
 uint64 step
 # SUMO vehicle id the controller believes is bound to its slot.

@@ -1,5 +1,7 @@
 # Which AV is bound to which controller slot at one control step, published on /fleet/roster.
 
+# Episode index within the run (0-based); steps restart at 0 each episode.
+uint32 episode
 # Control step the roster belongs to.
 uint64 step
 # Simulation time at the start of that step.

@@ -1,5 +1,7 @@
 # One AV's observation at one control step, published by the bridge on /av/<slot>/observation.
 
+# Episode index within the run (0-based); steps restart at 0 each episode.
+uint32 episode
 # Control step this observation belongs to (0 = first step after reset).
 uint64 step
 # Simulation time at the start of that step.

@@ -1,7 +1,8 @@
 """Receiver-side communication models: which neighbour observations a vehicle hears each step.
 
 A directed link is (receiver vehicle, sender vehicle). Each link draws from its own random stream,
-seeded from the communication seed and the two vehicle ids, and consumes exactly one draw per
+seeded from the communication seed, the episode and the two vehicle ids (SUMO reuses ids from
+one episode to the next), and consumes exactly one draw per
 control step whatever happens to the messages. So the losses are a function of (seed, link,
 step) alone: the ROS fleet and the in-process evaluator drop the same observations, and changing
 the communication model changes nothing in the traffic's own random streams.
@@ -43,9 +44,9 @@ def _id_key(vehicle_id: str) -> int:
 class BernoulliLink:
     """One directed link losing each step's message independently with probability p."""
 
-    def __init__(self, p: float, seed: int, receiver: str, sender: str):
+    def __init__(self, p: float, seed: int, receiver: str, sender: str, episode: int = 0):
         self.p = p
-        self._rng = np.random.default_rng([seed, _id_key(receiver), _id_key(sender)])
+        self._rng = np.random.default_rng([seed, episode, _id_key(receiver), _id_key(sender)])
         self._next_step = 0  # the stream starts at step 0 however late the link is first used
 
     def delivered(self, step: int) -> bool:
@@ -60,9 +61,10 @@ class BernoulliLink:
 class Receiver:
     """What one vehicle hears: applies range and loss to each neighbour's observation."""
 
-    def __init__(self, config: CommConfig, vehicle_id: str):
+    def __init__(self, config: CommConfig, vehicle_id: str, episode: int = 0):
         self.config = config
         self.vehicle_id = vehicle_id
+        self.episode = episode
         self._links: dict[str, BernoulliLink] = {}
         self.offered_count = 0  # neighbour messages that reached the receiver's radio
         self.heard_count = 0    # ... and survived range and loss
@@ -71,7 +73,7 @@ class Receiver:
         link = self._links.get(sender)
         if link is None:
             link = self._links[sender] = BernoulliLink(self.config.loss, self.config.seed,
-                                                        self.vehicle_id, sender)
+                                                        self.vehicle_id, sender, self.episode)
         got = link.delivered(step)  # drawn before the range test: range never shifts the stream
         self.offered_count += 1
         if self.config.range_m is not None and abs(distance_m) > self.config.range_m:

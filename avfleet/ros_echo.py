@@ -12,19 +12,9 @@ import argparse
 import hashlib
 
 from avfleet import rosenv
+from avfleet.topics import reliable as echo_qos
 
 MESSAGE_TYPES = ("Observation", "AccelCmd", "FleetRoster", "RosterEntry")
-
-
-def echo_qos():
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=50,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
 
 
 def main(argv: list[str] | None = None) -> int:

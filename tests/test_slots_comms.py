@@ -47,8 +47,9 @@ def test_losses_depend_only_on_seed_link_and_step():
     assert all(full[k] == v for k, v in sparse.items())
     other_link = BernoulliLink(0.5, 1, "s", "r")
     other_seed = BernoulliLink(0.5, 2, "r", "s")
-    assert [other_link.delivered(k) for k in range(100)] != full
-    assert [other_seed.delivered(k) for k in range(100)] != full
+    other_episode = BernoulliLink(0.5, 1, "r", "s", episode=1)
+    for other in (other_link, other_seed, other_episode):
+        assert [other.delivered(k) for k in range(100)] != full
     with pytest.raises(ValueError, match="after step"):
         a.delivered(5)
 

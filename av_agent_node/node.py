@@ -1,0 +1,142 @@
+"""The controller node of one vehicle slot.
+
+It learns which AV it drives from its own observation topic (the bridge binds AVs to slots and
+publishes the roster), listens to the other slots' observations, and for every step gathers the
+neighbours the roster says are on the road, up to a gather timeout, then computes its own AV's
+acceleration through ``VehicleController`` and publishes it, stamped with the episode, the step,
+the policy hash and how many neighbours it used. Rebinding to another vehicle (or a new episode)
+starts a fresh ``VehicleController``: no state leaks from one vehicle to the next.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from av_agent_node.comms import CommConfig
+from av_agent_node.controller import Heard, VehicleController
+from avfleet import topics
+
+
+@dataclass
+class _StepBuffer:
+    own: object | None = None              # this slot's Observation
+    others: dict[int, object] = field(default_factory=dict)  # slot -> Observation
+    expected: set[int] | None = None       # bound slots from the roster, without this one
+    deadline: float | None = None          # perf_counter time to act regardless
+
+
+class ControllerNode:
+    """One slot's controller logic on an rclpy node (several may share a process and executor)."""
+
+    def __init__(self, node, slot: int, pool: int, policy, comm: CommConfig,
+                 gather_timeout_s: float = 0.2):
+        import av_msgs.msg
+
+        self.node, self.slot, self.pool = node, slot, pool
+        self.policy = policy
+        self.comm = comm
+        self.gather_timeout_s = gather_timeout_s
+        self._cmd_type = av_msgs.msg.AccelCmd
+        self._vehicle: VehicleController | None = None
+        self._binding: tuple[int, str] | None = None  # (episode, vehicle id)
+        self._buffers: dict[tuple[int, int], _StepBuffer] = {}
+        self._last_acted: tuple[int, int] = (-1, -1)
+        self.seq = 0
+        qos = topics.reliable()
+        self.cmd_pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(slot), qos)
+        node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
+        for s in range(pool):
+            node.create_subscription(av_msgs.msg.Observation, topics.observation(s),
+                                     lambda m, s=s: self._on_observation(s, m), qos)
+
+    # -- buffering -----------------------------------------------------------------------------
+    def _buffer(self, key: tuple[int, int]) -> _StepBuffer | None:
+        if key <= self._last_acted:
+            return None  # that step is answered; late traffic for it is dropped
+        buf = self._buffers.get(key)
+        if buf is None:
+            buf = self._buffers[key] = _StepBuffer()
+        return buf
+
+    def _on_roster(self, msg) -> None:
+        key = (msg.episode, msg.step)
+        buf = self._buffer(key)
+        if buf is None:
+            return
+        bound = {e.slot for e in msg.entries}
+        if self.slot not in bound:
+            # No vehicle for this slot at this step: nothing to answer, nothing to keep.
+            self._last_acted = key
+            self._buffers = {k: b for k, b in self._buffers.items() if k > key}
+            return
+        buf.expected = bound - {self.slot}
+        self._try_act(key, buf)
+
+    def _on_observation(self, slot: int, msg) -> None:
+        key = (msg.episode, msg.step)
+        buf = self._buffer(key)
+        if buf is None:
+            return
+        if slot == self.slot:
+            buf.own = msg
+            buf.deadline = time.perf_counter() + self.gather_timeout_s
+        else:
+            buf.others[slot] = msg
+        self._try_act(key, buf)
+
+    def _try_act(self, key, buf: _StepBuffer, timed_out: bool = False) -> None:
+        if buf.own is None:
+            return
+        if not timed_out and (buf.expected is None or not buf.expected <= buf.others.keys()):
+            return
+        self._act(key, buf)
+
+    def check_deadlines(self, now: float) -> float | None:
+        """Act on every step whose gather timeout passed; returns the next deadline, if any."""
+        nxt = None
+        for key, buf in list(self._buffers.items()):
+            if buf.deadline is None:
+                continue
+            if buf.deadline <= now:
+                self._try_act(key, buf, timed_out=True)
+            else:
+                nxt = buf.deadline if nxt is None else min(nxt, buf.deadline)
+        return nxt
+
+    # -- acting --------------------------------------------------------------------------------
+    def _controller_for(self, episode: int, vehicle_id: str) -> VehicleController:
+        if self._binding != (episode, vehicle_id):
+            self._binding = (episode, vehicle_id)
+            self._vehicle = VehicleController(self.policy, self.comm, vehicle_id, episode)
+        return self._vehicle
+
+    @staticmethod
+    def _heard(msg) -> Heard:
+        return Heard(msg.vehicle_id, np.asarray(msg.features, np.float32), float(msg.position))
+
+    def _act(self, key: tuple[int, int], buf: _StepBuffer) -> None:
+        episode, step = key
+        own = buf.own
+        vehicle = self._controller_for(episode, own.vehicle_id)
+        decision = vehicle.decide(step, self._heard(own), [self._heard(m) for m in buf.others.values()])
+        self._last_acted = key
+        self._buffers = {k: b for k, b in self._buffers.items() if k > key}
+        if decision.accel is None:
+            return
+        self.seq += 1
+        self.cmd_pub.publish(self._cmd_type(
+            episode=episode, step=step, vehicle_id=own.vehicle_id, slot=self.slot,
+            accel=float(decision.accel), policy_hash=self.policy.policy_hash,
+            neighbours_used=decision.neighbours_used, seq=self.seq))
+
+
+def spin(executor, controllers: list[ControllerNode], context) -> None:
+    """Run controllers until shutdown, waking for messages and for gather timeouts."""
+    while context.ok():
+        now = time.perf_counter()
+        deadlines = [d for c in controllers if (d := c.check_deadlines(now)) is not None]
+        timeout = 0.1 if not deadlines else max(0.0, min(deadlines) - time.perf_counter())
+        executor.spin_once(timeout_sec=timeout)

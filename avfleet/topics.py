@@ -1,0 +1,35 @@
+"""The fleet's ROS contract: topic names and QoS, shared by the bridge and the controllers.
+
+Documented for users in msgs_schema/README.md ("Topics and QoS").
+"""
+
+from __future__ import annotations
+
+ROSTER = "/fleet/roster"
+CLOCK = "/clock"
+LOAD_POLICY = "/fleet/load_policy"
+# Depth covers a few steps of backlog: a controller that stalls briefly still sees the step
+# it is working on, and a bridge in lockstep never has more than one step in flight.
+DEPTH = 20
+
+
+def observation(slot: int) -> str:
+    return f"/av/slot_{slot}/observation"
+
+
+def accel_cmd(slot: int) -> str:
+    return f"/av/slot_{slot}/accel_cmd"
+
+
+def reliable():
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+def clock():
+    """What rclpy's TimeSource subscribes with (use_sim_time): best effort, depth 1."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)

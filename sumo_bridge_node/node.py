@@ -1,0 +1,214 @@
+"""The SUMO bridge node: owns the simulation and exchanges observations and commands over ROS.
+
+Each control step it binds new AVs to free controller slots, publishes ``/clock``, the roster and
+every bound AV's observation, collects the controllers' acceleration commands (see ``inbox`` for
+which ones count) and applies them through the same ``MergeSimulation.step`` the trainer and the
+evaluator use. In lockstep it waits for every bound slot's command up to a deadline; in free-run it
+steps on a wall-clock timer and whatever came late is stale. AVs without a command are driven by
+SUMO's IDM and counted.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from avfleet import topics
+from sumo_bridge_node.inbox import REJECT_REASONS, CommandInbox
+from sumo_bridge_node.slots import SlotPool
+
+
+@dataclass(frozen=True)
+class BridgeOptions:
+    pool: int = 20
+    sync: str = "lockstep"          # or "free-run"
+    deadline_s: float = 0.5         # lockstep: longest wait for the commands of one step
+    real_time_factor: float = 1.0   # free-run: simulated seconds per wall-clock second
+    ready_timeout_s: float = 60.0   # how long to wait for the controllers to be discovered
+    wait_for_agents: bool = True
+
+    def __post_init__(self):
+        if self.sync not in ("lockstep", "free-run"):
+            raise ValueError(f"sync must be 'lockstep' or 'free-run', got {self.sync!r}")
+        if self.pool < 0:
+            raise ValueError(f"pool must be >= 0, got {self.pool}")
+        if not self.deadline_s > 0:
+            raise ValueError(f"deadline must be > 0 s, got {self.deadline_s}")
+        if not self.real_time_factor > 0:
+            raise ValueError(f"real-time factor must be > 0, got {self.real_time_factor}")
+
+
+@dataclass
+class PolicySpan:
+    policy_hash: str
+    first_step: int
+    last_step: int
+    commands: int = 0
+
+
+@dataclass
+class EpisodeLog:
+    """What the bridge saw of the fleet during one episode, beside the scenario's metrics."""
+
+    commands_applied: int = 0
+    commands_missing: int = 0
+    policies: list[PolicySpan] = field(default_factory=list)
+    avs_uncontrolled: int = 0
+
+    def record_policies(self, step: int, hashes: dict[int, str]) -> None:
+        for h in sorted(set(hashes.values())):
+            n = sum(1 for v in hashes.values() if v == h)
+            span = next((p for p in self.policies if p.policy_hash == h), None)
+            if span is None:
+                self.policies.append(PolicySpan(h, step, step, n))
+            else:
+                span.last_step = step
+                span.commands += n
+
+
+def latency_summary(latencies_ms: list[float]) -> dict[str, float | None]:
+    if not latencies_ms:
+        return {"p50": None, "p99": None}
+    return {"p50": float(statistics.median(latencies_ms)),
+            "p99": float(np.percentile(latencies_ms, 99))}
+
+
+class Bridge:
+    """The bridge's logic on one rclpy node. ``run_episode`` drives one episode to its end."""
+
+    def __init__(self, node, executor, sim, options: BridgeOptions):
+        import av_msgs.msg
+        import rosgraph_msgs.msg
+
+        from sumo_bridge_node.scenario import ACCEL_BOUNDS, FEATURE_NAMES
+
+        self.node, self.executor, self.sim, self.options = node, executor, sim, options
+        self._msg = av_msgs.msg
+        self._clock_type = rosgraph_msgs.msg.Clock
+        self.feature_names = list(FEATURE_NAMES)
+        self.pool = SlotPool(options.pool)
+        self.inbox = CommandInbox(ACCEL_BOUNDS)
+        qos = topics.reliable()
+        self.clock_pub = node.create_publisher(self._clock_type, topics.CLOCK, topics.clock())
+        self.roster_pub = node.create_publisher(av_msgs.msg.FleetRoster, topics.ROSTER, qos)
+        self.obs_pubs = [node.create_publisher(av_msgs.msg.Observation, topics.observation(s), qos)
+                         for s in range(options.pool)]
+        for s in range(options.pool):
+            node.create_subscription(av_msgs.msg.AccelCmd, topics.accel_cmd(s),
+                                     lambda m, s=s: self._on_command(s, m), qos)
+
+    # -- ROS callbacks -------------------------------------------------------------------------
+    def _on_command(self, slot: int, msg) -> None:
+        reason = self.inbox.offer(slot, msg.episode, msg.step, msg.vehicle_id, msg.accel,
+                                  msg.policy_hash, time.perf_counter())
+        if reason and reason != "stale":
+            self.node.get_logger().warning(
+                f"rejected command from slot {slot} for {msg.vehicle_id!r} "
+                f"(episode {msg.episode} step {msg.step}, accel {msg.accel}): {reason}")
+
+    # -- fleet readiness -----------------------------------------------------------------------
+    def wait_for_fleet(self) -> float:
+        """Seconds until every slot's controller is matched on every topic it needs (or timeout)."""
+        t0 = time.monotonic()
+        n = self.options.pool
+        if not self.options.wait_for_agents or n == 0:
+            return 0.0
+
+        def ready() -> bool:
+            return (self.roster_pub.get_subscription_count() >= n
+                    and all(p.get_subscription_count() >= n for p in self.obs_pubs)
+                    and all(self.node.count_publishers(topics.accel_cmd(s)) >= 1 for s in range(n)))
+
+        while not ready():
+            if time.monotonic() - t0 > self.options.ready_timeout_s:
+                self.node.get_logger().warning(
+                    f"fleet not fully discovered after {self.options.ready_timeout_s:.0f} s; starting anyway")
+                break
+            self.executor.spin_once(timeout_sec=0.05)
+        return time.monotonic() - t0
+
+    # -- one episode ---------------------------------------------------------------------------
+    def _publish_step(self, episode: int, step: int) -> None:
+        m = self._msg
+        t = self.sim.time
+        stamp = self._stamp(t)
+        self.clock_pub.publish(self._clock_type(clock=stamp))
+        self.roster_pub.publish(m.FleetRoster(
+            episode=episode, step=step, stamp=stamp,
+            entries=[m.RosterEntry(slot=s, vehicle_id=v) for s, v in self.pool.bound.items()],
+            unbound_vehicle_ids=list(self.pool.unbound)))
+        obs = self.sim.observations()
+        for slot, vid in self.pool.bound.items():
+            o = obs[vid]
+            self.obs_pubs[slot].publish(m.Observation(
+                episode=episode, step=step, stamp=stamp, vehicle_id=vid, slot=slot,
+                position=float(o.position), speed=float(o.speed), edge_id=o.edge,
+                lane_index=int(o.lane), features=np.asarray(o.features, np.float32).tolist(),
+                feature_names=self.feature_names))
+
+    @staticmethod
+    def _stamp(t: float):
+        from builtin_interfaces.msg import Time
+
+        ns = int(round(t * 1e9))
+        return Time(sec=ns // 10**9, nanosec=ns % 10**9)
+
+    def _collect(self, tick_deadline: float) -> None:
+        """Spin until every bound slot answered (lockstep) or the deadline passes."""
+        lockstep = self.options.sync == "lockstep"
+        while not (lockstep and self.inbox.complete):
+            left = tick_deadline - time.perf_counter()
+            if left <= 0:
+                break
+            self.executor.spin_once(timeout_sec=min(left, 0.05))
+
+    def run_episode(self, episode: int, seed: int,
+                    on_step: Callable[[int], None] | None = None) -> dict:
+        sim, opts = self.sim, self.options
+        sim.reset(seed)
+        self.pool.reset()
+        log = EpisodeLog()
+        period = sim.config.control_dt / opts.real_time_factor
+        next_tick = time.perf_counter()
+        done = False
+        while not done:
+            step = sim.step_index
+            self.pool.update(list(sim.av_ids))
+            self.inbox.open(episode, step, self.pool.bound, time.perf_counter())
+            self._publish_step(episode, step)
+            if opts.sync == "lockstep":
+                self._collect(time.perf_counter() + opts.deadline_s)
+            else:
+                next_tick += period
+                self._collect(next_tick)
+            log.commands_applied += len(self.inbox.accepted)
+            log.commands_missing += self.inbox.missing
+            log.record_policies(step, self.inbox.hashes)
+            result = sim.step(self.inbox.actions())
+            done = result.done
+            if on_step:
+                on_step(step)
+        log.avs_uncontrolled = len(self.pool.ever_unbound)
+        return self._episode_report(episode, seed, log)
+
+    def _episode_report(self, episode: int, seed: int, log: EpisodeLog) -> dict:
+        report = {"episode": episode, "seed": seed, **self.sim.metrics().to_dict()}
+        report.update(
+            commands_applied=log.commands_applied,
+            commands_missing=log.commands_missing,
+            avs_uncontrolled=log.avs_uncontrolled,
+            policies=[vars(p) for p in log.policies],
+        )
+        return report
+
+    def fleet_counters(self) -> dict:
+        """Whole-run counters: rejections by reason and the control-loop latency."""
+        rejected = {r: self.inbox.rejected.get(r, 0) for r in REJECT_REASONS}
+        return {
+            "commands_rejected": {"total": sum(rejected.values()), **rejected},
+            "control_latency_ms": latency_summary(self.inbox.latencies_ms),
+        }

@@ -13,6 +13,9 @@ import sys
 # Modules that contribute subcommands, in the order `avfleet --help` lists them.
 COMMAND_MODULES = [
     "avfleet.doctor",
+    "avfleet.launch",
+    "sumo_bridge_node.bridge_main",
+    "av_agent_node.agent_main",
 ]
 
 

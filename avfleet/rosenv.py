@@ -121,6 +121,17 @@ def child_env(**overrides: str) -> dict[str, str]:
     return env
 
 
+def clean_shm() -> None:
+    """Remove Fast DDS shared-memory files whose owners are gone (live ones are untouched).
+
+    A participant killed with SIGKILL leaves its /dev/shm/fastrtps_* segments behind."""
+    import subprocess
+
+    fastdds = Path(sys.executable).with_name("fastdds")
+    subprocess.run([str(fastdds), "shm", "clean"], stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL, check=False, timeout=30)
+
+
 def init(args: list[str] | None = None, **prepare_kwargs):
     """Prepare the environment, then ``rclpy.init``; returns the rclpy Context."""
     prepare(**prepare_kwargs)

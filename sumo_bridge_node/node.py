@@ -172,7 +172,7 @@ class Bridge:
         sim.reset(seed)
         self.pool.reset()
         log = EpisodeLog()
-        period = sim.config.control_dt / opts.real_time_factor
+        period = sim.cfg.control_dt / opts.real_time_factor
         next_tick = time.perf_counter()
         done = False
         while not done:

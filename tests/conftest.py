@@ -12,7 +12,6 @@ from __future__ import annotations
 import fcntl
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,7 +22,6 @@ from avfleet import processes, rosenv
 DOMAIN_LOCK_DIR = Path("/tmp/avfleet-test-domains")
 # Domains 0-99 are left to users; tests take 100-232.
 TEST_DOMAINS = range(100, rosenv.MAX_DOMAIN_ID + 1)
-FASTDDS = Path(sys.executable).with_name("fastdds")
 
 
 def _reserve_domain():
@@ -37,12 +35,6 @@ def _reserve_domain():
             continue
         return domain, f
     raise RuntimeError("every test ROS domain is taken")
-
-
-def clean_shm() -> None:
-    """Remove SHM segments and port files whose owners are gone (live ones are untouched)."""
-    subprocess.run([str(FASTDDS), "shm", "clean"], stdout=subprocess.DEVNULL,
-                   stderr=subprocess.DEVNULL, check=False, timeout=30)
 
 
 def session_members(sids: set[int]) -> list[int]:
@@ -103,7 +95,7 @@ def ros_env(tmp_path, monkeypatch):
     try:
         yield dict(os.environ)
     finally:
-        clean_shm()
+        rosenv.clean_shm()
         lock.close()
 
 

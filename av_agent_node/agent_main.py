@@ -1,0 +1,98 @@
+"""`avfleet agent`: controller nodes for one or more vehicle slots, in this process.
+
+    avfleet agent --slot 3 --pool 20            # one node (what `avfleet run` starts per slot)
+    avfleet agent --slot 0-19 --pool 20         # twenty nodes on one executor (threads mode)
+
+Runs until interrupted (Ctrl-C / SIGINT / SIGTERM), then shuts down cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from avfleet import fleet_options, rosenv
+
+
+def parse_slots(text: str) -> list[int]:
+    """'3' -> [3]; '0-3' -> [0, 1, 2, 3]; '1,4,6-7' -> [1, 4, 6, 7]."""
+    slots: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.partition("-")
+            slots.extend(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a slot list: {text!r} (e.g. 3, 0-19, 1,4,6-7)") from None
+    if not slots or min(slots) < 0 or len(set(slots)) != len(slots):
+        raise argparse.ArgumentTypeError(f"not a slot list: {text!r}")
+    return slots
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("agent", help="run controller node(s) for vehicle slot(s)")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--slot", type=parse_slots, required=True, metavar="SLOTS",
+                   help="slot, range or list of slots to control (e.g. 3, 0-19)")
+    fleet_options.add_fleet(p)
+    fleet_options.add_agent(p)
+    p.add_argument("--log-dir", help="ROS_LOG_DIR for this process")
+
+
+def load_policy(path: str):
+    """Load and validate a checkpoint; a refusal becomes a one-line CommandError."""
+    from av_agent_node.policy import CheckpointError, load_checkpoint
+    from avfleet.cli import CommandError
+    from sumo_bridge_node.scenario import FEATURE_NAMES
+
+    try:
+        return load_checkpoint(path, expected_spec=list(FEATURE_NAMES))
+    except (CheckpointError, OSError) as e:
+        raise CommandError(f"cannot use policy {path}: {e}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    import rclpy
+    import torch
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    from av_agent_node.comms import CommConfig, CommError
+    from av_agent_node.node import ControllerNode, spin
+    from avfleet.cli import CommandError
+
+    # Many controller processes share two cores: one intra-op thread each.
+    torch.set_num_threads(1)
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    if max(args.slot) >= args.pool:
+        raise CommandError(f"slot {max(args.slot)} is outside a pool of {args.pool}")
+    try:
+        comm = CommConfig(loss=args.loss, range_m=args.comm_range, seed=args.comm_seed)
+    except CommError as e:
+        raise CommandError(str(e)) from None
+    policy = load_policy(args.policy)
+
+    context = rosenv.init(log_dir=args.log_dir)
+    executor = SingleThreadedExecutor(context=context)
+    nodes, controllers = [], []
+    for slot in args.slot:
+        node = rclpy.create_node(f"av_controller_{slot}", context=context)
+        controllers.append(ControllerNode(node, slot, args.pool, policy, comm, args.gather_timeout))
+        executor.add_node(node)
+        nodes.append(node)
+    nodes[0].get_logger().info(
+        f"controlling slot(s) {args.slot} with policy {policy.policy_hash} (loss {comm.loss})")
+    try:
+        spin(executor, controllers, context)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        for node in nodes:
+            node.destroy_node()
+        context.try_shutdown()
+    return 0

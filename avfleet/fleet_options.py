@@ -1,0 +1,46 @@
+"""Command-line options shared by `avfleet run`, `avfleet bridge` and `avfleet agent`.
+
+The launcher passes the same options on to the bridge and controller processes it starts, so a
+fleet started by hand with the same flags behaves exactly like one started by `avfleet run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_POLICY = REPO_ROOT / "checkpoints" / "merge2_attention"
+
+
+def add_scenario(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="merge2", help="merge0, merge1 or merge2 (default merge2)")
+    p.add_argument("--horizon", type=int, help="control steps per episode (default: the scenario's)")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="traffic seed of the first episode; episode e uses seed+e")
+
+
+def add_fleet(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--pool", type=int, default=20,
+                   help="controller slots; AVs beyond them are driven by IDM and counted (default 20)")
+    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's, else 0)")
+
+
+def add_bridge(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sync", choices=["lockstep", "free-run"], default="lockstep")
+    p.add_argument("--deadline", type=float, default=0.5, metavar="S",
+                   help="lockstep: longest wait for one step's commands (default 0.5 s)")
+    p.add_argument("--real-time-factor", type=float, default=1.0, metavar="X",
+                   help="free-run: simulated seconds per wall-clock second (default 1)")
+
+
+def add_agent(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", default=str(DEFAULT_POLICY), metavar="CKPT",
+                   help=f"policy checkpoint directory (default: the bundled {DEFAULT_POLICY.name})")
+    p.add_argument("--loss", type=float, default=0.0, metavar="P",
+                   help="Bernoulli loss probability per directed link and step (default 0)")
+    p.add_argument("--comm-range", type=float, metavar="M",
+                   help="hear only neighbours within M metres along the road (default: all)")
+    p.add_argument("--comm-seed", type=int, default=0, help="seed of the loss streams (default 0)")
+    p.add_argument("--gather-timeout", type=float, default=0.2, metavar="S",
+                   help="longest wait for neighbour observations before acting (default 0.2 s)")

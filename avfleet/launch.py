@@ -1,0 +1,183 @@
+"""`avfleet run`: a full decentralised fleet — the bridge plus one controller node per slot.
+
+    avfleet run --scenario merge2 --pool 20 --mode processes --episodes 1 --seed 0 --out runs/fleet
+
+Processes mode starts every controller node as its own OS process; threads mode puts all of them
+in one process on one executor. The launcher supervises the children, shows the bridge's progress,
+prints the summary, and on exit or Ctrl-C stops every child by its PID. Logs and results stay in
+``--out``: ``bridge.log``, ``agent_<slot>.log``, ``bridge/bridge.json``, ``results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import select
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from avfleet import fleet_options, processes, report, rosenv
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run a decentralised fleet episode (bridge + controller nodes)")
+    fleet_options.add_scenario(p)
+    fleet_options.add_fleet(p)
+    fleet_options.add_bridge(p)
+    fleet_options.add_agent(p)
+    p.add_argument("--mode", choices=["processes", "threads"], default="processes",
+                   help="one OS process per controller node (default), or all nodes in one process")
+    p.add_argument("--ready-timeout", type=float, default=60.0, metavar="S",
+                   help="longest wait for the controllers to be discovered (default 60 s)")
+    p.add_argument("--out", help="directory for logs and results (default runs/run-<time>)")
+    p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
+    p.set_defaults(func=run)
+
+
+def _passthrough(args: argparse.Namespace, names: list[str]) -> list[str]:
+    out = []
+    for name in names:
+        value = getattr(args, name.replace("-", "_"))
+        if value is not None:
+            out += [f"--{name}", str(value)]
+    return out
+
+
+def _summary(args, policy_hash: str, bridge: dict) -> dict:
+    """The results in `avfleet eval`'s keys, plus the fleet's own."""
+    eps = bridge["episodes"]
+    mean = lambda k: sum(e[k] for e in eps) / len(eps)  # noqa: E731
+    return {
+        "scenario": bridge["scenario"],
+        "controller": "fleet",
+        "policy_hash": policy_hash,
+        "mode": args.mode,
+        "sync": args.sync,
+        "pool": args.pool,
+        "loss": args.loss,
+        "episodes": eps,
+        "mean_speed": mean("mean_speed"),
+        "outflow_veh_per_hour": mean("outflow_veh_per_hour"),
+        "return": mean("return"),
+        "commands_applied": sum(e["commands_applied"] for e in eps),
+        "commands_missing": sum(e["commands_missing"] for e in eps),
+        "commands_rejected": bridge["commands_rejected"],
+        "control_latency_ms": bridge["control_latency_ms"],
+        "avs_uncontrolled": sum(e["avs_uncontrolled"] for e in eps),
+        "fleet_ready_s": bridge["fleet_ready_s"],
+        "wall_s": bridge["wall_s"],
+    }
+
+
+def _print_summary(res: dict, out: Path) -> None:
+    rows = [(e["seed"], e["mean_speed"], e["outflow_veh_per_hour"], e["return"], e["collisions"],
+             e["max_avs"], e["commands_applied"], e["commands_missing"], e["avs_uncontrolled"])
+            for e in res["episodes"]]
+    print(report.format_table(["seed", "mean speed m/s", "outflow veh/h", "return", "collisions",
+                               "max AVs", "cmds applied", "cmds missing", "AVs on IDM"], rows))
+    lat = res["control_latency_ms"]
+    fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
+    print(f"mode {res['mode']}, {res['sync']}, pool {res['pool']}, loss {res['loss']}, "
+          f"policy {res['policy_hash']}")
+    print(f"mean speed {res['mean_speed']:.2f} m/s, outflow {res['outflow_veh_per_hour']:.0f} veh/h, "
+          f"return {res['return']:.1f}; control latency p50 {fmt(lat['p50'])} ms, p99 {fmt(lat['p99'])} ms; "
+          f"commands rejected {res['commands_rejected']['total']}; fleet ready in {res['fleet_ready_s']:.1f} s")
+    print(f"results and logs in {out}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from av_agent_node.agent_main import load_policy
+    from avfleet.cli import CommandError
+    from sumo_bridge_node.scenario import ScenarioError, get_scenario
+
+    try:
+        overrides = {"seed": args.seed} | ({"horizon": args.horizon} if args.horizon else {})
+        cfg = get_scenario(args.scenario, **overrides)
+    except ScenarioError as e:
+        raise CommandError(str(e)) from None
+    if args.pool < 1:
+        raise CommandError(f"--pool must be >= 1, got {args.pool}")
+    if args.episodes < 1:
+        raise CommandError(f"--episodes must be >= 1, got {args.episodes}")
+    policy = load_policy(args.policy)  # refuse a bad checkpoint before starting anything
+    out = Path(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    env = rosenv.child_env(ROS_LOG_DIR=str(out / "ros_log"))
+
+    common = ["--pool", str(args.pool)]
+    agent_args = common + _passthrough(args, ["policy", "loss", "comm-range", "comm-seed", "gather-timeout"])
+    groups = ([str(s) for s in range(args.pool)] if args.mode == "processes" else [f"0-{args.pool - 1}"])
+    agents: dict[str, subprocess.Popen] = {}
+    bridge = None
+    logs = []
+    try:
+        for slots in groups:
+            log = open(out / f"agent_{slots}.log", "w")
+            logs.append(log)
+            agents[slots] = processes.start_python(
+                "avfleet.cli", ["agent", "--slot", slots, *agent_args], env=env, stdout=log, stderr=subprocess.STDOUT)
+        bridge_log = open(out / "bridge.log", "w")
+        logs.append(bridge_log)
+        bridge = processes.start_python(
+            "avfleet.cli",
+            ["bridge", *common, "--scenario", args.scenario, "--episodes", str(args.episodes),
+             "--seed", str(args.seed), "--out", str(out / "bridge"), "--progress",
+             "--ready-timeout", str(args.ready_timeout),
+             *_passthrough(args, ["horizon", "sync", "deadline", "real-time-factor"])],
+            env=env, stdout=subprocess.PIPE, stderr=bridge_log)
+
+        dead_agents: set[str] = set()
+        with tqdm(total=cfg.horizon * args.episodes, unit="step", desc="starting fleet",
+                  file=sys.stderr, dynamic_ncols=True) as bar:
+            buf = b""
+            while True:
+                ready, _, _ = select.select([bridge.stdout], [], [], 0.5)
+                if ready:
+                    chunk = os.read(bridge.stdout.fileno(), 65536)
+                    if not chunk:
+                        break
+                    buf += chunk
+                    *lines, buf = buf.split(b"\n")
+                    for line in lines:
+                        parts = line.split()
+                        if parts[:1] == [b"progress"]:
+                            episode, step = int(parts[1]), int(parts[2])
+                            bar.set_description(f"episode {episode + 1}/{args.episodes}")
+                            bar.n = episode * cfg.horizon + step + 1
+                            bar.refresh()
+                for slots, proc in agents.items():
+                    if proc.poll() is not None and slots not in dead_agents:
+                        dead_agents.add(slots)
+                        tqdm.write(f"avfleet run: controller {slots} exited with code {proc.returncode}; "
+                                   f"its vehicles fall back to IDM (log: {out / f'agent_{slots}.log'})",
+                                   file=sys.stderr)
+        code = bridge.wait()
+        if code != 0:
+            print(f"avfleet run: the bridge failed with exit code {code}; see {out / 'bridge.log'}",
+                  file=sys.stderr)
+            return 1
+    except KeyboardInterrupt:
+        print("avfleet run: interrupted; stopping the fleet", file=sys.stderr)
+        return 130
+    finally:
+        for proc in ([bridge] if bridge else []) + list(agents.values()):
+            processes.stop(proc)
+        for log in logs:
+            log.close()
+        rosenv.clean_shm()
+
+    import json
+
+    res = _summary(args, policy.policy_hash, json.loads((out / "bridge" / "bridge.json").read_text()))
+    res["controllers_failed"] = sorted(dead_agents)
+    report.write_json(out / "results.json", res)
+    if args.json:
+        report.write_json(args.json, res)
+    _print_summary(res, out)
+    return 0

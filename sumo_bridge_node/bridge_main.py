@@ -1,0 +1,106 @@
+"""`avfleet bridge`: the SUMO bridge as a process of its own (started by `avfleet run`, or by hand).
+
+    avfleet bridge --scenario merge2 --pool 20 --episodes 1 --seed 0 --out runs/fleet
+
+Waits for the controllers of every slot to be discovered, runs the episodes, and writes
+``<out>/bridge.json`` with each episode's metrics and the fleet counters.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from avfleet import fleet_options, report, rosenv
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bridge", help="run the SUMO bridge node (the fleet's simulation side)")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    fleet_options.add_scenario(p)
+    fleet_options.add_fleet(p)
+    fleet_options.add_bridge(p)
+    p.add_argument("--ready-timeout", type=float, default=60.0, metavar="S",
+                   help="longest wait for the controllers to be discovered (default 60 s)")
+    p.add_argument("--no-wait", action="store_true", help="start stepping without waiting for controllers")
+    p.add_argument("--out", default="runs/bridge", help="directory for bridge.json (default runs/bridge)")
+    p.add_argument("--progress", action="store_true",
+                   help="print machine-readable 'progress EPISODE STEP' lines on stdout (for the launcher)")
+    p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
+
+
+def run(args: argparse.Namespace) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    from avfleet.cli import CommandError
+    from sumo_bridge_node.node import Bridge, BridgeOptions
+    from sumo_bridge_node.scenario import MergeSimulation, ScenarioError, get_scenario
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    try:
+        overrides = {"seed": args.seed} | ({"horizon": args.horizon} if args.horizon else {})
+        cfg = get_scenario(args.scenario, **overrides)
+        options = BridgeOptions(pool=args.pool, sync=args.sync, deadline_s=args.deadline,
+                                real_time_factor=args.real_time_factor,
+                                ready_timeout_s=args.ready_timeout, wait_for_agents=not args.no_wait)
+    except (ScenarioError, ValueError) as e:
+        raise CommandError(str(e)) from None
+    if args.episodes < 1:
+        raise CommandError(f"--episodes must be >= 1, got {args.episodes}")
+
+    context = rosenv.init(log_dir=out / "ros_log")
+    node = rclpy.create_node("sumo_bridge", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    sim = MergeSimulation(cfg)
+    bridge = Bridge(node, executor, sim, options)
+    episodes = []
+    results = {}
+    try:
+        ready_s = bridge.wait_for_fleet()
+        node.get_logger().info(f"fleet ready after {ready_s:.2f} s; running {args.episodes} episode(s)")
+        t0 = time.perf_counter()
+
+        def progress(episode):
+            return (lambda step: print(f"progress {episode} {step}", flush=True)) if args.progress else None
+
+        for e in range(args.episodes):
+            episodes.append(bridge.run_episode(e, args.seed + e, on_step=progress(e)))
+        results = {
+            "scenario": cfg.name,
+            "sync": options.sync,
+            "pool": options.pool,
+            "fleet_ready_s": ready_s,
+            "wall_s": time.perf_counter() - t0,
+            "episodes": episodes,
+            **bridge.fleet_counters(),
+        }
+    except (KeyboardInterrupt, ExternalShutdownException):
+        print("bridge: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        sim.close()
+        executor.shutdown()
+        node.destroy_node()
+        context.try_shutdown()
+    report.write_json(out / "bridge.json", results)
+    if args.json:
+        report.write_json(args.json, results)
+    if not args.progress:
+        for ep in episodes:
+            print(f"episode {ep['episode']} (seed {ep['seed']}): mean speed {ep['mean_speed']:.2f} m/s, "
+                  f"outflow {ep['outflow_veh_per_hour']:.0f} veh/h, return {ep['return']:.1f}, "
+                  f"commands applied {ep['commands_applied']}, missing {ep['commands_missing']}")
+        print(f"bridge: results in {out / 'bridge.json'}")
+    return 0

@@ -38,7 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
+    # The C++ events executor: far less Python work per message than SingleThreadedExecutor.
+    from rclpy.experimental.events_executor import EventsExecutor
 
     from avfleet.cli import CommandError
     from sumo_bridge_node.node import Bridge, BridgeOptions
@@ -61,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
 
     context = rosenv.init(log_dir=out / "ros_log")
     node = rclpy.create_node("sumo_bridge", context=context)
-    executor = SingleThreadedExecutor(context=context)
+    executor = EventsExecutor(context=context)
     executor.add_node(node)
     sim = MergeSimulation(cfg)
     bridge = Bridge(node, executor, sim, options)

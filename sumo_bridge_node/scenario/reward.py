@@ -1,0 +1,51 @@
+"""The shared per-step reward (Flow's WaveAttenuationMergePOEnv.compute_reward, DESIGN §2).
+
+    r = max(c1 + 0.1 * c2, 0), and 0 on a collision
+    c1 = max(||t·1|| - ||v - t||, 0) / ||t·1||     over every vehicle in the network, t = 20 m/s
+    c2 = sum over AVs with a leader and v > 0 of min(max(gap / v, 0) - 1, 0)
+
+The inner max(gap / v, 0) is Flow's: a negative gap (two vehicles overlapping on the merge's
+internal lanes) costs at most -1 per AV, as it did in Flow. The terms are pure functions of
+plain numbers so a test can recompute them by hand from a recorded step (plain Python, not numpy:
+a step has tens of vehicles, where numpy's per-call overhead dominates).
+"""
+
+from __future__ import annotations
+
+import math
+
+from typing import Sequence
+
+ETA1 = 1.0
+ETA2 = 0.1
+T_MIN = 1.0  # smallest acceptable time headway (s)
+
+
+def desired_velocity(speeds: Sequence[float], target: float) -> float:
+    """c1 in [0, 1]: 1 when every vehicle drives at the target speed; 0 with no vehicles."""
+    n = len(speeds)
+    if n == 0:
+        return 0.0
+    max_cost = target * math.sqrt(n)
+    cost = math.dist(speeds, [target] * n)  # ||v - t|| in C
+    return max(max_cost - cost, 0.0) / max_cost
+
+
+def headway_penalty(av_speeds: Sequence[float], lead_gaps: Sequence[float | None],
+                    t_min: float = T_MIN) -> float:
+    """c2 <= 0: penalises AV time headways below t_min (lead_gaps[i] None: no leader)."""
+    c2 = 0.0
+    for v, gap in zip(av_speeds, lead_gaps):
+        if gap is not None and v > 0:
+            headway = gap / v
+            if headway < 0.0:
+                headway = 0.0
+            if headway < t_min:
+                c2 += headway - t_min
+    return c2
+
+
+def step_reward(c1: float, c2: float, collided: bool) -> float:
+    if collided:
+        return 0.0
+    return max(ETA1 * c1 + ETA2 * c2, 0.0)

@@ -1,0 +1,445 @@
+"""MergeSimulation: the one libsumo simulation of a process, stepped at the control rate.
+
+This is the only place where actions are applied, observations are read and the reward is
+computed; the trainer's rollout workers, the in-process evaluator, the PettingZoo wrapper and the
+ROS bridge node all drive this object, so a policy sees the same numbers everywhere.
+
+Flow's traps, and what this class does about them:
+
+* Vehicles that leave during a sub-step (-1001 leaks). Arrivals are read after *every* SUMO
+  sub-step; an AV that left is dropped from the AV set and from the pending actions at once, so
+  no later sub-step commands it and no observation is built for it. Observations are only ever
+  read from vehicles in ``vehicle.getIDList()`` at the end of the step.
+* State not cleared on reset. Every per-episode container lives in ``_Episode``; ``reset``
+  builds a new one, so nothing (AV sets, caches, counters) survives from the last episode.
+* Vehicle ids repeat across resets ("rl_highway.0" exists in every episode). Nothing is keyed
+  by id across episodes (see above), and StepResult/observations carry ``episode`` so a consumer
+  that keeps its own per-id state (the ROS bridge's slot pool) can tell the two apart.
+* libsumo runs ONE simulation per process. A module-level owner guard refuses a second live
+  MergeSimulation with a clear error; parallel rollouts use one subprocess per simulation.
+
+Speed: the per-step cost over raw SUMO stepping is a handful of libsumo getters per AV (about
+0.2 us each through libsumo's direct C++ binding) plus one getSpeed per vehicle, batched into
+numpy. Subscriptions were measured and were not faster for this few vehicles (docs/scenario.md).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Mapping, NamedTuple
+
+import numpy as np
+
+from . import network
+from .config import ACCEL_BOUNDS, MIN_GAP, ScenarioConfig
+from .metrics import EpisodeMetrics, MetricsAccumulator
+from .observation import AVObservation, compute_features, feature_row
+from .reward import desired_velocity, headway_penalty, step_reward
+
+_owner: "MergeSimulation | None" = None  # the live simulation of this process, if any
+
+
+# Hot-loop libsumo calls: attribute name -> (libsumo domain, function).
+_FAST = {
+    "ids": ("vehicle", "getIDList"), "speed": ("vehicle", "getSpeed"),
+    "lane": ("vehicle", "getLaneID"), "pos": ("vehicle", "getLanePosition"),
+    "leader": ("vehicle", "getLeader"), "follower": ("vehicle", "getFollower"),
+    "type_id": ("vehicle", "getTypeID"), "set_speed_mode": ("vehicle", "setSpeedMode"),
+    "set_lc_mode": ("vehicle", "setLaneChangeMode"), "slow_down": ("vehicle", "slowDown"),
+    "departed": ("simulation", "getDepartedIDList"), "arrived": ("simulation", "getArrivedIDList"),
+    "colliding": ("simulation", "getCollidingVehiclesNumber"),
+    "collisions": ("simulation", "getCollisions"), "time": ("simulation", "getTime"),
+}
+
+
+def _fast_calls(libsumo) -> SimpleNamespace:
+    """The libsumo functions of the hot loop, bound to libsumo's SWIG core functions.
+
+    libsumo.vehicle.getSpeed(v) is a Python staticmethod that only forwards to
+    libsumo._libsumo.vehicle_getSpeed(v); calling the core directly halves the cost of the
+    ~50-100 calls per step. getLeader's wrapper also turns ("", -1) into None; the core does not.
+    Falls back to the public methods if a future libsumo lays its core out differently."""
+    core = getattr(libsumo, "_libsumo", None)
+    out = {}
+    for attr, (domain, name) in _FAST.items():
+        fn = getattr(core, f"{domain}_{name}", None) if core is not None else None
+        if fn is None:
+            fn = getattr(getattr(libsumo, domain), name)
+            if name == "getLeader":
+                fn = lambda vid, dist, _f=fn: _f(vid, dist) or ("", -1.0)  # noqa: E731
+        out[attr] = fn
+    # simulationStep stays the public one: it also runs libsumo's step listeners.
+    out["step"] = libsumo.simulationStep
+    return SimpleNamespace(**out)
+
+
+class SimulationStateError(RuntimeError):
+    """The simulation was used out of order (step before reset, step after done, two sims)."""
+
+
+class StepResult(NamedTuple):
+    """What one control step produced. Observations are read with MergeSimulation.observations().
+    (A NamedTuple because one is built per step and a frozen dataclass is several times slower.)"""
+
+    step_index: int            # control steps completed in this episode (1 after the first step)
+    time: float                # simulation time at the end of the step (s)
+    episode: int               # episode counter of this MergeSimulation (increments on reset)
+    reward: float              # shared by all AVs
+    c1: float                  # desired-velocity term
+    c2: float                  # AV headway penalty term
+    collided: bool
+    terminated: bool           # ended by a collision
+    truncated: bool            # ended by the horizon
+    done: bool
+    num_vehicles: int
+    num_avs: int               # AVs present at the end of the step
+    controlled: tuple[str, ...]       # AVs whose action was applied this step
+    idm_avs: tuple[str, ...]          # AVs present at the start of the step with no action
+    ignored_actions: tuple[str, ...]  # ids in `actions` that were not AVs on the road
+    departed_avs: tuple[str, ...]     # AVs that entered during this step
+    arrived_avs: tuple[str, ...]      # AVs that left during this step (no observation for them)
+    arrivals: int                     # all vehicles that left during this step
+    collisions: int                   # collision events during this step
+
+
+class _Snapshot:
+    """What was read at the end of a step: every vehicle's speed, and one row per AV."""
+
+    __slots__ = ("speeds", "rows", "features")
+
+    def __init__(self, speeds: list[float], rows: list[tuple]):
+        self.speeds = speeds
+        # (id, lane_id, position, speed, lead_id, lead_gap, lead_speed, follow_id, follow_gap,
+        #  follow_speed, feature_row), closest to the exit first.
+        self.rows = rows
+        self.features: np.ndarray | None = None
+
+
+def _row_key(row: tuple) -> tuple[float, str]:
+    return row[2], row[0]
+
+
+class _Episode:
+    """All per-episode state; replaced wholesale on reset (Flow's stale-list trap)."""
+
+    def __init__(self, index: int, seed: int):
+        self.index = index
+        self.seed = seed
+        self.step_index = 0
+        self.time = 0.0
+        self.avs: set[str] = set()
+        # Vehicles in the network, in departure order, maintained from SUMO's departed/arrived
+        # lists after every sub-step. Cheaper than getIDList() (no new strings to hash each
+        # step); teleporting is off and collisions only warn, so nothing else removes vehicles
+        # (tests check this against getIDList()).
+        self.present: dict[str, None] = {}
+        self.done = False
+        self.terminated = False
+        self.truncated = False
+        self.metrics = MetricsAccumulator()
+        # Snapshot of the AVs at the end of the last step (sorted closest-to-exit first).
+        self.av_ids: list[str] = []
+        self.snapshot: _Snapshot | None = None
+        self.observations: dict[str, AVObservation] | None = None
+
+
+class MergeSimulation:
+    """The merge scenario on libsumo. See the module docstring for the guarantees."""
+
+    def __init__(self, cfg: ScenarioConfig, *, sumo_output: str | os.PathLike | None = None,
+                 cache_dir: str | os.PathLike | None = None, sumo_args: tuple[str, ...] = ()):
+        global _owner
+        if _owner is not None and not _owner.closed:
+            raise SimulationStateError(
+                "libsumo runs one simulation per process and another MergeSimulation is open; "
+                "close() it first, or run this one in a subprocess")
+        self.cfg = cfg
+        self.files = network.scenario_files(cfg, Path(cache_dir) if cache_dir else None)
+        self.net = network.network_info(str(self.files.net))
+        self.network_length = self.net.total_length
+        self.sumo_output = Path(sumo_output) if sumo_output else None
+        self.sumo_args = tuple(sumo_args)
+        self.closed = False
+        self._started = False
+        self._episode_counter = -1
+        self._ep: _Episode | None = None
+        self._exit_distance = dict(self.net.exit_distance)
+        _owner = self
+        import libsumo
+
+        self._ls = libsumo
+        self._V = libsumo.vehicle
+        self._S = libsumo.simulation
+        self._fast = _fast_calls(libsumo)
+        # lane id -> (edge id, lane index), so observations need no string parsing per step
+        self._lane_split = {lane: (lane.rpartition('_')[0], int(lane.rpartition('_')[2]))
+                            for lane in self.net.lane_length}
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def sumo_command(self, seed: int, sumo_output: Path | None = None) -> list[str]:
+        """The arguments SUMO is started with (after the binary name)."""
+        args = ["-c", str(self.files.sumocfg), "--seed", str(seed),
+                "--end", repr(self.cfg.episode_seconds), "--no-step-log", "true",
+                "--no-warnings", "true"]
+        if sumo_output is not None:
+            sumo_output.mkdir(parents=True, exist_ok=True)
+            args += ["--summary-output", str(sumo_output / "summary.xml"),
+                     "--tripinfo-output", str(sumo_output / "tripinfo.xml"),
+                     "--tripinfo-output.write-unfinished", "true",
+                     "--fcd-output", str(sumo_output / "fcd.xml"),
+                     "--fcd-output.attributes", "id,type,speed,lane,pos",
+                     "--precision", "4"]
+        return args + list(self.sumo_args)
+
+    def reset(self, seed: int | None = None, *, sumo_output: str | os.PathLike | None = None) -> None:
+        """Start a fresh episode. ``seed`` None uses cfg.seed. ``sumo_output`` (a folder) makes SUMO
+        write summary.xml, tripinfo.xml and fcd.xml for this episode; they are complete once the
+        next reset() or close() has run."""
+        if self.closed:
+            raise SimulationStateError("this MergeSimulation is closed")
+        seed = self.cfg.seed if seed is None else int(seed)
+        if not 0 <= seed <= 2**31 - 1:
+            raise ValueError(f"seed must be in [0, 2^31 - 1], got {seed}")
+        out = Path(sumo_output) if sumo_output else self.sumo_output
+        args = self.sumo_command(seed, out)
+        if self._started:
+            self._ls.load(args)
+        else:
+            if self._S.isLoaded():
+                raise SimulationStateError("a libsumo simulation not owned by MergeSimulation is running")
+            self._ls.start(["sumo"] + args)
+            self._started = True
+        self._episode_counter += 1
+        self._ep = _Episode(self._episode_counter, seed)
+        self._ep.snapshot = _Snapshot([], [])
+
+    def close(self) -> None:
+        """End the simulation (flushes SUMO's output files). Safe to call twice."""
+        global _owner
+        if self.closed:
+            return
+        if self._started:
+            self._ls.close()
+            self._started = False
+        self.closed = True
+        if _owner is self:
+            _owner = None
+
+    def __enter__(self) -> "MergeSimulation":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ state
+
+    def _episode(self) -> _Episode:
+        if self._ep is None:
+            raise SimulationStateError("call reset() before using the simulation")
+        return self._ep
+
+    @property
+    def episode(self) -> int:
+        return self._episode().index
+
+    @property
+    def seed(self) -> int:
+        return self._episode().seed
+
+    @property
+    def step_index(self) -> int:
+        return self._episode().step_index
+
+    @property
+    def time(self) -> float:
+        return self._episode().time
+
+    @property
+    def done(self) -> bool:
+        return self._episode().done
+
+    @property
+    def av_ids(self) -> list[str]:
+        """AVs in the network now, closest to the exit first (ties broken by id)."""
+        return list(self._episode().av_ids)
+
+    @property
+    def vehicle_ids(self) -> list[str]:
+        """Every vehicle in the network now, in departure order."""
+        return list(self._episode().present)
+
+    # ------------------------------------------------------------------ stepping
+
+    def step(self, actions: Mapping[str, float] | None = None) -> StepResult:
+        """Advance one control step (cfg.sims_per_step SUMO steps).
+
+        ``actions`` maps AV ids to accelerations (m/s^2), clipped to ACCEL_BOUNDS and applied at
+        every sub-step as slowDown(id, max(v + a*dt, 0), 1e-3), as Flow does. AVs without an
+        action are driven by SUMO's IDM; ids that are not AVs on the road are ignored and listed
+        in StepResult.ignored_actions. A non-finite action is a bug upstream and raises."""
+        ep = self._episode()
+        if ep.done:
+            raise SimulationStateError("the episode is over; call reset()")
+        f = self._fast
+        cfg = self.cfg
+        lo, hi = ACCEL_BOUNDS
+        avs = ep.avs
+        present = ep.present
+        pending: dict[str, float] = {}
+        ignored: list[str] = []
+        if actions:
+            for vid, a in actions.items():
+                if vid not in avs:
+                    ignored.append(vid)
+                    continue
+                a = float(a)
+                if not math.isfinite(a):
+                    raise ValueError(f"non-finite action {a!r} for {vid}")
+                pending[vid] = lo if a < lo else hi if a > hi else a
+            idm_avs = tuple(v for v in ep.av_ids if v not in pending)
+        else:
+            idm_avs = tuple(ep.av_ids)
+        controlled = tuple(pending)
+
+        dt = cfg.sim_step
+        speed_mode = cfg.speed_mode
+        lc_mode = network.LANE_CHANGE_MODE
+        get_speed, slow_down = f.speed, f.slow_down
+        departed_avs: list[str] = []
+        arrived_avs: list[str] = []
+        arrivals = 0
+        collisions = 0
+        m = ep.metrics
+        for _ in range(cfg.sims_per_step):
+            for vid, a in pending.items():
+                v = get_speed(vid) + a * dt
+                slow_down(vid, v if v > 0.0 else 0.0, 1e-3)
+            f.step()
+            departed = f.departed()
+            if departed:
+                m.departures += len(departed)
+                present.update(dict.fromkeys(departed))
+                for vid in departed:
+                    # Flow sets the speed mode of every vehicle as it departs (DESIGN §2).
+                    f.set_speed_mode(vid, speed_mode)
+                    f.set_lc_mode(vid, lc_mode)
+                    if f.type_id(vid) == network.AV_TYPE:
+                        avs.add(vid)
+                        departed_avs.append(vid)
+                        m.av_departures += 1
+            arrived = f.arrived()
+            if arrived:
+                arrivals += len(arrived)
+                for vid in arrived:
+                    present.pop(vid, None)
+                    if vid in avs:
+                        avs.discard(vid)
+                        pending.pop(vid, None)  # never command a vehicle that has left
+                        arrived_avs.append(vid)
+            if f.colliding():
+                collisions += len(f.collisions()) or 1
+                break  # Flow stops sub-stepping on a crash
+        m.arrivals += arrivals
+        m.collisions += collisions
+        ep.step_index += 1
+        ep.time = f.time()
+        collided = collisions > 0
+
+        snap = self._read_snapshot(present, avs)
+        rows = snap.rows
+        ep.snapshot = snap
+        ep.av_ids = av_ids = [r[0] for r in rows]
+        ep.observations = None
+        speeds = snap.speeds
+        c1 = desired_velocity(speeds, cfg.target_velocity)
+        c2 = headway_penalty([r[3] for r in rows], [r[5] for r in rows])
+        reward = step_reward(c1, c2, collided)
+
+        ep.terminated = collided
+        ep.truncated = ep.step_index >= cfg.horizon and not collided
+        ep.done = done = collided or ep.truncated
+        m.record_step(sum(speeds), len(speeds), len(av_ids), len(controlled), len(idm_avs), reward)
+        return StepResult(ep.step_index, ep.time, ep.index, reward, c1, c2, collided, collided,
+                          ep.truncated, done, len(speeds), len(av_ids), controlled, idm_avs,
+                          tuple(ignored), tuple(departed_avs), tuple(arrived_avs), arrivals,
+                          collisions)
+
+    def _read_snapshot(self, present: dict[str, None], avs: set[str]) -> "_Snapshot":
+        """Read everything the reward and the observations need, once, at the end of a step."""
+        f = self._fast
+        get_lane, get_pos, get_leader, get_follower = f.lane, f.pos, f.leader, f.follower
+        L = self.network_length
+        speeds = list(map(f.speed, present))
+        speed_of = dict(zip(present, speeds))  # leader/follower/AV speeds without more calls
+        exit_distance = self._exit_distance
+        rows = []
+        for vid in avs:
+            lane = get_lane(vid)
+            v = speed_of[vid]
+            # Raw getLeader: ("", -1) or (id, gap from our front bumper + minGap to its back).
+            lead_id, gap = get_leader(vid, L)
+            if lead_id:
+                lead_gap, lead_speed = gap + MIN_GAP, speed_of[lead_id]
+            else:
+                lead_id = lead_gap = lead_speed = None
+            # getFollower: ("", -1) or (id, gap from its front bumper + minGap to our back).
+            follow_id, gap = get_follower(vid, L)
+            if follow_id:
+                follow_gap, follow_speed = gap + MIN_GAP, speed_of[follow_id]
+            else:
+                follow_id = follow_gap = follow_speed = None
+            rows.append((vid, lane, exit_distance[lane] - get_pos(vid), v, lead_id, lead_gap,
+                         lead_speed, follow_id, follow_gap, follow_speed,
+                         feature_row(v, lead_speed, lead_gap, follow_speed, follow_gap, L)))
+        # Closest to the exit first; ties by id, so the order does not depend on set order.
+        rows.sort(key=_row_key)
+        return _Snapshot(speeds, rows)
+
+    # ------------------------------------------------------------------ observations
+
+    def features(self) -> np.ndarray:
+        """(N, 5) float32 features of the AVs in av_ids order (the policy's input)."""
+        snap = self._episode().snapshot
+        if snap.features is None:
+            snap.features = compute_features([r[10] for r in snap.rows])
+        return snap.features
+
+    def observations(self) -> dict[str, AVObservation]:
+        """AV id -> AVObservation at the end of the last step, in av_ids order. Computed once per
+        step; only vehicles in the network now appear (an AV that left mid-step is in
+        StepResult.arrived_avs instead)."""
+        ep = self._episode()
+        if ep.observations is None:
+            feats = self.features()
+            lane_split = self._lane_split
+            obs = {}
+            for i, (vid, lane_id, position, v, lead_id, lead_gap, _, follow_id, follow_gap, _,
+                    _) in enumerate(ep.snapshot.rows):
+                edge, index = lane_split[lane_id]
+                obs[vid] = AVObservation(vid, feats[i], position, v, edge, index, lane_id,
+                                         lead_id, lead_gap, follow_id, follow_gap)
+            ep.observations = obs
+        return ep.observations
+
+    # ------------------------------------------------------------------ metrics
+
+    def metrics(self) -> EpisodeMetrics:
+        """Metrics of the current episode so far (final once done)."""
+        ep = self._episode()
+        backlog = len(self._S.getPendingVehicles())
+        return ep.metrics.finish(self.cfg.name, ep.seed, ep.step_index * self.cfg.control_dt,
+                                 backlog, ep.terminated, ep.truncated)
+
+    def run_episode(self, policy=None, seed: int | None = None, *,
+                    sumo_output: str | os.PathLike | None = None, progress=None) -> EpisodeMetrics:
+        """Reset and run to the end. ``policy(sim) -> actions dict`` (None: IDM for every AV)."""
+        self.reset(seed, sumo_output=sumo_output)
+        while not self._episode().done:
+            self.step(policy(self) if policy is not None else None)
+            if progress is not None:
+                progress.update(1)
+        return self.metrics()

@@ -58,7 +58,8 @@ def load_policy(path: str):
 def run(args: argparse.Namespace) -> int:
     import rclpy
     import torch
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.experimental.events_executor import EventsExecutor
 
     from av_agent_node.comms import CommConfig, CommError
     from av_agent_node.node import ControllerNode, spin
@@ -77,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     policy = load_policy(args.policy)
 
     context = rosenv.init(log_dir=args.log_dir)
-    executor = SingleThreadedExecutor(context=context)
+    executor = EventsExecutor(context=context)
     nodes, controllers = [], []
     for slot in args.slot:
         node = rclpy.create_node(f"av_controller_{slot}", context=context)

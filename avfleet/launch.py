@@ -108,20 +108,21 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if args.domain_id is not None:
         os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
-    env = rosenv.child_env(ROS_LOG_DIR=str(out / "ros_log"))
+    os.environ["ROS_LOG_DIR"] = str(out / "ros_log")
+    rosenv.prepare()
+    env = dict(os.environ)
 
     common = ["--pool", str(args.pool)]
     agent_args = common + _passthrough(args, ["policy", "loss", "comm-range", "comm-seed", "gather-timeout"])
     groups = ([str(s) for s in range(args.pool)] if args.mode == "processes" else [f"0-{args.pool - 1}"])
-    agents: dict[str, subprocess.Popen] = {}
+    agents: dict[str, processes.ForkedChild] = {}
     bridge = None
     logs = []
+    t_launch = time.perf_counter()
     try:
+        server = processes.CliForkServer()
         for slots in groups:
-            log = open(out / f"agent_{slots}.log", "w")
-            logs.append(log)
-            agents[slots] = processes.start_python(
-                "avfleet.cli", ["agent", "--slot", slots, *agent_args], env=env, stdout=log, stderr=subprocess.STDOUT)
+            agents[slots] = server.start(["agent", "--slot", slots, *agent_args], out / f"agent_{slots}.log")
         bridge_log = open(out / "bridge.log", "w")
         logs.append(bridge_log)
         bridge = processes.start_python(
@@ -131,8 +132,11 @@ def run(args: argparse.Namespace) -> int:
              "--ready-timeout", str(args.ready_timeout),
              *_passthrough(args, ["horizon", "sync", "deadline", "real-time-factor"])],
             env=env, stdout=subprocess.PIPE, stderr=bridge_log)
+        report.write_json(out / "pids.json", {"agents": {k: p.pid for k, p in agents.items()},
+                                              "bridge": bridge.pid})
 
         dead_agents: set[str] = set()
+        first_step_s = None
         with tqdm(total=cfg.horizon * args.episodes, unit="step", desc="starting fleet",
                   file=sys.stderr, dynamic_ncols=True) as bar:
             buf = b""
@@ -148,6 +152,9 @@ def run(args: argparse.Namespace) -> int:
                         parts = line.split()
                         if parts[:1] == [b"progress"]:
                             episode, step = int(parts[1]), int(parts[2])
+                            if first_step_s is None:
+                                first_step_s = time.perf_counter() - t_launch
+                                bar.reset(total=cfg.horizon * args.episodes)  # rate from the first step
                             bar.set_description(f"episode {episode + 1}/{args.episodes}")
                             bar.n = episode * cfg.horizon + step + 1
                             bar.refresh()
@@ -176,6 +183,7 @@ def run(args: argparse.Namespace) -> int:
 
     res = _summary(args, policy.policy_hash, json.loads((out / "bridge" / "bridge.json").read_text()))
     res["controllers_failed"] = sorted(dead_agents)
+    res["fleet_ready_s"] = first_step_s  # from launch to the first step, as a user waits
     report.write_json(out / "results.json", res)
     if args.json:
         report.write_json(args.json, res)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -40,3 +41,72 @@ def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> int:
             continue
     proc.wait()
     return proc.returncode
+
+
+class ForkedChild:
+    """A ``multiprocessing`` child with the slice of the Popen interface that ``stop`` uses."""
+
+    def __init__(self, process):
+        self._p = process
+
+    @property
+    def pid(self) -> int:
+        return self._p.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self._p.exitcode
+
+    def poll(self) -> int | None:
+        return self._p.exitcode
+
+    def send_signal(self, sig: int) -> None:
+        os.kill(self._p.pid, sig)
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._p.join(timeout)
+        if self._p.exitcode is None:
+            raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout)
+        return self._p.exitcode
+
+
+def _run_cli_child(argv: list[str], log_path: str) -> None:
+    # Own session, so a Ctrl-C in the launcher's terminal reaches only the launcher, which then
+    # stops its children in order; output goes to the child's own log file.
+    os.setsid()
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    sys.stdout = open(1, "w", buffering=1, closefd=False)
+    sys.stderr = open(2, "w", buffering=1, closefd=False)
+    from avfleet.cli import main
+
+    code = main(argv)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+class CliForkServer:
+    """Starts ``avfleet`` subcommands as separate OS processes forked from a preloaded server.
+
+    Importing torch costs about 2 s of CPU per process; twenty controller processes on two cores
+    would take most of a minute to start. The fork server imports the heavy modules once (and
+    runs nothing in them, so forking stays safe); every child is forked from it ready to go.
+    The server inherits ``os.environ`` as it is when the first child starts.
+    """
+
+    PRELOAD = ["torch", "rclpy", "numpy", "av_agent_node.agent_main", "av_agent_node.node",
+               "av_agent_node.policy", "avfleet.cli"]
+
+    def __init__(self):
+        import multiprocessing
+
+        self._ctx = multiprocessing.get_context("forkserver")
+        self._ctx.set_forkserver_preload(self.PRELOAD)
+
+    def start(self, argv: list[str], log_path: str) -> ForkedChild:
+        p = self._ctx.Process(target=_run_cli_child, args=(list(argv), str(log_path)), daemon=False)
+        p.start()
+        return ForkedChild(p)

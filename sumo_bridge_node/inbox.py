@@ -24,6 +24,7 @@ class CommandInbox:
     opened_at: float = 0.0
     accepted: dict[int, float] = field(default_factory=dict)  # slot -> accel
     hashes: dict[int, str] = field(default_factory=dict)      # slot -> policy hash
+    neighbours: dict[int, int] = field(default_factory=dict)  # slot -> neighbours used
     rejected: Counter = field(default_factory=Counter)         # reason -> count, whole run
     latencies_ms: list[float] = field(default_factory=list)    # whole run
 
@@ -31,9 +32,10 @@ class CommandInbox:
         self.episode, self.step, self.bindings, self.opened_at = episode, step, dict(bindings), now
         self.accepted = {}
         self.hashes = {}
+        self.neighbours = {}
 
     def offer(self, slot: int, episode: int, step: int, vehicle_id: str, accel: float,
-              policy_hash: str, now: float) -> str | None:
+              policy_hash: str, neighbours_used: int, now: float) -> str | None:
         """Take a command; returns the rejection reason, or None when it was accepted."""
         reason = self._check(slot, episode, step, vehicle_id, accel)
         if reason:
@@ -41,6 +43,7 @@ class CommandInbox:
             return reason
         self.accepted[slot] = accel
         self.hashes[slot] = policy_hash
+        self.neighbours[slot] = neighbours_used
         self.latencies_ms.append((now - self.opened_at) * 1e3)
         return None
 

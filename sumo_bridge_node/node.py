@@ -56,6 +56,7 @@ class EpisodeLog:
 
     commands_applied: int = 0
     commands_missing: int = 0
+    neighbours_used: list[int] = field(default_factory=list)
     policies: list[PolicySpan] = field(default_factory=list)
     avs_uncontrolled: int = 0
 
@@ -104,7 +105,7 @@ class Bridge:
     # -- ROS callbacks -------------------------------------------------------------------------
     def _on_command(self, slot: int, msg) -> None:
         reason = self.inbox.offer(slot, msg.episode, msg.step, msg.vehicle_id, msg.accel,
-                                  msg.policy_hash, time.perf_counter())
+                                  msg.policy_hash, msg.neighbours_used, time.perf_counter())
         if reason and reason != "stale":
             self.node.get_logger().warning(
                 f"rejected command from slot {slot} for {msg.vehicle_id!r} "
@@ -187,6 +188,7 @@ class Bridge:
                 self._collect(next_tick)
             log.commands_applied += len(self.inbox.accepted)
             log.commands_missing += self.inbox.missing
+            log.neighbours_used.extend(self.inbox.neighbours.values())
             log.record_policies(step, self.inbox.hashes)
             result = sim.step(self.inbox.actions())
             done = result.done
@@ -201,6 +203,8 @@ class Bridge:
             commands_applied=log.commands_applied,
             commands_missing=log.commands_missing,
             avs_uncontrolled=log.avs_uncontrolled,
+            neighbours_used_mean=float(np.mean(log.neighbours_used)) if log.neighbours_used else None,
+            neighbours_used_max=max(log.neighbours_used, default=None),
             policies=[vars(p) for p in log.policies],
         )
         return report

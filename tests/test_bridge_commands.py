@@ -1,0 +1,93 @@
+"""The bridge applies only valid commands for the current step, and counts every rejection."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from rosutil import ros_node, spin_until
+from sumo_bridge_node.inbox import CommandInbox
+
+BOUNDS = (-1.5, 1.5)
+
+
+def _inbox():
+    box = CommandInbox(BOUNDS)
+    box.open(episode=1, step=10, bindings={0: "av.0", 2: "av.2"}, now=100.0)
+    return box
+
+
+@pytest.mark.parametrize("kwargs, reason", [
+    ({"step": 9}, "stale"), ({"episode": 0, "step": 50}, "stale"), ({"step": 11}, "future"),
+    ({"slot": 1}, "misaddressed"), ({"vehicle_id": "av.2"}, "misaddressed"),
+    ({"accel": math.nan}, "nonfinite"), ({"accel": -math.inf}, "nonfinite"),
+    ({"accel": 1.5001}, "out_of_range"), ({"accel": -2.0}, "out_of_range"),
+])
+def test_inbox_rejects_each_kind(kwargs, reason):
+    box = _inbox()
+    cmd = dict(slot=0, episode=1, step=10, vehicle_id="av.0", accel=0.5, policy_hash="h",
+               neighbours_used=1, now=100.01) | kwargs
+    assert box.offer(**cmd) == reason
+    assert box.rejected == {reason: 1} and box.accepted == {} and not box.complete
+
+
+def test_inbox_accepts_the_first_valid_command_per_slot():
+    box = _inbox()
+    assert box.offer(0, 1, 10, "av.0", -1.5, "h1", 2, now=100.004) is None
+    assert box.offer(0, 1, 10, "av.0", 1.0, "h1", 2, now=100.005) == "duplicate"
+    assert not box.complete and box.missing == 1
+    assert box.offer(2, 1, 10, "av.2", 1.5, "h2", 0, now=100.006) is None
+    assert box.complete and box.missing == 0
+    assert box.actions() == {"av.0": -1.5, "av.2": 1.5}
+    assert box.hashes == {0: "h1", 2: "h2"} and box.neighbours == {0: 2, 2: 0}
+    assert box.latencies_ms == pytest.approx([4.0, 6.0])
+    box.open(1, 11, {0: "av.0"}, now=101.0)  # counters survive, the step's state does not
+    assert box.accepted == {} and box.rejected == {"duplicate": 1}
+
+
+@pytest.mark.ros
+def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path):
+    import av_msgs.msg
+
+    from avfleet import topics
+
+    bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", "25", "--pool", "1",
+                   "--deadline", "0.2", "--out", str(tmp_path / "bridge"), name="bridge")
+    sent = {"stale": 0, "future": 0, "misaddressed": 0, "nonfinite": 0, "out_of_range": 0, "valid": 0}
+    with ros_node("fake_controller") as (node, executor):
+        pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(0), topics.reliable())
+
+        def on_obs(m):
+            if sent["valid"] >= 6:
+                return  # from now on: no command at all, so the bridge falls back to IDM
+            good = dict(episode=m.episode, step=m.step, vehicle_id=m.vehicle_id, slot=0,
+                        accel=0.5, policy_hash="fake", neighbours_used=0)
+
+            def send(kind, **bad):
+                pub.publish(av_msgs.msg.AccelCmd(**(good | bad)))
+                sent[kind] += 1
+
+            send("nonfinite", accel=math.nan)
+            send("nonfinite", accel=math.inf)
+            send("out_of_range", accel=5.0)
+            send("misaddressed", vehicle_id="nobody")
+            send("future", step=m.step + 1)
+            if m.step > 0:
+                send("stale", step=m.step - 1)
+            send("valid")
+
+        node.create_subscription(av_msgs.msg.Observation, topics.observation(0), on_obs, topics.reliable())
+        node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, lambda m: None, topics.reliable())
+        spin_until(executor, lambda: bridge.poll() is not None, 120, f"the bridge to finish ({bridge.log_path})")
+    assert bridge.returncode == 0, bridge.log_path.read_text()[-2000:]
+    res = json.loads((tmp_path / "bridge" / "bridge.json").read_text())
+    rejected = res["commands_rejected"]
+    for kind in ("stale", "future", "misaddressed", "nonfinite", "out_of_range"):
+        assert rejected[kind] == sent[kind], kind
+    assert rejected["total"] == sum(v for k, v in sent.items() if k != "valid")
+    (ep,) = res["episodes"]
+    assert ep["commands_applied"] == sent["valid"] == 6
+    assert ep["commands_missing"] > 0  # the steps after the fake controller went quiet
+    assert "rejected command from slot 0 for 'nobody'" in bridge.log_path.read_text()

@@ -1,0 +1,127 @@
+"""The decentralised fleet with real processes: parity with the in-process fleet, faults, Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from fleet_util import AVFLEET, make_policy, run_fleet
+
+pytestmark = pytest.mark.ros
+
+EVAL_KEYS = {"scenario", "controller", "episodes", "mean_speed", "outflow_veh_per_hour", "return",
+             "policy_hash"}
+FLEET_KEYS = {"mode", "pool", "loss", "commands_applied", "commands_missing", "commands_rejected",
+              "control_latency_ms", "avs_uncontrolled"}
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory):
+    return make_policy(tmp_path_factory.mktemp("policy") / "strong_random")
+
+
+def _inprocess(policy_dir, scenario, horizon, seed, pool, loss=0.0):
+    """The same fleet without ROS, in a subprocess (libsumo: one simulation per process)."""
+    code = f"""
+import json
+from av_agent_node.agent_main import load_policy
+from av_agent_node.comms import CommConfig
+from sumo_bridge_node.scenario import MergeSimulation, get_scenario
+from training.decentralised import run_episode
+sim = MergeSimulation(get_scenario({scenario!r}, horizon={horizon}))
+res = run_episode(sim, load_policy({str(policy_dir)!r}), pool={pool}, comm=CommConfig(loss={loss}), seed={seed})
+sim.close()
+print(json.dumps(res))
+"""
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_lockstep_fleet_reproduces_the_inprocess_fleet(ros_env, tmp_path, policy_dir):
+    res = run_fleet(ros_env, tmp_path / "run", "--scenario", "merge2", "--horizon", "80",
+                    "--pool", "10", "--mode", "threads", "--seed", "5", "--policy", str(policy_dir))
+    assert EVAL_KEYS | FLEET_KEYS <= res.keys()
+    ref = _inprocess(policy_dir, "merge2", 80, 5, 10)
+    (ep,) = res["episodes"]
+    for key in ("mean_speed", "outflow_veh_per_hour", "return", "collisions", "max_avs"):
+        assert ep[key] == ref[key], key
+    assert ep["commands_applied"] == ref["commands_applied"] > 0
+    assert res["commands_missing"] == 0 and res["commands_rejected"]["total"] == 0
+    assert ep["neighbours_used_max"] > 0
+    # A policy that moves cars differently from IDM: the comparison is not vacuous.
+    assert ref["mean_speed"] != _inprocess(policy_dir, "merge2", 80, 5, 0)["mean_speed"]
+
+
+def test_processes_mode_short_episode_reports_everything(ros_env, tmp_path, policy_dir):
+    res = run_fleet(ros_env, tmp_path / "run", "--scenario", "merge0", "--horizon", "40",
+                    "--pool", "4", "--policy", str(policy_dir), "--json", str(tmp_path / "r.json"))
+    assert json.loads((tmp_path / "r.json").read_text()) == res
+    assert res["mode"] == "processes" and res["pool"] == 4
+    assert res["commands_applied"] > 0 and res["commands_missing"] == 0
+    assert res["control_latency_ms"]["p50"] > 0
+    assert res["controllers_failed"] == []
+    for name in ("bridge.log", "agent_0.log", "agent_3.log", "bridge/bridge.json"):
+        assert (tmp_path / "run" / name).exists(), name
+
+
+def test_loss_one_makes_every_node_act_alone(ros_env, tmp_path, policy_dir):
+    res = run_fleet(ros_env, tmp_path / "run", "--scenario", "merge2", "--horizon", "50",
+                    "--pool", "6", "--mode", "threads", "--loss", "1.0", "--policy", str(policy_dir))
+    (ep,) = res["episodes"]
+    assert ep["commands_applied"] > 0 and ep["neighbours_used_max"] == 0
+    ref = _inprocess(policy_dir, "merge2", 50, 0, 6, loss=1.0)
+    assert ep["mean_speed"] == ref["mean_speed"]
+
+
+def _wait_for(path, text, timeout_s, proc=None):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text():
+            return
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"process exited early: {path.read_text()[-2000:]}")
+        time.sleep(0.2)
+    raise AssertionError(f"{text!r} not in {path} after {timeout_s} s")
+
+
+def test_killed_agent_falls_back_to_idm_and_the_episode_completes(spawn, tmp_path, policy_dir):
+    pool = "3"
+    agents = [spawn("avfleet.cli", "agent", "--slot", str(k), "--pool", pool, "--policy", str(policy_dir),
+                    name=f"agent{k}") for k in range(3)]
+    bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", "120", "--pool", pool,
+                   "--out", str(tmp_path / "bridge"), "--progress", "--deadline", "0.3", name="bridge")
+    _wait_for(bridge.log_path, "progress 0 30\n", 90, bridge)
+    agents[0].send_signal(signal.SIGKILL)
+    assert bridge.wait(timeout=120) == 0, bridge.log_path.read_text()[-2000:]
+    res = json.loads((tmp_path / "bridge" / "bridge.json").read_text())
+    (ep,) = res["episodes"]
+    assert "progress 0 119\n" in bridge.log_path.read_text()
+    assert ep["commands_missing"] > 0 and ep["commands_applied"] > 0
+
+
+def test_ctrl_c_stops_the_whole_fleet(ros_env, tmp_path, policy_dir):
+    out = tmp_path / "run"
+    launcher = subprocess.Popen([str(AVFLEET), "run", "--scenario", "merge2", "--pool", "3",
+                                 "--policy", str(policy_dir), "--out", str(out)], env=ros_env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        _wait_for(out / "bridge.log", "fleet ready", 90, launcher)
+        pids = json.loads((out / "pids.json").read_text())
+        launcher.send_signal(signal.SIGINT)
+        assert launcher.wait(timeout=60) == 130
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    children = [pids["bridge"], *pids["agents"].values()]
+    assert children and len(children) == 4
+    for pid in children:
+        assert not os.path.exists(f"/proc/{pid}") or "Z" in open(f"/proc/{pid}/stat").read().split()[2], pid

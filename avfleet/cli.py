@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "avfleet.doctor",
     "avfleet.launch",
     "sumo_bridge_node.bridge_main",
+    "sumo_bridge_node.commands",
     "av_agent_node.agent_main",
 ]
 

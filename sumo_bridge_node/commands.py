@@ -1,0 +1,265 @@
+"""CLI commands of the scenario core: `avfleet scenario ...`, `avfleet baseline`, `avfleet plot timespace`.
+
+Heavy imports (libsumo, matplotlib) happen inside the command functions so `avfleet --help`
+stays fast. User errors (bad scenario fields, missing files) raise avfleet.cli.CommandError.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+EPISODE_DIR = "episode_{index:03d}_seed_{seed}"
+
+
+def _group(sub: argparse._SubParsersAction, name: str, help: str) -> argparse._SubParsersAction:
+    """The sub-subcommand action of command ``name``, created if no other module made it yet
+    (so `avfleet plot` can collect plots from several modules)."""
+    parser = sub.choices.get(name)
+    if parser is None:
+        parser = sub.add_parser(name, help=help)
+        inner = parser.add_subparsers(dest=f"{name}_command", metavar="WHAT", required=True)
+        return inner
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action
+    raise RuntimeError(f"command {name!r} exists without subcommands")
+
+
+def _scenario_args(p: argparse.ArgumentParser, seed_help: str = "SUMO seed (default: the scenario's, 0)") -> None:
+    p.add_argument("--scenario", default="merge0", help="merge0, merge1 or merge2 (default merge0)")
+    p.add_argument("--seed", type=int, default=None, help=seed_help)
+    p.add_argument("--horizon", type=int, default=None, help="control steps per episode (default 750)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override any scenario field, e.g. --set av_share=0.2 --set pre_merge_length=300")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    scen = _group(sub, "scenario", "the merge scenarios: export as SUMO files, show what SUMO builds")
+    p = scen.add_parser("export", help="write a SUMO config (net, routes, types) that plain `sumo -c` runs")
+    _scenario_args(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
+    p.add_argument("--no-measure", action="store_true",
+                   help="skip measuring the speed-mode effect for the README (saves ~2 s)")
+    p.set_defaults(func=cmd_export)
+
+    p = scen.add_parser("show", help="print a scenario's parameters and what SUMO built for it")
+    _scenario_args(p)
+    p.add_argument("--json", metavar="PATH", help="also write it as JSON")
+    p.set_defaults(func=cmd_show)
+
+    p = sub.add_parser("baseline", help="run the IDM-only baseline (AVs driven by SUMO's IDM)")
+    _scenario_args(p, seed_help="seed of the first episode; episode i uses seed+i (default 0)")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
+    p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    p.add_argument("--sumo-output", metavar="DIR",
+                   help="write SUMO's summary, tripinfo and fcd outputs of each episode under DIR")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_baseline)
+
+    plot = _group(sub, "plot", "figures")
+    p = plot.add_parser("timespace", help="time-space diagram of the merge from an fcd file")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--fcd", metavar="FILE", help="an fcd.xml written with --sumo-output")
+    src.add_argument("--run", metavar="DIR",
+                     help="an episode folder of --sumo-output (or the --sumo-output folder itself)")
+    p.add_argument("--episode", type=int, default=0, help="with --run on a multi-episode folder: which (default 0)")
+    p.add_argument("--out", required=True, metavar="PNG")
+    p.add_argument("--scenario", default=None,
+                   help="scenario of the fcd (default: scenario.json beside it, else merge0)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--title", default=None)
+    p.set_defaults(func=cmd_timespace)
+
+
+# ------------------------------------------------------------------------------------------
+
+def _parse_sets(items: list[str]) -> dict:
+    from avfleet.cli import CommandError
+
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise CommandError(f"--set expects FIELD=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
+
+
+def _config(args: argparse.Namespace, scenario: str | None = None):
+    from avfleet.cli import CommandError
+    from sumo_bridge_node.scenario import ScenarioError, get_scenario
+
+    overrides = _parse_sets(getattr(args, "set", []))
+    if getattr(args, "seed", None) is not None:
+        overrides["seed"] = args.seed
+    if getattr(args, "horizon", None) is not None:
+        overrides["horizon"] = args.horizon
+    try:
+        return get_scenario(scenario or args.scenario, **overrides)
+    except ScenarioError as e:
+        raise CommandError(str(e)) from None
+
+
+def _network_facts(cfg) -> dict:
+    from sumo_bridge_node.scenario import network
+
+    info = network.network_info(str(network.scenario_files(cfg).net))
+    ramp_int, hw_int = info.internal_lane("ramp"), info.internal_lane("highway")
+    return {
+        "sumo": network.sumo_version(),
+        "network_length_m": info.total_length,
+        "merge_priority": info.merge_priority,
+        "link_state": info.link_state,
+        "internal_lane_speed_m_s": {"ramp " + ramp_int: info.lane_speed[ramp_int],
+                                    "highway " + hw_int: info.lane_speed[hw_int]},
+        "lane_length_m": info.lane_length,
+        "highway_route_length_m": info.highway_route_length,
+        "ramp_route_length_m": info.ramp_route_length,
+    }
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from avfleet import report
+
+    cfg = _config(args)
+    facts = _network_facts(cfg)
+    derived = {"av_inflow_veh_h": cfg.av_inflow, "human_highway_inflow_veh_h": cfg.human_highway_inflow,
+               "control_dt_s": cfg.control_dt, "episode_s": cfg.episode_seconds}
+    print(f"scenario {cfg.name}")
+    print(report.format_table(["field", "value"], [(k, v) for k, v in cfg.to_dict().items()]
+                              + [(k, v) for k, v in derived.items()]))
+    print()
+    print(f"SUMO {facts['sumo']} built: L = {facts['network_length_m']:.2f} m, right of way at the "
+          f"merge: {facts['merge_priority']} (links {facts['link_state']})")
+    for lane, v in facts["internal_lane_speed_m_s"].items():
+        print(f"  internal lane {lane}: speed {v:.2f} m/s")
+    print(report.format_table(["lane", "length m"], sorted(facts["lane_length_m"].items())))
+    if args.json:
+        report.write_json(args.json, {"config": cfg.to_dict(), "derived": derived, "network": facts})
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from sumo_bridge_node.scenario.export import export_scenario
+
+    cfg = _config(args)
+    out = Path(args.out)
+    files = export_scenario(cfg, out, measure=not args.no_measure)
+    print(f"wrote {files.sumocfg} (+ .net.xml, .rou.xml, .add.xml, README.md)")
+    print(f"run it: sumo -c {files.sumocfg}    or    sumo-gui -c {files.sumocfg}")
+    print("note: the benchmark's speed mode is set through libsumo and is not in these files; see README.md")
+    return 0
+
+
+def cmd_baseline(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from avfleet import report
+    from avfleet.cli import CommandError
+    from sumo_bridge_node.scenario import MergeSimulation
+
+    if args.episodes < 1:
+        raise CommandError(f"--episodes must be >= 1, got {args.episodes}")
+    cfg = _config(args)
+    seeds = [cfg.seed + i for i in range(args.episodes)]
+    if seeds[-1] > 2**31 - 1:
+        raise CommandError("--seed + --episodes exceeds the largest SUMO seed")
+    out_root = Path(args.sumo_output) if args.sumo_output else None
+
+    episodes = []
+    t0 = time.perf_counter()
+    sim = MergeSimulation(cfg)
+    bar = tqdm(total=args.episodes * cfg.horizon, unit="step", desc=f"baseline {cfg.name}",
+               disable=args.no_progress, leave=False)
+    try:
+        for i, seed in enumerate(seeds):
+            out_dir = None
+            if out_root is not None:
+                out_dir = out_root / EPISODE_DIR.format(index=i, seed=seed)
+                out_dir.mkdir(parents=True, exist_ok=True)
+                (out_dir / "scenario.json").write_text(
+                    json.dumps(cfg.replace(seed=seed).to_dict(), indent=2) + "\n")
+            t = time.perf_counter()
+            m = sim.run_episode(None, seed, sumo_output=out_dir, progress=bar)
+            ep = m.to_dict()
+            ep["wall_s"] = time.perf_counter() - t
+            episodes.append(ep)
+            bar.update(cfg.horizon - m.steps)  # an episode cut short by a collision
+            if out_dir is not None:
+                report.write_json(out_dir / "metrics.json", ep)
+    finally:
+        bar.close()
+        sim.close()  # also completes the last episode's SUMO output files
+
+    keys = ("mean_speed", "outflow_veh_per_hour", "return")
+    summary = {k: report.mean_ci95([e[k] for e in episodes]) for k in keys}
+    rows = [(e["seed"], e["mean_speed"], e["outflow_veh_per_hour"], e["return"], e["collisions"],
+             e["max_avs"], e["insertion_backlog"]) for e in episodes]
+    headers = ["seed", "mean speed m/s", "outflow veh/h", "return", "collisions", "max AVs", "backlog"]
+    print(f"IDM baseline, {cfg.name}, {args.episodes} episode(s) of {cfg.horizon} steps "
+          f"({time.perf_counter() - t0:.1f} s)")
+    print(report.format_table(headers, rows))
+    ci = lambda k: f"{summary[k][0]:.3f} ± {summary[k][1]:.3f}"  # noqa: E731
+    print(f"mean ± 95% CI over episodes: mean speed {ci('mean_speed')} m/s, "
+          f"outflow {ci('outflow_veh_per_hour')} veh/h, return {ci('return')}, "
+          f"collisions {sum(e['collisions'] for e in episodes)}")
+    result = {
+        "scenario": cfg.name,
+        "controller": "idm",
+        "config": cfg.to_dict(),
+        "episodes": episodes,
+        "mean_speed": summary["mean_speed"][0],
+        "outflow_veh_per_hour": summary["outflow_veh_per_hour"][0],
+        "return": summary["return"][0],
+        "ci95": {k: summary[k][1] for k in keys},
+        "collisions": sum(e["collisions"] for e in episodes),
+        "wall_s": time.perf_counter() - t0,
+    }
+    if out_root is not None:
+        report.write_json(out_root / "baseline.json", result)
+        print(f"SUMO outputs under {out_root}/ (summary.xml, tripinfo.xml, fcd.xml per episode)")
+    if args.json:
+        report.write_json(args.json, result)
+    return 0
+
+
+def cmd_timespace(args: argparse.Namespace) -> int:
+    from avfleet.cli import CommandError
+    from sumo_bridge_node.scenario import outputs
+    from sumo_bridge_node.scenario.config import ScenarioConfig, ScenarioError
+    from sumo_bridge_node.scenario.plot import plot_timespace
+
+    if args.fcd:
+        fcd = Path(args.fcd)
+    else:
+        run = Path(args.run)
+        fcd = run / outputs.FCD_FILE
+        if not fcd.exists():
+            episodes = sorted(run.glob("episode_*"))
+            if args.episode >= len(episodes):
+                raise CommandError(f"{run}: no {outputs.FCD_FILE} and no episode {args.episode} folder")
+            fcd = episodes[args.episode] / outputs.FCD_FILE
+    if not fcd.exists():
+        raise CommandError(f"{fcd}: no such file")
+    meta = fcd.parent / "scenario.json"
+    if args.scenario is None and meta.exists():
+        try:
+            cfg = ScenarioConfig.from_dict(json.loads(meta.read_text()))
+            if args.set:
+                cfg = cfg.replace(**_parse_sets(args.set))
+        except (ScenarioError, ValueError) as e:
+            raise CommandError(f"{meta}: {e}") from None
+    else:
+        cfg = _config(args, scenario=args.scenario or "merge0")
+    try:
+        out = plot_timespace(fcd, args.out, cfg, title=args.title)
+    except ValueError as e:
+        raise CommandError(str(e)) from None
+    print(f"wrote {out}")
+    return 0

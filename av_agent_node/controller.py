@@ -39,11 +39,12 @@ class VehicleController:
         self.receiver = Receiver(comm, vehicle_id, episode)
 
     def decide(self, step: int, own: Heard, others: Iterable[Heard]) -> Decision:
+        """``others``: this step's observations of the other vehicles that reached the radio."""
+        for o in others:
+            if o.vehicle_id != self.vehicle_id:
+                self.receiver.offer(o.vehicle_id, step, o, o.position - own.position)
         # Sorted by (position, id) so float sums inside the attention run in one fixed order.
-        ordered = sorted((o for o in others if o.vehicle_id != self.vehicle_id),
-                         key=lambda o: (o.position, o.vehicle_id))
-        heard = [o for o in ordered
-                 if self.receiver.hears(o.vehicle_id, step, o.position - own.position)]
+        heard = sorted(self.receiver.heard(step).values(), key=lambda o: (o.position, o.vehicle_id))
         if heard:
             feats = np.stack([o.features for o in heard])
             pos = np.array([o.position for o in heard], np.float64)

@@ -98,15 +98,15 @@ class ScenarioConfig:
         need("av_share", 0 <= self.av_share <= 1, "must be in [0, 1]")
         need("ramp_inflow", 0 <= self.ramp_inflow <= 10000, "must be in [0, 10000] veh/h")
         need("num_rl", 0 <= self.num_rl <= 1000, "must be in [0, 1000]")
-        need("depart_speed_highway", 0 <= self.depart_speed_highway <= self.speed_limit,
-             "must be in [0, speed_limit]")
-        need("depart_speed_ramp", 0 <= self.depart_speed_ramp <= self.speed_limit,
-             "must be in [0, speed_limit]")
         # The junction at `center` has radius 10 m; shorter approach edges make netconvert
         # produce degenerate geometry.
         for name in ("pre_merge_length", "post_merge_length", "merge_length", "inflow_edge_length"):
             need(name, 20 <= getattr(self, name) <= 100000, "must be in [20, 100000] m")
         need("speed_limit", 1 <= self.speed_limit <= 100, "must be in [1, 100] m/s")
+        need("depart_speed_highway", 0 <= self.depart_speed_highway <= self.speed_limit,
+             "must be in [0, speed_limit]")
+        need("depart_speed_ramp", 0 <= self.depart_speed_ramp <= self.speed_limit,
+             "must be in [0, speed_limit]")
         need("horizon", 1 <= self.horizon <= 10**7, "must be a positive integer")
         need("sim_step", 0.01 <= self.sim_step <= 10, "must be in [0.01, 10] s")
         # SUMO rounds times to milliseconds; a step that is not a whole number of ms drifts.
@@ -190,12 +190,13 @@ SCENARIOS: dict[str, ScenarioConfig] = {
 }
 
 
-def get_scenario(name: str | ScenarioConfig, **overrides: Any) -> ScenarioConfig:
-    """One of SCENARIOS (or a given config) with validated overrides, e.g. horizon=100, seed=3."""
-    if isinstance(name, ScenarioConfig):
-        base = name
+def get_scenario(scenario: str | ScenarioConfig, /, **overrides: Any) -> ScenarioConfig:
+    """One of SCENARIOS (or a given config) with validated overrides, e.g. horizon=100, seed=3.
+    (``scenario`` is positional-only so that ``name=...`` can rename a variant.)"""
+    if isinstance(scenario, ScenarioConfig):
+        base = scenario
     else:
-        if name not in SCENARIOS:
-            raise ScenarioError("scenario", f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}")
-        base = SCENARIOS[name]
+        if scenario not in SCENARIOS:
+            raise ScenarioError("scenario", f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
+        base = SCENARIOS[scenario]
     return base.replace(**overrides)

@@ -76,6 +76,11 @@ def _fast_calls(libsumo) -> SimpleNamespace:
     return SimpleNamespace(**out)
 
 
+def active_simulation() -> "MergeSimulation | None":
+    """The open MergeSimulation of this process, if any (libsumo allows one)."""
+    return _owner if _owner is not None and not _owner.closed else None
+
+
 class SimulationStateError(RuntimeError):
     """The simulation was used out of order (step before reset, step after done, two sims)."""
 

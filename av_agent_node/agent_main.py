@@ -41,6 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fleet_options.add_fleet(p)
     fleet_options.add_agent(p)
     p.add_argument("--log-dir", help="ROS_LOG_DIR for this process")
+    p.add_argument("--stats", metavar="PATH", help="on exit, write the delivered-message counts as JSON")
 
 
 def load_policy(path: str):
@@ -61,7 +62,6 @@ def run(args: argparse.Namespace) -> int:
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental.events_executor import EventsExecutor
 
-    from av_agent_node.comms import CommConfig, CommError
     from av_agent_node.node import ControllerNode, spin
     from avfleet.cli import CommandError
 
@@ -71,10 +71,7 @@ def run(args: argparse.Namespace) -> int:
         os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
     if max(args.slot) >= args.pool:
         raise CommandError(f"slot {max(args.slot)} is outside a pool of {args.pool}")
-    try:
-        comm = CommConfig(loss=args.loss, range_m=args.comm_range, seed=args.comm_seed)
-    except CommError as e:
-        raise CommandError(str(e)) from None
+    comm = fleet_options.comm_config(args)
     policy = load_policy(args.policy)
 
     context = rosenv.init(log_dir=args.log_dir)
@@ -86,12 +83,19 @@ def run(args: argparse.Namespace) -> int:
         executor.add_node(node)
         nodes.append(node)
     nodes[0].get_logger().info(
-        f"controlling slot(s) {args.slot} with policy {policy.policy_hash} (loss {comm.loss})")
+        f"controlling slot(s) {args.slot} with policy {policy.policy_hash}; comms: {comm.describe()}")
     try:
         spin(executor, controllers, context)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        for c in controllers:
+            c.release()
+        if args.stats:
+            from avfleet.report import write_json
+
+            write_json(args.stats, {str(c.slot): {"offered": c.offered, "delivered": c.delivered}
+                                    for c in controllers})
         executor.shutdown()
         for node in nodes:
             node.destroy_node()

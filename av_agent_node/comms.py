@@ -224,3 +224,30 @@ class Receiver:
     def delivered_ratio(self) -> float | None:
         offered = sum(s.offered for s in self.stats.values())
         return sum(s.delivered for s in self.stats.values()) / offered if offered else None
+
+
+def parse_comm(spec: str | None, **overrides) -> CommConfig:
+    """``"model=gilbert-elliott,p_gb=0.05,p_bg=0.25,delay=1"`` (any CommConfig fields) -> CommConfig.
+
+    ``overrides`` (e.g. from --loss / --comm-range) apply on top, when not None."""
+    fields = {f: t for f, t in CommConfig.__annotations__.items()}
+    values: dict = {}
+    for part in filter(None, (p.strip() for p in (spec or "").split(","))):
+        key, eq, raw = part.partition("=")
+        key = key.strip().replace("-", "_")
+        if not eq or key not in fields:
+            raise CommError(f"bad --comm entry {part!r}: expected NAME=VALUE with NAME one of "
+                            f"{', '.join(fields)}")
+        raw = raw.strip()
+        kind = fields[key]
+        try:
+            if key in ("model", "stale"):
+                values[key] = raw
+            elif "int" in kind:
+                values[key] = None if raw.lower() == "none" else int(raw)
+            else:
+                values[key] = None if raw.lower() == "none" else float(raw)
+        except ValueError:
+            raise CommError(f"bad --comm entry {part!r}: {raw!r} is not a number") from None
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return CommConfig(**values)

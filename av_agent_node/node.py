@@ -45,6 +45,8 @@ class ControllerNode:
         self._buffers: dict[tuple[int, int], _StepBuffer] = {}
         self._last_acted: tuple[int, int] = (-1, -1)
         self.seq = 0
+        self.offered = 0    # neighbour messages over all the vehicles this slot drove
+        self.delivered = 0  # ... that the communication model let through
         qos = topics.reliable()
         self.cmd_pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(slot), qos)
         node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
@@ -109,9 +111,27 @@ class ControllerNode:
     # -- acting --------------------------------------------------------------------------------
     def _controller_for(self, episode: int, vehicle_id: str) -> VehicleController:
         if self._binding != (episode, vehicle_id):
+            self.release()
             self._binding = (episode, vehicle_id)
             self._vehicle = VehicleController(self.policy, self.comm, vehicle_id, episode)
         return self._vehicle
+
+    def release(self) -> None:
+        """Log the finished vehicle's delivered ratio per link and add it to the slot's totals."""
+        if self._vehicle is None:
+            return
+        stats = self._vehicle.receiver.stats
+        offered = sum(s.offered for s in stats.values())
+        delivered = sum(s.delivered for s in stats.values())
+        self.offered += offered
+        self.delivered += delivered
+        if offered:
+            links = ", ".join(f"{k} {v.ratio:.2f}" for k, v in sorted(stats.items()))
+            self.node.get_logger().info(
+                f"{self._vehicle.vehicle_id}: delivered {delivered}/{offered} "
+                f"({delivered / offered:.3f}); per link: {links}")
+        self._vehicle = None
+        self._binding = None
 
     @staticmethod
     def _heard(msg) -> Heard:

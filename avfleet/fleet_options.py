@@ -34,13 +34,32 @@ def add_bridge(p: argparse.ArgumentParser) -> None:
                    help="free-run: simulated seconds per wall-clock second (default 1)")
 
 
-def add_agent(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", default=str(DEFAULT_POLICY), metavar="CKPT",
-                   help=f"policy checkpoint directory (default: the bundled {DEFAULT_POLICY.name})")
-    p.add_argument("--loss", type=float, default=0.0, metavar="P",
+def add_comm(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--loss", type=float, metavar="P",
                    help="Bernoulli loss probability per directed link and step (default 0)")
     p.add_argument("--comm-range", type=float, metavar="M",
                    help="hear only neighbours within M metres along the road (default: all)")
     p.add_argument("--comm-seed", type=int, default=0, help="seed of the loss streams (default 0)")
+    p.add_argument("--comm", metavar="SPEC",
+                   help="full communication model as NAME=VALUE,... e.g. "
+                        "'model=gilbert-elliott,p_gb=0.05,p_bg=0.25,delay=1,max_age=3,stale=reuse' "
+                        "(see docs/comms.md); --loss/--comm-range/--comm-seed override it")
+
+
+def comm_config(args: argparse.Namespace):
+    """The CommConfig the comm options describe; a bad value is a CommandError."""
+    from av_agent_node.comms import CommError, parse_comm
+    from avfleet.cli import CommandError
+
+    try:
+        return parse_comm(args.comm, loss=args.loss, range_m=args.comm_range, seed=args.comm_seed)
+    except CommError as e:
+        raise CommandError(str(e)) from None
+
+
+def add_agent(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", default=str(DEFAULT_POLICY), metavar="CKPT",
+                   help=f"policy checkpoint directory (default: the bundled {DEFAULT_POLICY.name})")
+    add_comm(p)
     p.add_argument("--gather-timeout", type=float, default=0.2, metavar="S",
                    help="longest wait for neighbour observations before acting (default 0.2 s)")

@@ -56,7 +56,7 @@ def _summary(args, policy_hash: str, bridge: dict) -> dict:
         "mode": args.mode,
         "sync": args.sync,
         "pool": args.pool,
-        "loss": args.loss,
+        "loss": args.loss or 0.0,
         "episodes": eps,
         "mean_speed": mean("mean_speed"),
         "outflow_veh_per_hour": mean("outflow_veh_per_hour"),
@@ -71,6 +71,18 @@ def _summary(args, policy_hash: str, bridge: dict) -> dict:
     }
 
 
+def _delivered_ratio(out: Path) -> float | None:
+    """Fraction of neighbour messages the controllers' communication models let through."""
+    import json
+
+    offered = delivered = 0
+    for f in out.glob("agent_*_links.json"):
+        for slot in json.loads(f.read_text()).values():
+            offered += slot["offered"]
+            delivered += slot["delivered"]
+    return delivered / offered if offered else None
+
+
 def _print_summary(res: dict, out: Path) -> None:
     rows = [(e["seed"], e["mean_speed"], e["outflow_veh_per_hour"], e["return"], e["collisions"],
              e["max_avs"], e["commands_applied"], e["commands_missing"], e["avs_uncontrolled"])
@@ -79,8 +91,9 @@ def _print_summary(res: dict, out: Path) -> None:
                                "max AVs", "cmds applied", "cmds missing", "AVs on IDM"], rows))
     lat = res["control_latency_ms"]
     fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
-    print(f"mode {res['mode']}, {res['sync']}, pool {res['pool']}, loss {res['loss']}, "
-          f"policy {res['policy_hash']}")
+    ratio = res["delivered_ratio"]
+    print(f"mode {res['mode']}, {res['sync']}, pool {res['pool']}, policy {res['policy_hash']}; "
+          f"comms: {res['comm']}, delivered {'n/a' if ratio is None else f'{ratio:.3f}'}")
     print(f"mean speed {res['mean_speed']:.2f} m/s, outflow {res['outflow_veh_per_hour']:.0f} veh/h, "
           f"return {res['return']:.1f}; control latency p50 {fmt(lat['p50'])} ms, p99 {fmt(lat['p99'])} ms; "
           f"commands rejected {res['commands_rejected']['total']}; fleet ready in {res['fleet_ready_s']:.1f} s")
@@ -113,7 +126,9 @@ def run(args: argparse.Namespace) -> int:
     env = dict(os.environ)
 
     common = ["--pool", str(args.pool)]
-    agent_args = common + _passthrough(args, ["policy", "loss", "comm-range", "comm-seed", "gather-timeout"])
+    comm = fleet_options.comm_config(args)
+    agent_args = common + _passthrough(args, ["policy", "loss", "comm-range", "comm-seed", "comm",
+                                              "gather-timeout"])
     groups = ([str(s) for s in range(args.pool)] if args.mode == "processes" else [f"0-{args.pool - 1}"])
     agents: dict[str, processes.ForkedChild] = {}
     bridge = None
@@ -122,7 +137,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         server = processes.CliForkServer()
         for slots in groups:
-            agents[slots] = server.start(["agent", "--slot", slots, *agent_args], out / f"agent_{slots}.log")
+            agents[slots] = server.start(["agent", "--slot", slots, *agent_args,
+                                          "--stats", str(out / f"agent_{slots}_links.json")],
+                                         out / f"agent_{slots}.log")
         bridge_log = open(out / "bridge.log", "w")
         logs.append(bridge_log)
         bridge = processes.start_python(
@@ -183,6 +200,8 @@ def run(args: argparse.Namespace) -> int:
 
     res = _summary(args, policy.policy_hash, json.loads((out / "bridge" / "bridge.json").read_text()))
     res["controllers_failed"] = sorted(dead_agents)
+    res["comm"] = comm.describe()
+    res["delivered_ratio"] = _delivered_ratio(out)
     res["fleet_ready_s"] = first_step_s  # from launch to the first step, as a user waits
     report.write_json(out / "results.json", res)
     if args.json:

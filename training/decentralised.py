@@ -25,6 +25,7 @@ def run_episode(sim, policy, *, pool: int, comm: CommConfig, seed: int, episode:
     slots = SlotPool(pool)
     controllers: dict[int, VehicleController] = {}
     applied = 0
+    offered = delivered = 0
     done = False
     while not done:
         step = sim.step_index
@@ -36,6 +37,8 @@ def run_episode(sim, policy, *, pool: int, comm: CommConfig, seed: int, episode:
         for slot, vid in slots.bound.items():
             ctrl = controllers.get(slot)
             if ctrl is None or ctrl.vehicle_id != vid:
+                if ctrl is not None:
+                    offered, delivered = _add_stats(ctrl, offered, delivered)
                 ctrl = controllers[slot] = VehicleController(policy, comm, vid, episode)
             decision = ctrl.decide(step, heard[vid], heard.values())
             if decision.accel is not None:
@@ -44,5 +47,13 @@ def run_episode(sim, policy, *, pool: int, comm: CommConfig, seed: int, episode:
         done = sim.step(actions).done
         if on_step:
             on_step(step)
+    for ctrl in controllers.values():
+        offered, delivered = _add_stats(ctrl, offered, delivered)
     return {"episode": episode, "seed": seed, **sim.metrics().to_dict(),
-            "commands_applied": applied, "avs_uncontrolled": len(slots.ever_unbound)}
+            "commands_applied": applied, "avs_uncontrolled": len(slots.ever_unbound),
+            "delivered_ratio": delivered / offered if offered else None}
+
+
+def _add_stats(ctrl: VehicleController, offered: int, delivered: int) -> tuple[int, int]:
+    stats = ctrl.receiver.stats.values()
+    return offered + sum(s.offered for s in stats), delivered + sum(s.delivered for s in stats)

@@ -51,18 +51,63 @@ def raw_episode(cfg, files) -> tuple[float, float, int]:
     return time.perf_counter() - w0, time.process_time() - c0, arrivals
 
 
-def sim_episode(cfg) -> tuple[float, float, int, dict]:
+def sim_episode(cfg, command_all: bool = False) -> tuple[float, float, int, dict]:
     from sumo_bridge_node.scenario import MergeSimulation
 
     w0, c0 = time.perf_counter(), time.process_time()
     sim = MergeSimulation(cfg)
     sim.reset()
     while not sim.done:
-        sim.observations()
-        sim.step()
+        obs = sim.observations()
+        # --command-all: every AV gets an action, as under a trained policy (here: a proportional
+        # pull towards 15 m/s; the simulation clips it). The traffic then differs from raw
+        # SUMO's, so arrivals are not compared in that mode.
+        sim.step({vid: 0.5 * (15.0 - o.speed) for vid, o in obs.items()} if command_all else None)
     m = sim.metrics()
     sim.close()
     return time.perf_counter() - w0, time.process_time() - c0, m.arrivals, m.to_dict()
+
+
+def time_calls(cfg) -> dict[str, float]:
+    """Microseconds per libsumo access, 400 control steps into an IDM episode."""
+    import timeit
+
+    import libsumo
+    from libsumo import _libsumo as core
+
+    from sumo_bridge_node.scenario import MergeSimulation
+
+    sim = MergeSimulation(cfg)
+    sim.reset()
+    for _ in range(min(400, cfg.horizon - 1)):
+        sim.step()
+    ids = libsumo.vehicle.getIDList()
+    avs = sim.av_ids
+    L = sim.network_length
+    n = 2000
+
+    def us(fn):
+        return timeit.timeit(fn, number=n) / n * 1e6
+
+    out = {
+        f"all {len(ids)} speeds: getIDList + public getSpeed": us(
+            lambda: [libsumo.vehicle.getSpeed(v) for v in libsumo.vehicle.getIDList()]),
+        f"all {len(ids)} speeds: SWIG core getSpeed over a kept id list": us(
+            lambda: list(map(core.vehicle_getSpeed, ids))),
+    }
+    for v in ids:
+        libsumo.vehicle.subscribe(v, [libsumo.constants.VAR_SPEED] if hasattr(libsumo, "constants")
+                                  else [libsumo.VAR_SPEED])
+    libsumo.simulationStep()
+    out[f"all {len(ids)} speeds: vehicle subscriptions, getAllSubscriptionResults"] = us(
+        libsumo.vehicle.getAllSubscriptionResults)
+    a = avs[0]
+    out["one getLeader(av, L), core"] = us(lambda: core.vehicle_getLeader(a, L))
+    out["one getFollower(av, L), core"] = us(lambda: core.vehicle_getFollower(a, L))
+    out["one getLaneID, public wrapper"] = us(lambda: libsumo.vehicle.getLaneID(a))
+    out["one getLaneID, core"] = us(lambda: core.vehicle_getLaneID(a))
+    sim.close()
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -71,6 +116,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--horizon", type=int, default=None, help="control steps (default: the scenario's)")
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--command-all", action="store_true",
+                   help="give every AV an action each step (the cost under a policy; traffic differs)")
+    p.add_argument("--calls", action="store_true",
+                   help="also time the hot-loop libsumo calls: public wrappers, SWIG core, subscriptions")
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args(argv)
 
@@ -84,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     files = scenario_files(cfg)
     # One untimed run of each warms the file cache, imports and the page cache.
     raw_episode(cfg, files)
-    sim_episode(cfg)
+    sim_episode(cfg, args.command_all)
 
     raw_w, raw_c, sim_w, sim_c = [], [], [], []
     metrics = None
@@ -92,10 +141,10 @@ def main(argv: list[str] | None = None) -> int:
         w, c, raw_arrivals = raw_episode(cfg, files)
         raw_w.append(w)
         raw_c.append(c)
-        w, c, sim_arrivals, metrics = sim_episode(cfg)
+        w, c, sim_arrivals, metrics = sim_episode(cfg, args.command_all)
         sim_w.append(w)
         sim_c.append(c)
-        if sim_arrivals != raw_arrivals:
+        if sim_arrivals != raw_arrivals and not args.command_all:
             print(f"traffic differs: raw {raw_arrivals} arrivals, MergeSimulation {sim_arrivals}",
                   file=sys.stderr)
             return 1
@@ -103,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     med = statistics.median
     rows = [
         ("raw SUMO (libsumo)", med(raw_w), min(raw_w), med(raw_c), min(raw_c)),
-        ("MergeSimulation", med(sim_w), min(sim_w), med(sim_c), min(sim_c)),
+        ("MergeSimulation" + (" (all AVs commanded)" if args.command_all else ""),
+         med(sim_w), min(sim_w), med(sim_c), min(sim_c)),
     ]
     ratio = {"wall_median": med(sim_w) / med(raw_w), "wall_min": min(sim_w) / min(raw_w),
              "cpu_median": med(sim_c) / med(raw_c), "cpu_min": min(sim_c) / min(raw_c)}
@@ -115,8 +165,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ratio MergeSimulation / raw: wall {ratio['wall_median']:.3f}x (median), "
           f"{ratio['wall_min']:.3f}x (min); cpu {ratio['cpu_median']:.3f}x (median), "
           f"{ratio['cpu_min']:.3f}x (min)  [target <= 1.5x]")
+    calls = time_calls(cfg) if args.calls else None
+    if calls:
+        print("per-step cost of reading every vehicle's speed, and per-call costs, mid-episode (us):")
+        print(report.format_table(["what", "us"], list(calls.items())))
     if args.json:
         report.write_json(args.json, {
+            "command_all": args.command_all, "calls_us": calls,
             "scenario": cfg.name, "seed": cfg.seed, "horizon": cfg.horizon, "repeats": args.repeats,
             "raw_wall_s": raw_w, "raw_cpu_s": raw_c, "sim_wall_s": sim_w, "sim_cpu_s": sim_c,
             "ratio": ratio, "metrics": metrics,

@@ -93,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
         return 130
     finally:
         sim.close()
+        bridge.close()
         executor.shutdown()
         node.destroy_node()
         context.try_shutdown()

@@ -71,6 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="scenario of the fcd (default: scenario.json beside it, else merge0)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--title", default=None)
+    p.add_argument("--dpi", type=int, default=120, help="resolution of the PNG (default 120)")
     p.set_defaults(func=cmd_timespace)
 
 
@@ -258,7 +259,7 @@ def cmd_timespace(args: argparse.Namespace) -> int:
     else:
         cfg = _config(args, scenario=args.scenario or "merge0")
     try:
-        out = plot_timespace(fcd, args.out, cfg, title=args.title)
+        out = plot_timespace(fcd, args.out, cfg, title=args.title, dpi=args.dpi)
     except ValueError as e:
         raise CommandError(str(e)) from None
     print(f"wrote {out}")

@@ -101,6 +101,64 @@ class Bridge:
         for s in range(options.pool):
             node.create_subscription(av_msgs.msg.AccelCmd, topics.accel_cmd(s),
                                      lambda m, s=s: self._on_command(s, m), qos)
+        import av_msgs.srv
+
+        self._load_type = av_msgs.srv.LoadPolicy
+        node.create_service(av_msgs.srv.LoadPolicy, topics.LOAD_POLICY, self._on_load_policy)
+        self._deadline = 0.0
+        self._swap_node = None  # created on the first fleet-wide swap
+
+    # -- fleet-wide policy swap ----------------------------------------------------------------
+    def _controllers_call(self, requests: dict[int, object], timeout_s: float) -> dict[int, object]:
+        """Call every slot's load_policy service and wait for all answers (None: no answer)."""
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        if self._swap_node is None:
+            # A second node on its own executor: the bridge's executor is busy running this callback.
+            self._swap_node = rclpy.create_node("sumo_bridge_swap", context=self.node.context)
+            self._swap_executor = SingleThreadedExecutor(context=self.node.context)
+            self._swap_executor.add_node(self._swap_node)
+            self._swap_clients = {s: self._swap_node.create_client(self._load_type, topics.controller_load_policy(s))
+                                  for s in range(self.options.pool)}
+        deadline = time.monotonic() + timeout_s
+        while not all(self._swap_clients[s].service_is_ready() for s in requests):
+            if time.monotonic() > deadline:
+                break
+            self._swap_executor.spin_once(timeout_sec=0.05)
+        futures = {s: self._swap_clients[s].call_async(r) for s, r in requests.items()
+                   if self._swap_clients[s].service_is_ready()}
+        while not all(f.done() for f in futures.values()) and time.monotonic() < deadline:
+            self._swap_executor.spin_once(timeout_sec=0.05)
+        return {s: (futures[s].result() if s in futures and futures[s].done() else None) for s in requests}
+
+    def _on_load_policy(self, request, response):
+        """Swap every controller at one step boundary, or none (two phases: stage, then keep or cancel)."""
+        t0 = time.perf_counter()
+        current = self.inbox.step  # the step being collected now; its commands are already on their way
+        at = current + 1 if request.at_step < 0 else request.at_step
+        if at <= current:
+            response.success = False
+            response.message = f"step {at} has already started (now at step {current})"
+            return response
+        slots = range(self.options.pool)
+        answers = self._controllers_call({s: self._load_type.Request(path=request.path, at_step=at) for s in slots}, 30.0)
+        lines = [a.message if a is not None else f"slot {s}: no answer" for s, a in answers.items()]
+        ok = all(a is not None and a.success for a in answers.values())
+        hashes = {a.policy_hash for a in answers.values() if a is not None and a.success}
+        if ok and len(hashes) == 1:
+            response.success, response.policy_hash = True, hashes.pop()
+            response.message = f"every controller swaps to {response.policy_hash} at step {at}\n" + "\n".join(lines)
+        else:
+            staged = [s for s, a in answers.items() if a is not None and a.success]
+            self._controllers_call({s: self._load_type.Request(path="", at_step=-1) for s in staged}, 30.0)
+            response.success = False
+            response.message = "no controller swapped: " + "; ".join(
+                line for line, a in zip(lines, answers.values()) if a is None or not a.success)
+        self.node.get_logger().info(response.message.splitlines()[0])
+        # The fleet waited for the swap, not for its commands: give the step that time back.
+        self._deadline += time.perf_counter() - t0
+        return response
 
     # -- ROS callbacks -------------------------------------------------------------------------
     def _on_command(self, slot: int, msg) -> None:
@@ -161,8 +219,9 @@ class Bridge:
     def _collect(self, tick_deadline: float) -> None:
         """Spin until every bound slot answered (lockstep) or the deadline passes."""
         lockstep = self.options.sync == "lockstep"
+        self._deadline = tick_deadline
         while not (lockstep and self.inbox.complete):
-            left = tick_deadline - time.perf_counter()
+            left = self._deadline - time.perf_counter()
             if left <= 0:
                 break
             self.executor.spin_once(timeout_sec=min(left, 0.05))
@@ -186,6 +245,7 @@ class Bridge:
             else:
                 next_tick += period
                 self._collect(next_tick)
+                next_tick = max(next_tick, self._deadline)  # a swap pauses the clock
             log.commands_applied += len(self.inbox.accepted)
             log.commands_missing += self.inbox.missing
             log.neighbours_used.extend(self.inbox.neighbours.values())
@@ -208,6 +268,12 @@ class Bridge:
             policies=[vars(p) for p in log.policies],
         )
         return report
+
+    def close(self) -> None:
+        if self._swap_node is not None:
+            self._swap_executor.shutdown()
+            self._swap_node.destroy_node()
+            self._swap_node = None
 
     def fleet_counters(self) -> dict:
         """Whole-run counters: rejections by reason and the control-loop latency."""

@@ -106,3 +106,23 @@ def test_routes_flows_and_initial_vehicles():
     # No flow line for a zero inflow (SUMO rejects vehsPerHour=0).
     empty = ET.parse(network.scenario_files(cfg.replace(ramp_inflow=0)).routes).getroot()
     assert "human_ramp" not in {f.get("id") for f in empty.iter("flow")}
+
+
+def test_concurrent_builders_share_one_cache_entry(tmp_path):
+    """Rollout workers start together: several processes building the same files must all
+    succeed and agree, with no half-written folder left behind."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, AVFLEET_CACHE_DIR=str(tmp_path))
+    code = ("from sumo_bridge_node.scenario import get_scenario, scenario_files;"
+            "f = scenario_files(get_scenario('merge1', pre_merge_length=444));"
+            "print(f.directory)")
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, text=True)
+             for _ in range(4)]
+    dirs = {p.communicate(timeout=120)[0].strip() for p in procs}
+    assert all(p.returncode == 0 for p in procs)
+    assert len(dirs) == 1
+    assert len(list((tmp_path / "scenarios").iterdir())) == 1
+    assert len(list((tmp_path / "nets").iterdir())) == 1

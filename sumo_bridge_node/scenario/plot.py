@@ -43,7 +43,7 @@ def trajectories(fcd: str | os.PathLike, info: network.NetworkInfo):
 
 
 def plot_timespace(fcd: str | os.PathLike, out: str | os.PathLike, cfg: ScenarioConfig,
-                   title: str | None = None, dpi: int = 150) -> Path:
+                   title: str | None = None, dpi: int = 120) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")

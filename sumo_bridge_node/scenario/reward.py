@@ -31,18 +31,20 @@ def desired_velocity(speeds: Sequence[float], target: float) -> float:
     return max(max_cost - cost, 0.0) / max_cost
 
 
+def headway_term(speed: float, lead_gap: float | None, t_min: float = T_MIN) -> float:
+    """One AV's contribution to c2 (<= 0); 0 without a leader (lead_gap None) or at standstill."""
+    if lead_gap is None or speed <= 0:
+        return 0.0
+    headway = lead_gap / speed
+    if headway < 0.0:
+        headway = 0.0
+    return headway - t_min if headway < t_min else 0.0
+
+
 def headway_penalty(av_speeds: Sequence[float], lead_gaps: Sequence[float | None],
                     t_min: float = T_MIN) -> float:
     """c2 <= 0: penalises AV time headways below t_min (lead_gaps[i] None: no leader)."""
-    c2 = 0.0
-    for v, gap in zip(av_speeds, lead_gaps):
-        if gap is not None and v > 0:
-            headway = gap / v
-            if headway < 0.0:
-                headway = 0.0
-            if headway < t_min:
-                c2 += headway - t_min
-    return c2
+    return sum(headway_term(v, g, t_min) for v, g in zip(av_speeds, lead_gaps))
 
 
 def step_reward(c1: float, c2: float, collided: bool) -> float:

@@ -37,7 +37,7 @@ from . import network
 from .config import ACCEL_BOUNDS, MIN_GAP, ScenarioConfig
 from .metrics import EpisodeMetrics, MetricsAccumulator
 from .observation import AVObservation, compute_features, feature_row
-from .reward import desired_velocity, headway_penalty, step_reward
+from .reward import desired_velocity, headway_term, step_reward
 
 _owner: "MergeSimulation | None" = None  # the live simulation of this process, if any
 
@@ -113,18 +113,15 @@ class StepResult(NamedTuple):
 class _Snapshot:
     """What was read at the end of a step: every vehicle's speed, and one row per AV."""
 
-    __slots__ = ("speeds", "rows", "features")
+    __slots__ = ("speeds", "rows", "features", "c2")
 
-    def __init__(self, speeds: list[float], rows: list[tuple]):
+    def __init__(self, speeds: list[float], rows: list[tuple], c2: float = 0.0):
         self.speeds = speeds
-        # (id, lane_id, position, speed, lead_id, lead_gap, lead_speed, follow_id, follow_gap,
+        self.c2 = c2  # the reward's headway term, summed while the AV rows were read
+        # (position, id, lane_id, speed, lead_id, lead_gap, lead_speed, follow_id, follow_gap,
         #  follow_speed, feature_row), closest to the exit first.
         self.rows = rows
         self.features: np.ndarray | None = None
-
-
-def _row_key(row: tuple) -> tuple[float, str]:
-    return row[2], row[0]
 
 
 class _Episode:
@@ -319,9 +316,12 @@ class MergeSimulation:
         arrivals = 0
         collisions = 0
         m = ep.metrics
-        for _ in range(cfg.sims_per_step):
+        # The speeds read at the end of the last step are the speeds now: the first sub-step
+        # needs no getSpeed calls.
+        known = {r[1]: r[3] for r in ep.snapshot.rows} if pending else None
+        for sub in range(cfg.sims_per_step):
             for vid, a in pending.items():
-                v = get_speed(vid) + a * dt
+                v = (known[vid] if sub == 0 else get_speed(vid)) + a * dt
                 slow_down(vid, v if v > 0.0 else 0.0, 1e-3)
             f.step()
             departed = f.departed()
@@ -357,11 +357,11 @@ class MergeSimulation:
         snap = self._read_snapshot(present, avs)
         rows = snap.rows
         ep.snapshot = snap
-        ep.av_ids = av_ids = [r[0] for r in rows]
+        ep.av_ids = av_ids = [r[1] for r in rows]
         ep.observations = None
         speeds = snap.speeds
         c1 = desired_velocity(speeds, cfg.target_velocity)
-        c2 = headway_penalty([r[3] for r in rows], [r[5] for r in rows])
+        c2 = snap.c2
         reward = step_reward(c1, c2, collided)
 
         ep.terminated = collided
@@ -382,6 +382,7 @@ class MergeSimulation:
         speed_of = dict(zip(present, speeds))  # leader/follower/AV speeds without more calls
         exit_distance = self._exit_distance
         rows = []
+        c2 = 0.0
         for vid in avs:
             lane = get_lane(vid)
             v = speed_of[vid]
@@ -397,12 +398,13 @@ class MergeSimulation:
                 follow_gap, follow_speed = gap + MIN_GAP, speed_of[follow_id]
             else:
                 follow_id = follow_gap = follow_speed = None
-            rows.append((vid, lane, exit_distance[lane] - get_pos(vid), v, lead_id, lead_gap,
+            c2 += headway_term(v, lead_gap)
+            rows.append((exit_distance[lane] - get_pos(vid), vid, lane, v, lead_id, lead_gap,
                          lead_speed, follow_id, follow_gap, follow_speed,
                          feature_row(v, lead_speed, lead_gap, follow_speed, follow_gap, L)))
         # Closest to the exit first; ties by id, so the order does not depend on set order.
-        rows.sort(key=_row_key)
-        return _Snapshot(speeds, rows)
+        rows.sort()  # by position; ties by id (ids are unique, so later fields never compare)
+        return _Snapshot(speeds, rows, c2)
 
     # ------------------------------------------------------------------ observations
 
@@ -422,7 +424,7 @@ class MergeSimulation:
             feats = self.features()
             lane_split = self._lane_split
             obs = {}
-            for i, (vid, lane_id, position, v, lead_id, lead_gap, _, follow_id, follow_gap, _,
+            for i, (position, vid, lane_id, v, lead_id, lead_gap, _, follow_id, follow_gap, _,
                     _) in enumerate(ep.snapshot.rows):
                 edge, index = lane_split[lane_id]
                 obs[vid] = AVObservation(vid, feats[i], position, v, edge, index, lane_id,

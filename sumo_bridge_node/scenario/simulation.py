@@ -9,18 +9,21 @@ Flow's traps, and what this class does about them:
 * Vehicles that leave during a sub-step (-1001 leaks). Arrivals are read after *every* SUMO
   sub-step; an AV that left is dropped from the AV set and from the pending actions at once, so
   no later sub-step commands it and no observation is built for it. Observations are only ever
-  read from vehicles in ``vehicle.getIDList()`` at the end of the step.
+  read, at the end of the step, from vehicles still in the network.
 * State not cleared on reset. Every per-episode container lives in ``_Episode``; ``reset``
   builds a new one, so nothing (AV sets, caches, counters) survives from the last episode.
 * Vehicle ids repeat across resets ("rl_highway.0" exists in every episode). Nothing is keyed
-  by id across episodes (see above), and StepResult/observations carry ``episode`` so a consumer
-  that keeps its own per-id state (the ROS bridge's slot pool) can tell the two apart.
+  by id across episodes (see above), and StepResult.episode / MergeSimulation.episode count
+  resets, so a consumer that keeps its own per-id state (the ROS bridge's slot pool) can tell
+  the two apart.
 * libsumo runs ONE simulation per process. A module-level owner guard refuses a second live
   MergeSimulation with a clear error; parallel rollouts use one subprocess per simulation.
 
-Speed: the per-step cost over raw SUMO stepping is a handful of libsumo getters per AV (about
-0.2 us each through libsumo's direct C++ binding) plus one getSpeed per vehicle, batched into
-numpy. Subscriptions were measured and were not faster for this few vehicles (docs/scenario.md).
+Speed (the acceptance budget is 1.5x raw SUMO stepping): the per-step cost is four libsumo
+getters per AV (lane, position, leader, follower; 0.2-0.8 us each through libsumo's SWIG core)
+plus one getSpeed per vehicle, and plain-float arithmetic (numpy's per-call overhead is larger
+than the work for tens of values). Subscriptions were measured and were slower for this few
+vehicles (docs/scenario.md, scripts/bench_scenario.py --calls).
 """
 
 from __future__ import annotations
@@ -149,7 +152,14 @@ class _Episode:
 
 
 class MergeSimulation:
-    """The merge scenario on libsumo. See the module docstring for the guarantees."""
+    """The merge scenario on libsumo. See the module docstring for the guarantees.
+
+    ``sumo_output``: a folder for SUMO's summary/tripinfo/fcd outputs of every episode
+    (overwritten per episode; ``reset(sumo_output=...)`` picks one per episode instead).
+    ``cache_dir``: where the generated files live (default $AVFLEET_CACHE_DIR or ~/.cache/avfleet).
+    ``sumo_args``: extra SUMO options, e.g. more outputs. Options that make SUMO remove vehicles
+    other than at the exit (teleporting, ``--collision.action remove``) are not supported: the
+    vehicle set is kept from SUMO's departed/arrived lists."""
 
     def __init__(self, cfg: ScenarioConfig, *, sumo_output: str | os.PathLike | None = None,
                  cache_dir: str | os.PathLike | None = None, sumo_args: tuple[str, ...] = ()):

@@ -81,3 +81,22 @@ def test_cache_keys_follow_the_parameters():
     assert network.network_key(a) == network.network_key(get_scenario("merge2"))
     assert network.files_key(a) != network.files_key(get_scenario("merge2"))
     assert network.network_key(a) != network.network_key(a.replace(pre_merge_length=300))
+
+
+def test_variant_can_be_renamed():
+    cfg = get_scenario("merge1", name="merge1_short", pre_merge_length=300)
+    assert cfg.name == "merge1_short" and cfg.num_rl == 13
+
+
+def test_scenario_core_imports_no_ros():
+    """The trainer imports the scenario without ROS: nothing here may pull rclpy in."""
+    import subprocess
+    import sys
+
+    code = ("import sys, sumo_bridge_node, sumo_bridge_node.scenario, sumo_bridge_node.commands;"
+            "import sumo_bridge_node.scenario.pettingzoo_env, sumo_bridge_node.scenario.export,"
+            " sumo_bridge_node.scenario.plot, sumo_bridge_node.scenario.outputs;"
+            "bad = [m for m in sys.modules if m.startswith(('rclpy', 'rosidl', 'av_msgs'))];"
+            "print(bad); sys.exit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr

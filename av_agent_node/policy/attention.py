@@ -53,17 +53,19 @@ class RelativeMultiHeadAttention(nn.Module):
         k = self.w_k(x_kv).view(b, n, h, m).transpose(1, 2)  # B,H,N,m
         v = self.w_v(x_kv).view(b, n, h, m).transpose(1, 2)  # B,H,N,m
 
-        # e_ij = q_i.k_j + q_i.a_K[c(i,j)]: the second term for every class, then picked per pair.
-        q_ak = torch.einsum("bhim,chm->bhic", q, self.a_k)  # B,H,Nq,C
-        cls = classes[:, None].expand(b, h, nq, n)
-        scores = (torch.matmul(q, k.transpose(-1, -2)) + torch.gather(q_ak, 3, cls)) / math.sqrt(m)
+        # e_ij = q_i.k_j + q_i.a_K[c(i,j)]. The second term for every class c at once: since
+        # q_i = h_i W_Q (no bias), q_i.a_K[c] = h_i (W_Q a_K[c]^T), one small matmul on the input.
+        d = x_q.shape[-1]
+        w_qa = torch.einsum("hmd,chm->dhc", self.w_q.weight.view(h, m, d), self.a_k).reshape(d, h * self.num_classes)
+        q_ak = (x_q @ w_qa).view(b, nq, h, self.num_classes).transpose(1, 2)  # B,H,Nq,C
+        idx = classes[:, None].expand(b, h, nq, n)
+        scores = (torch.matmul(q, k.transpose(-1, -2)) + torch.gather(q_ak, 3, idx)) / math.sqrt(m)
         scores = scores.masked_fill(~mask[:, None], float("-inf"))
         alpha = torch.softmax(scores, dim=-1)  # B,H,Nq,N; exactly 0 outside the context
 
         # z_i = sum_j alpha_ij v_j + sum_c (sum_{j: c(i,j)=c} alpha_ij) a_V[c]
         out = torch.matmul(alpha, v)
-        onehot = F.one_hot(classes, self.num_classes).to(alpha.dtype)  # B,Nq,N,C
-        alpha_c = torch.einsum("bhij,bijc->bhic", alpha, onehot)
+        alpha_c = alpha.new_zeros(b, h, nq, self.num_classes).scatter_add(3, idx, alpha)
         out = out + torch.einsum("bhic,chm->bhim", alpha_c, self.a_v)
         return out.transpose(1, 2).reshape(b, nq, h * m)
 
@@ -100,7 +102,12 @@ class AttentionActorCritic(ActorCritic):
         nn.init.orthogonal_(self.vf_head.weight, gain=1.0)
         nn.init.zeros_(self.vf_head.bias)
 
-    def _graph(self, positions, agent_mask, edge_mask):
+    def graph(self, positions, agent_mask, edge_mask=None):
+        """The attention graph of a batch: edge classes and context mask, each (B, N, N).
+
+        It depends only on positions and masks, not on the weights, so a trainer can compute it
+        once per batch and pass it back as ``graph=`` to :meth:`forward` and :meth:`value`.
+        """
         ctx = context_mask(agent_mask, edge_mask)
         k = self.config.max_rel_pos
         classes = rank_offsets(positions.to(torch.float64), ctx).clamp(-k, k) + k
@@ -113,10 +120,10 @@ class AttentionActorCritic(ActorCritic):
         log_var = torch.where(controlled, out[..., 1].clamp(LOG_VAR_MIN, LOG_VAR_MAX), zero)
         return PolicyOutput(mean, log_var, controlled)
 
-    def forward(self, obs, positions, agent_mask=None, edge_mask=None) -> PolicyOutput:
+    def forward(self, obs, positions, agent_mask=None, edge_mask=None, graph=None) -> PolicyOutput:
         self.check_inputs(obs, positions)
         agent_mask = self.default_mask(obs, agent_mask)
-        classes, ctx = self._graph(positions, agent_mask, edge_mask)
+        classes, ctx = self.graph(positions, agent_mask, edge_mask) if graph is None else graph
         x = self.normalise(obs)
         return self._head(self.pi(x, x, classes, ctx), agent_mask)
 
@@ -125,17 +132,22 @@ class AttentionActorCritic(ActorCritic):
         obs, positions = obs[None], positions[None]
         self.check_inputs(obs, positions)
         agent_mask = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device)
-        classes, ctx = self._graph(positions, agent_mask, None)
+        classes, ctx = self.graph(positions, agent_mask, None)
         x = self.normalise(obs)
         feats = self.pi(x[:, :1], x, classes[:, :1], ctx[:, :1])
         out = self._head(feats, agent_mask[:, :1])
         return PolicyOutput(out.mean[0, 0], out.log_var[0, 0], out.controlled[0, 0])
 
-    def value(self, obs, positions, agent_mask=None) -> torch.Tensor:
-        """Attentional value over the full graph (no edge dropout: a training-time critic)."""
+    def value_head(self) -> nn.Linear:
+        return self.vf_head
+
+    def value(self, obs, positions, agent_mask=None, graph=None, normalised=False) -> torch.Tensor:
+        """Attentional value over the full graph (no edge dropout: a training-time critic).
+
+        ``graph``: as returned by ``graph(positions, agent_mask)`` (without an edge mask)."""
         self.check_inputs(obs, positions)
         agent_mask = self.default_mask(obs, agent_mask)
-        classes, ctx = self._graph(positions, agent_mask, None)
+        classes, ctx = self.graph(positions, agent_mask, None) if graph is None else graph
         x = self.normalise(obs)
         feats = self.vf(x, x, classes, ctx)  # B,N,hidden
         if feats.shape[1] == 0:
@@ -143,4 +155,4 @@ class AttentionActorCritic(ActorCritic):
         else:
             pooled = feats.masked_fill(~agent_mask[..., None], float("-inf")).max(dim=1).values
             pooled = torch.where(agent_mask.any(dim=1, keepdim=True), pooled, torch.zeros_like(pooled))
-        return self.vf_head(pooled)[..., 0]
+        return self._value_out(self.vf_head(pooled)[..., 0], normalised)

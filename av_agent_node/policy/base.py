@@ -37,6 +37,10 @@ class ActorCritic(nn.Module):
         self.config = config
         self.register_buffer("obs_shift", torch.tensor(obs_spec.shift, dtype=torch.float32))
         self.register_buffer("obs_scale", torch.tensor(obs_spec.scale, dtype=torch.float32))
+        # The value network predicts (V - value_shift) / value_scale; the trainer keeps these at
+        # running statistics of the returns (PopArt), so value() is always in return units.
+        self.register_buffer("value_shift", torch.zeros((), dtype=torch.float32))
+        self.register_buffer("value_scale", torch.ones((), dtype=torch.float32))
 
     # -- helpers -----------------------------------------------------------------------------
     def normalise(self, obs: torch.Tensor) -> torch.Tensor:
@@ -55,12 +59,33 @@ class ActorCritic(nn.Module):
             raise ValueError(f"positions must be {tuple(obs.shape[:2])}, got {tuple(positions.shape)}")
 
     # -- interface ---------------------------------------------------------------------------
-    def forward(self, obs, positions, agent_mask=None, edge_mask=None) -> PolicyOutput:  # pragma: no cover
+    def forward(self, obs, positions, agent_mask=None, edge_mask=None, graph=None) -> PolicyOutput:  # pragma: no cover
         raise NotImplementedError
 
-    def value(self, obs, positions, agent_mask=None) -> torch.Tensor:  # pragma: no cover
-        """State value, shape (B,)."""
+    def value(self, obs, positions, agent_mask=None, graph=None, normalised=False) -> torch.Tensor:  # pragma: no cover
+        """State value, shape (B,); ``normalised``: the network's raw output (V - shift) / scale."""
         raise NotImplementedError
+
+    def value_head(self) -> nn.Linear:
+        """The last linear layer of the value network (rescaled by the trainer's PopArt step)."""
+        raise NotImplementedError  # pragma: no cover
+
+    def _value_out(self, raw: torch.Tensor, normalised: bool) -> torch.Tensor:
+        return raw if normalised else self.value_shift + self.value_scale * raw
+
+    @torch.no_grad()
+    def set_value_normalisation(self, shift: float, scale: float) -> None:
+        """Change the value statistics while keeping value() unchanged (PopArt, van Hasselt et al. 2016)."""
+        head = self.value_head()
+        old_shift, old_scale = float(self.value_shift), float(self.value_scale)
+        head.weight.mul_(old_scale / scale)
+        head.bias.mul_(old_scale).add_(old_shift - shift).div_(scale)
+        self.value_shift.fill_(shift)
+        self.value_scale.fill_(scale)
+
+    def graph(self, positions, agent_mask, edge_mask=None):
+        """Weight-independent per-batch structure to pass back as ``graph=`` (None: nothing to cache)."""
+        return None
 
     def forward_one(self, obs: torch.Tensor, positions: torch.Tensor) -> PolicyOutput:
         """Agent 0's output from its own context: ``obs`` (N, obs_dim), ``positions`` (N,).

@@ -53,8 +53,8 @@ class MLPActorCritic(ActorCritic):
         x = torch.cat([x, x.new_zeros(b, r - n, d)], dim=1) if n < r else x[:, :r]
         return x.reshape(b, r * d), rank
 
-    def forward(self, obs, positions, agent_mask=None, edge_mask=None) -> PolicyOutput:
-        """``edge_mask`` is ignored: the centralised baseline sees every AV it controls."""
+    def forward(self, obs, positions, agent_mask=None, edge_mask=None, graph=None) -> PolicyOutput:
+        """``edge_mask`` and ``graph`` are ignored: the centralised baseline sees every AV it controls."""
         self.check_inputs(obs, positions)
         agent_mask = self.default_mask(obs, agent_mask)
         b, n, _ = obs.shape
@@ -70,8 +70,11 @@ class MLPActorCritic(ActorCritic):
         log_var = torch.where(controlled, per_agent[..., 1].clamp(LOG_VAR_MIN, LOG_VAR_MAX), zero)
         return PolicyOutput(mean, log_var, controlled)
 
-    def value(self, obs, positions, agent_mask=None) -> torch.Tensor:
+    def value_head(self) -> nn.Linear:
+        return self.vf[-1]
+
+    def value(self, obs, positions, agent_mask=None, graph=None, normalised=False) -> torch.Tensor:
         self.check_inputs(obs, positions)
         agent_mask = self.default_mask(obs, agent_mask)
         x, _ = self.slots(obs, positions, agent_mask)
-        return self.vf(x)[..., 0]
+        return self._value_out(self.vf(x)[..., 0], normalised)

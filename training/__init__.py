@@ -1,0 +1,1 @@
+"""Offline PPO training of the shared AV policy (no ROS). See docs/training.md."""

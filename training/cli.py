@@ -1,0 +1,159 @@
+"""``avfleet train`` and ``avfleet eval``: PPO training of the shared policy, and evaluating a checkpoint.
+
+    avfleet train --scenario merge0 --arch attention --timesteps 5000000 --seed 0 --out runs/m0_att_s0
+    avfleet train ... --resume                      # continue after a kill, from the last finished iteration
+    avfleet eval --scenario merge2 --policy runs/m0_att_s0/policy --episodes 10 --seed 0 --json eval.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+
+def _sets(items: list[str]) -> dict:
+    from avfleet.cli import CommandError
+
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise CommandError(f"--set expects FIELD=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the attention policy or the MLP baseline with PPO")
+    p.add_argument("--scenario", default="merge0", help="merge0, merge1, merge2 (or 'toy': a tiny numpy task)")
+    p.add_argument("--arch", choices=["attention", "mlp"], default="attention")
+    p.add_argument("--timesteps", type=int, required=True, help="control steps to train for (e.g. 5000000)")
+    p.add_argument("--seed", type=int, default=0, help="initial weights, traffic and sampling seeds (default 0)")
+    p.add_argument("--out", required=True, metavar="DIR", help="run folder: logs, checkpoints, final policy")
+    p.add_argument("--workers", type=int, default=2, help="rollout processes (default 2; 0 = in this process)")
+    p.add_argument("--max-rel-pos", type=int, default=3, metavar="K", help="edge classes 2K+1 (default 3)")
+    p.add_argument("--edge-dropout", type=float, default=0.0, metavar="P",
+                   help="per step, delete each edge i!=j with probability P (default 0)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last finished iteration")
+    p.add_argument("--episodes-per-iter", type=int, default=20, help="episodes per PPO iteration (default 20)")
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--ent-coef", type=float, default=0.0, help="entropy bonus coefficient (default 0, as Flow)")
+    p.add_argument("--kl-target", type=float, default=0.02)
+    p.add_argument("--checkpoint-every", type=int, default=10, metavar="ITERS",
+                   help="write a policy checkpoint every ITERS iterations (default 10; state is saved every one)")
+    p.add_argument("--horizon", type=int, default=None, help="control steps per episode (default: the scenario's)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a scenario field")
+    p.add_argument("--compile", dest="compile", action="store_true", default=None,
+                   help="torch.compile the PPO loss (default: on for SUMO scenarios)")
+    p.add_argument("--no-compile", dest="compile", action="store_false")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a policy checkpoint on a scenario (deterministic, in-process)")
+    p.add_argument("--scenario", default="merge0")
+    p.add_argument("--policy", required=True, metavar="CKPT", help="checkpoint directory")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0, help="SUMO seed of the first episode; episode i uses seed+i")
+    p.add_argument("--json", metavar="PATH", help="also write the results as JSON (keys of `avfleet baseline`)")
+    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the Gaussian mean")
+    p.add_argument("--horizon", type=int, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_eval)
+
+
+def _env_spec(args):
+    from avfleet.cli import CommandError
+
+    from .envs import EnvSpec
+
+    overrides = _sets(args.set)
+    if args.horizon is not None:
+        overrides["horizon"] = args.horizon
+    spec = EnvSpec(args.scenario, overrides)
+    try:
+        spec.feature_names()
+        spec.describe()
+    except (ValueError, TypeError) as e:  # ScenarioError is a ValueError
+        raise CommandError(str(e)) from None
+    return spec
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from avfleet import report
+    from avfleet.cli import CommandError
+
+    from .ppo import PPOConfig, TrainingError, train
+
+    if args.timesteps <= 0:
+        raise CommandError(f"--timesteps must be > 0, got {args.timesteps}")
+    if not 0.0 <= args.edge_dropout < 1.0:
+        raise CommandError(f"--edge-dropout must be in [0, 1), got {args.edge_dropout}")
+    if args.workers < 0:
+        raise CommandError(f"--workers must be >= 0, got {args.workers}")
+    if args.max_rel_pos < 0:
+        raise CommandError(f"--max-rel-pos must be >= 0, got {args.max_rel_pos}")
+    if args.episodes_per_iter < 1 or args.checkpoint_every < 1:
+        raise CommandError("--episodes-per-iter and --checkpoint-every must be >= 1")
+    spec = _env_spec(args)
+    cfg = PPOConfig(
+        scenario=args.scenario, arch=args.arch, timesteps=args.timesteps, seed=args.seed, out=args.out,
+        workers=args.workers, max_rel_pos=args.max_rel_pos, edge_dropout=args.edge_dropout,
+        episodes_per_iter=args.episodes_per_iter, lr=args.lr, ent_coef=args.ent_coef, kl_target=args.kl_target,
+        checkpoint_every=args.checkpoint_every, env_overrides=spec.overrides, progress=not args.no_progress,
+        resume=args.resume, compile=(not spec.is_toy) if args.compile is None else args.compile,
+    )
+    try:
+        res = train(cfg)
+    except TrainingError as e:
+        raise CommandError(str(e)) from None
+    last = res["last"]
+    print(f"trained {args.arch} on {args.scenario}: {res['timesteps']} steps, {res['iterations']} iterations, "
+          f"{res['episodes']} episodes")
+    if last:
+        print(report.format_table(
+            ["iteration", "steps", "return", "mean speed m/s", "outflow veh/h", "collisions", "steps/s"],
+            [(last["iteration"], last["timesteps"], last["episode_return_mean"], last["mean_speed"],
+              last["outflow_veh_per_hour"], last["collisions"], last["steps_per_s"])]))
+    print(f"policy {res['policy_hash']} -> {res['policy']}")
+    print(f"logs: {args.out}/progress.csv, {args.out}/episodes.csv, tensorboard --logdir {args.out}/tb")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from av_agent_node.policy import ActionSpec, CheckpointError, load_checkpoint
+    from avfleet import report
+    from avfleet.cli import CommandError
+
+    from .evaluate import evaluate
+
+    if args.episodes < 1:
+        raise CommandError(f"--episodes must be >= 1, got {args.episodes}")
+    if not 0 <= args.seed <= 2**31 - 1 - args.episodes:
+        raise CommandError(f"--seed must be in [0, 2^31 - 1 - episodes], got {args.seed}")
+    spec = _env_spec(args)
+    try:
+        policy = load_checkpoint(args.policy, expected_spec=spec.feature_names(),
+                                 expected_action=ActionSpec(*spec.accel_bounds()))
+    except CheckpointError as e:
+        raise CommandError(str(e)) from None
+    res = evaluate(policy, spec, args.episodes, args.seed, deterministic=not args.stochastic,
+                   progress=not args.no_progress)
+    eps = res["episodes"]
+    trained = policy.training.get("scenario")
+    print(f"{policy.arch} policy {policy.policy_hash} (trained on {trained}, {policy.training.get('steps')} steps) "
+          f"on {args.scenario}, {args.episodes} episode(s), {'stochastic' if args.stochastic else 'deterministic'}")
+    print(report.format_table(
+        ["seed", "mean speed m/s", "outflow veh/h", "return", "collisions", "max AVs"],
+        [(e["seed"], e["mean_speed"], e["outflow_veh_per_hour"], e["return"], e["collisions"], e["max_avs"])
+         for e in eps]))
+    ci = lambda k: f"{res[k]:.3f} ± {res['ci95'][k]:.3f}" if not math.isnan(res["ci95"][k]) else f"{res[k]:.3f}"  # noqa: E731
+    print(f"mean ± 95% CI over episodes: mean speed {ci('mean_speed')} m/s, outflow {ci('outflow_veh_per_hour')} "
+          f"veh/h, return {ci('return')}, collisions {res['collisions']}")
+    if args.json:
+        report.write_json(args.json, res)
+    return 0

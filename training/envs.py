@@ -1,0 +1,74 @@
+"""Which simulation a trainer or evaluator runs: a picklable description, built inside each worker.
+
+``EnvSpec("merge0")`` is the SUMO merge scenario from ``sumo_bridge_node.scenario`` (one libsumo
+simulation per process, so it is only ever built inside a rollout worker or the evaluator);
+``EnvSpec("toy")`` is ``training.toy.ToyRoad``, a pure-numpy stand-in with the same interface
+used by the fast learning tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+TOY = "toy"
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    scenario: str
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def is_toy(self) -> bool:
+        return self.scenario == TOY
+
+    def config(self):
+        """The scenario's validated config (None for the toy)."""
+        if self.is_toy:
+            return None
+        from sumo_bridge_node.scenario import get_scenario
+
+        return get_scenario(self.scenario, **self.overrides)
+
+    def make(self):
+        if self.is_toy:
+            from .toy import ToyRoad
+
+            return ToyRoad(**self.overrides)
+        from sumo_bridge_node.scenario import MergeSimulation
+
+        return MergeSimulation(self.config())
+
+    def feature_names(self) -> tuple[str, ...]:
+        if self.is_toy:
+            from .toy import FEATURE_NAMES
+        else:
+            from sumo_bridge_node.scenario import FEATURE_NAMES
+        return tuple(FEATURE_NAMES)
+
+    def accel_bounds(self) -> tuple[float, float]:
+        if self.is_toy:
+            from .toy import ACCEL_BOUNDS
+        else:
+            from sumo_bridge_node.scenario import ACCEL_BOUNDS
+        return tuple(float(x) for x in ACCEL_BOUNDS)  # type: ignore[return-value]
+
+    def num_rl(self) -> int:
+        if self.is_toy:
+            from .toy import ToyRoad
+
+            return ToyRoad(**self.overrides).num_rl
+        return int(self.config().num_rl)
+
+    def horizon(self) -> int:
+        if self.is_toy:
+            from .toy import ToyRoad
+
+            return ToyRoad(**self.overrides).horizon
+        return int(self.config().horizon)
+
+    def describe(self) -> dict[str, Any]:
+        if self.is_toy:
+            return {"name": TOY, **self.overrides}
+        return self.config().to_dict()

@@ -1,0 +1,65 @@
+"""Evaluate a policy checkpoint on a scenario, in this process (one simulation, episode after episode).
+
+Deterministic by default (each AV applies its Gaussian mean); episode ``i`` uses SUMO seed
+``seed + i``. The result has the keys of ``avfleet baseline`` plus ``policy_hash``, so the two
+JSON files can be compared side by side. Any scenario works with any checkpoint whose features
+and action bounds match: the attention policy is set-based, so a policy trained on merge0 runs
+on merge2 (the paper's cross-context test); the MLP controls its first ``num_rl`` AVs wherever it is.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from .envs import EnvSpec
+from .rollout import Job, run_episode, torch_actor
+
+KEYS = ("mean_speed", "outflow_veh_per_hour", "return")
+
+
+def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, deterministic: bool = True,
+             progress: bool = False, sample_seed: int = 0) -> dict[str, Any]:
+    import torch
+    from tqdm import tqdm
+
+    from avfleet import report
+
+    torch.set_num_threads(1)  # per-step inference on one small set: threads only add overhead
+    policy.net.eval()
+    env = env_spec.make()
+    actor = torch_actor(policy.net)
+    bounds = (policy.action_spec.low, policy.action_spec.high)
+    rows = []
+    t0 = time.perf_counter()
+    bar = tqdm(total=episodes, unit="episode", desc=f"eval {env_spec.scenario}", disable=not progress, leave=False)
+    try:
+        for i in range(episodes):
+            t = time.perf_counter()
+            traj = run_episode(env, actor, Job(i, seed + i, sample_seed + i, deterministic=deterministic), bounds,
+                               policy.config.obs_dim)
+            ep = dict(traj.metrics)
+            ep["wall_s"] = time.perf_counter() - t
+            ep["policy_s"] = traj.policy_s
+            rows.append(ep)
+            bar.update(1)
+            bar.set_postfix(v=f"{ep['mean_speed']:.2f}", ret=f"{ep['return']:.1f}")
+    finally:
+        bar.close()
+        env.close()
+    summary = {k: report.mean_ci95([e[k] for e in rows]) for k in KEYS}
+    return {
+        "scenario": env_spec.scenario,
+        "controller": policy.arch,
+        "config": env_spec.describe(),
+        "episodes": rows,
+        "mean_speed": summary["mean_speed"][0],
+        "outflow_veh_per_hour": summary["outflow_veh_per_hour"][0],
+        "return": summary["return"][0],
+        "ci95": {k: summary[k][1] for k in KEYS},
+        "collisions": sum(e["collisions"] for e in rows),
+        "wall_s": time.perf_counter() - t0,
+        "policy_hash": policy.policy_hash,
+        "deterministic": deterministic,
+        "policy_training": policy.training,
+    }

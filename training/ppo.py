@@ -1,0 +1,528 @@
+"""PPO for the shared AV policy, in CleanRL's single-file style (Wright & Horowitz 2019, §6; DESIGN §4).
+
+One iteration:
+  1. rollouts: ``episodes_per_iter`` whole episodes in the worker processes, actions sampled from
+     the current policy (optionally with edge dropout);
+  2. the batch: every control step of those episodes, padded to the largest AV set;
+  3. old-policy quantities: per-AV Gaussian parameters, the step's joint log-probability
+     (a sum over the AVs present) and the attentional value V(s), from one batched pass;
+  4. GAE(gamma, lambda) per episode; a collision is terminal, the horizon bootstraps with V;
+  5. ``update_epochs`` epochs of minibatch SGD on
+         L = L_clip + vf_coef * L_V - ent_coef * H + kl_coef * KL
+     where, per step, log-ratio = sum over AVs of (log pi_new - log pi_old), H and KL are sums
+     over AVs, and the expectation is the mean over the minibatch's steps;
+  6. adaptive KL coefficient (RLlib's rule: x1.5 above 2*kl_target, x0.5 below kl_target/2);
+  7. logs (CSV, TensorBoard), trainer state (every iteration, atomically) and policy checkpoints.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from av_agent_node.policy import ActionSpec, ObservationSpec, Policy, PolicyConfig, save_checkpoint
+from av_agent_node.policy import distributions as D
+
+from .envs import EnvSpec
+from .rollout import Job, RolloutPool, Trajectory
+
+TRAIN_SEED_BASE = 100_000_000  # training episodes use env seeds >= this; evaluate on seeds below it
+STATE_FILE = "trainer_state.pt"
+PROGRESS_CSV = "progress.csv"
+EPISODES_CSV = "episodes.csv"
+
+
+@dataclass
+class PPOConfig:
+    scenario: str = "merge0"
+    arch: str = "attention"
+    timesteps: int = 5_000_000
+    seed: int = 0
+    out: str = "runs/train"
+    workers: int = 2
+    max_rel_pos: int = 3
+    edge_dropout: float = 0.0
+    # Flow's / the paper's PPO settings (DESIGN §4)
+    episodes_per_iter: int = 20
+    gamma: float = 0.99
+    gae_lambda: float = 0.97
+    lr: float = 5e-4
+    update_epochs: int = 10
+    minibatch_steps: int = 128
+    clip_coef: float = 0.3
+    kl_coef_init: float = 0.2
+    kl_target: float = 0.02
+    vf_coef: float = 1.0
+    vf_clip: float | None = None  # RLlib's 10.0 was in return units; the value here is normalised
+    ent_coef: float = 0.0
+    max_grad_norm: float | None = None
+    norm_adv: bool = True
+    # bookkeeping
+    checkpoint_every: int = 10
+    env_overrides: dict[str, Any] = field(default_factory=dict)
+    progress: bool = True
+    resume: bool = False
+    value_stats_rate: float = 0.1  # PopArt: rate of the running return mean/std the value predicts in
+    compile: bool = False  # torch.compile the PPO loss (needs a C++ compiler; ~1.6x faster updates)
+
+    # fields that must match when resuming (the rest may change: timesteps, workers, logging)
+    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "episodes_per_iter", "gamma",
+                   "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef", "kl_coef_init", "kl_target",
+                   "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate", "env_overrides")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+# -- pure pieces (tested by hand computation) ------------------------------------------------------
+def env_seed(train_seed: int, episode: int) -> int:
+    return TRAIN_SEED_BASE + train_seed * 1_000_000 + episode
+
+
+def sample_seed(train_seed: int, episode: int) -> int:
+    return int(np.random.SeedSequence([train_seed, episode, 7]).generate_state(1)[0])
+
+
+def compute_gae(rewards: np.ndarray, values: np.ndarray, bootstrap: float, gamma: float, lam: float):
+    """Advantages and returns of one episode: A_t = sum_l (gamma*lam)^l delta_{t+l}."""
+    T = len(rewards)
+    adv = np.zeros(T, np.float64)
+    last = 0.0
+    for t in reversed(range(T)):
+        next_v = values[t + 1] if t + 1 < T else bootstrap
+        delta = rewards[t] + gamma * next_v - values[t]
+        last = delta + gamma * lam * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def clipped_surrogate_loss(ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
+    """L_clip = -E[min(r A, clip(r, 1-eps, 1+eps) A)]."""
+    return -torch.min(ratio * adv, torch.clamp(ratio, 1 - clip, 1 + clip) * adv).mean()
+
+
+def value_loss(v: torch.Tensor, ret: torch.Tensor, v_old: torch.Tensor, clip: float | None) -> torch.Tensor:
+    """0.5 E[(V - R)^2], with RLlib's clipping of the value change to +-clip when given."""
+    unclipped = (v - ret) ** 2
+    if clip is None:
+        return 0.5 * unclipped.mean()
+    v_clipped = v_old + torch.clamp(v - v_old, -clip, clip)
+    return 0.5 * torch.max(unclipped, (v_clipped - ret) ** 2).mean()
+
+
+def update_kl_coef(kl_coef: float, kl: float, target: float) -> float:
+    if kl > 2.0 * target:
+        return kl_coef * 1.5
+    if kl < 0.5 * target:
+        return kl_coef * 0.5
+    return kl_coef
+
+
+def ppo_loss(net, mb: dict, old_logp, old_mean, old_lv, old_v, adv, ret, kl_coef, clip_coef: float,
+             vf_coef: float, vf_clip: float | None, ent_coef: float):
+    """The PPO objective on one minibatch of steps; returns (loss, stats). Per step, the log-ratio,
+    entropy and KL are sums over the AVs the policy controls; the mean is over steps. ``ret`` and
+    ``old_v`` are in the value network's normalised units."""
+    out = net(mb["obs"], mb["pos"], mb["mask"], mb["edges"], graph=mb["pi_graph"])
+    new_logp = D.joint_log_prob(mb["actions"], out.mean, out.log_var, mb["ctl"])  # sum over AVs
+    logratio = new_logp - old_logp
+    ratio = logratio.exp()
+    pg_loss = clipped_surrogate_loss(ratio, adv, clip_coef)
+    entropy = D.joint_entropy(out.log_var, mb["ctl"]).mean()
+    kl = D.joint_kl(old_mean, old_lv, out.mean, out.log_var, mb["ctl"]).mean()
+    v = net.value(mb["obs"], mb["pos"], mb["mask"], graph=mb["vf_graph"], normalised=True)
+    v_loss = value_loss(v, ret, old_v, vf_clip)  # in normalised units (PopArt statistics)
+    loss = pg_loss + vf_coef * v_loss - ent_coef * entropy + kl_coef * kl
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - logratio).mean()
+        clipfrac = ((ratio - 1).abs() > clip_coef).float().mean()
+    return loss, torch.stack([pg_loss.detach(), v_loss.detach(), entropy.detach(), kl.detach(), approx_kl, clipfrac])
+
+
+STAT_NAMES = ("policy_loss", "value_loss", "entropy", "kl", "approx_kl", "clipfrac")
+
+
+def _bucket(n: int, step: int = 4) -> int:
+    return max(step, -(-n // step) * step)
+
+
+# -- batching --------------------------------------------------------------------------------------
+@dataclass
+class Batch:
+    obs: torch.Tensor        # (T, N, D)
+    pos: torch.Tensor        # (T, N) float64
+    mask: torch.Tensor       # (T, N) AVs present
+    ctl: torch.Tensor        # (T, N) AVs controlled
+    actions: torch.Tensor    # (T, N)
+    edges: torch.Tensor | None  # (T, N, N)
+    counts: torch.Tensor     # (T,)
+    rewards: np.ndarray      # (T,)
+    episode_slices: list[slice]
+    pi_graph: tuple | None = None  # the policy's attention graph (with the dropped edges), per step
+    vf_graph: tuple | None = None  # the value's (all edges)
+
+    def __len__(self) -> int:
+        return len(self.counts)
+
+    def add_graphs(self, net) -> None:
+        """Edge classes and context masks depend only on positions and masks: computed once."""
+        self.pi_graph = net.graph(self.pos, self.mask, self.edges)
+        self.vf_graph = self.pi_graph if self.edges is None else net.graph(self.pos, self.mask, None)
+
+    def minibatch(self, idx: torch.Tensor, width: int | None = None) -> dict[str, Any]:
+        """Steps ``idx``, padded to ``width`` AVs (default: the most AVs among those steps)."""
+        n = (int(self.counts[idx].max()) if len(idx) else 0) if width is None else width
+        g = lambda gr: None if gr is None else tuple(x[idx, :n, :n] for x in gr)  # noqa: E731
+        return {
+            "obs": self.obs[idx, :n], "pos": self.pos[idx, :n], "mask": self.mask[idx, :n], "ctl": self.ctl[idx, :n],
+            "actions": self.actions[idx, :n], "edges": None if self.edges is None else self.edges[idx, :n, :n],
+            "pi_graph": g(self.pi_graph), "vf_graph": g(self.vf_graph),
+        }
+
+
+def _pad_rows(counts: np.ndarray, rows: np.ndarray, width: int, fill=0) -> np.ndarray:
+    """Scatter concatenated per-step rows (S, ...) into a padded (T, width, ...) array."""
+    T = len(counts)
+    out = np.full((T, width, *rows.shape[1:]), fill, dtype=rows.dtype)
+    if len(rows):
+        step = np.repeat(np.arange(T), counts)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.arange(len(rows)) - np.repeat(starts, counts)
+        out[step, slot] = rows
+    return out
+
+
+def make_batch(trajs: Sequence[Trajectory]) -> Batch:
+    counts = np.concatenate([t.counts for t in trajs]).astype(np.int64)
+    width = int(counts.max()) if len(counts) else 0
+    obs = _pad_rows(counts, np.concatenate([t.obs for t in trajs]), width)
+    pos = _pad_rows(counts, np.concatenate([t.pos for t in trajs]), width)
+    act = _pad_rows(counts, np.concatenate([t.actions for t in trajs]), width)
+    ctl = _pad_rows(counts, np.concatenate([t.controlled for t in trajs]), width, False)
+    mask = np.arange(width)[None, :] < counts[:, None]
+    edges = None
+    if trajs and trajs[0].edges is not None:
+        edges = np.zeros((len(counts), width, width), bool)
+        flat = np.concatenate([t.edges for t in trajs])
+        off = 0
+        for k, n in enumerate(counts):
+            if n:
+                edges[k, :n, :n] = flat[off:off + n * n].reshape(n, n)
+                off += n * n
+    slices, start = [], 0
+    for t in trajs:
+        slices.append(slice(start, start + t.steps))
+        start += t.steps
+    return Batch(torch.from_numpy(obs), torch.from_numpy(pos), torch.from_numpy(mask), torch.from_numpy(ctl),
+                 torch.from_numpy(act), None if edges is None else torch.from_numpy(edges), torch.from_numpy(counts),
+                 np.concatenate([t.rewards for t in trajs]), slices)
+
+
+def pad_batch(b: Batch, width: int) -> Batch:
+    """``b`` with the agent axis padded to ``width`` (fixed shapes for the compiled loss)."""
+    extra = width - b.obs.shape[1]
+    F = torch.nn.functional
+    p2 = lambda x: F.pad(x, (0, extra))  # noqa: E731
+    pad_graph = lambda g: None if g is None else (F.pad(g[0], (0, extra, 0, extra)),  # noqa: E731
+                                                   F.pad(g[1], (0, extra, 0, extra)) | torch.eye(width, dtype=torch.bool))
+    nb = Batch(F.pad(b.obs, (0, 0, 0, extra)), p2(b.pos), p2(b.mask), p2(b.ctl), p2(b.actions),
+               None if b.edges is None else F.pad(b.edges, (0, extra, 0, extra)), b.counts, b.rewards,
+               b.episode_slices)
+    nb.pi_graph = pad_graph(b.pi_graph)
+    nb.vf_graph = nb.pi_graph if b.vf_graph is b.pi_graph else pad_graph(b.vf_graph)
+    return nb
+
+
+@torch.no_grad()
+def old_policy_pass(net, b: Batch, chunk: int = 2048):
+    """Per-AV mean/log-var, the joint log-prob of the taken actions and V(s) for every step."""
+    means, lvs, logps, values = [], [], [], []
+    for s in range(0, len(b), chunk):
+        mb = b.minibatch(torch.arange(s, min(s + chunk, len(b))))
+        out = net(mb["obs"], mb["pos"], mb["mask"], mb["edges"], graph=mb["pi_graph"])
+        full_n = b.obs.shape[1]
+        pad = lambda x: torch.nn.functional.pad(x, (0, full_n - x.shape[1]))  # noqa: E731
+        means.append(pad(out.mean))
+        lvs.append(pad(out.log_var))
+        logps.append(D.joint_log_prob(mb["actions"], out.mean, out.log_var, mb["ctl"]))
+        values.append(net.value(mb["obs"], mb["pos"], mb["mask"], graph=mb["vf_graph"]))  # return units
+    cat = lambda xs: torch.cat(xs) if xs else torch.zeros(0)  # noqa: E731
+    return cat(means), cat(lvs), cat(logps), cat(values)
+
+
+@torch.no_grad()
+def bootstrap_values(net, trajs: Sequence[Trajectory]) -> np.ndarray:
+    out = np.zeros(len(trajs))
+    for k, t in enumerate(trajs):
+        if not t.terminated:
+            out[k] = float(net.value(torch.from_numpy(t.final_obs)[None], torch.from_numpy(t.final_pos)[None])[0])
+    return out
+
+
+# -- logging & state -------------------------------------------------------------------------------
+def _atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class CsvLog:
+    """Append-only CSV whose rows carry an ``iteration``; truncated to a resumed iteration."""
+
+    def __init__(self, path: Path, fields: Sequence[str], keep_upto: int | None):
+        self.path, self.fields = path, list(fields)
+        if keep_upto is not None and path.exists():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= keep_upto]
+            self._rewrite(rows)
+        elif not path.exists() or keep_upto is None:
+            self._rewrite([])
+
+    def _rewrite(self, rows) -> None:
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, self.fields, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(tmp, self.path)
+
+    def append(self, rows: Sequence[dict]) -> None:
+        with open(self.path, "a", newline="") as f:
+            w = csv.DictWriter(f, self.fields, extrasaction="ignore")
+            w.writerows(rows)
+            f.flush()
+            os.fsync(f.fileno())
+
+
+PROGRESS_FIELDS = ["iteration", "timesteps", "episodes", "wall_s", "episode_return_mean", "episode_return_min",
+                   "episode_return_max", "mean_speed", "outflow_veh_per_hour", "collisions", "max_avs",
+                   "policy_loss", "value_loss", "entropy", "kl", "kl_coef", "approx_kl", "clipfrac",
+                   "explained_variance", "steps_per_s", "collect_steps_per_s", "collect_s", "update_s",
+                   "env_s", "policy_s", "policy_hash"]
+EPISODE_FIELDS = ["iteration", "episode", "seed", "timesteps", "return", "mean_speed", "outflow_veh_per_hour",
+                  "collisions", "max_avs", "steps", "worker"]
+
+
+class TrainingError(RuntimeError):
+    """A user-facing problem with a training run (e.g. resuming with other settings)."""
+
+
+def train(cfg: PPOConfig) -> dict[str, Any]:
+    """Run (or resume) one training; returns a summary. Writes everything under ``cfg.out``."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    out = Path(cfg.out)
+    state_path = out / STATE_FILE
+    env_spec = EnvSpec(cfg.scenario, dict(cfg.env_overrides))
+    obs_spec = ObservationSpec(env_spec.feature_names())
+    lo, hi = env_spec.accel_bounds()
+    policy_cfg = PolicyConfig(arch=cfg.arch, max_rel_pos=cfg.max_rel_pos, num_rl=env_spec.num_rl())
+    training_meta = lambda it, steps: {  # noqa: E731
+        "scenario": cfg.scenario, "steps": int(steps), "seed": cfg.seed, "algorithm": "ppo", "iteration": it,
+        "edge_dropout": cfg.edge_dropout, "scenario_config": env_spec.describe(),
+        "hyperparameters": {k: cfg.to_dict()[k] for k in PPOConfig.RESUME_KEYS if k not in ("scenario", "arch", "seed")},
+    }
+
+    # ---- start or resume ----
+    iteration, global_step, episodes_done, kl_coef, wall_before = 0, 0, 0, cfg.kl_coef_init, 0.0
+    state = None
+    if state_path.exists():
+        if not cfg.resume:
+            raise TrainingError(f"{out} already holds a training run; pass --resume to continue it or pick another --out")
+        state = torch.load(state_path, weights_only=False)
+        old = state["config"]
+        diff = {k: (old.get(k), cfg.to_dict()[k]) for k in PPOConfig.RESUME_KEYS if old.get(k) != cfg.to_dict()[k]}
+        if diff:
+            raise TrainingError(f"cannot resume {out}: settings differ from the run's: "
+                                + ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in diff.items()))
+    out.mkdir(parents=True, exist_ok=True)
+    policy = Policy.create(policy_cfg, obs_spec, ActionSpec(lo, hi), seed=cfg.seed,
+                           training=training_meta(0, 0))
+    net = policy.net
+    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
+    pi_params = [p for k, p in net.named_parameters() if not k.startswith("vf")]
+    vf_params = [p for k, p in net.named_parameters() if k.startswith("vf")]
+    loss_fn = ppo_loss
+    if cfg.compile:
+        import torch._dynamo as dynamo
+
+        dynamo.config.cache_size_limit = 64
+        loss_fn = torch.compile(ppo_loss, dynamic=False)
+    if state is not None:
+        net.load_state_dict(state["net"])
+        optimizer.load_state_dict(state["optimizer"])
+        iteration, global_step, episodes_done = state["iteration"], state["global_step"], state["episodes_done"]
+        kl_coef, wall_before = state["kl_coef"], state["wall_s"]
+    (out / "config.json").write_text(json.dumps({**cfg.to_dict(), "policy": policy_cfg.to_dict(),
+                                                 "features": list(obs_spec.feature_names)}, indent=2) + "\n")
+    resumed_from = iteration if state is not None else None
+    progress_log = CsvLog(out / PROGRESS_CSV, PROGRESS_FIELDS, resumed_from)
+    episode_log = CsvLog(out / EPISODES_CSV, EPISODE_FIELDS, resumed_from)
+    writer = SummaryWriter(str(out / "tb"), purge_step=global_step + 1 if state is not None else None)
+
+    pool = RolloutPool(env_spec, policy_cfg.to_dict(), obs_spec.to_dict(), (lo, hi), workers=cfg.workers)
+    bar = tqdm(total=cfg.timesteps, initial=min(global_step, cfg.timesteps), unit="step", dynamic_ncols=True,
+               disable=not cfg.progress, desc=f"{cfg.arch} {cfg.scenario} s{cfg.seed}")
+    t_start = time.perf_counter()
+    last = {}
+    try:
+        while global_step < cfg.timesteps:
+            iteration += 1
+            t_iter = time.perf_counter()
+            # 1. rollouts --------------------------------------------------------------------
+            jobs = [Job(episode=e, seed=env_seed(cfg.seed, e), sample_seed=sample_seed(cfg.seed, e),
+                        deterministic=False, edge_dropout=cfg.edge_dropout)
+                    for e in range(episodes_done, episodes_done + cfg.episodes_per_iter)]
+            pool.set_weights(net.state_dict())
+            trajs = pool.run(jobs, on_result=lambda t: bar.update(min(t.steps, max(cfg.timesteps - bar.n, 0))))
+            t_collect = time.perf_counter() - t_iter
+            iter_steps = sum(t.steps for t in trajs)
+
+            # 2-3. batch and old-policy quantities ------------------------------------------
+            t_upd = time.perf_counter()
+            net.eval()
+            b = make_batch(trajs)
+            b.add_graphs(net)
+            old_mean, old_lv, old_logp, old_v = old_policy_pass(net, b)
+            boot = bootstrap_values(net, trajs)
+
+            # 4. GAE per episode ------------------------------------------------------------
+            adv = np.zeros(len(b))
+            ret = np.zeros(len(b))
+            v_np = old_v.numpy().astype(np.float64)
+            for k, (sl, t) in enumerate(zip(b.episode_slices, trajs)):
+                adv[sl], ret[sl] = compute_gae(t.rewards, v_np[sl], boot[k], cfg.gamma, cfg.gae_lambda)
+            adv_t = torch.from_numpy(adv).float()
+            # PopArt: move the value statistics towards this batch's returns, keeping V(s) unchanged
+            shift, scale = float(net.value_shift), float(net.value_scale)
+            if iteration == 1 and state is None:
+                shift, scale = float(ret.mean()), max(float(ret.std()), 1e-3)
+            else:
+                shift = (1 - cfg.value_stats_rate) * shift + cfg.value_stats_rate * float(ret.mean())
+                scale = max((1 - cfg.value_stats_rate) * scale + cfg.value_stats_rate * float(ret.std()), 1e-3)
+            net.set_value_normalisation(shift, scale)
+            ret_t = torch.from_numpy((ret - shift) / scale).float()
+            old_v = (old_v - shift) / scale
+
+            # 5. PPO epochs ------------------------------------------------------------------
+            net.train()
+            gen = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, iteration, 11]).generate_state(1)[0]))
+            width = _bucket(int(b.counts.max())) if cfg.compile else None
+            if width is not None and width > b.obs.shape[1]:
+                b = pad_batch(b, width)
+                old_mean, old_lv = (torch.nn.functional.pad(x, (0, width - x.shape[1])) for x in (old_mean, old_lv))
+            n_mb = max(len(b) // cfg.minibatch_steps, 1)  # equal minibatches; the remainder sits out the epoch
+            kl_coef_t = torch.tensor(kl_coef)
+            stats_sum = torch.zeros(len(STAT_NAMES))
+            last_epoch_kl = torch.zeros(())
+            for epoch in range(cfg.update_epochs):
+                perm = torch.randperm(len(b), generator=gen)
+                last_epoch_kl = torch.zeros(())
+                for k in range(n_mb):
+                    idx = perm[k * cfg.minibatch_steps:(k + 1) * cfg.minibatch_steps]
+                    mb = b.minibatch(idx, width)
+                    n = mb["obs"].shape[1]
+                    mb_adv = adv_t[idx]
+                    if cfg.norm_adv and len(idx) > 1:
+                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                    args = (net, mb, old_logp[idx], old_mean[idx, :n], old_lv[idx, :n], old_v[idx], mb_adv,
+                            ret_t[idx], kl_coef_t, cfg.clip_coef, cfg.vf_coef, cfg.vf_clip, cfg.ent_coef)
+                    try:
+                        loss, st = loss_fn(*args)
+                    except Exception as e:  # torch.compile unavailable here (no compiler, ...): run eagerly
+                        if loss_fn is ppo_loss:
+                            raise
+                        warnings.warn(f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
+                                      "continuing without it")
+                        loss_fn = ppo_loss
+                        loss, st = loss_fn(*args)
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    if cfg.max_grad_norm is not None:
+                        torch.nn.utils.clip_grad_norm_(pi_params, cfg.max_grad_norm)
+                        torch.nn.utils.clip_grad_norm_(vf_params, cfg.max_grad_norm)
+                    optimizer.step()
+                    stats_sum += st
+                    last_epoch_kl += st[3]
+            stats = {k: float(v) / (n_mb * cfg.update_epochs) for k, v in zip(STAT_NAMES, stats_sum)}
+
+            # 6. adaptive KL coefficient (on the last epoch's mean KL) ----------------------
+            mean_kl = float(last_epoch_kl) / n_mb
+            kl_coef_used = kl_coef
+            kl_coef = update_kl_coef(kl_coef, mean_kl, cfg.kl_target)
+            t_update = time.perf_counter() - t_upd
+
+            # 7. logs, state, checkpoints ----------------------------------------------------
+            global_step += iter_steps
+            episodes_done += len(trajs)
+            wall = wall_before + time.perf_counter() - t_start
+            explained_var = float(1 - np.var(ret - v_np) / np.var(ret)) if np.var(ret) > 0 else float("nan")
+            ep_rows = []
+            for t in trajs:
+                m = t.metrics
+                ep_rows.append({"iteration": iteration, "episode": t.episode, "seed": t.seed, "timesteps": global_step,
+                                "return": m["return"], "mean_speed": m["mean_speed"],
+                                "outflow_veh_per_hour": m["outflow_veh_per_hour"], "collisions": m["collisions"],
+                                "max_avs": m["max_avs"], "steps": t.steps, "worker": t.worker})
+            rets = [r["return"] for r in ep_rows]
+            row = {
+                "iteration": iteration, "timesteps": global_step, "episodes": episodes_done, "wall_s": round(wall, 2),
+                "episode_return_mean": float(np.mean(rets)), "episode_return_min": float(np.min(rets)),
+                "episode_return_max": float(np.max(rets)),
+                "mean_speed": float(np.mean([r["mean_speed"] for r in ep_rows])),
+                "outflow_veh_per_hour": float(np.mean([r["outflow_veh_per_hour"] for r in ep_rows])),
+                "collisions": int(sum(r["collisions"] for r in ep_rows)),
+                "max_avs": int(max(r["max_avs"] for r in ep_rows)),
+                **stats,
+                "kl_coef": kl_coef_used, "explained_variance": explained_var,
+                "steps_per_s": iter_steps / (t_collect + t_update), "collect_steps_per_s": iter_steps / t_collect,
+                "collect_s": t_collect, "update_s": t_update,
+                "env_s": sum(t.env_s for t in trajs), "policy_s": sum(t.policy_s for t in trajs),
+            }
+            periodic = iteration % cfg.checkpoint_every == 0
+            finished = global_step >= cfg.timesteps
+            policy.training = training_meta(iteration, global_step)
+            row["policy_hash"] = policy.policy_hash
+            episode_log.append(ep_rows)
+            progress_log.append([row])
+            for k in ("episode_return_mean", "mean_speed", "outflow_veh_per_hour", "collisions", "policy_loss",
+                      "value_loss", "entropy", "kl", "kl_coef", "approx_kl", "clipfrac", "explained_variance",
+                      "steps_per_s", "collect_steps_per_s"):
+                writer.add_scalar(f"train/{k}", row[k], global_step)
+            writer.flush()
+            if periodic or finished:
+                save_checkpoint(out / "checkpoints" / f"iter_{iteration:05d}", policy, overwrite=True)
+            if finished:
+                save_checkpoint(out / "policy", policy, overwrite=True)
+            _atomic_torch_save({
+                "iteration": iteration, "global_step": global_step, "episodes_done": episodes_done,
+                "kl_coef": kl_coef, "wall_s": wall, "net": net.state_dict(), "optimizer": optimizer.state_dict(),
+                "config": cfg.to_dict(), "policy_hash": row["policy_hash"],
+            }, state_path)
+            last = row
+            bar.set_postfix(it=iteration, ret=f"{row['episode_return_mean']:.1f}", v=f"{row['mean_speed']:.2f}",
+                            kl=f"{row['kl']:.3f}", sps=f"{row['steps_per_s']:.0f}")
+    finally:
+        bar.close()
+        writer.close()
+        pool.close()
+    if not last and global_step >= cfg.timesteps and not (out / "policy").exists():
+        policy.training = training_meta(iteration, global_step)
+        save_checkpoint(out / "policy", policy, overwrite=True)
+    return {"out": str(out), "iterations": iteration, "timesteps": global_step, "episodes": episodes_done,
+            "policy": str(out / "policy"), "policy_hash": policy.policy_hash, "last": last}

@@ -1,0 +1,319 @@
+"""Rollouts: run whole episodes with the current policy, in parallel worker processes.
+
+libsumo allows one simulation per process, so each worker process owns one simulation and a
+copy of the policy network (one torch thread). The trainer broadcasts the weights once per
+iteration, then hands out episodes one by one; every episode carries its own environment seed
+and its own sampling seed, so the trajectories (and hence training) do not depend on how many
+workers there are or which worker ran which episode.
+
+A trajectory stores, per control step, the AVs present (features, positions), the unclipped
+Gaussian sample of every controlled AV, which AVs were controlled, the kept edges when edge
+dropout is on, and the shared reward. Log-probabilities and values are *not* computed here: the
+trainer recomputes them in one batched pass with the very network it optimises.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+import traceback
+from dataclasses import dataclass, field
+from multiprocessing.connection import wait
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from .envs import EnvSpec
+
+
+@dataclass(frozen=True)
+class Job:
+    episode: int               # global episode index (also orders the results)
+    seed: int                  # environment seed (traffic)
+    sample_seed: int           # action noise and edge dropout
+    deterministic: bool = False
+    edge_dropout: float = 0.0
+
+
+@dataclass
+class Trajectory:
+    episode: int
+    seed: int
+    counts: np.ndarray          # int32 (T,): AVs present at each step
+    obs: np.ndarray             # float32 (S, D): all AV rows of all steps, S = counts.sum()
+    pos: np.ndarray             # float64 (S,)
+    actions: np.ndarray         # float32 (S,): unclipped samples (0 where not controlled)
+    controlled: np.ndarray      # bool (S,)
+    rewards: np.ndarray         # float64 (T,)
+    edges: np.ndarray | None    # bool (sum counts**2,): kept edges per step, row-major; None without dropout
+    terminated: bool            # ended by a collision: no bootstrap
+    final_obs: np.ndarray       # float32 (Nf, D): the state after the last step (for bootstrapping)
+    final_pos: np.ndarray       # float64 (Nf,)
+    metrics: dict[str, Any]
+    env_s: float = 0.0          # seconds in env.reset/step/observations
+    policy_s: float = 0.0       # seconds in the policy
+    worker: int = -1
+
+    @property
+    def steps(self) -> int:
+        return len(self.counts)
+
+
+def _stack(obs_map, dim: int) -> tuple[np.ndarray, np.ndarray, list]:
+    ids = list(obs_map)
+    if not ids:
+        return np.zeros((0, dim), np.float32), np.zeros(0), ids
+    vals = list(obs_map.values())
+    f = np.stack([o.features for o in vals]).astype(np.float32, copy=False)
+    p = np.fromiter((o.position for o in vals), np.float64, len(vals))
+    return f, p, ids
+
+
+def torch_actor(net):
+    """An actor calling the torch network (what evaluation uses: the same numbers as Policy.act)."""
+    import torch
+
+    def act(f, p, keep):
+        with torch.inference_mode():
+            out = net(torch.from_numpy(f)[None], torch.from_numpy(p)[None], None,
+                      None if keep is None else torch.from_numpy(keep)[None])
+        return out.mean[0].numpy(), out.log_var[0].numpy(), out.controlled[0].numpy()
+
+    return act
+
+
+def numpy_actor(net):
+    """An actor with the numpy forward pass (rollouts: several times cheaper per step)."""
+    from av_agent_node.policy.numpy_forward import NumpyForward
+
+    return NumpyForward(net)
+
+
+def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: int = 5) -> Trajectory:
+    """One episode of ``env`` driven by ``actor(features, positions, kept_edges) -> (mean, log_var,
+    controlled)``, recorded as a Trajectory."""
+    lo, hi = accel_bounds
+    rng = np.random.default_rng(job.sample_seed)
+    counts, obs_l, pos_l, act_l, ctl_l, rew_l, edge_l = [], [], [], [], [], [], []
+    env_s = policy_s = 0.0
+    t0 = time.perf_counter()
+    env.reset(job.seed)
+    obs_map = env.observations()
+    env_s += time.perf_counter() - t0
+    res = None
+    while True:
+        t0 = time.perf_counter()
+        f, p, ids = _stack(obs_map, dim)
+        n = len(ids)
+        actions: dict = {}
+        if n:
+            keep = None
+            if job.edge_dropout > 0:
+                keep = rng.random((n, n)) >= job.edge_dropout
+                np.fill_diagonal(keep, True)
+                edge_l.append(keep.reshape(-1))
+            mean, log_var, ctl = actor(f, p, keep)
+            mean = mean.astype(np.float64)
+            if job.deterministic:
+                a = mean
+            else:
+                a = mean + np.exp(0.5 * log_var.astype(np.float64)) * rng.standard_normal(n)
+            a = np.where(ctl, a, 0.0)
+            clipped = np.clip(a, lo, hi)
+            actions = {ids[k]: float(clipped[k]) for k in np.flatnonzero(ctl)}
+            obs_l.append(f)
+            pos_l.append(p)
+            act_l.append(a.astype(np.float32))
+            ctl_l.append(ctl)
+        counts.append(n)
+        t1 = time.perf_counter()
+        res = env.step(actions)
+        rew_l.append(float(res.reward))
+        done = bool(res.done)
+        if not done:
+            obs_map = env.observations()
+        t2 = time.perf_counter()
+        policy_s += t1 - t0
+        env_s += t2 - t1
+        if done:
+            break
+    terminated = bool(res.collided)
+    t0 = time.perf_counter()
+    if terminated:
+        ff, fp = np.zeros((0, dim), np.float32), np.zeros(0)
+    else:
+        ff, fp, _ = _stack(env.observations(), dim)
+    metrics = env.metrics().to_dict()
+    env_s += time.perf_counter() - t0
+    cat = lambda xs, shape, dt: np.concatenate(xs).astype(dt, copy=False) if xs else np.zeros(shape, dt)  # noqa: E731
+    return Trajectory(
+        episode=job.episode, seed=job.seed, counts=np.asarray(counts, np.int32),
+        obs=cat(obs_l, (0, dim), np.float32), pos=cat(pos_l, (0,), np.float64),
+        actions=cat(act_l, (0,), np.float32), controlled=cat(ctl_l, (0,), bool),
+        rewards=np.asarray(rew_l, np.float64),
+        edges=cat(edge_l, (0,), bool) if job.edge_dropout > 0 else None,
+        terminated=terminated, final_obs=ff, final_pos=fp, metrics=metrics, env_s=env_s, policy_s=policy_s,
+    )
+
+
+# -- worker processes ------------------------------------------------------------------------------
+def _build(config_dict, obs_dict):
+    from av_agent_node.policy import ObservationSpec, PolicyConfig, build_net
+
+    net = build_net(PolicyConfig.from_dict(config_dict), ObservationSpec.from_dict(obs_dict))
+    net.eval()
+    return net
+
+
+def _worker_main(conn, index: int, env_spec: EnvSpec, config_dict, obs_dict, accel_bounds, threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    env = None
+    try:
+        net = _build(config_dict, obs_dict)
+        dim = net.config.obs_dim
+        actor = numpy_actor(net)
+        while True:
+            msg = conn.recv()
+            kind = msg[0]
+            if kind == "close":
+                break
+            try:
+                if kind == "weights":
+                    net.load_state_dict(msg[1])
+                    actor = numpy_actor(net)
+                    conn.send(("ok", None))
+                elif kind == "job":
+                    if env is None:
+                        env = env_spec.make()
+                    traj = run_episode(env, actor, msg[1], accel_bounds, dim)
+                    traj.worker = index
+                    conn.send(("traj", traj))
+                else:
+                    conn.send(("error", f"unknown message {kind!r}"))
+            except Exception:
+                conn.send(("error", traceback.format_exc()))
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        if env is not None:
+            try:
+                env.close()
+            except Exception:
+                pass
+        conn.close()
+
+
+class WorkerError(RuntimeError):
+    """A rollout worker failed; carries its traceback."""
+
+
+@dataclass
+class RolloutPool:
+    """``workers`` rollout processes (0: run in this process, for tests and debugging)."""
+
+    env_spec: EnvSpec
+    config_dict: dict
+    obs_dict: dict
+    accel_bounds: tuple[float, float]
+    workers: int = 2
+    threads_per_worker: int = 1
+    _procs: list = field(default_factory=list)
+    _conns: list = field(default_factory=list)
+    _local: Any = None
+
+    def __post_init__(self) -> None:
+        if self.workers == 0:
+            net = _build(self.config_dict, self.obs_dict)
+            self._local = [self.env_spec.make(), net, numpy_actor(net)]
+            return
+        ctx = mp.get_context("spawn")
+        for i in range(self.workers):
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_worker_main, name=f"avfleet-rollout-{i}", daemon=True,
+                            args=(child, i, self.env_spec, self.config_dict, self.obs_dict, self.accel_bounds,
+                                  self.threads_per_worker))
+            p.start()
+            child.close()
+            self._procs.append(p)
+            self._conns.append(parent)
+
+    def _recv(self, conn):
+        try:
+            kind, payload = conn.recv()
+        except EOFError:
+            raise WorkerError("a rollout worker died (see its output above)") from None
+        if kind == "error":
+            raise WorkerError(f"rollout worker failed:\n{payload}")
+        return kind, payload
+
+    def set_weights(self, state_dict: dict) -> None:
+        if self._local is not None:
+            self._local[1].load_state_dict(state_dict)
+            self._local[2] = numpy_actor(self._local[1])
+            return
+        cpu = {k: v.detach().cpu().clone() for k, v in state_dict.items()}
+        for c in self._conns:
+            c.send(("weights", cpu))
+        for c in self._conns:
+            self._recv(c)
+
+    def run(self, jobs: Sequence[Job], on_result: Callable[[Trajectory], None] | None = None) -> list[Trajectory]:
+        """Run every job; returns the trajectories in job order. ``on_result`` sees each as it ends."""
+        results: dict[int, Trajectory] = {}
+        if self._local is not None:
+            env, net, actor = self._local
+            for j in jobs:
+                t = run_episode(env, actor, j, self.accel_bounds, net.config.obs_dim)
+                t.worker = 0
+                results[j.episode] = t
+                if on_result:
+                    on_result(t)
+            return [results[j.episode] for j in jobs]
+        pending = list(jobs)
+        busy: dict[Any, int] = {}
+        # two jobs in flight per worker, so a worker never waits for the trainer between episodes
+        for _ in range(2):
+            for c in self._conns:
+                if pending:
+                    c.send(("job", pending.pop(0)))
+                    busy[c] = busy.get(c, 0) + 1
+        while len(results) < len(jobs):
+            for c in wait([c for c in self._conns if busy.get(c)]):
+                _, traj = self._recv(c)
+                busy[c] -= 1
+                results[traj.episode] = traj
+                if on_result:
+                    on_result(traj)
+                if pending:
+                    c.send(("job", pending.pop(0)))
+                    busy[c] += 1
+        return [results[j.episode] for j in jobs]
+
+    def close(self) -> None:
+        if self._local is not None:
+            try:
+                self._local[0].close()
+            finally:
+                self._local = None
+            return
+        for c in self._conns:
+            try:
+                c.send(("close",))
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self._procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=5)
+        for c in self._conns:
+            c.close()
+        self._procs, self._conns = [], []
+
+    def __enter__(self) -> "RolloutPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,350 @@
+"""The PPO trainer: hand-computed pieces, batching, reproducible rollouts, resume, and a learning run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from av_agent_node.policy import ObservationSpec, PolicyConfig, build_net, load_checkpoint
+from training import ppo
+from training.envs import EnvSpec
+from training.evaluate import evaluate
+from training.rollout import Job, RolloutPool, numpy_actor, run_episode
+from training.toy import FEATURE_NAMES, ToyRoad
+
+ROOT = Path(__file__).resolve().parents[1]
+AVFLEET = str(Path(sys.executable).with_name("avfleet"))  # the console script (python -m avfleet.cli would
+# import avfleet.cli twice, as __main__ and as avfleet.cli, with two CommandError classes)
+
+
+# -- hand computations -----------------------------------------------------------------------------
+def test_clipped_surrogate_matches_hand_computation():
+    # two steps with 2 and 1 AVs: per-step log-ratio is the SUM over the step's AVs
+    new_lp = torch.tensor([[0.1, 0.2], [-0.5, 0.0]])
+    old_lp = torch.tensor([[0.0, 0.0], [0.0, 0.0]])
+    mask = torch.tensor([[True, True], [True, False]])
+    logratio = torch.where(mask, new_lp - old_lp, 0).sum(-1)  # [0.3, -0.5]
+    ratio = logratio.exp()
+    adv = torch.tensor([1.0, -2.0])
+    loss = ppo.clipped_surrogate_loss(ratio, adv, 0.2)
+    # step 0: r = e^0.3 = 1.3499 > 1.2, A > 0 -> min(1.3499*1, 1.2*1) = 1.2
+    # step 1: r = e^-0.5 = 0.6065 < 0.8, A < 0 -> min(0.6065*-2, 0.8*-2) = -1.6
+    assert float(loss.detach()) == pytest.approx(-(1.2 + -1.6) / 2, abs=1e-6)
+    # inside the clip range the surrogate is just r*A
+    r = torch.tensor([1.1, 0.95])
+    assert float(ppo.clipped_surrogate_loss(r, adv, 0.3)) == pytest.approx(-(1.1 * 1.0 + 0.95 * -2.0) / 2)
+
+
+def test_ppo_loss_on_a_tiny_batch_matches_hand_computation():
+    """The full objective, recomputed by hand from the network's outputs for a 2-step batch."""
+    torch.manual_seed(0)
+    net = build_net(PolicyConfig(), ObservationSpec(FEATURE_NAMES)).double()
+    obs = torch.rand(2, 3, 5, dtype=torch.float64)
+    pos = torch.tensor([[10.0, 50.0, 0.0], [30.0, 20.0, 5.0]], dtype=torch.float64)
+    mask = torch.tensor([[True, True, False], [True, True, True]])
+    actions = torch.tensor([[0.3, -0.4, 0.0], [1.0, 0.2, -0.1]], dtype=torch.float64)
+    with torch.no_grad():
+        out0 = net(obs, pos, mask)
+    old_mean = out0.mean + 0.05
+    old_lv = out0.log_var - 0.1
+    normal = lambda m, lv: torch.distributions.Normal(m, torch.exp(0.5 * lv))  # noqa: E731
+    old_logp = torch.where(mask, normal(old_mean, old_lv).log_prob(actions), 0).sum(-1)
+    adv = torch.tensor([0.7, -1.3], dtype=torch.float64)
+    ret = torch.tensor([0.2, -0.4], dtype=torch.float64)
+    old_v = torch.tensor([0.1, 0.0], dtype=torch.float64)
+    mb = {"obs": obs, "pos": pos, "mask": mask, "ctl": mask, "actions": actions, "edges": None,
+          "pi_graph": None, "vf_graph": None}
+    loss, stats = ppo.ppo_loss(net, mb, old_logp, old_mean, old_lv, old_v, adv, ret, torch.tensor(0.2),
+                               0.3, 0.5, None, 0.01)
+    with torch.no_grad():
+        out = net(obs, pos, mask)
+        new_logp = torch.where(mask, normal(out.mean, out.log_var).log_prob(actions), 0).sum(-1)
+        ratio = torch.exp(new_logp - old_logp)
+        surr = [min(float(r) * float(a), min(max(float(r), 0.7), 1.3) * float(a)) for r, a in zip(ratio, adv)]
+        l_clip = -sum(surr) / 2
+        ent = float(torch.where(mask, normal(out.mean, out.log_var).entropy(), 0).sum(-1).mean())
+        kl = float(torch.where(mask, torch.distributions.kl_divergence(normal(old_mean, old_lv),
+                                                                         normal(out.mean, out.log_var)), 0).sum(-1).mean())
+        v = net.value(obs, pos, mask, normalised=True)
+        l_v = 0.5 * float(((v - ret) ** 2).mean())
+    assert float(stats[0]) == pytest.approx(l_clip, rel=1e-9)
+    assert float(stats[1]) == pytest.approx(l_v, rel=1e-9)
+    assert float(stats[2]) == pytest.approx(ent, rel=1e-9)
+    assert float(stats[3]) == pytest.approx(kl, rel=1e-9)
+    assert float(loss.detach()) == pytest.approx(l_clip + 0.5 * l_v - 0.01 * ent + 0.2 * kl, rel=1e-9)
+
+
+def test_value_loss_clipping():
+    v, ret, old = torch.tensor([3.0, 0.0]), torch.tensor([0.0, 0.0]), torch.tensor([0.0, 0.5])
+    assert float(ppo.value_loss(v, ret, old, None)) == pytest.approx(0.5 * (9 + 0) / 2)
+    # clip 1: step 0's clipped value is 1 -> max(9, 1) = 9; step 1: clipped 0 -> max(0, 0)
+    assert float(ppo.value_loss(v, ret, old, 1.0)) == pytest.approx(0.5 * (9 + 0) / 2)
+    v2 = torch.tensor([-0.2, 0.0])
+    old2 = torch.tensor([-3.0, 0.0])  # clipped prediction -2.0 is worse than -0.2: it counts
+    assert float(ppo.value_loss(v2, ret, old2, 1.0)) == pytest.approx(0.5 * (4.0 + 0) / 2)
+
+
+def test_gae_matches_hand_computation():
+    r = np.array([1.0, 0.0, 2.0])
+    v = np.array([0.5, 1.0, 1.5])
+    g, lam = 0.9, 0.8
+    adv, ret = ppo.compute_gae(r, v, bootstrap=2.0, gamma=g, lam=lam)
+    d2 = 2.0 + g * 2.0 - 1.5
+    d1 = 0.0 + g * 1.5 - 1.0
+    d0 = 1.0 + g * 1.0 - 0.5
+    a2 = d2
+    a1 = d1 + g * lam * a2
+    a0 = d0 + g * lam * a1
+    np.testing.assert_allclose(adv, [a0, a1, a2])
+    np.testing.assert_allclose(ret, adv + v)
+    # terminal (bootstrap 0) and lambda = 1 gives discounted returns minus values
+    adv, ret = ppo.compute_gae(r, v, 0.0, g, 1.0)
+    np.testing.assert_allclose(ret, [1 + g * 0 + g * g * 2, 0 + g * 2, 2])
+
+
+def test_adaptive_kl_rule():
+    assert ppo.update_kl_coef(0.2, 0.05, 0.02) == pytest.approx(0.3)
+    assert ppo.update_kl_coef(0.2, 0.005, 0.02) == pytest.approx(0.1)
+    assert ppo.update_kl_coef(0.2, 0.02, 0.02) == 0.2
+
+
+# -- rollouts and batches --------------------------------------------------------------------------
+def _net(arch="attention"):
+    return build_net(PolicyConfig(arch=arch, num_rl=3), ObservationSpec(FEATURE_NAMES)).eval()
+
+
+def test_run_episode_records_a_reproducible_trajectory():
+    net = _net()
+    env = ToyRoad()
+    a = run_episode(env, numpy_actor(net), Job(0, 11, 5, edge_dropout=0.3), (-1.5, 1.5))
+    b = run_episode(env, numpy_actor(net), Job(0, 11, 5, edge_dropout=0.3), (-1.5, 1.5))
+    c = run_episode(env, numpy_actor(net), Job(0, 11, 6, edge_dropout=0.3), (-1.5, 1.5))
+    for f in ("counts", "obs", "pos", "actions", "controlled", "rewards", "edges"):
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+    assert not np.array_equal(a.actions, c.actions)
+    assert a.steps == 60 and a.counts.sum() == len(a.obs) == len(a.actions)
+    assert len(a.edges) == int((a.counts ** 2).sum())
+    assert a.metrics["return"] == pytest.approx(a.rewards.sum())
+    assert not a.terminated and len(a.final_obs) == len(a.final_pos)
+
+
+def test_make_batch_pads_every_step():
+    net = _net()
+    env = ToyRoad()
+    trajs = [run_episode(env, numpy_actor(net), Job(e, 20 + e, e, edge_dropout=0.2), (-1.5, 1.5)) for e in range(3)]
+    b = ppo.make_batch(trajs)
+    assert len(b) == sum(t.steps for t in trajs)
+    assert b.obs.shape[1] == max(int(t.counts.max()) for t in trajs)
+    t1 = trajs[1]
+    start = trajs[0].steps
+    row = int(t1.counts[:7].sum())
+    k = start + 7
+    n = int(t1.counts[7])
+    assert torch.equal(b.obs[k, :n], torch.from_numpy(t1.obs[row:row + n]))
+    assert torch.equal(b.mask[k], torch.arange(b.obs.shape[1]) < n)
+    assert torch.all(b.obs[k, n:] == 0)
+    e_off = int((t1.counts[:7] ** 2).sum())
+    assert torch.equal(b.edges[k, :n, :n], torch.from_numpy(t1.edges[e_off:e_off + n * n].reshape(n, n)))
+    # the batched old-policy pass equals per-step calls
+    b.add_graphs(net)
+    mean, lv, logp, v = ppo.old_policy_pass(net, b, chunk=50)
+    with torch.no_grad():
+        out = net(b.obs[k:k + 1, :n], b.pos[k:k + 1, :n], None, b.edges[k:k + 1, :n, :n])
+    torch.testing.assert_close(mean[k, :n], out.mean[0])
+    # padding to a fixed width (compiled path) changes no number
+    pb = ppo.pad_batch(b, b.obs.shape[1] + 3)
+    mb = pb.minibatch(torch.tensor([k]), pb.obs.shape[1])
+    with torch.no_grad():
+        out2 = net(mb["obs"], mb["pos"], mb["mask"], mb["edges"], graph=mb["pi_graph"])
+    torch.testing.assert_close(out2.mean[0, :n], out.mean[0])
+
+
+def test_worker_pool_gives_the_same_trajectories_as_in_process():
+    net = _net()
+    spec = ObservationSpec(FEATURE_NAMES)
+    jobs = [Job(e, 30 + e, 100 + e, edge_dropout=0.1) for e in range(4)]
+    with RolloutPool(EnvSpec("toy"), net.config.to_dict(), spec.to_dict(), (-1.5, 1.5), workers=0) as local:
+        local.set_weights(net.state_dict())
+        a = local.run(jobs)
+    with RolloutPool(EnvSpec("toy"), net.config.to_dict(), spec.to_dict(), (-1.5, 1.5), workers=2) as pool:
+        pool.set_weights(net.state_dict())
+        b = pool.run(jobs)
+    assert [t.episode for t in b] == [0, 1, 2, 3]
+    assert {t.worker for t in b} == {0, 1}
+    for x, y in zip(a, b):
+        assert np.array_equal(x.actions, y.actions) and np.array_equal(x.rewards, y.rewards)
+
+
+def test_worker_failure_is_reported():
+    spec = ObservationSpec(FEATURE_NAMES)
+    net = _net()
+    with RolloutPool(EnvSpec("toy", {"horizon": "bad"}), net.config.to_dict(), spec.to_dict(), (-1.5, 1.5),
+                     workers=1) as pool:
+        with pytest.raises(Exception, match="rollout worker failed"):
+            pool.run([Job(0, 1, 1)])
+
+
+# -- training runs ---------------------------------------------------------------------------------
+def toy_cfg(out, **kw):
+    base = dict(scenario="toy", arch="attention", timesteps=960, seed=3, out=str(out), workers=0,
+                episodes_per_iter=4, minibatch_steps=64, update_epochs=2, progress=False, checkpoint_every=2)
+    base.update(kw)
+    return ppo.PPOConfig(**base)
+
+
+def rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_training_is_reproducible_and_writes_everything(tmp_path):
+    a = ppo.train(toy_cfg(tmp_path / "a"))
+    b = ppo.train(toy_cfg(tmp_path / "b", workers=2))  # worker count does not change the result
+    assert a["policy_hash"] == b["policy_hash"]
+    assert a["iterations"] == 4 and a["timesteps"] == 960
+    out = tmp_path / "a"
+    prog = rows(out / "progress.csv")
+    assert [int(r["iteration"]) for r in prog] == [1, 2, 3, 4]
+    for key in ("episode_return_mean", "mean_speed", "policy_loss", "value_loss", "kl", "entropy", "steps_per_s"):
+        assert all(math.isfinite(float(r[key])) for r in prog), key
+    assert len(rows(out / "episodes.csv")) == 16
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["iter_00002", "iter_00004"]
+    assert list((out / "tb").glob("events.out.tfevents.*"))
+    pol = load_checkpoint(out / "policy", expected_spec=FEATURE_NAMES)
+    assert pol.policy_hash == a["policy_hash"]
+    assert pol.training["scenario"] == "toy" and pol.training["steps"] == 960 and pol.training["seed"] == 3
+    assert pol.training["iteration"] == 4
+    assert float(pol.net.value_scale) != 1.0  # PopArt statistics travel with the weights
+    c = ppo.train(toy_cfg(tmp_path / "c", seed=4))
+    assert c["policy_hash"] != a["policy_hash"]
+
+
+def test_resume_continues_exactly(tmp_path):
+    full = ppo.train(toy_cfg(tmp_path / "full"))
+    part = tmp_path / "part"
+    ppo.train(toy_cfg(part, timesteps=480))  # stops after iteration 2
+    with pytest.raises(ppo.TrainingError, match="pass --resume"):
+        ppo.train(toy_cfg(part))
+    with pytest.raises(ppo.TrainingError, match="lr was 0.0005, now 0.001"):
+        ppo.train(toy_cfg(part, resume=True, lr=1e-3))
+    res = ppo.train(toy_cfg(part, resume=True))
+    assert res["policy_hash"] == full["policy_hash"]
+    assert [int(r["iteration"]) for r in rows(part / "progress.csv")] == [1, 2, 3, 4]
+    assert [r["return"] for r in rows(part / "episodes.csv")] == [r["return"] for r in rows(tmp_path / "full" / "episodes.csv")]
+
+
+def test_resume_after_kill(tmp_path):
+    """SIGKILL the CLI mid-run; --resume completes it with no iteration lost or repeated."""
+    out = tmp_path / "killed"
+    cmd = [AVFLEET, "train", "--scenario", "toy", "--timesteps", "6000", "--seed", "1",
+           "--out", str(out), "--workers", "0", "--episodes-per-iter", "4", "--no-progress"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            if (out / ppo.STATE_FILE).exists() and len(rows(out / "progress.csv")) >= 2:
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            time.sleep(0.1)
+        else:
+            pytest.fail("no finished iteration within 90 s")
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode != 0
+    done_before = torch.load(out / ppo.STATE_FILE, weights_only=False)["iteration"]
+    res = subprocess.run(cmd + ["--resume"], cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-2000:]
+    its = [int(r["iteration"]) for r in rows(out / "progress.csv")]
+    assert its == list(range(1, len(its) + 1)) and len(its) == math.ceil(6000 / 240)
+    assert done_before >= 1
+    assert load_checkpoint(out / "policy").training["steps"] >= 6000
+
+
+def test_attention_policy_learns_the_toy_task(tmp_path):
+    """A random policy scores ~19 per episode on the toy (99th percentile of single episodes < 32;
+    the best constant action ~25); after 8000 steps of PPO the deterministic policy averages > 35
+    over 20 held-out episodes."""
+    spec = EnvSpec("toy")
+    res = ppo.train(ppo.PPOConfig(scenario="toy", arch="attention", timesteps=8000, seed=0, out=str(tmp_path / "learn"),
+                                  workers=2, episodes_per_iter=8, minibatch_steps=64, progress=False))
+    untrained = ppo.Policy.create(PolicyConfig(), ObservationSpec(FEATURE_NAMES), seed=0)
+    before = evaluate(untrained, spec, 20, seed=0)["return"]
+    after = evaluate(load_checkpoint(res["policy"]), spec, 20, seed=0)["return"]
+    first = float(rows(tmp_path / "learn" / "progress.csv")[0]["episode_return_mean"])
+    assert before < 30 and first < 30
+    assert after > 35, (before, first, after)
+
+
+def test_mlp_baseline_trains_on_the_toy_task(tmp_path):
+    res = ppo.train(ppo.PPOConfig(scenario="toy", arch="mlp", timesteps=8000, seed=0, out=str(tmp_path / "mlp"),
+                                  workers=0, episodes_per_iter=8, minibatch_steps=64, progress=False))
+    pol = load_checkpoint(res["policy"])
+    assert pol.arch == "mlp" and pol.config.num_rl == 3
+    assert evaluate(pol, EnvSpec("toy"), 20, seed=0)["return"] > 27  # random: ~19 mean
+
+
+def test_edge_dropout_training_runs(tmp_path):
+    res = ppo.train(toy_cfg(tmp_path / "drop", edge_dropout=0.5, timesteps=480))
+    assert load_checkpoint(res["policy"]).training["edge_dropout"] == 0.5
+
+
+# -- the merge scenario and the CLI ----------------------------------------------------------------
+def _cli(*args, timeout=300):
+    return subprocess.run([AVFLEET, *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_train_and_eval_on_merge_via_cli(tmp_path):
+    out = tmp_path / "m0"
+    r = _cli("train", "--scenario", "merge0", "--arch", "attention", "--timesteps", "100", "--seed", "0",
+             "--out", str(out), "--workers", "2", "--horizon", "50", "--episodes-per-iter", "2", "--no-progress",
+             "--no-compile")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "policy" in r.stdout
+    pol = load_checkpoint(out / "policy")
+    assert pol.training["scenario"] == "merge0" and pol.training["scenario_config"]["horizon"] == 50
+    # cross-context: the merge0 policy runs on merge2
+    js = tmp_path / "eval.json"
+    r = _cli("eval", "--scenario", "merge2", "--policy", str(out / "policy"), "--episodes", "2", "--seed", "7",
+             "--horizon", "40", "--json", str(js), "--no-progress")
+    assert r.returncode == 0, r.stderr[-3000:]
+    d = json.loads(js.read_text())
+    for key in ("scenario", "controller", "episodes", "mean_speed", "outflow_veh_per_hour", "return", "policy_hash"):
+        assert key in d
+    assert d["scenario"] == "merge2" and d["controller"] == "attention" and d["policy_hash"] == pol.policy_hash
+    assert [e["seed"] for e in d["episodes"]] == [7, 8]
+    for e in d["episodes"]:
+        for key in ("seed", "mean_speed", "outflow_veh_per_hour", "return", "collisions", "max_avs"):
+            assert key in e
+    # deterministic: the same command gives the same numbers
+    r2 = _cli("eval", "--scenario", "merge2", "--policy", str(out / "policy"), "--episodes", "2", "--seed", "7",
+              "--horizon", "40", "--json", str(tmp_path / "eval2.json"), "--no-progress")
+    assert r2.returncode == 0
+    assert json.loads((tmp_path / "eval2.json").read_text())["episodes"][0]["mean_speed"] == d["episodes"][0]["mean_speed"]
+
+
+def test_cli_user_errors(tmp_path):
+    r = _cli("eval", "--scenario", "merge0", "--policy", str(tmp_path / "missing"))
+    assert r.returncode == 2 and "no such checkpoint" in r.stderr
+    r = _cli("train", "--scenario", "merge9", "--timesteps", "10", "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "unknown scenario" in r.stderr
+    r = _cli("train", "--scenario", "toy", "--timesteps", "10", "--out", str(tmp_path / "x"), "--edge-dropout", "1.5")
+    assert r.returncode == 2 and "--edge-dropout" in r.stderr
+    out = tmp_path / "done"
+    assert _cli("train", "--scenario", "toy", "--timesteps", "60", "--out", str(out), "--workers", "0",
+                "--episodes-per-iter", "1", "--no-progress").returncode == 0
+    r = _cli("train", "--scenario", "toy", "--timesteps", "60", "--out", str(out), "--workers", "0", "--no-progress")
+    assert r.returncode == 2 and "--resume" in r.stderr

@@ -44,14 +44,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stats", metavar="PATH", help="on exit, write the delivered-message counts as JSON")
 
 
+def load_for_node(path: str):
+    """The validated policy at ``path`` for this scenario's observation and action (CheckpointError)."""
+    from av_agent_node.policy_loading import load_for_controller
+    from sumo_bridge_node.scenario import ACCEL_BOUNDS, FEATURE_NAMES
+
+    return load_for_controller(path, FEATURE_NAMES, ACCEL_BOUNDS)
+
+
 def load_policy(path: str):
     """Load and validate a checkpoint; a refusal becomes a one-line CommandError."""
-    from av_agent_node.policy import CheckpointError, load_checkpoint
+    from av_agent_node.policy import CheckpointError
     from avfleet.cli import CommandError
-    from sumo_bridge_node.scenario import FEATURE_NAMES
 
     try:
-        return load_checkpoint(path, expected_spec=list(FEATURE_NAMES))
+        return load_for_node(path)
     except (CheckpointError, OSError) as e:
         raise CommandError(f"cannot use policy {path}: {e}") from None
 
@@ -79,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
     nodes, controllers = [], []
     for slot in args.slot:
         node = rclpy.create_node(f"av_controller_{slot}", context=context)
-        controllers.append(ControllerNode(node, slot, args.pool, policy, comm, args.gather_timeout))
+        controllers.append(ControllerNode(node, slot, args.pool, policy, comm, args.gather_timeout,
+                                          policy_path=args.policy, loader=load_for_node))
         executor.add_node(node)
         nodes.append(node)
     nodes[0].get_logger().info(

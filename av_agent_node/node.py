@@ -32,8 +32,9 @@ class ControllerNode:
     """One slot's controller logic on an rclpy node (several may share a process and executor)."""
 
     def __init__(self, node, slot: int, pool: int, policy, comm: CommConfig,
-                 gather_timeout_s: float = 0.2):
+                 gather_timeout_s: float = 0.2, policy_path: str = "", loader=None):
         import av_msgs.msg
+        import av_msgs.srv
 
         self.node, self.slot, self.pool = node, slot, pool
         self.policy = policy
@@ -45,6 +46,10 @@ class ControllerNode:
         self._buffers: dict[tuple[int, int], _StepBuffer] = {}
         self._last_acted: tuple[int, int] = (-1, -1)
         self.seq = 0
+        # Live swaps: ``loader(path)`` validates and loads (raising CheckpointError with the reason);
+        # the staged policy drives from step ``at_step`` (-1: the next step this node answers).
+        self._loader = loader
+        self._pending: tuple[object, int] | None = None
         self.offered = 0    # neighbour messages over all the vehicles this slot drove
         self.delivered = 0  # ... that the communication model let through
         qos = topics.reliable()
@@ -53,6 +58,57 @@ class ControllerNode:
         for s in range(pool):
             node.create_subscription(av_msgs.msg.Observation, topics.observation(s),
                                      lambda m, s=s: self._on_observation(s, m), qos)
+        node.declare_parameter("policy_path", policy_path)
+        node.add_on_set_parameters_callback(self._on_set_parameters)
+        node.create_service(av_msgs.srv.LoadPolicy, topics.controller_load_policy(slot), self._on_load_policy)
+
+    # -- live policy swaps ---------------------------------------------------------------------
+    def stage(self, path: str, at_step: int = -1) -> tuple[bool, str]:
+        """Validate and load ``path`` now; it drives from ``at_step``. Returns (ok, message)."""
+        from av_agent_node.policy import CheckpointError
+
+        if self._loader is None:
+            return False, f"slot {self.slot}: this node cannot load policies"
+        try:
+            policy = self._loader(path)
+        except (CheckpointError, OSError) as e:
+            msg = f"slot {self.slot}: refused {path}: {e}"
+            self.node.get_logger().warning(msg)
+            return False, msg
+        self._pending = (policy, at_step)
+        when = "the next step" if at_step < 0 else f"step {at_step}"
+        msg = f"slot {self.slot}: policy {policy.policy_hash} from {path} drives from {when}"
+        self.node.get_logger().info(msg)
+        return True, msg
+
+    def _on_set_parameters(self, params):
+        from rcl_interfaces.msg import SetParametersResult
+
+        for p in params:
+            if p.name == "policy_path":
+                ok, msg = self.stage(str(p.value))
+                return SetParametersResult(successful=ok, reason=msg)
+        return SetParametersResult(successful=True)
+
+    def _on_load_policy(self, request, response):
+        if request.path == "":
+            self._pending = None  # a fleet-wide swap that another node refused: stand down
+            response.success, response.message = True, f"slot {self.slot}: pending swap cancelled"
+            return response
+        response.success, response.message = self.stage(request.path, request.at_step)
+        response.policy_hash = self._pending[0].policy_hash if response.success else ""
+        return response
+
+    def _swap_if_due(self, step: int) -> None:
+        if self._pending is None:
+            return
+        policy, at_step = self._pending
+        if at_step < 0 or step >= at_step:
+            self.policy = policy
+            if self._vehicle is not None:
+                self._vehicle.policy = policy
+            self._pending = None
+            self.node.get_logger().info(f"slot {self.slot}: policy {policy.policy_hash} drives from step {step}")
 
     # -- buffering -----------------------------------------------------------------------------
     def _buffer(self, key: tuple[int, int]) -> _StepBuffer | None:
@@ -139,6 +195,7 @@ class ControllerNode:
 
     def _act(self, key: tuple[int, int], buf: _StepBuffer) -> None:
         episode, step = key
+        self._swap_if_due(step)
         own = buf.own
         vehicle = self._controller_for(episode, own.vehicle_id)
         decision = vehicle.decide(step, self._heard(own), [self._heard(m) for m in buf.others.values()])

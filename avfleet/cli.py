@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "sumo_bridge_node.bridge_main",
     "sumo_bridge_node.commands",
     "av_agent_node.agent_main",
+    "avfleet.swap",
     "training.cli",
 ]
 

@@ -89,6 +89,9 @@ def _print_summary(res: dict, out: Path) -> None:
             for e in res["episodes"]]
     print(report.format_table(["seed", "mean speed m/s", "outflow veh/h", "return", "collisions",
                                "max AVs", "cmds applied", "cmds missing", "AVs on IDM"], rows))
+    for e in res["episodes"]:
+        spans = "; ".join(f"{p['policy_hash']} steps {p['first_step']}-{p['last_step']}" for p in e["policies"])
+        print(f"episode {e['episode']}: policies used: {spans or 'none (no AV was controlled)'}")
     lat = res["control_latency_ms"]
     fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
     ratio = res["delivered_ratio"]

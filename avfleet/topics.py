@@ -21,6 +21,10 @@ def accel_cmd(slot: int) -> str:
     return f"/av/slot_{slot}/accel_cmd"
 
 
+def controller_load_policy(slot: int) -> str:
+    return f"/av/slot_{slot}/load_policy"
+
+
 def reliable():
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 

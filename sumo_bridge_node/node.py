@@ -44,10 +44,13 @@ class BridgeOptions:
 
 @dataclass
 class PolicySpan:
+    """A run of steps during which the same set of policies drove (one policy, except mid-swap)."""
+
     policy_hash: str
     first_step: int
     last_step: int
     commands: int = 0
+    slots: list[int] = field(default_factory=list)  # slots that sent commands with this hash
 
 
 @dataclass
@@ -59,16 +62,23 @@ class EpisodeLog:
     neighbours_used: list[int] = field(default_factory=list)
     policies: list[PolicySpan] = field(default_factory=list)
     avs_uncontrolled: int = 0
+    _open: list[PolicySpan] = field(default_factory=list)
 
     def record_policies(self, step: int, hashes: dict[int, str]) -> None:
-        for h in sorted(set(hashes.values())):
-            n = sum(1 for v in hashes.values() if v == h)
-            span = next((p for p in self.policies if p.policy_hash == h), None)
-            if span is None:
-                self.policies.append(PolicySpan(h, step, step, n))
-            else:
-                span.last_step = step
-                span.commands += n
+        """Extend the open spans while the step's set of policy hashes stays the same."""
+        used = sorted(set(hashes.values()))
+        if not used:
+            return  # no command this step (no AV bound): the open spans go on
+        if used != [p.policy_hash for p in self._open]:
+            self._open = [PolicySpan(h, step, step) for h in used]
+            self.policies.extend(self._open)
+        for span in self._open:
+            span.last_step = step
+            for slot, h in hashes.items():
+                if h == span.policy_hash:
+                    span.commands += 1
+                    if slot not in span.slots:
+                        span.slots.append(slot)
 
 
 def latency_summary(latencies_ms: list[float]) -> dict[str, float | None]:
@@ -265,7 +275,7 @@ class Bridge:
             avs_uncontrolled=log.avs_uncontrolled,
             neighbours_used_mean=float(np.mean(log.neighbours_used)) if log.neighbours_used else None,
             neighbours_used_max=max(log.neighbours_used, default=None),
-            policies=[vars(p) for p in log.policies],
+            policies=[{**vars(p), "slots": sorted(p.slots)} for p in log.policies],
         )
         return report
 

@@ -1,0 +1,70 @@
+"""`avfleet swap`: load a checkpoint into every controller of a running fleet at one step.
+
+    avfleet swap --policy checkpoints/merge2_attention [--at-step K] [--domain-id D]
+
+Calls the bridge's ``/fleet/load_policy`` service. Every controller validates and loads the
+checkpoint; if all accept, all of them drive with it from the same step (the next one, or K),
+so no step mixes two policies; if any refuses, none swaps. Prints each controller's answer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+from avfleet import report, rosenv, topics
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("swap", help="swap the policy of every controller of a running fleet")
+    p.add_argument("--policy", required=True, metavar="CKPT", help="checkpoint directory to load")
+    p.add_argument("--at-step", type=int, default=-1, metavar="K",
+                   help="first step driven by the new policy (default: the next step)")
+    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the fleet")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the fleet (default 60)")
+    p.add_argument("--json", metavar="PATH", help="also write the answer as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import rclpy
+    from av_msgs.srv import LoadPolicy
+
+    from avfleet.cli import CommandError
+
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    # Controllers resolve the path themselves; give them an absolute one.
+    path = str(Path(args.policy).resolve())
+    context = rosenv.init()
+    node = rclpy.create_node("avfleet_swap", context=context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        client = node.create_client(LoadPolicy, topics.LOAD_POLICY)
+        deadline = time.monotonic() + args.timeout
+        while not client.service_is_ready():
+            if time.monotonic() > deadline:
+                raise CommandError(f"no fleet answers on {topics.LOAD_POLICY} (domain "
+                                   f"{os.environ.get('ROS_DOMAIN_ID')}) within {args.timeout:.0f} s")
+            executor.spin_once(timeout_sec=0.1)
+        t0 = time.perf_counter()
+        future = client.call_async(LoadPolicy.Request(path=path, at_step=args.at_step))
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise CommandError(f"the fleet did not answer within {args.timeout:.0f} s")
+            executor.spin_once(timeout_sec=0.1)
+        answer = future.result()
+        elapsed = time.perf_counter() - t0
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        context.try_shutdown()
+    print(answer.message)
+    print(f"swap {'accepted' if answer.success else 'REFUSED'} in {elapsed * 1e3:.0f} ms")
+    if args.json:
+        report.write_json(args.json, {"success": answer.success, "policy_hash": answer.policy_hash,
+                                      "message": answer.message, "elapsed_ms": elapsed * 1e3})
+    return 0 if answer.success else 1

@@ -1,0 +1,108 @@
+"""Live checkpoint swaps on a running fleet (real processes): fleet-wide, refused, and per node."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from fleet_util import avfleet, make_policy
+from test_fleet import _wait_for
+
+pytestmark = pytest.mark.ros
+
+POOL = 3
+
+
+@pytest.fixture(scope="module")
+def policies(tmp_path_factory):
+    d = tmp_path_factory.mktemp("policies")
+    return make_policy(d / "old", seed=1), make_policy(d / "new", seed=2)
+
+
+def _fleet(spawn, tmp_path, policy, horizon=200):
+    """A small fleet paced at 10x real time, so that it is still running while the test swaps."""
+    for k in range(POOL):
+        spawn("avfleet.cli", "agent", "--slot", str(k), "--pool", str(POOL), "--policy", str(policy),
+              name=f"agent{k}")
+    bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", str(horizon),
+                   "--pool", str(POOL), "--sync", "free-run", "--real-time-factor", "10",
+                   "--out", str(tmp_path / "bridge"), "--progress", name="bridge")
+    _wait_for(bridge.log_path, "progress 0 20\n", 90, bridge)
+    return bridge
+
+
+def _finish(bridge, tmp_path):
+    assert bridge.wait(timeout=180) == 0, bridge.log_path.read_text()[-2000:]
+    (ep,) = json.loads((tmp_path / "bridge" / "bridge.json").read_text())["episodes"]
+    return ep
+
+
+def _hash(policy_dir):
+    return json.loads((policy_dir / "policy.json").read_text())["content_hash"][:16]
+
+
+def test_fleet_wide_swap_at_step_k(spawn, ros_env, tmp_path, policies):
+    old, new = policies
+    bridge = _fleet(spawn, tmp_path, old)
+    r = avfleet(ros_env, "swap", "--policy", str(new), "--at-step", "120", "--json", str(tmp_path / "swap.json"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "every controller swaps to" in r.stdout and r.stdout.count("drives from step 120") == POOL
+    ep = _finish(bridge, tmp_path)
+    spans = [(p["policy_hash"], p["first_step"], p["last_step"]) for p in ep["policies"]]
+    assert [h for h, _, _ in spans] == [_hash(old), _hash(new)]
+    assert spans[0][2] == 119 and spans[1][1] == 120  # no step mixes two policies
+    assert ep["commands_missing"] == 0
+
+
+@pytest.mark.parametrize("kind", ["corrupt", "wrong_spec"])
+def test_bad_checkpoint_is_refused_and_driving_continues(spawn, ros_env, tmp_path, policies, kind):
+    old, _ = policies
+    bad = tmp_path / kind
+    if kind == "corrupt":
+        make_policy(bad, seed=4)
+        w = bad / "weights.safetensors"
+        w.write_bytes(w.read_bytes()[: len(w.read_bytes()) // 2])
+        reason = "corrupt"
+    else:
+        from av_agent_node.policy import Policy, PolicyConfig
+
+        Policy.create(PolicyConfig(), ["a", "b", "c", "d", "e"], seed=4).save(bad)
+        reason = "observation"
+    bridge = _fleet(spawn, tmp_path, old)
+    r = avfleet(ros_env, "swap", "--policy", str(bad))
+    assert r.returncode == 1
+    assert "no controller swapped" in r.stdout and reason in r.stdout.lower()
+    ep = _finish(bridge, tmp_path)
+    assert [p["policy_hash"] for p in ep["policies"]] == [_hash(old)]
+    assert ep["commands_missing"] == 0  # not a step was missed
+
+
+def test_policy_path_parameter_swaps_only_that_node(spawn, tmp_path, policies):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    from rosutil import ros_node, spin_until
+
+    old, new = policies
+    bridge = _fleet(spawn, tmp_path, old)
+    with ros_node("param_client") as (node, executor):
+        client = node.create_client(SetParameters, "/av_controller_1/set_parameters")
+        spin_until(executor, client.service_is_ready, 30, "the controller's parameter service")
+
+        def set_path(path):
+            value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(path))
+            future = client.call_async(SetParameters.Request(parameters=[Parameter(name="policy_path", value=value)]))
+            spin_until(executor, future.done, 30, "the parameter result")
+            return future.result().results[0]
+
+        refused = set_path(tmp_path / "missing")
+        assert not refused.successful and "slot 1: refused" in refused.reason
+        accepted = set_path(new)
+        assert accepted.successful  # rclpy passes a reason on only for refusals
+    ep = _finish(bridge, tmp_path)
+    new_spans = [p for p in ep["policies"] if p["policy_hash"] == _hash(new)]
+    assert new_spans and all(p["slots"] == [1] for p in new_spans)
+    old_slots = {s for p in ep["policies"] if p["policy_hash"] == _hash(old) for s in p["slots"]}
+    assert {0, 2} <= old_slots

@@ -119,7 +119,7 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
             else:
                 a = mean + np.exp(0.5 * log_var.astype(np.float64)) * rng.standard_normal(n)
             a = np.where(ctl, a, 0.0)
-            clipped = np.clip(a, lo, hi)
+            clipped = np.minimum(np.maximum(a, lo), hi)
             actions = {ids[k]: float(clipped[k]) for k in np.flatnonzero(ctl)}
             obs_l.append(f)
             pos_l.append(p)

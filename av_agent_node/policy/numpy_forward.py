@@ -63,6 +63,7 @@ class NumpyForward:
         self.arch = cfg.arch
         self.cfg = cfg
         self.shift, self.scale = sd["obs_shift"], sd["obs_scale"]
+        self._ones: dict[int, np.ndarray] = {}
         if cfg.arch == "attention":
             self.trunk = _Trunk(sd, "pi", cfg.num_heads, cfg.head_dim)
             self.head_w, self.head_b = sd["pi_head.weight"].T.copy(), sd["pi_head.bias"]
@@ -72,6 +73,12 @@ class NumpyForward:
             layers = sorted({int(k.split(".")[1]) for k in sd if k.startswith("pi.")})
             self.layers = [(sd[f"pi.{i}.weight"].T.copy(), sd[f"pi.{i}.bias"]) for i in layers]
 
+    def _full(self, n: int) -> np.ndarray:
+        m = self._ones.get(n)
+        if m is None:
+            m = self._ones[n] = np.ones((n, n), bool)
+        return m
+
     def __call__(self, obs: np.ndarray, positions: np.ndarray, edge_mask: np.ndarray | None = None):
         n = obs.shape[0]
         x = ((obs - self.shift) / self.scale).astype(np.float32, copy=False)
@@ -79,14 +86,19 @@ class NumpyForward:
             z = np.zeros(0, np.float32)
             return z, z, np.zeros(0, bool)
         if self.arch == "attention":
-            ctx = np.ones((n, n), bool) if edge_mask is None else (edge_mask | np.eye(n, dtype=bool))
-            ahead = (positions[:, None] < positions[None, :]).astype(np.float64)
-            rank = ctx.astype(np.float64) @ ahead
-            off = np.rint(rank - np.diagonal(rank)[:, None]).astype(np.int64)
-            cls = np.clip(off, -self.k, self.k) + self.k
+            ahead = positions[:, None] < positions[None, :]  # ahead[k, j]: k is ahead of j
+            if edge_mask is None:
+                ctx = self._full(n)
+                rank = ahead.sum(0)  # the same context for every query: plain ranks
+                off = rank[None, :] - rank[:, None]
+            else:
+                ctx = edge_mask | np.eye(n, dtype=bool)
+                r = ctx.astype(np.float64) @ ahead
+                off = np.rint(r - np.diagonal(r)[:, None]).astype(np.int64)
+            cls = np.minimum(np.maximum(off, -self.k), self.k) + self.k
             feats = self.trunk(x, cls, ctx, self.eye_c[cls])
             out = feats @ self.head_w + self.head_b
-            return out[:, 0], np.clip(out[:, 1], LOG_VAR_MIN, LOG_VAR_MAX), np.ones(n, bool)
+            return out[:, 0], np.minimum(np.maximum(out[:, 1], LOG_VAR_MIN), LOG_VAR_MAX), np.ones(n, bool)
         r, d = self.cfg.num_rl, self.cfg.obs_dim
         order = np.argsort(positions, kind="stable")
         vec = np.zeros((r, d), np.float32)
@@ -102,6 +114,6 @@ class NumpyForward:
         lv = np.zeros(n, np.float32)
         ctl = np.zeros(n, bool)
         mean[take] = h[: len(take), 0]
-        lv[take] = np.clip(h[: len(take), 1], LOG_VAR_MIN, LOG_VAR_MAX)
+        lv[take] = np.minimum(np.maximum(h[: len(take), 1], LOG_VAR_MIN), LOG_VAR_MAX)
         ctl[take] = True
         return mean, lv, ctl

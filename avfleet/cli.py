@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "sumo_bridge_node.commands",
     "av_agent_node.agent_main",
     "avfleet.swap",
+    "avfleet.sweep",
     "training.cli",
 ]
 

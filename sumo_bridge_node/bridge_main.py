@@ -87,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
             "wall_s": time.perf_counter() - t0,
             "episodes": episodes,
             **bridge.fleet_counters(),
+            "swaps": bridge.swaps,
+            "step_timing": bridge.step_timing,
         }
     except (KeyboardInterrupt, ExternalShutdownException):
         print("bridge: interrupted", file=sys.stderr)

@@ -117,6 +117,9 @@ class Bridge:
         node.create_service(av_msgs.srv.LoadPolicy, topics.LOAD_POLICY, self._on_load_policy)
         self._deadline = 0.0
         self._swap_node = None  # created on the first fleet-wide swap
+        # For benchmarks: (episode, step, wall-clock time the step opened, ms spent collecting).
+        self.step_timing: list[tuple[int, int, float, float]] = []
+        self.swaps: list[dict] = []
 
     # -- fleet-wide policy swap ----------------------------------------------------------------
     def _controllers_call(self, requests: dict[int, object], timeout_s: float) -> dict[int, object]:
@@ -166,6 +169,9 @@ class Bridge:
             response.message = "no controller swapped: " + "; ".join(
                 line for line, a in zip(lines, answers.values()) if a is None or not a.success)
         self.node.get_logger().info(response.message.splitlines()[0])
+        self.swaps.append({"requested_wall": time.time() - (time.perf_counter() - t0), "during_step": current,
+                           "at_step": at, "success": response.success,
+                           "load_ms": (time.perf_counter() - t0) * 1e3})
         # The fleet waited for the swap, not for its commands: give the step that time back.
         self._deadline += time.perf_counter() - t0
         return response
@@ -248,7 +254,8 @@ class Bridge:
         while not done:
             step = sim.step_index
             self.pool.update(list(sim.av_ids))
-            self.inbox.open(episode, step, self.pool.bound, time.perf_counter())
+            opened, opened_wall = time.perf_counter(), time.time()
+            self.inbox.open(episode, step, self.pool.bound, opened)
             self._publish_step(episode, step)
             if opts.sync == "lockstep":
                 self._collect(time.perf_counter() + opts.deadline_s)
@@ -256,6 +263,7 @@ class Bridge:
                 next_tick += period
                 self._collect(next_tick)
                 next_tick = max(next_tick, self._deadline)  # a swap pauses the clock
+            self.step_timing.append((episode, step, opened_wall, (time.perf_counter() - opened) * 1e3))
             log.commands_applied += len(self.inbox.accepted)
             log.commands_missing += self.inbox.missing
             log.neighbours_used.extend(self.inbox.neighbours.values())

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# The trainings behind the bundled checkpoints and the figures in docs/training.md and docs/comms.md.
+# Sequential (each run uses both cores through 2 rollout workers), resumable: rerunning the script
+# resumes an interrupted run from its last finished iteration and skips finished ones.
+#   scripts/train_queue.sh [TIMESTEPS]      logs in runs/train/<name>/train.log
+set -u
+cd "$(dirname "$0")/.."
+STEPS=${1:-450000}
+AVFLEET=.venv/bin/avfleet
+
+train() {  # name, then avfleet train options
+  local name=$1; shift
+  local out=runs/train/$name
+  if [[ -f $out/policy/policy.json ]]; then echo "done: $name"; return; fi
+  mkdir -p "$out"
+  local resume=()
+  [[ -f $out/trainer_state.pt ]] && resume=(--resume)
+  echo "$(date +%T) train: $name"
+  "$AVFLEET" train --timesteps "$STEPS" --out "$out" --no-progress "${resume[@]}" "$@" >> "$out/train.log" 2>&1 \
+    || echo "$(date +%T) FAILED: $name (see $out/train.log)"
+}
+
+# Issue 4: attention vs MLP, merge2 and merge0, 3 seeds, the same budget for every run.
+for seed in 0 1 2; do
+  train "merge2_attention_s$seed" --scenario merge2 --arch attention --seed "$seed"
+  train "merge0_attention_s$seed" --scenario merge0 --arch attention --seed "$seed"
+  train "merge2_mlp_s$seed" --scenario merge2 --arch mlp --seed "$seed"
+  train "merge0_mlp_s$seed" --scenario merge0 --arch mlp --seed "$seed"
+done
+# Issue 6 (paper figure 1c): merge2, max_rel_pos 1, trained with edge dropout.
+for seed in 0 1 2; do
+  for p in 0 0.2 0.5 0.8; do
+    train "merge2_k1_drop${p}_s$seed" --scenario merge2 --arch attention --max-rel-pos 1 --edge-dropout "$p" --seed "$seed"
+  done
+done
+echo "$(date +%T) queue finished"

@@ -41,6 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last finished iteration")
     p.add_argument("--episodes-per-iter", type=int, default=20, help="episodes per PPO iteration (default 20)")
     p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--minibatch-steps", type=int, default=128, help="steps per SGD minibatch (default 128, Flow's)")
+    p.add_argument("--update-epochs", type=int, default=10, help="SGD epochs per iteration (default 10, Flow's)")
     p.add_argument("--ent-coef", type=float, default=0.0, help="entropy bonus coefficient (default 0, as Flow)")
     p.add_argument("--kl-target", type=float, default=0.02)
     p.add_argument("--checkpoint-every", type=int, default=10, metavar="ITERS",
@@ -97,13 +99,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CommandError(f"--workers must be >= 0, got {args.workers}")
     if args.max_rel_pos < 0:
         raise CommandError(f"--max-rel-pos must be >= 0, got {args.max_rel_pos}")
-    if args.episodes_per_iter < 1 or args.checkpoint_every < 1:
-        raise CommandError("--episodes-per-iter and --checkpoint-every must be >= 1")
+    if min(args.episodes_per_iter, args.checkpoint_every, args.minibatch_steps, args.update_epochs) < 1:
+        raise CommandError("--episodes-per-iter, --checkpoint-every, --minibatch-steps and --update-epochs must be >= 1")
     spec = _env_spec(args)
     cfg = PPOConfig(
         scenario=args.scenario, arch=args.arch, timesteps=args.timesteps, seed=args.seed, out=args.out,
         workers=args.workers, max_rel_pos=args.max_rel_pos, edge_dropout=args.edge_dropout,
-        episodes_per_iter=args.episodes_per_iter, lr=args.lr, ent_coef=args.ent_coef, kl_target=args.kl_target,
+        episodes_per_iter=args.episodes_per_iter, lr=args.lr, minibatch_steps=args.minibatch_steps,
+        update_epochs=args.update_epochs, ent_coef=args.ent_coef, kl_target=args.kl_target,
         checkpoint_every=args.checkpoint_every, env_overrides=spec.overrides, progress=not args.no_progress,
         resume=args.resume, compile=(not spec.is_toy) if args.compile is None else args.compile,
     )

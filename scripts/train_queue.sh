@@ -2,11 +2,14 @@
 # The trainings behind the bundled checkpoints and the figures in docs/training.md and docs/comms.md.
 # Sequential (each run uses both cores through 2 rollout workers), resumable: rerunning the script
 # resumes an interrupted run from its last finished iteration and skips finished ones.
-#   scripts/train_queue.sh [TIMESTEPS]      logs in runs/train/<name>/train.log
+#   scripts/train_queue.sh [TIMESTEPS]      logs in runs/train/<name>/train.log (default 300000 steps)
 set -u
 cd "$(dirname "$0")/.."
-STEPS=${1:-450000}
+STEPS=${1:-300000}
 AVFLEET=.venv/bin/avfleet
+# The PPO update works on small tensors: OpenMP threads only spin-wait for each other (5x slower
+# on this 2-core machine when anything else runs).
+export OMP_NUM_THREADS=1
 
 train() {  # name, then avfleet train options
   local name=$1; shift

@@ -80,7 +80,7 @@ def rollout(scenario: str, arch: str, episodes: int, overrides: dict, workers: i
 
 
 def train_run(scenario: str, arch: str, iterations: int, episodes: int, overrides: dict, compile_: bool,
-              workers: int) -> dict:
+              workers: int, threads: int) -> dict:
     import csv
 
     from training.envs import EnvSpec
@@ -90,7 +90,7 @@ def train_run(scenario: str, arch: str, iterations: int, episodes: int, override
     with tempfile.TemporaryDirectory(prefix="avfleet-bench-") as d:
         cfg = PPOConfig(scenario=scenario, arch=arch, timesteps=iterations * episodes * horizon, seed=0, out=d,
                         workers=workers, episodes_per_iter=episodes, env_overrides=overrides, progress=False,
-                        compile=compile_, checkpoint_every=10**6)
+                        compile=compile_, checkpoint_every=10**6, threads=threads)
         t = time.perf_counter()
         train(cfg)
         total = time.perf_counter() - t
@@ -117,6 +117,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--horizon", type=int, default=None)
     ap.add_argument("--no-compile", action="store_true")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for the update (default 1, as avfleet train)")
     ap.add_argument("--json", metavar="PATH")
     args = ap.parse_args(argv)
     overrides = {} if args.horizon is None else {"horizon": args.horizon}
@@ -126,7 +127,7 @@ def main(argv=None) -> int:
     import torch
 
     res: dict = {"scenario": args.scenario, "arch": args.arch, "workers": args.workers,
-                 "compile": not args.no_compile, "episodes_per_iter": args.episodes_per_iter,
+                 "compile": not args.no_compile, "threads": args.threads, "episodes_per_iter": args.episodes_per_iter,
                  "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                              "torch": torch.__version__, "loadavg_start": os.getloadavg()}}
     print(f"bench {args.scenario} {args.arch}: raw SUMO, 1 process ...", flush=True)
@@ -137,7 +138,7 @@ def main(argv=None) -> int:
     res["rollout"] = rollout(args.scenario, args.arch, args.episodes_per_iter, overrides, args.workers)
     print(f"  training, {args.iterations} iterations ...", flush=True)
     res["train"] = train_run(args.scenario, args.arch, args.iterations, args.episodes_per_iter, overrides,
-                             not args.no_compile, args.workers)
+                             not args.no_compile, args.workers, args.threads)
     res["machine"]["loadavg_end"] = os.getloadavg()
     raw = res["raw_1proc"]["steps_per_s"]
     res["ratios_vs_raw_1proc"] = {"rollout": res["rollout"]["steps_per_s"] / raw,

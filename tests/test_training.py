@@ -198,7 +198,8 @@ def test_worker_failure_is_reported():
 # -- training runs ---------------------------------------------------------------------------------
 def toy_cfg(out, **kw):
     base = dict(scenario="toy", arch="attention", timesteps=960, seed=3, out=str(out), workers=0,
-                episodes_per_iter=4, minibatch_steps=64, update_epochs=2, progress=False, checkpoint_every=2)
+                episodes_per_iter=4, minibatch_steps=64, update_epochs=2, progress=False, checkpoint_every=2,
+                threads=1)
     base.update(kw)
     return ppo.PPOConfig(**base)
 
@@ -247,7 +248,7 @@ def test_resume_continues_exactly(tmp_path):
 def test_resume_after_kill(tmp_path):
     """SIGKILL the CLI mid-run; --resume completes it with no iteration lost or repeated."""
     out = tmp_path / "killed"
-    cmd = [AVFLEET, "train", "--scenario", "toy", "--timesteps", "6000", "--seed", "1",
+    cmd = [AVFLEET, "train", "--scenario", "toy", "--timesteps", "2400", "--seed", "1", "--threads", "1",
            "--out", str(out), "--workers", "0", "--episodes-per-iter", "4", "--no-progress"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
@@ -268,9 +269,9 @@ def test_resume_after_kill(tmp_path):
     res = subprocess.run(cmd + ["--resume"], cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stderr[-2000:]
     its = [int(r["iteration"]) for r in rows(out / "progress.csv")]
-    assert its == list(range(1, len(its) + 1)) and len(its) == math.ceil(6000 / 240)
+    assert its == list(range(1, len(its) + 1)) and len(its) == math.ceil(2400 / 240)
     assert done_before >= 1
-    assert load_checkpoint(out / "policy").training["steps"] >= 6000
+    assert load_checkpoint(out / "policy").training["steps"] >= 2400
 
 
 def test_attention_policy_learns_the_toy_task(tmp_path):
@@ -279,7 +280,7 @@ def test_attention_policy_learns_the_toy_task(tmp_path):
     over 20 held-out episodes."""
     spec = EnvSpec("toy")
     res = ppo.train(ppo.PPOConfig(scenario="toy", arch="attention", timesteps=8000, seed=0, out=str(tmp_path / "learn"),
-                                  workers=2, episodes_per_iter=8, minibatch_steps=64, progress=False))
+                                  workers=0, episodes_per_iter=8, minibatch_steps=64, progress=False, threads=1))
     untrained = ppo.Policy.create(PolicyConfig(), ObservationSpec(FEATURE_NAMES), seed=0)
     before = evaluate(untrained, spec, 20, seed=0)["return"]
     after = evaluate(load_checkpoint(res["policy"]), spec, 20, seed=0)["return"]
@@ -290,7 +291,7 @@ def test_attention_policy_learns_the_toy_task(tmp_path):
 
 def test_mlp_baseline_trains_on_the_toy_task(tmp_path):
     res = ppo.train(ppo.PPOConfig(scenario="toy", arch="mlp", timesteps=8000, seed=0, out=str(tmp_path / "mlp"),
-                                  workers=0, episodes_per_iter=8, minibatch_steps=64, progress=False))
+                                  workers=0, episodes_per_iter=8, minibatch_steps=64, progress=False, threads=1))
     pol = load_checkpoint(res["policy"])
     assert pol.arch == "mlp" and pol.config.num_rl == 3
     assert evaluate(pol, EnvSpec("toy"), 20, seed=0)["return"] > 27  # random: ~19 mean

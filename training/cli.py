@@ -52,6 +52,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compile", dest="compile", action="store_true", default=None,
                    help="torch.compile the PPO loss (default: on for SUMO scenarios)")
     p.add_argument("--no-compile", dest="compile", action="store_false")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads for the PPO update (default 1: on a shared machine more threads can "
+                        "be 10-100x slower; 2 gains ~1.3x on an otherwise idle 2-core machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -95,6 +98,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CommandError(f"--timesteps must be > 0, got {args.timesteps}")
     if not 0.0 <= args.edge_dropout < 1.0:
         raise CommandError(f"--edge-dropout must be in [0, 1), got {args.edge_dropout}")
+    if args.threads is not None and args.threads < 1:
+        raise CommandError(f"--threads must be >= 1, got {args.threads}")
     if args.workers < 0:
         raise CommandError(f"--workers must be >= 0, got {args.workers}")
     if args.max_rel_pos < 0:
@@ -108,7 +113,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         episodes_per_iter=args.episodes_per_iter, lr=args.lr, minibatch_steps=args.minibatch_steps,
         update_epochs=args.update_epochs, ent_coef=args.ent_coef, kl_target=args.kl_target,
         checkpoint_every=args.checkpoint_every, env_overrides=spec.overrides, progress=not args.no_progress,
-        resume=args.resume, compile=(not spec.is_toy) if args.compile is None else args.compile,
+        resume=args.resume, threads=args.threads, compile=(not spec.is_toy) if args.compile is None else args.compile,
     )
     try:
         res = train(cfg)

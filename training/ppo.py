@@ -74,6 +74,7 @@ class PPOConfig:
     progress: bool = True
     resume: bool = False
     value_stats_rate: float = 0.1  # PopArt: rate of the running return mean/std the value predicts in
+    threads: int | None = None  # torch threads for the update (None: torch's default, one per core)
     compile: bool = False  # torch.compile the PPO loss (needs a C++ compiler; ~1.6x faster updates)
 
     # fields that must match when resuming (the rest may change: timesteps, workers, logging)
@@ -326,6 +327,8 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     state_path = out / STATE_FILE
     env_spec = EnvSpec(cfg.scenario, dict(cfg.env_overrides))

@@ -265,7 +265,7 @@ def test_resume_after_kill(tmp_path):
             os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     assert proc.returncode != 0
-    done_before = torch.load(out / ppo.STATE_FILE, weights_only=False)["iteration"]
+    done_before = torch.load(out / ppo.STATE_FILE, weights_only=True)["iteration"]
     res = subprocess.run(cmd + ["--resume"], cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stderr[-2000:]
     its = [int(r["iteration"]) for r in rows(out / "progress.csv")]

@@ -347,7 +347,10 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
     if state_path.exists():
         if not cfg.resume:
             raise TrainingError(f"{out} already holds a training run; pass --resume to continue it or pick another --out")
-        state = torch.load(state_path, weights_only=False)
+        try:
+            state = torch.load(state_path, weights_only=True)
+        except Exception as e:  # truncated or foreign file: say so instead of a pickle traceback
+            raise TrainingError(f"cannot resume {out}: {state_path} is unreadable ({type(e).__name__}: {e})") from None
         old = state["config"]
         diff = {k: (old.get(k), cfg.to_dict()[k]) for k in PPOConfig.RESUME_KEYS if old.get(k) != cfg.to_dict()[k]}
         if diff:

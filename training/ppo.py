@@ -384,6 +384,8 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
     pool = RolloutPool(env_spec, policy_cfg.to_dict(), obs_spec.to_dict(), (lo, hi), workers=cfg.workers)
     bar = tqdm(total=cfg.timesteps, initial=min(global_step, cfg.timesteps), unit="step", dynamic_ncols=True,
                disable=not cfg.progress, desc=f"{cfg.arch} {cfg.scenario} s{cfg.seed}")
+    if state is not None:
+        bar.write(f"resuming {out} after iteration {iteration} ({global_step} steps, {episodes_done} episodes)")
     t_start = time.perf_counter()
     last = {}
     try:
@@ -415,13 +417,15 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
                 adv[sl], ret[sl] = compute_gae(t.rewards, v_np[sl], boot[k], cfg.gamma, cfg.gae_lambda)
             adv_t = torch.from_numpy(adv).float()
             # PopArt: move the value statistics towards this batch's returns, keeping V(s) unchanged
+            # (the first iteration just takes this batch's statistics: a fresh value net means nothing)
             shift, scale = float(net.value_shift), float(net.value_scale)
-            if iteration == 1 and state is None:
+            first = iteration == 1
+            if first:
                 shift, scale = float(ret.mean()), max(float(ret.std()), 1e-3)
             else:
                 shift = (1 - cfg.value_stats_rate) * shift + cfg.value_stats_rate * float(ret.mean())
                 scale = max((1 - cfg.value_stats_rate) * scale + cfg.value_stats_rate * float(ret.std()), 1e-3)
-            net.set_value_normalisation(shift, scale)
+            net.set_value_normalisation(shift, scale, preserve=not first)
             ret_t = torch.from_numpy((ret - shift) / scale).float()
             old_v = (old_v - shift) / scale
 

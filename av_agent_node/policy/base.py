@@ -74,12 +74,14 @@ class ActorCritic(nn.Module):
         return raw if normalised else self.value_shift + self.value_scale * raw
 
     @torch.no_grad()
-    def set_value_normalisation(self, shift: float, scale: float) -> None:
-        """Change the value statistics while keeping value() unchanged (PopArt, van Hasselt et al. 2016)."""
-        head = self.value_head()
-        old_shift, old_scale = float(self.value_shift), float(self.value_scale)
-        head.weight.mul_(old_scale / scale)
-        head.bias.mul_(old_scale).add_(old_shift - shift).div_(scale)
+    def set_value_normalisation(self, shift: float, scale: float, preserve: bool = True) -> None:
+        """Change the value statistics while keeping value() unchanged (PopArt, van Hasselt et al.
+        2016); ``preserve=False`` only sets them (for a fresh network, whose outputs mean nothing)."""
+        if preserve:
+            head = self.value_head()
+            old_shift, old_scale = float(self.value_shift), float(self.value_scale)
+            head.weight.mul_(old_scale / scale)
+            head.bias.mul_(old_scale).add_(old_shift - shift).div_(scale)
         self.value_shift.fill_(shift)
         self.value_scale.fill_(scale)
 

@@ -15,7 +15,6 @@ All figures are environment (control) steps per second. The ratios are against r
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import os
 import sys

@@ -1,8 +1,8 @@
 """Rollouts: run whole episodes with the current policy, in parallel worker processes.
 
 libsumo allows one simulation per process, so each worker process owns one simulation and a
-copy of the policy network (one torch thread). The trainer broadcasts the weights once per
-iteration, then hands out episodes one by one; every episode carries its own environment seed
+copy of the policy (its forward pass in numpy, see av_agent_node.policy.numpy_forward). The
+trainer broadcasts the weights once per iteration, then hands out episodes one by one; every episode carries its own environment seed
 and its own sampling seed, so the trajectories (and hence training) do not depend on how many
 workers there are or which worker ran which episode.
 

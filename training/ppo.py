@@ -373,6 +373,7 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
         optimizer.load_state_dict(state["optimizer"])
         iteration, global_step, episodes_done = state["iteration"], state["global_step"], state["episodes_done"]
         kl_coef, wall_before = state["kl_coef"], state["wall_s"]
+        policy.training = training_meta(iteration, global_step)
     (out / "config.json").write_text(json.dumps({**cfg.to_dict(), "policy": policy_cfg.to_dict(),
                                                  "features": list(obs_spec.feature_names)}, indent=2) + "\n")
     resumed_from = iteration if state is not None else None
@@ -533,5 +534,9 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
     if not last and global_step >= cfg.timesteps and not (out / "policy").exists():
         policy.training = training_meta(iteration, global_step)
         save_checkpoint(out / "policy", policy, overwrite=True)
+    from av_agent_node.policy import read_metadata
+    from av_agent_node.policy.checkpoint import HASH_CHARS
+
+    final_hash = read_metadata(out / "policy")["content_hash"][:HASH_CHARS]
     return {"out": str(out), "iterations": iteration, "timesteps": global_step, "episodes": episodes_done,
-            "policy": str(out / "policy"), "policy_hash": policy.policy_hash, "last": last}
+            "policy": str(out / "policy"), "policy_hash": final_hash, "last": last}

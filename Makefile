@@ -8,8 +8,9 @@ BIN := $(VENV)/bin
 setup:
 	@scripts/setup_venv.sh
 
+# A full decentralised fleet episode on merge2 with the bundled trained policy.
 run: setup
-	$(BIN)/avfleet doctor
+	$(BIN)/avfleet run --scenario merge2 --out runs/make-run
 
 test: setup
 	$(BIN)/python -m pytest

@@ -157,8 +157,9 @@ def run(args: argparse.Namespace) -> int:
 
         dead_agents: set[str] = set()
         first_step_s = None
+        shown_episode = None
         with tqdm(total=cfg.horizon * args.episodes, unit="step", desc="starting fleet",
-                  file=sys.stderr, dynamic_ncols=True) as bar:
+                  file=sys.stderr, dynamic_ncols=True, mininterval=0.5) as bar:
             buf = b""
             while True:
                 ready, _, _ = select.select([bridge.stdout], [], [], 0.5)
@@ -175,9 +176,10 @@ def run(args: argparse.Namespace) -> int:
                             if first_step_s is None:
                                 first_step_s = time.perf_counter() - t_launch
                                 bar.reset(total=cfg.horizon * args.episodes)  # rate from the first step
-                            bar.set_description(f"episode {episode + 1}/{args.episodes}")
-                            bar.n = episode * cfg.horizon + step + 1
-                            bar.refresh()
+                            if episode != shown_episode:
+                                shown_episode = episode
+                                bar.set_description(f"episode {episode + 1}/{args.episodes}", refresh=False)
+                            bar.update(episode * cfg.horizon + step + 1 - bar.n)
                 for slots, proc in agents.items():
                     if proc.poll() is not None and slots not in dead_agents:
                         dead_agents.add(slots)

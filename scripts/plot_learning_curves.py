@@ -1,0 +1,89 @@
+"""Learning curves (the paper's figure 1a/1c): mean and 95% CI over seeds, one line per setting.
+
+    .venv/bin/python scripts/plot_learning_curves.py --runs runs/train --out docs/figures/learning_curves.png \\
+        [--groups merge0_attention,merge0_mlp,merge2_attention,merge2_mlp] [--metric mean_speed]
+
+A run folder ``<group>_s<seed>`` holds the trainer's ``progress.csv``; every group gets one panel
+per scenario prefix (``merge0``, ``merge2``) with one line per group. Seeds are aligned on the
+iteration; the CI is Student-t over the seeds that reached it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import re
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from avfleet.report import mean_ci95  # noqa: E402
+
+
+def load(runs: Path, groups: list[str], metric: str) -> dict[str, list[list[tuple[int, float]]]]:
+    curves: dict[str, list] = defaultdict(list)
+    for d in sorted(runs.iterdir()):
+        m = re.fullmatch(r"(.+)_s(\d+)", d.name)
+        if not m or m.group(1) not in groups or not (d / "progress.csv").exists():
+            continue
+        rows = list(csv.DictReader(open(d / "progress.csv")))
+        curves[m.group(1)].append([(int(r["timesteps"]), float(r[metric])) for r in rows])
+    return curves
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", default="runs/train")
+    ap.add_argument("--groups", default="merge0_attention,merge0_mlp,merge2_attention,merge2_mlp")
+    ap.add_argument("--metric", default="mean_speed", help="a progress.csv column (default mean_speed)")
+    ap.add_argument("--baseline", action="append", default=[], metavar="SCENARIO=VALUE",
+                    help="draw a horizontal IDM baseline line, e.g. merge2=8.01")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = args.groups.split(",")
+    curves = load(Path(args.runs), groups, args.metric)
+    if not curves:
+        raise SystemExit(f"no runs of {groups} under {args.runs}")
+    panels = sorted({g.split("_")[0] for g in curves})
+    baselines = dict(b.split("=") for b in args.baseline)
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    for ax, panel in zip(axes[0], panels):
+        for g in groups:
+            if not g.startswith(panel + "_") or g not in curves:
+                continue
+            by_step = defaultdict(list)
+            for run in curves[g]:
+                for step, v in run:
+                    by_step[step].append(v)
+            steps = sorted(by_step)
+            stats = [mean_ci95(by_step[s]) for s in steps]
+            mean = [m for m, _ in stats]
+            ci = [0.0 if math.isnan(c) else c for _, c in stats]
+            line, = ax.plot(steps, mean, label=f"{g[len(panel) + 1:]} ({len(curves[g])} seeds)")
+            ax.fill_between(steps, [m - c for m, c in zip(mean, ci)], [m + c for m, c in zip(mean, ci)],
+                            color=line.get_color(), alpha=0.2)
+        if panel in baselines:
+            ax.axhline(float(baselines[panel]), color="grey", ls="--", label="IDM baseline")
+        ax.set_title(panel)
+        ax.set_xlabel("training steps")
+        ax.set_ylabel(args.metric.replace("_", " "))
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=120)
+    print(f"wrote {args.out}: " + ", ".join(f"{g} x{len(curves[g])}" for g in curves))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from fleet_util import AVFLEET, make_policy, run_fleet
+from fleet_util import AVFLEET, avfleet, make_policy, run_fleet
 
 pytestmark = pytest.mark.ros
 
@@ -26,23 +26,18 @@ def policy_dir(tmp_path_factory):
 
 
 def _inprocess(policy_dir, scenario, horizon, seed, pool, loss=0.0):
-    """The same fleet without ROS, in a subprocess (libsumo: one simulation per process)."""
-    code = f"""
-import json
-from av_agent_node.agent_main import load_policy
-from av_agent_node.comms import CommConfig
-from sumo_bridge_node.scenario import MergeSimulation, get_scenario
-from training.decentralised import run_episode
-sim = MergeSimulation(get_scenario({scenario!r}, horizon={horizon}))
-res = run_episode(sim, load_policy({str(policy_dir)!r}), pool={pool}, comm=CommConfig(loss={loss}), seed={seed})
-sim.close()
-print(json.dumps(res))
-"""
-    import sys
+    """`avfleet eval` of the same episode: the same decisions, in one process, without ROS."""
+    import tempfile
 
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    with tempfile.TemporaryDirectory() as d:
+        r = avfleet({}, "eval", "--scenario", scenario, "--policy", str(policy_dir), "--horizon", str(horizon),
+                    "--seed", str(seed), "--pool", str(pool), "--loss", str(loss), "--episodes", "1",
+                    "--no-progress", "--json", f"{d}/eval.json")
+        assert r.returncode == 0, r.stderr
+        res = json.loads(open(f"{d}/eval.json").read())
+    assert res["evaluation"] == "decentralised"
+    (ep,) = res["episodes"]
+    return ep
 
 
 def test_lockstep_fleet_reproduces_the_inprocess_fleet(ros_env, tmp_path, policy_dir):

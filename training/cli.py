@@ -11,6 +11,8 @@ import argparse
 import json
 import math
 
+from avfleet import fleet_options
+
 
 def _sets(items: list[str]) -> dict:
     from avfleet.cli import CommandError
@@ -64,7 +66,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--seed", type=int, default=0, help="SUMO seed of the first episode; episode i uses seed+i")
     p.add_argument("--json", metavar="PATH", help="also write the results as JSON (keys of `avfleet baseline`)")
-    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the Gaussian mean")
+    p.add_argument("--stochastic", action="store_true",
+                   help="sample actions instead of the Gaussian mean (batched evaluation)")
+    p.add_argument("--batched", action="store_true",
+                   help="attention: one batched forward over all AVs (the trainer's path, faster) instead of "
+                        "each AV deciding alone from what it hears, as the ROS fleet does (the default)")
+    p.add_argument("--pool", type=int, default=20,
+                   help="decentralised: controller slots, AVs beyond them left to IDM (default 20, as avfleet run)")
+    fleet_options.add_comm(p)
     p.add_argument("--horizon", type=int, default=None)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--no-progress", action="store_true")
@@ -133,6 +142,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from av_agent_node.comms import CommConfig
     from av_agent_node.policy import ActionSpec, CheckpointError, load_checkpoint
     from avfleet import report
     from avfleet.cli import CommandError
@@ -149,12 +159,20 @@ def cmd_eval(args: argparse.Namespace) -> int:
                                  expected_action=ActionSpec(*spec.accel_bounds()))
     except CheckpointError as e:
         raise CommandError(str(e)) from None
+    comm = fleet_options.comm_config(args)
+    decentralised = policy.arch == "attention" and not (spec.is_toy or args.batched or args.stochastic)
+    if not decentralised and (comm != CommConfig() or args.pool != 20):
+        raise CommandError("--pool and the communication options need the decentralised evaluation "
+                           "(an attention policy, without --batched/--stochastic)")
+    if args.pool < 0:
+        raise CommandError(f"--pool must be >= 0, got {args.pool}")
     res = evaluate(policy, spec, args.episodes, args.seed, deterministic=not args.stochastic,
-                   progress=not args.no_progress)
+                   progress=not args.no_progress, fleet=(args.pool, comm) if decentralised else None)
     eps = res["episodes"]
     trained = policy.training.get("scenario")
     print(f"{policy.arch} policy {policy.policy_hash} (trained on {trained}, {policy.training.get('steps')} steps) "
-          f"on {args.scenario}, {args.episodes} episode(s), {'stochastic' if args.stochastic else 'deterministic'}")
+          f"on {args.scenario}, {args.episodes} episode(s), {'stochastic' if args.stochastic else 'deterministic'}, "
+          f"{res['evaluation']}" + (f" (pool {args.pool}; comms: {comm.describe()})" if decentralised else ""))
     print(report.format_table(
         ["seed", "mean speed m/s", "outflow veh/h", "return", "collisions", "max AVs"],
         [(e["seed"], e["mean_speed"], e["outflow_veh_per_hour"], e["return"], e["collisions"], e["max_avs"])

@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+from . import decentralised
 from .envs import EnvSpec
 from .rollout import Job, run_episode, torch_actor
 
@@ -19,7 +20,10 @@ KEYS = ("mean_speed", "outflow_veh_per_hour", "return")
 
 
 def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, deterministic: bool = True,
-             progress: bool = False, sample_seed: int = 0) -> dict[str, Any]:
+             progress: bool = False, sample_seed: int = 0, fleet: tuple | None = None) -> dict[str, Any]:
+    """``fleet=(pool, comm)``: decentralised, as the ROS fleet runs it (``training.decentralised``):
+    each AV with a slot decides alone from what its receiver hears; otherwise one batched forward
+    over all AVs (the trainer's rollout path)."""
     import torch
     from tqdm import tqdm
 
@@ -36,11 +40,15 @@ def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, determinist
     try:
         for i in range(episodes):
             t = time.perf_counter()
-            traj = run_episode(env, actor, Job(i, seed + i, sample_seed + i, deterministic=deterministic), bounds,
-                               policy.config.obs_dim)
-            ep = dict(traj.metrics)
+            if fleet is not None:
+                pool, comm = fleet
+                ep = decentralised.run_episode(env, policy, pool=pool, comm=comm, seed=seed + i, episode=i)
+            else:
+                traj = run_episode(env, actor, Job(i, seed + i, sample_seed + i, deterministic=deterministic), bounds,
+                                   policy.config.obs_dim)
+                ep = dict(traj.metrics)
+                ep["policy_s"] = traj.policy_s
             ep["wall_s"] = time.perf_counter() - t
-            ep["policy_s"] = traj.policy_s
             rows.append(ep)
             bar.update(1)
             bar.set_postfix(v=f"{ep['mean_speed']:.2f}", ret=f"{ep['return']:.1f}")
@@ -61,5 +69,7 @@ def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, determinist
         "wall_s": time.perf_counter() - t0,
         "policy_hash": policy.policy_hash,
         "deterministic": deterministic,
+        "evaluation": "batched" if fleet is None else "decentralised",
+        **({} if fleet is None else {"pool": fleet[0], "comm": fleet[1].describe()}),
         "policy_training": policy.training,
     }

@@ -251,3 +251,33 @@ def parse_comm(spec: str | None, **overrides) -> CommConfig:
             raise CommError(f"bad --comm entry {part!r}: {raw!r} is not a number") from None
     values.update({k: v for k, v in overrides.items() if v is not None})
     return CommConfig(**values)
+
+
+def training_mask(config: CommConfig, links: dict, ids: list[str], positions, step: int,
+                  episode: int) -> np.ndarray:
+    """The (N, N) kept-edge mask of one step, as the trainer's batched forward needs it.
+
+    ``keep[i, j]``: receiver i hears sender j this step, from the same per-link streams a
+    Receiver uses (``links`` carries them across the steps of an episode). Delays and stale copies
+    have no place in a one-step mask; ``check_trainable`` refuses them.
+    """
+    n = len(ids)
+    keep = np.eye(n, dtype=bool)
+    for i, rx in enumerate(ids):
+        for j, tx in enumerate(ids):
+            if i == j:
+                continue
+            link = links.get((rx, tx))
+            if link is None:
+                link = links[(rx, tx)] = Link(config, rx, tx, episode)
+            got = link.delivered(step)
+            if config.range_m is not None and abs(positions[j] - positions[i]) > config.range_m:
+                got = False
+            keep[i, j] = got
+    return keep
+
+
+def check_trainable(config: CommConfig) -> None:
+    if config.delay or config.stale != "mask" or config.max_age is not None:
+        raise CommError("training supports loss models and range only (no delay, max_age or stale=reuse): "
+                        "the trainer's batched step sees this step's observations")

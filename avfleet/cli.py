@@ -51,4 +51,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the imported module's main, not this __main__ copy: the commands raise (and this must
+    # catch) avfleet.cli.CommandError, a different class from __main__.CommandError.
+    from avfleet.cli import main as _main
+
+    sys.exit(_main())

@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-rel-pos", type=int, default=3, metavar="K", help="edge classes 2K+1 (default 3)")
     p.add_argument("--edge-dropout", type=float, default=0.0, metavar="P",
                    help="per step, delete each edge i!=j with probability P (default 0)")
+    p.add_argument("--comm", metavar="SPEC",
+                   help="train under a communication model, e.g. 'model=gilbert-elliott,p_gb=0.05,p_bg=0.25' "
+                        "or 'loss=0.5,range_m=200' (loss models and range; see docs/comms.md)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last finished iteration")
     p.add_argument("--episodes-per-iter", type=int, default=20, help="episodes per PPO iteration (default 20)")
     p.add_argument("--lr", type=float, default=5e-4)
@@ -107,6 +110,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CommandError(f"--timesteps must be > 0, got {args.timesteps}")
     if not 0.0 <= args.edge_dropout < 1.0:
         raise CommandError(f"--edge-dropout must be in [0, 1), got {args.edge_dropout}")
+    if args.comm:
+        from av_agent_node.comms import CommError, check_trainable, parse_comm
+
+        if args.edge_dropout:
+            raise CommandError("--comm and --edge-dropout both mask edges: give one of them")
+        try:
+            check_trainable(parse_comm(args.comm))
+        except CommError as e:
+            raise CommandError(f"--comm: {e}") from None
     if args.threads is not None and args.threads < 1:
         raise CommandError(f"--threads must be >= 1, got {args.threads}")
     if args.workers < 0:
@@ -118,7 +130,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     spec = _env_spec(args)
     cfg = PPOConfig(
         scenario=args.scenario, arch=args.arch, timesteps=args.timesteps, seed=args.seed, out=args.out,
-        workers=args.workers, max_rel_pos=args.max_rel_pos, edge_dropout=args.edge_dropout,
+        workers=args.workers, max_rel_pos=args.max_rel_pos, edge_dropout=args.edge_dropout, comm=args.comm,
         episodes_per_iter=args.episodes_per_iter, lr=args.lr, minibatch_steps=args.minibatch_steps,
         update_epochs=args.update_epochs, ent_coef=args.ent_coef, kl_target=args.kl_target,
         checkpoint_every=args.checkpoint_every, env_overrides=spec.overrides, progress=not args.no_progress,

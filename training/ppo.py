@@ -52,6 +52,7 @@ class PPOConfig:
     workers: int = 2
     max_rel_pos: int = 3
     edge_dropout: float = 0.0
+    comm: str | None = None  # a --comm spec (loss models, range): what the policy hears while training
     # Flow's / the paper's PPO settings (DESIGN §4)
     episodes_per_iter: int = 20
     gamma: float = 0.99
@@ -77,7 +78,7 @@ class PPOConfig:
     compile: bool = False  # torch.compile the PPO loss (needs a C++ compiler; ~1.6x faster updates)
 
     # fields that must match when resuming (the rest may change: timesteps, workers, logging)
-    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "episodes_per_iter", "gamma",
+    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "episodes_per_iter", "gamma",
                    "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef", "kl_coef_init", "kl_target",
                    "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate", "env_overrides")
 
@@ -336,7 +337,7 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
     policy_cfg = PolicyConfig(arch=cfg.arch, max_rel_pos=cfg.max_rel_pos, num_rl=env_spec.num_rl())
     training_meta = lambda it, steps: {  # noqa: E731
         "scenario": cfg.scenario, "steps": int(steps), "seed": cfg.seed, "algorithm": "ppo", "iteration": it,
-        "edge_dropout": cfg.edge_dropout, "scenario_config": env_spec.describe(),
+        "edge_dropout": cfg.edge_dropout, "comm": cfg.comm, "scenario_config": env_spec.describe(),
         "hyperparameters": {k: cfg.to_dict()[k] for k in PPOConfig.RESUME_KEYS if k not in ("scenario", "arch", "seed")},
     }
 
@@ -394,7 +395,7 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
             t_iter = time.perf_counter()
             # 1. rollouts --------------------------------------------------------------------
             jobs = [Job(episode=e, seed=env_seed(cfg.seed, e), sample_seed=sample_seed(cfg.seed, e),
-                        deterministic=False, edge_dropout=cfg.edge_dropout)
+                        deterministic=False, edge_dropout=cfg.edge_dropout, comm=cfg.comm)
                     for e in range(episodes_done, episodes_done + cfg.episodes_per_iter)]
             pool.set_weights(net.state_dict())
             trajs = pool.run(jobs, on_result=lambda t: bar.update(min(t.steps, max(cfg.timesteps - bar.n, 0))))

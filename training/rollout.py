@@ -33,6 +33,7 @@ class Job:
     sample_seed: int           # action noise and edge dropout
     deterministic: bool = False
     edge_dropout: float = 0.0
+    comm: str | None = None    # a --comm spec: receiver-side loss/range masks the attention edges
 
 
 @dataclass
@@ -94,6 +95,12 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
     controlled)``, recorded as a Trajectory."""
     lo, hi = accel_bounds
     rng = np.random.default_rng(job.sample_seed)
+    comm = None
+    if job.comm:
+        from av_agent_node.comms import parse_comm, training_mask
+
+        comm, links = parse_comm(job.comm), {}
+    masked = job.edge_dropout > 0 or comm is not None
     counts, obs_l, pos_l, act_l, ctl_l, rew_l, edge_l = [], [], [], [], [], [], []
     env_s = policy_s = 0.0
     t0 = time.perf_counter()
@@ -108,9 +115,12 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
         actions: dict = {}
         if n:
             keep = None
-            if job.edge_dropout > 0:
+            if comm is not None:
+                keep = training_mask(comm, links, ids, p, len(counts), job.episode)
+            elif job.edge_dropout > 0:
                 keep = rng.random((n, n)) >= job.edge_dropout
                 np.fill_diagonal(keep, True)
+            if keep is not None:
                 edge_l.append(keep.reshape(-1))
             mean, log_var, ctl = actor(f, p, keep)
             mean = mean.astype(np.float64)
@@ -151,7 +161,7 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
         obs=cat(obs_l, (0, dim), np.float32), pos=cat(pos_l, (0,), np.float64),
         actions=cat(act_l, (0,), np.float32), controlled=cat(ctl_l, (0,), bool),
         rewards=np.asarray(rew_l, np.float64),
-        edges=cat(edge_l, (0,), bool) if job.edge_dropout > 0 else None,
+        edges=cat(edge_l, (0,), bool) if masked else None,
         terminated=terminated, final_obs=ff, final_pos=fp, metrics=metrics, env_s=env_s, policy_s=policy_s,
     )
 

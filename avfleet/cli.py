@@ -27,6 +27,22 @@ class CommandError(Exception):
     """A user-facing failure: printed as one line, exit code 2."""
 
 
+def parse_sets(items: list[str]) -> dict:
+    """``--set FIELD=VALUE`` options to a dict; VALUE is JSON when it parses as JSON, else a string."""
+    import json
+
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise CommandError(f"--set expects FIELD=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="avfleet",

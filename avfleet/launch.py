@@ -45,30 +45,19 @@ def _passthrough(args: argparse.Namespace, names: list[str]) -> list[str]:
     return out
 
 
-def _summary(args, policy_hash: str, bridge: dict) -> dict:
+def _summary(args, cfg, policy_hash: str, bridge: dict) -> dict:
     """The results in `avfleet eval`'s keys, plus the fleet's own."""
     eps = bridge["episodes"]
-    mean = lambda k: sum(e[k] for e in eps) / len(eps)  # noqa: E731
-    return {
-        "scenario": bridge["scenario"],
-        "controller": "fleet",
-        "policy_hash": policy_hash,
-        "mode": args.mode,
-        "sync": args.sync,
-        "pool": args.pool,
-        "loss": args.loss or 0.0,
-        "episodes": eps,
-        "mean_speed": mean("mean_speed"),
-        "outflow_veh_per_hour": mean("outflow_veh_per_hour"),
-        "return": mean("return"),
-        "commands_applied": sum(e["commands_applied"] for e in eps),
-        "commands_missing": sum(e["commands_missing"] for e in eps),
-        "commands_rejected": bridge["commands_rejected"],
-        "control_latency_ms": bridge["control_latency_ms"],
-        "avs_uncontrolled": sum(e["avs_uncontrolled"] for e in eps),
-        "fleet_ready_s": bridge["fleet_ready_s"],
-        "wall_s": bridge["wall_s"],
-    }
+    return report.episodes_result(
+        bridge["scenario"], "fleet", cfg.to_dict(), eps,
+        policy_hash=policy_hash, mode=args.mode, sync=args.sync, pool=args.pool, loss=args.loss or 0.0,
+        commands_applied=sum(e["commands_applied"] for e in eps),
+        commands_missing=sum(e["commands_missing"] for e in eps),
+        commands_rejected=bridge["commands_rejected"],
+        control_latency_ms=bridge["control_latency_ms"],
+        avs_uncontrolled=sum(e["avs_uncontrolled"] for e in eps),
+        wall_s=bridge["wall_s"],
+    )
 
 
 def _delivered_ratio(out: Path) -> float | None:
@@ -203,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
 
     import json
 
-    res = _summary(args, policy.policy_hash, json.loads((out / "bridge" / "bridge.json").read_text()))
+    res = _summary(args, cfg, policy.policy_hash, json.loads((out / "bridge" / "bridge.json").read_text()))
     res["controllers_failed"] = sorted(dead_agents)
     res["comm"] = comm.describe()
     res["delivered_ratio"] = _delivered_ratio(out)

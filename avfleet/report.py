@@ -53,3 +53,32 @@ def write_json(path: str | os.PathLike, obj: object) -> None:
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+SUMMARY_KEYS = ("mean_speed", "outflow_veh_per_hour", "return")
+
+
+def episodes_result(scenario: str, controller: str, config: dict, episodes: list[dict], **extra) -> dict:
+    """The JSON every evaluating command writes (`baseline`, `eval`, `run`): the episodes, their
+    means, the 95% CI half-widths (``ci95``) and the total of collisions, plus ``extra``."""
+    summary = {k: mean_ci95([e[k] for e in episodes]) for k in SUMMARY_KEYS}
+    return {
+        "scenario": scenario,
+        "controller": controller,
+        "config": config,
+        "episodes": episodes,
+        **{k: summary[k][0] for k in SUMMARY_KEYS},
+        "ci95": {k: summary[k][1] for k in SUMMARY_KEYS},
+        "collisions": sum(e["collisions"] for e in episodes),
+        **extra,
+    }
+
+
+def ci_line(result: dict) -> str:
+    """'mean ± 95% CI over episodes: ...' for a result of ``episodes_result``."""
+    def ci(k):
+        half = result["ci95"][k]
+        return f"{result[k]:.3f}" if math.isnan(half) else f"{result[k]:.3f} ± {half:.3f}"
+
+    return (f"mean ± 95% CI over episodes: mean speed {ci('mean_speed')} m/s, "
+            f"outflow {ci('outflow_veh_per_hour')} veh/h, return {ci('return')}, collisions {result['collisions']}")

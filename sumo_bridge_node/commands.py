@@ -11,6 +11,8 @@ import json
 import time
 from pathlib import Path
 
+from avfleet.cli import parse_sets
+
 EPISODE_DIR = "episode_{index:03d}_seed_{seed}"
 
 
@@ -77,26 +79,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # ------------------------------------------------------------------------------------------
 
-def _parse_sets(items: list[str]) -> dict:
-    from avfleet.cli import CommandError
-
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise CommandError(f"--set expects FIELD=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        try:
-            out[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key.strip()] = value
-    return out
-
-
 def _config(args: argparse.Namespace, scenario: str | None = None):
     from avfleet.cli import CommandError
     from sumo_bridge_node.scenario import ScenarioError, get_scenario
 
-    overrides = _parse_sets(getattr(args, "set", []))
+    overrides = parse_sets(getattr(args, "set", []))
     if getattr(args, "seed", None) is not None:
         overrides["seed"] = args.seed
     if getattr(args, "horizon", None) is not None:
@@ -198,30 +185,14 @@ def cmd_baseline(args: argparse.Namespace) -> int:
         bar.close()
         sim.close()  # also completes the last episode's SUMO output files
 
-    keys = ("mean_speed", "outflow_veh_per_hour", "return")
-    summary = {k: report.mean_ci95([e[k] for e in episodes]) for k in keys}
+    result = report.episodes_result(cfg.name, "idm", cfg.to_dict(), episodes, wall_s=time.perf_counter() - t0)
     rows = [(e["seed"], e["mean_speed"], e["outflow_veh_per_hour"], e["return"], e["collisions"],
              e["max_avs"], e["insertion_backlog"]) for e in episodes]
     headers = ["seed", "mean speed m/s", "outflow veh/h", "return", "collisions", "max AVs", "backlog"]
     print(f"IDM baseline, {cfg.name}, {args.episodes} episode(s) of {cfg.horizon} steps "
-          f"({time.perf_counter() - t0:.1f} s)")
+          f"({result['wall_s']:.1f} s)")
     print(report.format_table(headers, rows))
-    ci = lambda k: f"{summary[k][0]:.3f} ± {summary[k][1]:.3f}"  # noqa: E731
-    print(f"mean ± 95% CI over episodes: mean speed {ci('mean_speed')} m/s, "
-          f"outflow {ci('outflow_veh_per_hour')} veh/h, return {ci('return')}, "
-          f"collisions {sum(e['collisions'] for e in episodes)}")
-    result = {
-        "scenario": cfg.name,
-        "controller": "idm",
-        "config": cfg.to_dict(),
-        "episodes": episodes,
-        "mean_speed": summary["mean_speed"][0],
-        "outflow_veh_per_hour": summary["outflow_veh_per_hour"][0],
-        "return": summary["return"][0],
-        "ci95": {k: summary[k][1] for k in keys},
-        "collisions": sum(e["collisions"] for e in episodes),
-        "wall_s": time.perf_counter() - t0,
-    }
+    print(report.ci_line(result))
     if out_root is not None:
         report.write_json(out_root / "baseline.json", result)
         print(f"SUMO outputs under {out_root}/ (summary.xml, tripinfo.xml, fcd.xml per episode)")
@@ -253,7 +224,7 @@ def cmd_timespace(args: argparse.Namespace) -> int:
         try:
             cfg = ScenarioConfig.from_dict(json.loads(meta.read_text()))
             if args.set:
-                cfg = cfg.replace(**_parse_sets(args.set))
+                cfg = cfg.replace(**parse_sets(args.set))
         except (ScenarioError, ValueError) as e:
             raise CommandError(f"{meta}: {e}") from None
     else:

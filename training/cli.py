@@ -9,24 +9,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 from avfleet import fleet_options
-
-
-def _sets(items: list[str]) -> dict:
-    from avfleet.cli import CommandError
-
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise CommandError(f"--set expects FIELD=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
-    return out
+from avfleet.cli import parse_sets
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -88,7 +73,7 @@ def _env_spec(args):
 
     from .envs import EnvSpec
 
-    overrides = _sets(args.set)
+    overrides = parse_sets(args.set)
     if args.horizon is not None:
         overrides["horizon"] = args.horizon
     spec = EnvSpec(args.scenario, overrides)
@@ -189,9 +174,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         ["seed", "mean speed m/s", "outflow veh/h", "return", "collisions", "max AVs"],
         [(e["seed"], e["mean_speed"], e["outflow_veh_per_hour"], e["return"], e["collisions"], e["max_avs"])
          for e in eps]))
-    ci = lambda k: f"{res[k]:.3f} ± {res['ci95'][k]:.3f}" if not math.isnan(res["ci95"][k]) else f"{res[k]:.3f}"  # noqa: E731
-    print(f"mean ± 95% CI over episodes: mean speed {ci('mean_speed')} m/s, outflow {ci('outflow_veh_per_hour')} "
-          f"veh/h, return {ci('return')}, collisions {res['collisions']}")
+    print(report.ci_line(res))
     if args.json:
         report.write_json(args.json, res)
     return 0

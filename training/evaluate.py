@@ -16,9 +16,6 @@ from . import decentralised
 from .envs import EnvSpec
 from .rollout import Job, run_episode, torch_actor
 
-KEYS = ("mean_speed", "outflow_veh_per_hour", "return")
-
-
 def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, deterministic: bool = True,
              progress: bool = False, sample_seed: int = 0, fleet: tuple | None = None) -> dict[str, Any]:
     """``fleet=(pool, comm)``: decentralised, as the ROS fleet runs it (``training.decentralised``):
@@ -55,21 +52,12 @@ def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, determinist
     finally:
         bar.close()
         env.close()
-    summary = {k: report.mean_ci95([e[k] for e in rows]) for k in KEYS}
-    return {
-        "scenario": env_spec.scenario,
-        "controller": policy.arch,
-        "config": env_spec.describe(),
-        "episodes": rows,
-        "mean_speed": summary["mean_speed"][0],
-        "outflow_veh_per_hour": summary["outflow_veh_per_hour"][0],
-        "return": summary["return"][0],
-        "ci95": {k: summary[k][1] for k in KEYS},
-        "collisions": sum(e["collisions"] for e in rows),
-        "wall_s": time.perf_counter() - t0,
-        "policy_hash": policy.policy_hash,
-        "deterministic": deterministic,
-        "evaluation": "batched" if fleet is None else "decentralised",
+    return report.episodes_result(
+        env_spec.scenario, policy.arch, env_spec.describe(), rows,
+        wall_s=time.perf_counter() - t0,
+        policy_hash=policy.policy_hash,
+        deterministic=deterministic,
+        evaluation="batched" if fleet is None else "decentralised",
+        policy_training=policy.training,
         **({} if fleet is None else {"pool": fleet[0], "comm": fleet[1].describe()}),
-        "policy_training": policy.training,
-    }
+    )

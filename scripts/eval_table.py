@@ -1,0 +1,99 @@
+"""The evaluation table: trained checkpoints against the IDM baseline, on held-out seeds.
+
+    .venv/bin/python scripts/eval_table.py --runs runs/train --seed 1000 --episodes 5 \\
+        --out docs/figures/eval_table    # writes eval_table.md and eval_table.json
+
+Every ``<scenario>_<arch>_s<seed>/policy`` under --runs is evaluated (deterministic: the Gaussian
+mean) with `avfleet eval` on merge0 and merge2 (its own scenario and the other one: the paper's
+cross-context test), on traffic seeds seed..seed+episodes-1, which no training run used (training
+seeds start at 10^8). Attention policies decide per vehicle, as the ROS fleet does; the MLP is
+centralised. The IDM baseline runs on the same seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import tempfile
+from collections import defaultdict
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from avfleet.report import mean_ci95  # noqa: E402
+
+SCENARIOS = ("merge0", "merge2")
+
+
+def run_json(args: list[str]) -> dict:
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "r.json"
+        subprocess.run([str(Path(sys.executable).with_name("avfleet")), *args, "--json", str(out)],
+                       check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return json.loads(out.read_text())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", default="runs/train")
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--episodes", type=int, default=5)
+    ap.add_argument("--groups", default="merge0_attention,merge0_mlp,merge2_attention,merge2_mlp")
+    ap.add_argument("--out", default="docs/figures/eval_table")
+    args = ap.parse_args()
+    common = ["--episodes", str(args.episodes), "--seed", str(args.seed)]
+
+    results: dict = {"seed": args.seed, "episodes": args.episodes, "idm": {}, "policies": []}
+    for scen in SCENARIOS:
+        r = run_json(["baseline", "--scenario", scen, "--no-progress", *common])
+        results["idm"][scen] = {k: r[k] for k in ("mean_speed", "outflow_veh_per_hour", "return", "collisions")}
+        print(f"IDM {scen}: {r['mean_speed']:.2f} m/s", file=sys.stderr)
+    groups = args.groups.split(",")
+    for d in sorted(Path(args.runs).iterdir()):
+        m = re.fullmatch(r"(.+)_s(\d+)", d.name)
+        if not m or m.group(1) not in groups or not (d / "policy" / "policy.json").exists():
+            continue
+        for scen in SCENARIOS:
+            r = run_json(["eval", "--scenario", scen, "--policy", str(d / "policy"), "--no-progress", *common])
+            results["policies"].append({"group": m.group(1), "train_seed": int(m.group(2)), "scenario": scen,
+                                        "policy_hash": r["policy_hash"], "evaluation": r["evaluation"],
+                                        **{k: r[k] for k in ("mean_speed", "outflow_veh_per_hour", "return",
+                                                             "collisions")}})
+            print(f"{d.name} on {scen}: {r['mean_speed']:.2f} m/s", file=sys.stderr)
+
+    # One row per (trained on, arch, evaluated on): mean and 95% CI over the training seeds.
+    table = defaultdict(list)
+    for p in results["policies"]:
+        table[(p["group"], p["scenario"])].append(p)
+    lines = [f"Held-out traffic seeds {args.seed}..{args.seed + args.episodes - 1}, deterministic policies; "
+             "mean ± 95% CI over training seeds (each the mean of its episodes).", "",
+             "| trained on / arch | evaluated on | seeds | mean speed (m/s) | x IDM | outflow (veh/h) | return | collisions |",
+             "|---|---|---|---|---|---|---|---|"]
+    for scen in SCENARIOS:
+        idm = results["idm"][scen]
+        lines.append(f"| IDM baseline | {scen} | - | {idm['mean_speed']:.2f} | 1.00 | "
+                     f"{idm['outflow_veh_per_hour']:.0f} | {idm['return']:.1f} | {idm['collisions']} |")
+        for g in groups:
+            rows = table.get((g, scen))
+            if not rows:
+                continue
+            ms, mci = mean_ci95([r["mean_speed"] for r in rows])
+            of, oci = mean_ci95([r["outflow_veh_per_hour"] for r in rows])
+            rt, rci = mean_ci95([r["return"] for r in rows])
+            lines.append(f"| {g.replace('_', ' / ')} | {scen} | {len(rows)} | {ms:.2f} ± {mci:.2f} | "
+                         f"{ms / idm['mean_speed']:.2f} | {of:.0f} ± {oci:.0f} | {rt:.1f} ± {rci:.1f} | "
+                         f"{sum(r['collisions'] for r in rows)} |")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(results, indent=2) + "\n")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The trainings behind the bundled checkpoints and the figures in docs/training.md and docs/comms.md.
 # Sequential (each run uses both cores through 2 rollout workers), resumable: rerunning the script
-# resumes an interrupted run from its last finished iteration and skips finished ones.
+# resumes an interrupted run from its last finished iteration and skips finished ones; rerunning it
+# with a larger TIMESTEPS extends every run from where it stopped (the same run, continued).
 #   scripts/train_queue.sh [TIMESTEPS]      logs in runs/train/<name>/train.log (default 300000 steps)
 set -u
 cd "$(dirname "$0")/.."
@@ -14,7 +15,11 @@ export OMP_NUM_THREADS=1
 train() {  # name, then avfleet train options
   local name=$1; shift
   local out=runs/train/$name
-  if [[ -f $out/policy/policy.json ]]; then echo "done: $name"; return; fi
+  local reached=0
+  [[ -f $out/progress.csv ]] && reached=$(tail -n 1 "$out/progress.csv" | cut -d, -f2)
+  if [[ -f $out/policy/policy.json && $reached =~ ^[0-9]+$ && $reached -ge $STEPS ]]; then
+    echo "done: $name ($reached steps)"; return
+  fi
   mkdir -p "$out"
   local resume=()
   [[ -f $out/trainer_state.pt ]] && resume=(--resume)

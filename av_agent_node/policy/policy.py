@@ -136,11 +136,25 @@ class Policy:
         nb_pos = np.zeros(0) if neighbour_positions is None else np.asarray(neighbour_positions, np.float64).reshape(-1)
         if len(nb_pos) != len(nb):
             raise ValueError(f"{len(nb)} neighbour observations but {len(nb_pos)} positions")
-        obs = torch.from_numpy(np.concatenate([own, nb]))
-        pos = torch.from_numpy(np.concatenate([[float(own_position)], nb_pos]))
-        out = self.net.forward_one(obs, pos)
+        obs_np = np.concatenate([own, nb])
+        pos_np = np.concatenate([[float(own_position)], nb_pos])
+        if deterministic and self.arch == "attention":
+            # What a controller node runs every step: the numpy forward pass is ~4x cheaper than
+            # torch's per-op overhead on one small set (tests/test_policy_numpy.py: equal to float32).
+            mean = float(self._numpy_forward()(obs_np, pos_np)[0][0])
+            return min(max(mean, self.action_spec.low), self.action_spec.high)
+        out = self.net.forward_one(torch.from_numpy(obs_np), torch.from_numpy(pos_np))
         a, c = self._finish(out.mean, out.log_var, out.controlled, deterministic, generator)
         return float(a) if bool(c) else None
+
+    def _numpy_forward(self):
+        """A numpy snapshot of the weights, rebuilt whenever a tensor of the network changed."""
+        from .numpy_forward import NumpyForward
+
+        key = tuple(t._version for t in self.net.state_dict(keep_vars=True).values())
+        if getattr(self, "_np_key", None) != key:
+            self._np_forward, self._np_key = NumpyForward(self.net), key
+        return self._np_forward
 
     def act_observations(self, observations: Mapping[Any, Any], *, deterministic: bool = True,
                          generator: torch.Generator | None = None) -> dict[Any, float]:

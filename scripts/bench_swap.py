@@ -36,9 +36,12 @@ def main() -> int:
     ap.add_argument("--out", default="runs/bench_swap")
     args = ap.parse_args()
     out = Path(args.out)
+    if (out / "bridge.log").exists():
+        (out / "bridge.log").unlink()  # a previous run's "fleet ready" must not count
     avfleet = str(Path(sys.executable).with_name("avfleet"))
     deadline_s = 0.5
-    fleet = subprocess.Popen([avfleet, "run", "--scenario", "merge2", "--pool", str(args.pool), "--policy",
+    # Three episodes, so the fleet is still stepping when the later swaps arrive.
+    fleet = subprocess.Popen([avfleet, "run", "--scenario", "merge2", "--episodes", "3", "--pool", str(args.pool), "--policy",
                               args.policy, "--domain-id", str(args.domain_id), "--deadline", str(deadline_s),
                               "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -54,25 +57,29 @@ def main() -> int:
             r = subprocess.run([avfleet, "swap", "--policy", policy, "--domain-id", str(args.domain_id)],
                                capture_output=True, text=True)
             requests.append((t, r.returncode))
-            time.sleep(4)
+            time.sleep(2)
         fleet.wait(timeout=600)
     finally:
         if fleet.poll() is None:
             fleet.terminate()
             fleet.wait()
     bridge = json.loads((out / "bridge" / "bridge.json").read_text())
-    timing = {step: (wall, ms) for ep, step, wall, ms in bridge["step_timing"] if ep == 0}
-    swap_steps = {s["during_step"] for s in bridge["swaps"]}
-    normal = [ms for step, (_, ms) in timing.items() if step not in swap_steps]
+    # Swaps happen within one episode each (step numbers restart per episode): key on the wall clock.
+    timing = {(ep, step): (wall, ms) for ep, step, wall, ms in bridge["step_timing"]}
+    swap_keys = set()
+    for s in bridge["swaps"]:
+        s["episode"] = max((ep for (ep, st), (wall, _) in timing.items() if wall <= s["requested_wall"]), default=0)
+        swap_keys.add((s["episode"], s["during_step"]))
+    normal = [ms for key, (_, ms) in timing.items() if key not in swap_keys]
     print(f"merge2, pool {args.pool}, lockstep deadline {deadline_s * 1e3:.0f} ms; "
           f"normal step collect time: median {statistics.median(normal):.1f} ms, max {max(normal):.1f} ms")
     print("times to the first step driven by the new policy: from the `avfleet swap` call (includes that")
     print("process starting ROS and discovering the fleet), and from the bridge receiving the request")
     print(f"{'swap':<6}{'ok':<5}{'load ms':>9}{'from call ms':>14}{'from bridge ms':>16}{'swap step collect ms':>22}")
     for i, (s, (t_req, code)) in enumerate(zip(bridge["swaps"], requests)):
-        first_new = timing.get(s["at_step"], (float("nan"),))[0]
+        first_new = timing.get((s["episode"], s["at_step"]), (float("nan"),))[0]
         print(f"{i:<6}{str(code == 0):<5}{s['load_ms']:>9.1f}{(first_new - t_req) * 1e3:>14.1f}"
-              f"{(first_new - s['requested_wall']) * 1e3:>16.1f}{timing[s['during_step']][1]:>22.1f}")
+              f"{(first_new - s['requested_wall']) * 1e3:>16.1f}{timing[(s['episode'], s['during_step'])][1]:>22.1f}")
     slowest = max(ms for _, ms in timing.values())
     print(f"slowest step overall: {slowest:.1f} ms ({'under' if slowest < deadline_s * 1e3 else 'OVER'} the deadline)")
     return 0

@@ -75,7 +75,8 @@ def main() -> int:
             ax.axhline(float(baselines[panel]), color="grey", ls="--", label="IDM baseline")
         ax.set_title(panel)
         ax.set_xlabel("training steps")
-        ax.set_ylabel(args.metric.replace("_", " "))
+        unit = " (m/s)" if args.metric == "mean_speed" else ""
+        ax.set_ylabel(f"{args.metric.replace('_', ' ')}{unit}, training episodes")
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()

@@ -1,10 +1,11 @@
 """Learning curves (the paper's figure 1a/1c): mean and 95% CI over seeds, one line per setting.
 
-    .venv/bin/python scripts/plot_learning_curves.py --runs runs/train --out docs/figures/learning_curves.png \\
-        [--groups merge0_attention,merge0_mlp,merge2_attention,merge2_mlp] [--metric mean_speed]
+    .venv/bin/python scripts/plot_learning_curves.py --out docs/figures/learning_curves.png \\
+        [--runs checkpoints/training_logs | runs/train] [--groups merge0_attention,...] [--metric mean_speed]
 
-A run folder ``<group>_s<seed>`` holds the trainer's ``progress.csv``; every group gets one panel
-per scenario prefix (``merge0``, ``merge2``) with one line per group. Seeds are aligned on the
+Reads the trainer's ``progress.csv`` of every run ``<group>_s<seed>``: a run folder holding one
+(``runs/train/<run>/progress.csv``) or a copy named ``<run>.progress.csv`` (the committed logs of
+the bundled checkpoints). One panel per scenario prefix (``merge0``, ``merge2``), one line per group. Seeds are aligned on the
 iteration; the CI is Student-t over the seeds that reached it.
 """
 
@@ -27,17 +28,18 @@ from avfleet.report import mean_ci95  # noqa: E402
 def load(runs: Path, groups: list[str], metric: str) -> dict[str, list[list[tuple[int, float]]]]:
     curves: dict[str, list] = defaultdict(list)
     for d in sorted(runs.iterdir()):
-        m = re.fullmatch(r"(.+)_s(\d+)", d.name)
-        if not m or m.group(1) not in groups or not (d / "progress.csv").exists():
+        name, csv_path = (d.name, d / "progress.csv") if d.is_dir() else (d.name.removesuffix(".progress.csv"), d)
+        m = re.fullmatch(r"(.+)_s(\d+)", name)
+        if not m or m.group(1) not in groups or not csv_path.exists():
             continue
-        rows = list(csv.DictReader(open(d / "progress.csv")))
+        rows = list(csv.DictReader(open(csv_path)))
         curves[m.group(1)].append([(int(r["timesteps"]), float(r[metric])) for r in rows])
     return curves
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", default="runs/train")
+    ap.add_argument("--runs", default="checkpoints/training_logs")
     ap.add_argument("--groups", default="merge0_attention,merge0_mlp,merge2_attention,merge2_mlp")
     ap.add_argument("--metric", default="mean_speed", help="a progress.csv column (default mean_speed)")
     ap.add_argument("--baseline", action="append", default=[], metavar="SCENARIO=VALUE",

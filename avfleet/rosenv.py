@@ -121,15 +121,35 @@ def child_env(**overrides: str) -> dict[str, str]:
     return env
 
 
-def clean_shm() -> None:
+def clean_shm(shm_dir: str = "/dev/shm") -> None:
     """Remove Fast DDS shared-memory files whose owners are gone (live ones are untouched).
 
-    A participant killed with SIGKILL leaves its /dev/shm/fastrtps_* segments behind."""
+    A participant killed with SIGKILL leaves its /dev/shm/fastrtps_* files behind. `fastdds shm
+    clean` removes the segments and ports that still have their lock file; port files it leaves
+    without one are removed here when no process has them mapped."""
     import subprocess
+    import time
 
     fastdds = Path(sys.executable).with_name("fastdds")
     subprocess.run([str(fastdds), "shm", "clean"], stdout=subprocess.DEVNULL,
                    stderr=subprocess.DEVNULL, check=False, timeout=30)
+    root = Path(shm_dir)
+    orphans = [f for f in root.glob("fastrtps_port*")
+               if not f.name.endswith("_el") and not (root / f"{f.name}_el").exists()
+               and time.time() - f.stat().st_mtime > 2]
+    if not orphans:
+        return
+    mapped = set()
+    for maps in Path("/proc").glob("[0-9]*/maps"):
+        try:
+            mapped.update(line.rsplit(" ", 1)[-1].strip() for line in maps.read_text().splitlines()
+                          if "fastrtps" in line)
+        except OSError:
+            continue
+    for f in orphans:
+        if str(f) not in mapped:
+            for path in (f, root / f"sem.{f.name}_mutex"):
+                path.unlink(missing_ok=True)
 
 
 def init(args: list[str] | None = None, **prepare_kwargs):

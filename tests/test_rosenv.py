@@ -101,3 +101,15 @@ def test_a_ros_process_binds_only_loopback(spawn):
             socks = _udp_sockets(echo.pid)
     assert socks, "the echo process opened no UDP socket"
     assert {addr for addr, _ in socks} == {"0100007F"}, f"non-loopback sockets: {socks}"
+
+
+def test_clean_shm_removes_only_unlocked_unmapped_old_port_files(tmp_path):
+    old = time.time() - 60
+    files = {n: tmp_path / n for n in ("fastrtps_port999", "sem.fastrtps_port999_mutex",
+                                       "fastrtps_port998", "fastrtps_port998_el", "fastrtps_port997")}
+    for name, f in files.items():
+        f.write_bytes(b"x")
+        if name != "fastrtps_port997":  # 997 was just created: maybe a participant starting up
+            os.utime(f, (old, old))
+    rosenv.clean_shm(str(tmp_path))
+    assert {f.name for f in tmp_path.iterdir()} == {"fastrtps_port998", "fastrtps_port998_el", "fastrtps_port997"}

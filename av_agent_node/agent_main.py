@@ -102,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
         if args.stats:
             from avfleet.report import write_json
 
-            write_json(args.stats, {str(c.slot): {"offered": c.offered, "delivered": c.delivered}
+            write_json(args.stats, {str(c.slot): {"offered": c.link_totals.offered,
+                                                      "delivered": c.link_totals.delivered}
                                     for c in controllers})
         executor.shutdown()
         for node in nodes:

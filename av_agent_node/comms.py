@@ -167,6 +167,10 @@ class LinkStats:
     def ratio(self) -> float | None:
         return self.delivered / self.offered if self.offered else None
 
+    def add(self, other: "LinkStats") -> None:
+        self.offered += other.offered
+        self.delivered += other.delivered
+
 
 @dataclass
 class _Copy:
@@ -221,9 +225,12 @@ class Receiver:
                 out[sender] = copy.item
         return out
 
-    def delivered_ratio(self) -> float | None:
-        offered = sum(s.offered for s in self.stats.values())
-        return sum(s.delivered for s in self.stats.values()) / offered if offered else None
+    def totals(self) -> LinkStats:
+        """All links of this receiver together."""
+        total = LinkStats()
+        for s in self.stats.values():
+            total.add(s)
+        return total
 
 
 def parse_comm(spec: str | None, **overrides) -> CommConfig:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from av_agent_node.comms import CommConfig
+from av_agent_node.comms import CommConfig, LinkStats
 from av_agent_node.controller import Heard, VehicleController
 from avfleet import topics
 
@@ -50,8 +50,7 @@ class ControllerNode:
         # the staged policy drives from step ``at_step`` (-1: the next step this node answers).
         self._loader = loader
         self._pending: tuple[object, int] | None = None
-        self.offered = 0    # neighbour messages over all the vehicles this slot drove
-        self.delivered = 0  # ... that the communication model let through
+        self.link_totals = LinkStats()  # neighbour messages over all the vehicles this slot drove
         qos = topics.reliable()
         self.cmd_pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(slot), qos)
         node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
@@ -176,16 +175,14 @@ class ControllerNode:
         """Log the finished vehicle's delivered ratio per link and add it to the slot's totals."""
         if self._vehicle is None:
             return
-        stats = self._vehicle.receiver.stats
-        offered = sum(s.offered for s in stats.values())
-        delivered = sum(s.delivered for s in stats.values())
-        self.offered += offered
-        self.delivered += delivered
-        if offered:
-            links = ", ".join(f"{k} {v.ratio:.2f}" for k, v in sorted(stats.items()))
+        receiver = self._vehicle.receiver
+        total = receiver.totals()
+        self.link_totals.add(total)
+        if total.offered:
+            links = ", ".join(f"{k} {v.ratio:.2f}" for k, v in sorted(receiver.stats.items()))
             self.node.get_logger().info(
-                f"{self._vehicle.vehicle_id}: delivered {delivered}/{offered} "
-                f"({delivered / offered:.3f}); per link: {links}")
+                f"{self._vehicle.vehicle_id}: delivered {total.delivered}/{total.offered} "
+                f"({total.ratio:.3f}); per link: {links}")
         self._vehicle = None
         self._binding = None
 

@@ -40,12 +40,6 @@ class SlotPool:
                 self.bound[slot] = vid
         self.bound = dict(sorted(self.bound.items()))
 
-    def slot_of(self, vehicle_id: str) -> int | None:
-        for s, v in self.bound.items():
-            if v == vehicle_id:
-                return s
-        return None
-
     def reset(self) -> None:
         self.bound.clear()
         self.unbound.clear()

@@ -19,7 +19,6 @@ def test_slots_bind_for_life_and_free_on_exit():
     pool.update(["d", "b", "c"])  # order changes never rebind
     assert pool.bound == {0: "c", 1: "b"}
     assert pool.ever_unbound == {"c", "d"}
-    assert pool.slot_of("b") == 1 and pool.slot_of("zz") is None
     pool.reset()
     assert pool.bound == {} and pool.ever_unbound == set()
 
@@ -104,7 +103,7 @@ def test_range_limit_drops_exactly_the_far_links():
         rx.offer(who, 0, who, d)
     assert set(rx.heard(0)) == {"near", "edge"}
     assert rx.stats["far"].offered == 1 and rx.stats["far"].delivered == 0
-    assert rx.delivered_ratio() == pytest.approx(2 / 3)
+    assert rx.totals().ratio == pytest.approx(2 / 3)
 
 
 def test_delay_delivers_exactly_k_steps_late():

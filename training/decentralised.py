@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from av_agent_node.comms import CommConfig
+from av_agent_node.comms import CommConfig, LinkStats
 from av_agent_node.controller import Heard, VehicleController
 from sumo_bridge_node.slots import SlotPool
 
@@ -25,7 +25,7 @@ def run_episode(sim, policy, *, pool: int, comm: CommConfig, seed: int, episode:
     slots = SlotPool(pool)
     controllers: dict[int, VehicleController] = {}
     applied = 0
-    offered = delivered = 0
+    links = LinkStats()
     done = False
     while not done:
         step = sim.step_index
@@ -38,7 +38,7 @@ def run_episode(sim, policy, *, pool: int, comm: CommConfig, seed: int, episode:
             ctrl = controllers.get(slot)
             if ctrl is None or ctrl.vehicle_id != vid:
                 if ctrl is not None:
-                    offered, delivered = _add_stats(ctrl, offered, delivered)
+                    links.add(ctrl.receiver.totals())
                 ctrl = controllers[slot] = VehicleController(policy, comm, vid, episode)
             decision = ctrl.decide(step, heard[vid], heard.values())
             if decision.accel is not None:
@@ -48,12 +48,7 @@ def run_episode(sim, policy, *, pool: int, comm: CommConfig, seed: int, episode:
         if on_step:
             on_step(step)
     for ctrl in controllers.values():
-        offered, delivered = _add_stats(ctrl, offered, delivered)
+        links.add(ctrl.receiver.totals())
     return {"episode": episode, "seed": seed, **sim.metrics().to_dict(),
             "commands_applied": applied, "avs_uncontrolled": len(slots.ever_unbound),
-            "delivered_ratio": delivered / offered if offered else None}
-
-
-def _add_stats(ctrl: VehicleController, offered: int, delivered: int) -> tuple[int, int]:
-    stats = ctrl.receiver.stats.values()
-    return offered + sum(s.offered for s in stats), delivered + sum(s.delivered for s in stats)
+            "delivered_ratio": links.ratio}

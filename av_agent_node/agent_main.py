@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     nodes, controllers = [], []
     for slot in args.slot:
         node = rclpy.create_node(f"av_controller_{slot}", context=context)
-        controllers.append(ControllerNode(node, slot, args.pool, policy, comm, args.gather_timeout,
+        controllers.append(ControllerNode(node, executor, slot, args.pool, policy, comm, args.gather_timeout,
                                           policy_path=args.policy, loader=load_for_node))
         executor.add_node(node)
         nodes.append(node)
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
                                                       "delivered": c.link_totals.delivered}
                                     for c in controllers})
         executor.shutdown()
-        for node in nodes:
+        for node in nodes + [c.listen.node for c in controllers]:
             node.destroy_node()
         context.try_shutdown()
     return 0

@@ -6,6 +6,13 @@ neighbours the roster says are on the road, up to a gather timeout, then compute
 acceleration through ``VehicleController`` and publishes it, stamped with the episode, the step,
 the policy hash and how many neighbours it used. Rebinding to another vehicle (or a new episode)
 starts a fresh ``VehicleController``: no state leaks from one vehicle to the next.
+
+A slot with no vehicle bound listens only to its own observation topic: the roster and the
+neighbours' topics are subscribed on a second node (``SwitchedNode``) that is on the executor only
+while the slot is bound. Switched off, their messages wait in DDS and never reach Python. Most of
+a pool is idle at any time, and idle controllers taking every message cost the fleet more CPU
+than the bound ones did. The slot's own observation says it is bound; switching on then hands
+over what waited, of which only the current step's messages are kept (older steps are answered).
 """
 
 from __future__ import annotations
@@ -20,6 +27,36 @@ from av_agent_node.controller import Heard, VehicleController
 from avfleet import topics
 
 
+class SwitchedNode:
+    """A node whose subscriptions reach Python only while it is switched on (on the executor).
+
+    Switched off, messages wait in DDS, up to each subscription's depth, at no Python cost.
+    """
+
+    def __init__(self, node, executor):
+        self.node, self.executor = node, executor
+        self.on = False
+
+    def switch(self, on: bool) -> None:
+        if on == self.on:
+            return
+        self.on = on
+        if not on:
+            self.executor.remove_node(self.node)
+            return
+        self.executor.add_node(self.node)
+        # A message that arrived just before the last switch-off had its event dropped with it,
+        # and DDS counts it as notified, so switching on announces only newer ones: take what
+        # each subscription holds now (the executor's own events then find nothing left).
+        for sub in self.node.subscriptions:
+            while True:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is None:
+                    break
+                sub.callback(taken[0])
+
+
 @dataclass
 class _StepBuffer:
     own: object | None = None              # this slot's Observation
@@ -31,12 +68,13 @@ class _StepBuffer:
 class ControllerNode:
     """One slot's controller logic on an rclpy node (several may share a process and executor)."""
 
-    def __init__(self, node, slot: int, pool: int, policy, comm: CommConfig,
+    def __init__(self, node, executor, slot: int, pool: int, policy, comm: CommConfig,
                  gather_timeout_s: float = 0.2, policy_path: str = "", loader=None):
         import av_msgs.msg
         import av_msgs.srv
+        import rclpy
 
-        self.node, self.slot, self.pool = node, slot, pool
+        self.node, self.executor, self.slot, self.pool = node, executor, slot, pool
         self.policy = policy
         self.comm = comm
         self.gather_timeout_s = gather_timeout_s
@@ -53,10 +91,15 @@ class ControllerNode:
         self.link_totals = LinkStats()  # neighbour messages over all the vehicles this slot drove
         qos = topics.reliable()
         self.cmd_pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(slot), qos)
-        node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
+        node.create_subscription(av_msgs.msg.Observation, topics.observation(slot),
+                                 lambda m: self._on_observation(slot, m), qos)
+        self.listen = SwitchedNode(rclpy.create_node(f"{node.get_name()}_listen", context=node.context), executor)
+        self.listen.node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
         for s in range(pool):
-            node.create_subscription(av_msgs.msg.Observation, topics.observation(s),
-                                     lambda m, s=s: self._on_observation(s, m), qos)
+            if s != slot:
+                self.listen.node.create_subscription(av_msgs.msg.Observation, topics.observation(s),
+                                                     lambda m, s=s: self._on_observation(s, m), qos)
+        self._own_step: tuple[int, int] = (-1, -1)  # newest step of an own observation
         node.declare_parameter("policy_path", policy_path)
         node.add_on_set_parameters_callback(self._on_set_parameters)
         node.create_service(av_msgs.srv.LoadPolicy, topics.controller_load_policy(slot), self._on_load_policy)
@@ -128,6 +171,8 @@ class ControllerNode:
             # No vehicle for this slot at this step: nothing to answer, nothing to keep.
             self._last_acted = key
             self._buffers = {k: b for k, b in self._buffers.items() if k > key}
+            if key >= self._own_step:  # not an older roster left in DDS while detached
+                self.listen.switch(False)
             return
         buf.expected = bound - {self.slot}
         self._try_act(key, buf)
@@ -140,6 +185,10 @@ class ControllerNode:
         if slot == self.slot:
             buf.own = msg
             buf.deadline = time.perf_counter() + self.gather_timeout_s
+            self._own_step = key
+            self.listen.switch(True)
+            if key <= self._last_acted:
+                return  # the messages taken on attaching completed the step
         else:
             buf.others[slot] = msg
         self._try_act(key, buf)

@@ -1,0 +1,81 @@
+"""SwitchedNode: an idle controller's subscriptions stay off the executor without losing messages.
+
+Real rclpy and Fast DDS in this process, on the test's own domain.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from avfleet import rosenv, topics
+
+
+@pytest.fixture
+def ros(ros_env):
+    import rclpy
+    from rclpy.experimental.events_executor import EventsExecutor
+    from std_msgs.msg import Int64
+
+    from av_agent_node.node import SwitchedNode
+
+    context = rosenv.init()
+    executor = EventsExecutor(context=context)
+    talker = rclpy.create_node("talker", context=context)
+    data = talker.create_publisher(Int64, "/switched/data", topics.reliable())
+    trigger = talker.create_publisher(Int64, "/switched/trigger", topics.reliable())
+    main = rclpy.create_node("main", context=context)
+    switched = SwitchedNode(rclpy.create_node("listener", context=context), executor)
+    got: list[int] = []
+    switched.node.create_subscription(Int64, "/switched/data", lambda m: got.append(m.data), topics.reliable())
+    executor.add_node(talker)
+    executor.add_node(main)
+    switched.switch(True)
+
+    def spin(seconds=0.2):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.01)
+
+    deadline = time.monotonic() + 10
+    while data.get_subscription_count() < 1 and time.monotonic() < deadline:
+        spin(0.05)
+    yield type("Ros", (), dict(Int64=Int64, data=data, trigger=trigger, main=main, switched=switched,
+                                got=got, spin=staticmethod(spin)))
+    executor.shutdown()
+    for n in (talker, main, switched.node):
+        n.destroy_node()
+    context.try_shutdown()
+
+
+def test_messages_wait_while_off_and_arrive_once_switched_on(ros):
+    ros.data.publish(ros.Int64(data=1))
+    ros.spin()
+    assert ros.got == [1]
+    ros.switched.switch(False)
+    ros.data.publish(ros.Int64(data=2))
+    ros.data.publish(ros.Int64(data=3))
+    ros.spin()
+    assert ros.got == [1], "a switched-off node must not run its callbacks"
+    ros.switched.switch(True)
+    ros.spin()
+    assert ros.got == [1, 2, 3]
+
+
+def test_a_message_whose_event_was_dropped_by_switching_off_is_not_lost(ros):
+    # Switch off from inside a callback, as a controller does on the roster, then let a message
+    # arrive before the executor applies the removal: its event is dropped with the node.
+    def on_trigger(_msg):
+        ros.switched.switch(False)
+        ros.data.publish(ros.Int64(data=7))
+        time.sleep(0.05)
+
+    ros.main.create_subscription(ros.Int64, "/switched/trigger", on_trigger, topics.reliable())
+    ros.spin(0.5)  # discovery of the trigger topic
+    ros.trigger.publish(ros.Int64(data=0))
+    ros.spin()
+    assert ros.got == []
+    ros.switched.switch(True)
+    ros.spin()
+    assert ros.got == [7], "switching on must deliver what DDS held, exactly once"

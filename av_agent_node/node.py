@@ -73,6 +73,7 @@ class ControllerNode:
         import av_msgs.msg
         import av_msgs.srv
         import rclpy
+        from rclpy.parameter import Parameter
 
         self.node, self.executor, self.slot, self.pool = node, executor, slot, pool
         self.policy = policy
@@ -93,7 +94,12 @@ class ControllerNode:
         self.cmd_pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(slot), qos)
         node.create_subscription(av_msgs.msg.Observation, topics.observation(slot),
                                  lambda m: self._on_observation(slot, m), qos)
-        self.listen = SwitchedNode(rclpy.create_node(f"{node.get_name()}_listen", context=node.context), executor)
+        # Only subscriptions: without the parameter, rosout and type-description endpoints that every
+        # node has, it adds nothing else for the fleet's discovery to exchange.
+        listen_node = rclpy.create_node(
+            f"{node.get_name()}_listen", context=node.context, enable_rosout=False, start_parameter_services=False,
+            parameter_overrides=[Parameter("start_type_description_service", value=False)])
+        self.listen = SwitchedNode(listen_node, executor)
         self.listen.node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
         for s in range(pool):
             if s != slot:

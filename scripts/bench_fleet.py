@@ -1,6 +1,6 @@
 """Benchmark: a full merge2 episode through the ROS fleet against the in-process fleet.
 
-    .venv/bin/python scripts/bench_fleet.py [--policy CKPT] [--seed 0] [--pool 20] [--out runs/bench_fleet]
+    .venv/bin/python scripts/bench_fleet.py [--policy CKPT] [--seed 0] [--pool 20[,8,...]] [--out runs/bench_fleet]
 
 Runs, in this order and on the same seed and checkpoint: the in-process decentralised episode
 (`training.decentralised`, what `avfleet eval` does), then `avfleet run` in lockstep in processes
@@ -44,38 +44,41 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policy", default=str(DEFAULT_POLICY))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--pool", type=int, default=20)
+    ap.add_argument("--pool", default="20", help="controller slots; a comma list benchmarks each (e.g. 20,8)")
     ap.add_argument("--domain-id", type=int, default=61)
     ap.add_argument("--out", default="runs/bench_fleet")
     args = ap.parse_args()
     out = Path(args.out)
     avfleet = Path(sys.executable).with_name("avfleet")
 
-    r = subprocess.run([sys.executable, "-c", INPROCESS, args.policy, str(args.seed), str(args.pool)],
-                       capture_output=True, text=True, check=True)
-    ref = json.loads(r.stdout.strip().splitlines()[-1])
-    rows = [("in-process", ref["wall_s"], 1.0, None, None, None, True)]
-    for mode in ("processes", "threads"):
-        t0 = time.perf_counter()
-        subprocess.run([str(avfleet), "run", "--scenario", "merge2", "--mode", mode, "--pool", str(args.pool),
-                        "--seed", str(args.seed), "--policy", args.policy, "--domain-id", str(args.domain_id),
-                        "--out", str(out / mode)], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        total = time.perf_counter() - t0
-        res = json.loads((out / mode / "results.json").read_text())
-        (ep,) = res["episodes"]
-        same = all(ep[k] == ref[k] for k in ("mean_speed", "outflow_veh_per_hour", "return"))
-        lat = res["control_latency_ms"]
-        rows.append((f"ros {mode}", res["wall_s"], res["wall_s"] / ref["wall_s"], lat["p50"], lat["p99"],
-                     res["fleet_ready_s"], same))
-        print(f"  ({mode}: {total:.1f} s including start-up and shutdown)", file=sys.stderr)
+    rows = []
+    for pool in (int(p) for p in args.pool.split(",")):
+        r = subprocess.run([sys.executable, "-c", INPROCESS, args.policy, str(args.seed), str(pool)],
+                           capture_output=True, text=True, check=True)
+        ref = json.loads(r.stdout.strip().splitlines()[-1])
+        rows.append((f"in-process {pool}", ref["wall_s"], 1.0, None, None, None, True))
+        for mode in ("processes", "threads"):
+            t0 = time.perf_counter()
+            run_out = out / f"{mode}_pool{pool}"
+            subprocess.run([str(avfleet), "run", "--scenario", "merge2", "--mode", mode, "--pool", str(pool),
+                            "--seed", str(args.seed), "--policy", args.policy, "--domain-id", str(args.domain_id),
+                            "--out", str(run_out)], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            total = time.perf_counter() - t0
+            res = json.loads((run_out / "results.json").read_text())
+            (ep,) = res["episodes"]
+            same = all(ep[k] == ref[k] for k in ("mean_speed", "outflow_veh_per_hour", "return"))
+            lat = res["control_latency_ms"]
+            rows.append((f"{mode} {pool}", res["wall_s"], res["wall_s"] / ref["wall_s"], lat["p50"], lat["p99"],
+                         res["fleet_ready_s"], same))
+            print(f"  ({mode}, pool {pool}: {total:.1f} s including start-up and shutdown)", file=sys.stderr)
 
-    print(f"merge2, seed {args.seed}, pool {args.pool}, policy {args.policy}")
+    print(f"merge2, seed {args.seed}, policy {args.policy} (run, pool)")
     print(f"{'run':<14}{'episode s':>10}{'x in-proc':>10}{'p50 ms':>9}{'p99 ms':>9}{'ready s':>9}  same metrics")
     for name, wall, ratio, p50, p99, ready, same in rows:
         f = lambda v: "" if v is None else f"{v:.2f}"  # noqa: E731
         print(f"{name:<14}{wall:>10.2f}{ratio:>10.2f}{f(p50):>9}{f(p99):>9}{f(ready):>9}  {same}")
-    print(f"in-process: mean speed {ref['mean_speed']:.3f} m/s, outflow {ref['outflow_veh_per_hour']:.0f} veh/h, "
-          f"return {ref['return']:.2f}")
+    print(f"in-process (last pool): mean speed {ref['mean_speed']:.3f} m/s, "
+          f"outflow {ref['outflow_veh_per_hour']:.0f} veh/h, return {ref['return']:.2f}")
     return 0
 
 

@@ -127,11 +127,7 @@ def run(args: argparse.Namespace) -> int:
     logs = []
     t_launch = time.perf_counter()
     try:
-        server = processes.CliForkServer()
-        for slots in groups:
-            agents[slots] = server.start(["agent", "--slot", slots, *agent_args,
-                                          "--stats", str(out / f"agent_{slots}_links.json")],
-                                         out / f"agent_{slots}.log")
+        # The bridge first: its start-up (SUMO) overlaps the fork server's imports (torch).
         bridge_log = open(out / "bridge.log", "w")
         logs.append(bridge_log)
         bridge = processes.start_python(
@@ -141,6 +137,11 @@ def run(args: argparse.Namespace) -> int:
              "--ready-timeout", str(args.ready_timeout),
              *_passthrough(args, ["horizon", "sync", "deadline", "real-time-factor"])],
             env=env, stdout=subprocess.PIPE, stderr=bridge_log)
+        server = processes.CliForkServer()
+        for slots in groups:
+            agents[slots] = server.start(["agent", "--slot", slots, *agent_args,
+                                          "--stats", str(out / f"agent_{slots}_links.json")],
+                                         out / f"agent_{slots}.log")
         report.write_json(out / "pids.json", {"agents": {k: p.pid for k, p in agents.items()},
                                               "bridge": bridge.pid})
 

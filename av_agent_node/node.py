@@ -202,8 +202,14 @@ class ControllerNode:
     def _try_act(self, key, buf: _StepBuffer, timed_out: bool = False) -> None:
         if buf.own is None:
             return
-        if not timed_out and (buf.expected is None or not buf.expected <= buf.others.keys()):
+        complete = buf.expected is not None and buf.expected <= buf.others.keys()
+        if not (complete or timed_out):
             return
+        if not complete:
+            missing = "the roster" if buf.expected is None else f"slots {sorted(buf.expected - buf.others.keys())}"
+            self.node.get_logger().warning(
+                f"episode {key[0]} step {key[1]}: acting after the {self.gather_timeout_s:g} s gather timeout "
+                f"without {missing}")
         self._act(key, buf)
 
     def check_deadlines(self, now: float) -> float | None:

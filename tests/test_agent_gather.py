@@ -1,0 +1,61 @@
+"""One controller process against a hand-driven bridge: it waits for the neighbours the roster
+lists, but only up to its gather timeout, then acts on what it heard and says what was missing."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from fleet_util import make_policy
+from rosutil import ros_node, spin_until
+
+pytestmark = pytest.mark.ros
+
+GATHER_S = 0.4
+
+
+def test_agent_acts_after_the_gather_timeout_without_a_lost_neighbour(spawn, tmp_path):
+    import av_msgs.msg
+
+    from avfleet import topics
+    from sumo_bridge_node.scenario import FEATURE_NAMES
+
+    policy = make_policy(tmp_path / "policy")
+    agent = spawn("avfleet.cli", "agent", "--slot", "0", "--pool", "2", "--policy", str(policy),
+                  "--gather-timeout", str(GATHER_S), name="agent")
+    m = av_msgs.msg
+    with ros_node("fake_bridge") as (node, executor):
+        qos = topics.reliable()
+        roster = node.create_publisher(m.FleetRoster, topics.ROSTER, qos)
+        obs = [node.create_publisher(m.Observation, topics.observation(s), qos) for s in range(2)]
+        cmds = []
+        node.create_subscription(m.AccelCmd, topics.accel_cmd(0), lambda c: cmds.append((time.monotonic(), c)), qos)
+        spin_until(executor, lambda: all(p.get_subscription_count() >= 1 for p in [roster, *obs])
+                   and node.count_publishers(topics.accel_cmd(0)) >= 1, 60, f"the agent ({agent.log_path})")
+
+        def observation(slot, step, position):
+            return m.Observation(episode=0, step=step, vehicle_id=f"rl_{slot}", slot=slot, position=position,
+                                 speed=10.0, edge_id="inflow_highway", lane_index=0,
+                                 features=[0.5] * len(FEATURE_NAMES), feature_names=list(FEATURE_NAMES))
+
+        def publish_step(step, slots):
+            roster.publish(m.FleetRoster(episode=0, step=step, entries=[
+                m.RosterEntry(slot=s, vehicle_id=f"rl_{s}") for s in (0, 1)]))
+            for s in slots:
+                obs[s].publish(observation(s, step, 300.0 - 20 * s))
+            sent = time.monotonic()
+            spin_until(executor, lambda: len(cmds) > step, 10, f"the command for step {step}")
+            return cmds[step][0] - sent, cmds[step][1]
+
+        # step 0: slot 1's observation is lost on the way
+        waited, cmd = publish_step(0, slots=[0])
+        assert waited >= GATHER_S * 0.9
+        assert (cmd.step, cmd.neighbours_used) == (0, 0)
+        # step 1: everyone is heard, so no waiting for the timeout
+        waited, cmd = publish_step(1, slots=[0, 1])
+        assert waited < GATHER_S
+        assert (cmd.step, cmd.neighbours_used) == (1, 1)
+    log = agent.log_path.read_text()
+    assert "episode 0 step 0: acting after the 0.4 s gather timeout without slots [1]" in log
+    assert "step 1: acting after" not in log

@@ -21,13 +21,17 @@ def policies(tmp_path_factory):
     return make_policy(d / "old", seed=1), make_policy(d / "new", seed=2)
 
 
-def _fleet(spawn, tmp_path, policy, horizon=200):
-    """A small fleet paced at 10x real time, so that it is still running while the test swaps."""
+def _fleet(spawn, tmp_path, policy, horizon=150):
+    """A small fleet paced at 5x real time, so that it is still running while the test swaps.
+
+    Free-run counts a command that misses its 200 ms tick as missing: at 10x (100 ms ticks) a
+    machine busy with other work made the refused-swap test miss a few steps that had nothing to
+    do with the swap."""
     for k in range(POOL):
         spawn("avfleet.cli", "agent", "--slot", str(k), "--pool", str(POOL), "--policy", str(policy),
               name=f"agent{k}")
     bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", str(horizon),
-                   "--pool", str(POOL), "--sync", "free-run", "--real-time-factor", "10",
+                   "--pool", str(POOL), "--sync", "free-run", "--real-time-factor", "5",
                    "--out", str(tmp_path / "bridge"), "--progress", name="bridge")
     _wait_for(bridge.log_path, "progress 0 20\n", 90, bridge)
     return bridge

@@ -75,7 +75,7 @@ class ControllerNode:
         import rclpy
         from rclpy.parameter import Parameter
 
-        self.node, self.executor, self.slot, self.pool = node, executor, slot, pool
+        self.node, self.slot, self.pool = node, slot, pool
         self.policy = policy
         self.comm = comm
         self.gather_timeout_s = gather_timeout_s

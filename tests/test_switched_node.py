@@ -6,6 +6,7 @@ Real rclpy and Fast DDS in this process, on the test's own domain.
 from __future__ import annotations
 
 import time
+from types import SimpleNamespace
 
 import pytest
 
@@ -41,8 +42,8 @@ def ros(ros_env):
     deadline = time.monotonic() + 10
     while data.get_subscription_count() < 1 and time.monotonic() < deadline:
         spin(0.05)
-    yield type("Ros", (), dict(Int64=Int64, data=data, trigger=trigger, main=main, switched=switched,
-                                got=got, spin=staticmethod(spin)))
+    yield SimpleNamespace(Int64=Int64, data=data, trigger=trigger, main=main, switched=switched, got=got,
+                          spin=spin)
     executor.shutdown()
     for n in (talker, main, switched.node):
         n.destroy_node()

@@ -3,17 +3,21 @@
 # Sequential (each run uses both cores through 2 rollout workers), resumable: rerunning the script
 # resumes an interrupted run from its last finished iteration and skips finished ones; rerunning it
 # with a larger TIMESTEPS extends every run from where it stopped (the same run, continued).
-#   scripts/train_queue.sh [TIMESTEPS [DROPOUT_TIMESTEPS]]   logs in runs/train/<name>/train.log
+#   [THREADS=2] scripts/train_queue.sh [TIMESTEPS [DROPOUT_TIMESTEPS]]   logs in runs/train/<name>/train.log
 # TIMESTEPS (default 300000) is the budget of issue 4's attention/MLP runs, DROPOUT_TIMESTEPS
-# (default 300000) that of issue 6's edge-dropout runs, so one set can be extended alone.
+# (default 300000) that of issue 6's edge-dropout runs, so one set can be extended alone;
+# MERGE0_STEPS=N gives issue 4's merge0 pair a budget of its own (each pair shares one budget).
 set -u
 cd "$(dirname "$0")/.."
 ISSUE4_STEPS=${1:-300000}
 ISSUE6_STEPS=${2:-300000}
+declare -A PAIR_STEPS=([merge2]=$ISSUE4_STEPS [merge0]=${MERGE0_STEPS:-$ISSUE4_STEPS})
 AVFLEET=.venv/bin/avfleet
-# The PPO update works on small tensors: OpenMP threads only spin-wait for each other (5x slower
-# on this 2-core machine when anything else runs).
-export OMP_NUM_THREADS=1
+# Torch threads for the PPO update (the rollout workers are idle meanwhile). 2 makes the update
+# about 1.45x faster on an otherwise idle 2-core machine, but OpenMP's spin-waiting makes it
+# several times slower than 1 as soon as anything else runs: THREADS=2 only on a machine of its own.
+THREADS=${THREADS:-1}
+export OMP_NUM_THREADS=$THREADS
 
 train() {  # steps, name, then avfleet train options
   local STEPS=$1 name=$2; shift 2
@@ -27,16 +31,18 @@ train() {  # steps, name, then avfleet train options
   local resume=()
   [[ -f $out/trainer_state.pt ]] && resume=(--resume)
   echo "$(date +%T) train: $name"
-  "$AVFLEET" train --timesteps "$STEPS" --out "$out" --no-progress "${resume[@]}" "$@" >> "$out/train.log" 2>&1 \
+  "$AVFLEET" train --timesteps "$STEPS" --out "$out" --threads "$THREADS" --no-progress "${resume[@]}" "$@" >> "$out/train.log" 2>&1 \
     || echo "$(date +%T) FAILED: $name (see $out/train.log)"
 }
 
-# Issue 4: attention vs MLP, merge2 and merge0, 3 seeds, the same budget for every run.
-for seed in 0 1 2; do
-  train "$ISSUE4_STEPS" "merge2_attention_s$seed" --scenario merge2 --arch attention --seed "$seed"
-  train "$ISSUE4_STEPS" "merge0_attention_s$seed" --scenario merge0 --arch attention --seed "$seed"
-  train "$ISSUE4_STEPS" "merge2_mlp_s$seed" --scenario merge2 --arch mlp --seed "$seed"
-  train "$ISSUE4_STEPS" "merge0_mlp_s$seed" --scenario merge0 --arch mlp --seed "$seed"
+# Issue 4: attention vs MLP, merge2 and merge0, 3 seeds, the same budget for every run
+# (merge2's six first: the default policy comes from there).
+for scenario in merge2 merge0; do
+  for seed in 0 1 2; do
+    for arch in attention mlp; do
+      train "${PAIR_STEPS[$scenario]}" "${scenario}_${arch}_s$seed" --scenario "$scenario" --arch "$arch" --seed "$seed"
+    done
+  done
 done
 # Issue 6 (paper figure 1c): merge2, max_rel_pos 1, trained with edge dropout.
 for seed in 0 1 2; do

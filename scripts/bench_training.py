@@ -10,6 +10,12 @@ Measures, one after the other on this machine:
   train        full PPO iterations with 2 workers: collection + update, steady state (the first
                iteration, which includes torch.compile, is reported separately and not averaged)
 All figures are environment (control) steps per second. The ratios are against raw_1proc.
+
+An untrained policy keeps many more AVs on the road than a trained one (merge2: about 11 against
+5-7), and the update's cost grows with the AV count. ``--from-run runs/train/NAME`` times the
+rollouts and iterations of a copy of that training run instead (its weights, optimiser state and
+settings, resumed in a temporary folder; the run itself is not touched): the throughput of that
+stage of training.
 """
 
 from __future__ import annotations
@@ -57,14 +63,35 @@ def raw_parallel(scenario: str, episodes: int, overrides: dict, procs: int = 2) 
             "steps_per_s_incl_startup": steps / dt}
 
 
-def rollout(scenario: str, arch: str, episodes: int, overrides: dict, workers: int) -> dict:
+def _run_config(run_dir: Path):
+    """The PPOConfig, PolicyConfig and trainer state of a training run folder."""
+    import dataclasses
+    import json
+
+    import torch
+
+    from av_agent_node.policy import PolicyConfig
+    from training.ppo import STATE_FILE, PPOConfig
+
+    saved = json.loads((run_dir / "config.json").read_text())
+    names = {f.name for f in dataclasses.fields(PPOConfig)}
+    state = torch.load(run_dir / STATE_FILE, weights_only=True)
+    return PPOConfig(**{k: v for k, v in saved.items() if k in names}), PolicyConfig.from_dict(saved["policy"]), state
+
+
+def rollout(scenario: str, arch: str, episodes: int, overrides: dict, workers: int, from_run: Path | None) -> dict:
     from av_agent_node.policy import ObservationSpec, PolicyConfig, Policy
     from training.envs import EnvSpec
     from training.rollout import Job, RolloutPool
 
     spec = EnvSpec(scenario, overrides)
     obs = ObservationSpec(spec.feature_names())
-    pol = Policy.create(PolicyConfig(arch=arch, num_rl=spec.num_rl()), obs, seed=0)
+    if from_run is None:
+        pol = Policy.create(PolicyConfig(arch=arch, num_rl=spec.num_rl()), obs, seed=0)
+    else:
+        _, pcfg, state = _run_config(from_run)
+        pol = Policy.create(pcfg, obs, seed=0)
+        pol.net.load_state_dict(state["net"])
     with RolloutPool(spec, pol.config.to_dict(), obs.to_dict(), spec.accel_bounds(), workers=workers) as pool:
         pool.set_weights(pol.net.state_dict())
         pool.run([Job(-1 - k, 5000 + k, k) for k in range(workers)])  # warm-up: workers import and start SUMO
@@ -79,24 +106,37 @@ def rollout(scenario: str, arch: str, episodes: int, overrides: dict, workers: i
 
 
 def train_run(scenario: str, arch: str, iterations: int, episodes: int, overrides: dict, compile_: bool,
-              workers: int, threads: int) -> dict:
+              workers: int, threads: int, from_run: Path | None) -> dict:
     import csv
+    import dataclasses
+    import shutil
 
     from training.envs import EnvSpec
-    from training.ppo import PPOConfig, train
+    from training.ppo import EPISODES_CSV, PROGRESS_CSV, STATE_FILE, PPOConfig, train
 
     horizon = EnvSpec(scenario, overrides).horizon()
     with tempfile.TemporaryDirectory(prefix="avfleet-bench-") as d:
-        cfg = PPOConfig(scenario=scenario, arch=arch, timesteps=iterations * episodes * horizon, seed=0, out=d,
-                        workers=workers, episodes_per_iter=episodes, env_overrides=overrides, progress=False,
-                        compile=compile_, checkpoint_every=10**6, threads=threads)
+        reached = 0
+        if from_run is None:
+            cfg = PPOConfig(scenario=scenario, arch=arch, timesteps=iterations * episodes * horizon, seed=0, out=d,
+                            workers=workers, episodes_per_iter=episodes, env_overrides=overrides, progress=False,
+                            compile=compile_, checkpoint_every=10**6, threads=threads)
+        else:
+            for name in ("config.json", STATE_FILE, PROGRESS_CSV, EPISODES_CSV):
+                shutil.copy2(from_run / name, Path(d) / name)
+            saved, _, state = _run_config(from_run)
+            reached = state["global_step"]
+            cfg = dataclasses.replace(saved, out=d, resume=True, progress=False, compile=compile_, workers=workers,
+                                      threads=threads, checkpoint_every=10**6,
+                                      timesteps=reached + iterations * saved.episodes_per_iter * horizon)
         t = time.perf_counter()
         train(cfg)
         total = time.perf_counter() - t
         with open(Path(d) / "progress.csv", newline="") as f:
-            rows = list(csv.DictReader(f))
+            rows = [r for r in csv.DictReader(f) if int(r["timesteps"]) > reached]
     it = [{k: float(r[k]) for k in ("collect_s", "update_s", "steps_per_s", "collect_steps_per_s")}
-          | {"steps": int(r["timesteps"]) - (int(rows[i - 1]["timesteps"]) if i else 0)} for i, r in enumerate(rows)]
+          | {"steps": int(r["timesteps"]) - (int(rows[i - 1]["timesteps"]) if i else reached)}
+          for i, r in enumerate(rows)]
     steady = it[1:] or it
     steps = sum(r["steps"] for r in steady)
     wall = sum(r["collect_s"] + r["update_s"] for r in steady)
@@ -117,27 +157,40 @@ def main(argv=None) -> int:
     ap.add_argument("--horizon", type=int, default=None)
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--threads", type=int, default=1, help="torch threads for the update (default 1, as avfleet train)")
+    ap.add_argument("--from-run", type=Path, metavar="DIR",
+                    help="time a copy of this training run (its weights and settings; scenario and arch from it)")
     ap.add_argument("--json", metavar="PATH")
     args = ap.parse_args(argv)
     overrides = {} if args.horizon is None else {"horizon": args.horizon}
+    if args.from_run is not None:
+        from training.ppo import STATE_FILE
+
+        if not (args.from_run / STATE_FILE).is_file() or not (args.from_run / "config.json").is_file():
+            ap.error(f"--from-run: {args.from_run} is not a training run folder (no {STATE_FILE} / config.json)")
+        run_cfg, _, _ = _run_config(args.from_run)
+        if args.horizon is not None or run_cfg.env_overrides:
+            ap.error("--from-run takes the run's scenario settings; --horizon does not apply")
+        args.scenario, args.arch, args.episodes_per_iter = run_cfg.scenario, run_cfg.arch, run_cfg.episodes_per_iter
 
     import platform
 
     import torch
 
     res: dict = {"scenario": args.scenario, "arch": args.arch, "workers": args.workers,
+                 "from_run": None if args.from_run is None else str(args.from_run),
                  "compile": not args.no_compile, "threads": args.threads, "episodes_per_iter": args.episodes_per_iter,
                  "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                              "torch": torch.__version__, "loadavg_start": os.getloadavg()}}
-    print(f"bench {args.scenario} {args.arch}: raw SUMO, 1 process ...", flush=True)
+    what = "untrained policy" if args.from_run is None else f"a copy of {args.from_run}"
+    print(f"bench {args.scenario} {args.arch} ({what}): raw SUMO, 1 process ...", flush=True)
     res["raw_1proc"] = _raw(args.scenario, args.raw_episodes, 1000, overrides)
     print("  raw SUMO, 2 processes ...", flush=True)
     res["raw_2proc"] = raw_parallel(args.scenario, args.raw_episodes, overrides, 2)
     print(f"  rollouts, {args.workers} workers ...", flush=True)
-    res["rollout"] = rollout(args.scenario, args.arch, args.episodes_per_iter, overrides, args.workers)
+    res["rollout"] = rollout(args.scenario, args.arch, args.episodes_per_iter, overrides, args.workers, args.from_run)
     print(f"  training, {args.iterations} iterations ...", flush=True)
     res["train"] = train_run(args.scenario, args.arch, args.iterations, args.episodes_per_iter, overrides,
-                             not args.no_compile, args.workers, args.threads)
+                             not args.no_compile, args.workers, args.threads, args.from_run)
     res["machine"]["loadavg_end"] = os.getloadavg()
     raw = res["raw_1proc"]["steps_per_s"]
     res["ratios_vs_raw_1proc"] = {"rollout": res["rollout"]["steps_per_s"] / raw,

@@ -74,3 +74,7 @@ class CommandInbox:
     @property
     def missing(self) -> int:
         return len(self.bindings) - len(self.accepted)
+
+    @property
+    def missing_slots(self) -> list[int]:
+        return sorted(set(self.bindings) - set(self.accepted))

@@ -242,12 +242,21 @@ class Bridge:
                 break
             self.executor.spin_once(timeout_sec=min(left, 0.05))
 
+    def _warn_missing(self, episode: int, step: int, slots: list[int]) -> None:
+        """Once per outage: a slot that keeps missing (a dead controller) is counted, not logged, every step."""
+        wait = (f"the {self.options.deadline_s:g} s lockstep deadline" if self.options.sync == "lockstep"
+                else "the free-run tick")
+        vehicles = ", ".join(f"slot {s} ({self.inbox.bindings[s]})" for s in slots)
+        self.node.get_logger().warning(f"episode {episode} step {step}: no command within {wait} from {vehicles}; "
+                                       "IDM drives them this step (later misses in a row are only counted)")
+
     def run_episode(self, episode: int, seed: int,
                     on_step: Callable[[int], None] | None = None) -> dict:
         sim, opts = self.sim, self.options
         sim.reset(seed)
         self.pool.reset()
         log = EpisodeLog()
+        missing: set[int] = set()  # slots whose command for the last step did not come in time
         period = sim.cfg.control_dt / opts.real_time_factor
         next_tick = time.perf_counter()
         done = False
@@ -266,6 +275,9 @@ class Bridge:
             self.step_timing.append((episode, step, opened_wall, (time.perf_counter() - opened) * 1e3))
             log.commands_applied += len(self.inbox.accepted)
             log.commands_missing += self.inbox.missing
+            missing_before, missing = missing, set(self.inbox.missing_slots)
+            if missing - missing_before:
+                self._warn_missing(episode, step, sorted(missing - missing_before))
             log.neighbours_used.extend(self.inbox.neighbours.values())
             log.record_policies(step, self.inbox.hashes)
             result = sim.step(self.inbox.actions())

@@ -98,8 +98,12 @@ def test_killed_agent_falls_back_to_idm_and_the_episode_completes(spawn, tmp_pat
     assert bridge.wait(timeout=120) == 0, bridge.log_path.read_text()[-2000:]
     res = json.loads((tmp_path / "bridge" / "bridge.json").read_text())
     (ep,) = res["episodes"]
-    assert "progress 0 119\n" in bridge.log_path.read_text()
+    log = bridge.log_path.read_text()
+    assert "progress 0 119\n" in log
     assert ep["commands_missing"] > 0 and ep["commands_applied"] > 0
+    # said once per outage (per vehicle the dead slot is given), not once per missed step
+    warnings = log.count("no command within the 0.3 s lockstep deadline from slot 0 (")
+    assert 1 <= warnings < ep["commands_missing"], (warnings, ep["commands_missing"])
 
 
 def test_ctrl_c_stops_the_whole_fleet(ros_env, tmp_path, policy_dir):

@@ -12,7 +12,7 @@ Measures, one after the other on this machine:
 All figures are environment (control) steps per second. The ratios are against raw_1proc.
 
 An untrained policy keeps many more AVs on the road than a trained one (merge2: about 11 against
-5-7), and the update's cost grows with the AV count. ``--from-run runs/train/NAME`` times the
+5), and the update's cost grows with the AV count. ``--from-run runs/train/NAME`` times the
 rollouts and iterations of a copy of that training run instead (its weights, optimiser state and
 settings, resumed in a temporary folder; the run itself is not touched): the throughput of that
 stage of training.
@@ -27,6 +27,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -63,8 +64,15 @@ def raw_parallel(scenario: str, episodes: int, overrides: dict, procs: int = 2) 
             "steps_per_s_incl_startup": steps / dt}
 
 
-def _run_config(run_dir: Path):
-    """The PPOConfig, PolicyConfig and trainer state of a training run folder."""
+class Run(NamedTuple):
+    """A training run folder, read once: its settings, policy architecture and trainer state."""
+    path: Path
+    config: Any    # training.ppo.PPOConfig
+    policy: Any    # av_agent_node.policy.PolicyConfig
+    state: dict
+
+
+def read_run(path: Path) -> Run:
     import dataclasses
     import json
 
@@ -73,25 +81,24 @@ def _run_config(run_dir: Path):
     from av_agent_node.policy import PolicyConfig
     from training.ppo import STATE_FILE, PPOConfig
 
-    saved = json.loads((run_dir / "config.json").read_text())
+    saved = json.loads((path / "config.json").read_text())
     names = {f.name for f in dataclasses.fields(PPOConfig)}
-    state = torch.load(run_dir / STATE_FILE, weights_only=True)
-    return PPOConfig(**{k: v for k, v in saved.items() if k in names}), PolicyConfig.from_dict(saved["policy"]), state
+    return Run(path, PPOConfig(**{k: v for k, v in saved.items() if k in names}), PolicyConfig.from_dict(saved["policy"]),
+               torch.load(path / STATE_FILE, weights_only=True))
 
 
-def rollout(scenario: str, arch: str, episodes: int, overrides: dict, workers: int, from_run: Path | None) -> dict:
+def rollout(scenario: str, arch: str, episodes: int, overrides: dict, workers: int, run: Run | None) -> dict:
     from av_agent_node.policy import ObservationSpec, PolicyConfig, Policy
     from training.envs import EnvSpec
     from training.rollout import Job, RolloutPool
 
     spec = EnvSpec(scenario, overrides)
     obs = ObservationSpec(spec.feature_names())
-    if from_run is None:
+    if run is None:
         pol = Policy.create(PolicyConfig(arch=arch, num_rl=spec.num_rl()), obs, seed=0)
     else:
-        _, pcfg, state = _run_config(from_run)
-        pol = Policy.create(pcfg, obs, seed=0)
-        pol.net.load_state_dict(state["net"])
+        pol = Policy.create(run.policy, obs, seed=0)
+        pol.net.load_state_dict(run.state["net"])
     with RolloutPool(spec, pol.config.to_dict(), obs.to_dict(), spec.accel_bounds(), workers=workers) as pool:
         pool.set_weights(pol.net.state_dict())
         pool.run([Job(-1 - k, 5000 + k, k) for k in range(workers)])  # warm-up: workers import and start SUMO
@@ -106,7 +113,7 @@ def rollout(scenario: str, arch: str, episodes: int, overrides: dict, workers: i
 
 
 def train_run(scenario: str, arch: str, iterations: int, episodes: int, overrides: dict, compile_: bool,
-              workers: int, threads: int, from_run: Path | None) -> dict:
+              workers: int, threads: int, run: Run | None) -> dict:
     import csv
     import dataclasses
     import shutil
@@ -117,18 +124,17 @@ def train_run(scenario: str, arch: str, iterations: int, episodes: int, override
     horizon = EnvSpec(scenario, overrides).horizon()
     with tempfile.TemporaryDirectory(prefix="avfleet-bench-") as d:
         reached = 0
-        if from_run is None:
+        if run is None:
             cfg = PPOConfig(scenario=scenario, arch=arch, timesteps=iterations * episodes * horizon, seed=0, out=d,
                             workers=workers, episodes_per_iter=episodes, env_overrides=overrides, progress=False,
                             compile=compile_, checkpoint_every=10**6, threads=threads)
         else:
             for name in ("config.json", STATE_FILE, PROGRESS_CSV, EPISODES_CSV):
-                shutil.copy2(from_run / name, Path(d) / name)
-            saved, _, state = _run_config(from_run)
-            reached = state["global_step"]
-            cfg = dataclasses.replace(saved, out=d, resume=True, progress=False, compile=compile_, workers=workers,
+                shutil.copy2(run.path / name, Path(d) / name)
+            reached = run.state["global_step"]
+            cfg = dataclasses.replace(run.config, out=d, resume=True, progress=False, compile=compile_, workers=workers,
                                       threads=threads, checkpoint_every=10**6,
-                                      timesteps=reached + iterations * saved.episodes_per_iter * horizon)
+                                      timesteps=reached + iterations * run.config.episodes_per_iter * horizon)
         t = time.perf_counter()
         train(cfg)
         total = time.perf_counter() - t
@@ -162,15 +168,16 @@ def main(argv=None) -> int:
     ap.add_argument("--json", metavar="PATH")
     args = ap.parse_args(argv)
     overrides = {} if args.horizon is None else {"horizon": args.horizon}
+    run = None
     if args.from_run is not None:
         from training.ppo import STATE_FILE
 
         if not (args.from_run / STATE_FILE).is_file() or not (args.from_run / "config.json").is_file():
             ap.error(f"--from-run: {args.from_run} is not a training run folder (no {STATE_FILE} / config.json)")
-        run_cfg, _, _ = _run_config(args.from_run)
-        if args.horizon is not None or run_cfg.env_overrides:
+        run = read_run(args.from_run)
+        if args.horizon is not None or run.config.env_overrides:
             ap.error("--from-run takes the run's scenario settings; --horizon does not apply")
-        args.scenario, args.arch, args.episodes_per_iter = run_cfg.scenario, run_cfg.arch, run_cfg.episodes_per_iter
+        args.scenario, args.arch, args.episodes_per_iter = run.config.scenario, run.config.arch, run.config.episodes_per_iter
 
     import platform
 
@@ -187,10 +194,10 @@ def main(argv=None) -> int:
     print("  raw SUMO, 2 processes ...", flush=True)
     res["raw_2proc"] = raw_parallel(args.scenario, args.raw_episodes, overrides, 2)
     print(f"  rollouts, {args.workers} workers ...", flush=True)
-    res["rollout"] = rollout(args.scenario, args.arch, args.episodes_per_iter, overrides, args.workers, args.from_run)
+    res["rollout"] = rollout(args.scenario, args.arch, args.episodes_per_iter, overrides, args.workers, run)
     print(f"  training, {args.iterations} iterations ...", flush=True)
     res["train"] = train_run(args.scenario, args.arch, args.iterations, args.episodes_per_iter, overrides,
-                             not args.no_compile, args.workers, args.threads, args.from_run)
+                             not args.no_compile, args.workers, args.threads, run)
     res["machine"]["loadavg_end"] = os.getloadavg()
     raw = res["raw_1proc"]["steps_per_s"]
     res["ratios_vs_raw_1proc"] = {"rollout": res["rollout"]["steps_per_s"] / raw,

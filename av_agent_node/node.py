@@ -37,17 +37,19 @@ class SwitchedNode:
         self.node, self.executor = node, executor
         self.on = False
 
-    def switch(self, on: bool) -> None:
+    def switch(self, on: bool) -> int | None:
+        """Switch on or off; returns how many waiting messages switching on delivered (None: no change)."""
         if on == self.on:
-            return
+            return None
         self.on = on
         if not on:
             self.executor.remove_node(self.node)
-            return
+            return 0
         self.executor.add_node(self.node)
         # A message that arrived just before the last switch-off had its event dropped with it,
         # and DDS counts it as notified, so switching on announces only newer ones: take what
         # each subscription holds now (the executor's own events then find nothing left).
+        delivered = 0
         for sub in self.node.subscriptions:
             while True:
                 with sub.handle:
@@ -55,6 +57,8 @@ class SwitchedNode:
                 if taken is None:
                     break
                 sub.callback(taken[0])
+                delivered += 1
+        return delivered
 
 
 @dataclass
@@ -192,7 +196,10 @@ class ControllerNode:
             buf.own = msg
             buf.deadline = time.perf_counter() + self.gather_timeout_s
             self._own_step = key
-            self.listen.switch(True)
+            waiting = self.listen.switch(True)
+            if waiting is not None:  # so a later gather timeout can be matched against the attach
+                self.node.get_logger().info(f"episode {key[0]} step {key[1]}: bound to {msg.vehicle_id}, "
+                                            f"listening again ({waiting} waiting messages taken)")
             if key <= self._last_acted:
                 return  # the messages taken on attaching completed the step
         else:

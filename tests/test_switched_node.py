@@ -59,7 +59,8 @@ def test_messages_wait_while_off_and_arrive_once_switched_on(ros):
     ros.data.publish(ros.Int64(data=3))
     ros.spin()
     assert ros.got == [1], "a switched-off node must not run its callbacks"
-    ros.switched.switch(True)
+    assert ros.switched.switch(True) == 2
+    assert ros.switched.switch(True) is None, "already on"
     ros.spin()
     assert ros.got == [1, 2, 3]
 

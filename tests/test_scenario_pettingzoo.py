@@ -48,9 +48,16 @@ def test_agents_come_and_go(make_env):
     assert env.action_space(env.agents[0]).low[0] == -1.5
     left = entered = 0
     seen = set(env.agents)
+    # Seeded, and never braking: unseeded samples from the whole range sometimes slowed every AV
+    # so much that none left within the horizon, and the test failed by chance.
+    rng = np.random.default_rng(0)
     while env.agents:
         before = list(env.agents)
-        actions = {a: env.action_space(a).sample() for a in env.agents}
+        actions = {}
+        for a in env.agents:
+            space = env.action_space(a)
+            actions[a] = rng.uniform(0.0, space.high).astype(space.dtype)
+            assert space.contains(actions[a])
         obs, rew, term, trunc, infos = env.step(actions)
         assert set(before) <= set(obs)  # everyone who acted hears back
         assert len(set(rew.values())) == 1  # one shared reward

@@ -76,5 +76,5 @@ class CommandInbox:
         return len(self.bindings) - len(self.accepted)
 
     @property
-    def missing_slots(self) -> list[int]:
-        return sorted(set(self.bindings) - set(self.accepted))
+    def missing_slots(self) -> set[int]:
+        return self.bindings.keys() - self.accepted.keys()

@@ -242,11 +242,11 @@ class Bridge:
                 break
             self.executor.spin_once(timeout_sec=min(left, 0.05))
 
-    def _warn_missing(self, episode: int, step: int, slots: list[int]) -> None:
+    def _warn_missing(self, episode: int, step: int, slots: set[int]) -> None:
         """Once per outage: a slot that keeps missing (a dead controller) is counted, not logged, every step."""
         wait = (f"the {self.options.deadline_s:g} s lockstep deadline" if self.options.sync == "lockstep"
                 else "the free-run tick")
-        vehicles = ", ".join(f"slot {s} ({self.inbox.bindings[s]})" for s in slots)
+        vehicles = ", ".join(f"slot {s} ({self.inbox.bindings[s]})" for s in sorted(slots))
         self.node.get_logger().warning(f"episode {episode} step {step}: no command within {wait} from {vehicles}; "
                                        "IDM drives them this step (later misses in a row are only counted)")
 
@@ -275,9 +275,9 @@ class Bridge:
             self.step_timing.append((episode, step, opened_wall, (time.perf_counter() - opened) * 1e3))
             log.commands_applied += len(self.inbox.accepted)
             log.commands_missing += self.inbox.missing
-            missing_before, missing = missing, set(self.inbox.missing_slots)
+            missing_before, missing = missing, self.inbox.missing_slots
             if missing - missing_before:
-                self._warn_missing(episode, step, sorted(missing - missing_before))
+                self._warn_missing(episode, step, missing - missing_before)
             log.neighbours_used.extend(self.inbox.neighbours.values())
             log.record_policies(step, self.inbox.hashes)
             result = sim.step(self.inbox.actions())

@@ -37,9 +37,9 @@ def test_inbox_accepts_the_first_valid_command_per_slot():
     box = _inbox()
     assert box.offer(0, 1, 10, "av.0", -1.5, "h1", 2, now=100.004) is None
     assert box.offer(0, 1, 10, "av.0", 1.0, "h1", 2, now=100.005) == "duplicate"
-    assert not box.complete and box.missing == 1 and box.missing_slots == [2]
+    assert not box.complete and box.missing == 1 and box.missing_slots == {2}
     assert box.offer(2, 1, 10, "av.2", 1.5, "h2", 0, now=100.006) is None
-    assert box.complete and box.missing == 0 and box.missing_slots == []
+    assert box.complete and box.missing == 0 and box.missing_slots == set()
     assert box.actions() == {"av.0": -1.5, "av.2": 1.5}
     assert box.hashes == {0: "h1", 2: "h2"} and box.neighbours == {0: 2, 2: 0}
     assert box.latencies_ms == pytest.approx([4.0, 6.0])

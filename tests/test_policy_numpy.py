@@ -53,3 +53,24 @@ def test_value_normalisation_keeps_the_value():
     torch.testing.assert_close(after, before, rtol=1e-5, atol=1e-4)
     torch.testing.assert_close(raw * 7.5 + 40.0, after)
     assert float(net.value_shift) == 40.0 and float(net.value_scale) == 7.5
+
+
+@pytest.mark.parametrize("write", ["optimiser", "load_state_dict"])
+def test_act_one_and_hash_follow_weights_written_in_place(write):
+    """Policy caches its numpy snapshot and content hash; a weight update must invalidate both."""
+    from av_agent_node.policy import Policy
+
+    policy = Policy(noisy_net("attention"), SPEC)
+    obs, pos = np.full(5, 0.3, np.float32), 100.0
+    nb, nb_pos = np.full((2, 5), 0.6, np.float32), np.array([80.0, 140.0])
+    accel, h = policy.act_one(obs, pos, nb, nb_pos), policy.policy_hash
+    if write == "optimiser":
+        opt = torch.optim.SGD(policy.net.parameters(), lr=0.5)
+        policy.net(torch.from_numpy(nb)[None], torch.from_numpy(nb_pos)[None]).mean.sum().backward()
+        opt.step()
+    else:
+        policy.net.load_state_dict({k: v + 0.3 if v.is_floating_point() else v
+                                    for k, v in policy.net.state_dict().items()})
+    assert policy.policy_hash != h
+    assert policy.act_one(obs, pos, nb, nb_pos) != accel
+    assert policy.act_one(obs, pos, nb, nb_pos) == Policy(policy.net, SPEC).act_one(obs, pos, nb, nb_pos)

@@ -39,6 +39,13 @@ class Policy:
         self.code_version = code_version or current_code_version()
         self._hash_key: tuple | None = None
         self._hash: str | None = None
+        self._np_key: tuple | None = None
+        # The network's tensors, once: state_dict() on every step cost a controller more than its decision.
+        self._tensors = list(net.state_dict(keep_vars=True).values())
+
+    def _weights_version(self) -> tuple[int, ...]:
+        """Changes whenever any weight is written in place (optimiser steps, load_state_dict)."""
+        return tuple(t._version for t in self._tensors)
 
     @classmethod
     def create(cls, config: PolicyConfig, obs_spec: ObservationSpec | Sequence[str],
@@ -67,8 +74,7 @@ class Policy:
     @property
     def content_hash(self) -> str:
         """SHA-256 of the checkpoint this policy saves to (weights and all metadata)."""
-        key = (tuple(t._version for t in self.net.state_dict(keep_vars=True).values()),
-               repr(sorted(self.training.items())), self.code_version)
+        key = (self._weights_version(), repr(sorted(self.training.items())), self.code_version)
         if key != self._hash_key:
             from .checkpoint import serialise
 
@@ -122,7 +128,6 @@ class Policy:
         a, c = a.numpy().astype(np.float64), c.numpy()
         return Actions(a[0], c[0]) if single else Actions(a, c)
 
-    @torch.no_grad()
     def act_one(self, own_features, own_position: float, neighbour_features=None, neighbour_positions=None, *,
                 deterministic: bool = True, generator: torch.Generator | None = None) -> float | None:
         """One AV's acceleration from its own context: itself plus the neighbours it heard.
@@ -143,16 +148,17 @@ class Policy:
             # torch's per-op overhead on one small set (tests/test_policy_numpy.py: equal to float32).
             mean = float(self._numpy_forward()(obs_np, pos_np)[0][0])
             return min(max(mean, self.action_spec.low), self.action_spec.high)
-        out = self.net.forward_one(torch.from_numpy(obs_np), torch.from_numpy(pos_np))
-        a, c = self._finish(out.mean, out.log_var, out.controlled, deterministic, generator)
+        with torch.no_grad():  # only here: the decorator's cost was a tenth of a node's step
+            out = self.net.forward_one(torch.from_numpy(obs_np), torch.from_numpy(pos_np))
+            a, c = self._finish(out.mean, out.log_var, out.controlled, deterministic, generator)
         return float(a) if bool(c) else None
 
     def _numpy_forward(self):
         """A numpy snapshot of the weights, rebuilt whenever a tensor of the network changed."""
         from .numpy_forward import NumpyForward
 
-        key = tuple(t._version for t in self.net.state_dict(keep_vars=True).values())
-        if getattr(self, "_np_key", None) != key:
+        key = self._weights_version()
+        if self._np_key != key:
             self._np_forward, self._np_key = NumpyForward(self.net), key
         return self._np_forward
 

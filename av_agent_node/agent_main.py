@@ -12,7 +12,7 @@ import argparse
 import os
 import sys
 
-from avfleet import fleet_options, rosenv
+from avfleet import fleet_options, processes, rosenv
 
 
 def parse_slots(text: str) -> list[int]:
@@ -72,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
     from av_agent_node.node import ControllerNode, spin
     from avfleet.cli import CommandError
 
+    processes.batch_scheduling()  # before rclpy starts its threads, so they inherit it
     # Many controller processes share two cores: one intra-op thread each.
     torch.set_num_threads(1)
     if args.domain_id is not None:

@@ -81,6 +81,7 @@ class ControllerNode:
 
         self.node, self.slot, self.pool = node, slot, pool
         self.policy = policy
+        self._policy_hash = policy.policy_hash  # stamped on every command; computing it is not free
         self.comm = comm
         self.gather_timeout_s = gather_timeout_s
         self._cmd_type = av_msgs.msg.AccelCmd
@@ -156,7 +157,7 @@ class ControllerNode:
             return
         policy, at_step = self._pending
         if at_step < 0 or step >= at_step:
-            self.policy = policy
+            self.policy, self._policy_hash = policy, policy.policy_hash
             if self._vehicle is not None:
                 self._vehicle.policy = policy
             self._pending = None
@@ -221,6 +222,8 @@ class ControllerNode:
 
     def check_deadlines(self, now: float) -> float | None:
         """Act on every step whose gather timeout passed; returns the next deadline, if any."""
+        if not self._buffers:
+            return None  # an idle slot: called after every message the process handles
         nxt = None
         for key, buf in list(self._buffers.items()):
             if buf.deadline is None:
@@ -271,7 +274,7 @@ class ControllerNode:
         self.seq += 1
         self.cmd_pub.publish(self._cmd_type(
             episode=episode, step=step, vehicle_id=own.vehicle_id, slot=self.slot,
-            accel=float(decision.accel), policy_hash=self.policy.policy_hash,
+            accel=float(decision.accel), policy_hash=self._policy_hash,
             neighbours_used=decision.neighbours_used, seq=self.seq))
 
 

@@ -9,6 +9,26 @@ import sys
 from typing import Sequence
 
 
+def batch_scheduling() -> None:
+    """Run this process, its threads and every thread it starts from now on under Linux's SCHED_BATCH.
+
+    Each message of a fleet step wakes a thread in every process subscribed to its topic. Under
+    the default policy a woken thread preempts the running one (the bridge, mid-publish), and two
+    cores shared by twenty-one processes spend the step switching between them. SCHED_BATCH
+    wakers are not preempted by their wakees: a process runs until it blocks, and a woken one
+    finds several messages waiting when its turn comes. docs/fleet.md has the measurements.
+    Needs no privilege; where the policy does not exist, nothing changes.
+    """
+    if not hasattr(os, "SCHED_BATCH"):
+        return
+    # The policy is per thread; threads already running (numpy's BLAS pool) are set one by one.
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_BATCH, os.sched_param(0))
+        except ProcessLookupError:
+            pass  # a thread that ended meanwhile
+
+
 def start_python(module: str, args: Sequence[str] = (), *, env: dict | None = None,
                  stdout=None, stderr=None) -> subprocess.Popen:
     """Run ``python -m module args`` from this venv in its own process group."""

@@ -1,9 +1,10 @@
 """Benchmark: a full merge2 episode through the ROS fleet against the in-process fleet.
 
-    .venv/bin/python scripts/bench_fleet.py [--policy CKPT] [--seed 0] [--pool 20[,8,...]] [--out runs/bench_fleet]
+    .venv/bin/python scripts/bench_fleet.py [--policy CKPT] [--seed 0] [--pool 20[,8,...]] [--repeat 3] [--out runs/bench_fleet]
 
 Runs, in this order and on the same seed and checkpoint: the in-process decentralised episode
-(`training.decentralised`, what `avfleet eval` does), then `avfleet run` in lockstep in processes
+(`training.decentralised`, what `avfleet eval` does; `--repeat` times, the median is the baseline,
+since one ~1 s episode on this VM varies by up to 30%), then `avfleet run` in lockstep in processes
 mode and in threads mode. Prints each one's wall time, the ratio to the in-process time, the
 control-loop latency (p50/p99) and the time from launch to the first step, and whether the
 metrics are identical (they must be: lockstep with no loss is bit-for-bit parity).
@@ -32,10 +33,14 @@ from sumo_bridge_node.scenario import MergeSimulation, get_scenario
 from training.decentralised import run_episode
 policy = load_policy(sys.argv[1])
 sim = MergeSimulation(get_scenario("merge2"))
-t0 = time.perf_counter()
-res = run_episode(sim, policy, pool=int(sys.argv[3]), comm=CommConfig(), seed=int(sys.argv[2]))
-res["wall_s"] = time.perf_counter() - t0
+walls = []
+for _ in range(int(sys.argv[4])):
+    t0 = time.perf_counter()
+    res = run_episode(sim, policy, pool=int(sys.argv[3]), comm=CommConfig(), seed=int(sys.argv[2]))
+    walls.append(time.perf_counter() - t0)
 sim.close()
+res["wall_s"] = sorted(walls)[len(walls) // 2]
+res["walls_s"] = walls
 print(json.dumps(res))
 """
 
@@ -45,6 +50,8 @@ def main() -> int:
     ap.add_argument("--policy", default=str(DEFAULT_POLICY))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--pool", default="20", help="controller slots; a comma list benchmarks each (e.g. 20,8)")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="in-process episodes; their median wall time is the baseline (default 3)")
     ap.add_argument("--domain-id", type=int, default=61)
     ap.add_argument("--out", default="runs/bench_fleet")
     args = ap.parse_args()
@@ -53,10 +60,12 @@ def main() -> int:
 
     rows = []
     for pool in (int(p) for p in args.pool.split(",")):
-        r = subprocess.run([sys.executable, "-c", INPROCESS, args.policy, str(args.seed), str(pool)],
+        r = subprocess.run([sys.executable, "-c", INPROCESS, args.policy, str(args.seed), str(pool), str(args.repeat)],
                            capture_output=True, text=True, check=True)
         ref = json.loads(r.stdout.strip().splitlines()[-1])
         rows.append((f"in-process {pool}", ref["wall_s"], 1.0, None, None, None, True))
+        print(f"  (in-process, pool {pool}: " + ", ".join(f"{w:.2f}" for w in ref["walls_s"]) + " s; median is the baseline)",
+              file=sys.stderr)
         for mode in ("processes", "threads"):
             t0 = time.perf_counter()
             run_out = out / f"{mode}_pool{pool}"

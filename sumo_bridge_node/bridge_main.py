@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from avfleet import fleet_options, report, rosenv
+from avfleet import fleet_options, processes, report, rosenv
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from sumo_bridge_node.node import Bridge, BridgeOptions
     from sumo_bridge_node.scenario import MergeSimulation, ScenarioError, get_scenario
 
+    processes.batch_scheduling()  # before rclpy starts its threads, so they inherit it
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.domain_id is not None:

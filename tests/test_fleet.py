@@ -11,6 +11,7 @@ import time
 import pytest
 
 from fleet_util import AVFLEET, avfleet, make_policy, run_fleet
+from avfleet import processes
 
 pytestmark = pytest.mark.ros
 
@@ -113,13 +114,16 @@ def test_ctrl_c_stops_the_whole_fleet(ros_env, tmp_path, policy_dir):
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
         _wait_for(out / "bridge.log", "fleet ready", 90, launcher)
+        _wait_for(out / "pids.json", '"bridge"', 30, launcher)  # the bridge can be ready before it is written
         pids = json.loads((out / "pids.json").read_text())
+        # the fleet runs under SCHED_BATCH (avfleet.processes.batch_scheduling), threads included
+        for pid in [pids["bridge"], *pids["agents"].values()]:
+            assert {os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task")} == {os.SCHED_BATCH}
         launcher.send_signal(signal.SIGINT)
         assert launcher.wait(timeout=60) == 130
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait()
+        # a failed check above must not orphan the fleet: SIGINT first, so the launcher stops its children
+        processes.stop(launcher, grace_s=20)
     children = [pids["bridge"], *pids["agents"].values()]
     assert children and len(children) == 4
     for pid in children:

@@ -14,10 +14,10 @@ def batch_scheduling() -> None:
 
     Each message of a fleet step wakes a thread in every process subscribed to its topic. Under
     the default policy a woken thread preempts the running one (the bridge, mid-publish), and two
-    cores shared by twenty-one processes spend the step switching between them. SCHED_BATCH
-    wakers are not preempted by their wakees: a process runs until it blocks, and a woken one
-    finds several messages waiting when its turn comes. docs/fleet.md has the measurements.
-    Needs no privilege; where the policy does not exist, nothing changes.
+    cores shared by twenty-one processes spend the step switching between them. A woken
+    SCHED_BATCH thread does not preempt the running one: a process runs until it blocks, and a
+    woken one finds several messages waiting when its turn comes. docs/fleet.md has the measurements.
+    Needs no privilege; where the policy does not exist or is refused, nothing changes.
     """
     if not hasattr(os, "SCHED_BATCH"):
         return
@@ -27,6 +27,8 @@ def batch_scheduling() -> None:
             os.sched_setscheduler(int(tid), os.SCHED_BATCH, os.sched_param(0))
         except ProcessLookupError:
             pass  # a thread that ended meanwhile
+        except PermissionError:
+            return  # a sandbox that forbids it: the fleet is only slower
 
 
 def start_python(module: str, args: Sequence[str] = (), *, env: dict | None = None,

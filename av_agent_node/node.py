@@ -13,6 +13,13 @@ while the slot is bound. Switched off, their messages wait in DDS and never reac
 a pool is idle at any time, and idle controllers taking every message cost the fleet more CPU
 than the bound ones did. The slot's own observation says it is bound; switching on then hands
 over what waited, of which only the current step's messages are kept (older steps are answered).
+
+Two ways a message can reach DDS and still not reach Python in time, both seen on this machine
+under load, are handled here. Switching a node off and on changes its DDS listener, and a message
+arriving meanwhile can sit in its subscription unannounced: a bound slot still missing messages
+``REPOLL_S`` after its own observation takes what its subscriptions hold (``SwitchedNode.drain``).
+And a command published before DDS has matched the bridge's subscription is never delivered (the
+topic is volatile): the controller waits for that match before it publishes.
 """
 
 from __future__ import annotations
@@ -25,6 +32,11 @@ import numpy as np
 from av_agent_node.comms import CommConfig, LinkStats
 from av_agent_node.controller import Heard, VehicleController
 from avfleet import topics
+
+# How long a bound step may wait for its roster or neighbours before the subscriptions are polled.
+REPOLL_S = 0.02
+# How long a controller waits for the bridge to match its command topic before publishing anyway.
+MATCH_TIMEOUT_S = 2.0
 
 
 class SwitchedNode:
@@ -49,6 +61,10 @@ class SwitchedNode:
         # A message that arrived just before the last switch-off had its event dropped with it,
         # and DDS counts it as notified, so switching on announces only newer ones: take what
         # each subscription holds now (the executor's own events then find nothing left).
+        return self.drain()
+
+    def drain(self) -> int:
+        """Run the callbacks of every message the subscriptions hold now; returns how many."""
         delivered = 0
         for sub in self.node.subscriptions:
             while True:
@@ -67,6 +83,7 @@ class _StepBuffer:
     others: dict[int, object] = field(default_factory=dict)  # slot -> Observation
     expected: set[int] | None = None       # bound slots from the roster, without this one
     deadline: float | None = None          # perf_counter time to act regardless
+    next_poll: float | None = None         # perf_counter time to poll the subscriptions
 
 
 class ControllerNode:
@@ -195,7 +212,8 @@ class ControllerNode:
             return
         if slot == self.slot:
             buf.own = msg
-            buf.deadline = time.perf_counter() + self.gather_timeout_s
+            now = time.perf_counter()
+            buf.deadline, buf.next_poll = now + self.gather_timeout_s, now + REPOLL_S
             self._own_step = key
             waiting = self.listen.switch(True)
             if waiting is not None:  # so a later gather timeout can be matched against the attach
@@ -226,12 +244,20 @@ class ControllerNode:
             return None  # an idle slot: called after every message the process handles
         nxt = None
         for key, buf in list(self._buffers.items()):
-            if buf.deadline is None:
+            if buf.deadline is None or key <= self._last_acted:
                 continue
             if buf.deadline <= now:
                 self._try_act(key, buf, timed_out=True)
-            else:
-                nxt = buf.deadline if nxt is None else min(nxt, buf.deadline)
+                continue
+            if buf.next_poll <= now:
+                taken = self.listen.drain()
+                if taken:
+                    self.node.get_logger().info(f"episode {key[0]} step {key[1]}: incomplete after "
+                                                f"{REPOLL_S * 1e3:g} ms; polling took {taken} waiting messages")
+                if key <= self._last_acted:
+                    continue  # what the poll took completed the step
+                buf.next_poll = now + REPOLL_S
+            nxt = min(buf.deadline, buf.next_poll) if nxt is None else min(nxt, buf.deadline, buf.next_poll)
         return nxt
 
     # -- acting --------------------------------------------------------------------------------
@@ -271,11 +297,27 @@ class ControllerNode:
         self._buffers = {k: b for k, b in self._buffers.items() if k > key}
         if decision.accel is None:
             return
+        if self.cmd_pub.get_subscription_count() == 0:
+            self._await_bridge(key)
         self.seq += 1
         self.cmd_pub.publish(self._cmd_type(
             episode=episode, step=step, vehicle_id=own.vehicle_id, slot=self.slot,
             accel=float(decision.accel), policy_hash=self._policy_hash,
             neighbours_used=decision.neighbours_used, seq=self.seq))
+
+
+    def _await_bridge(self, key: tuple[int, int]) -> None:
+        """Wait (DDS matches in its own threads) until the bridge's command subscription is matched."""
+        t0 = time.perf_counter()
+        while self.cmd_pub.get_subscription_count() == 0:
+            if time.perf_counter() - t0 > MATCH_TIMEOUT_S:
+                self.node.get_logger().warning(
+                    f"episode {key[0]} step {key[1]}: no bridge matched {self.cmd_pub.topic_name} within "
+                    f"{MATCH_TIMEOUT_S:g} s; publishing anyway")
+                return
+            time.sleep(0.001)
+        self.node.get_logger().info(f"episode {key[0]} step {key[1]}: waited {(time.perf_counter() - t0) * 1e3:.0f} ms "
+                                    f"for the bridge to match {self.cmd_pub.topic_name}")
 
 
 def spin(executor, controllers: list[ControllerNode], context) -> None:

@@ -252,8 +252,9 @@ class ControllerNode:
             if buf.next_poll <= now:
                 taken = self.listen.drain()
                 if taken:
-                    self.node.get_logger().info(f"episode {key[0]} step {key[1]}: incomplete after "
-                                                f"{REPOLL_S * 1e3:g} ms; polling took {taken} waiting messages")
+                    waited = now - (buf.deadline - self.gather_timeout_s)
+                    self.node.get_logger().info(f"episode {key[0]} step {key[1]}: incomplete {waited * 1e3:.0f} ms "
+                                                f"after its own observation; polling took {taken} waiting messages")
                 if key <= self._last_acted:
                     continue  # what the poll took completed the step
                 buf.next_poll = now + REPOLL_S
@@ -304,7 +305,6 @@ class ControllerNode:
             episode=episode, step=step, vehicle_id=own.vehicle_id, slot=self.slot,
             accel=float(decision.accel), policy_hash=self._policy_hash,
             neighbours_used=decision.neighbours_used, seq=self.seq))
-
 
     def _await_bridge(self, key: tuple[int, int]) -> None:
         """Wait (DDS matches in its own threads) until the bridge's command subscription is matched."""

@@ -39,6 +39,16 @@ REPOLL_S = 0.02
 MATCH_TIMEOUT_S = 2.0
 
 
+def listening_node(name: str, context):
+    """A node for subscriptions only: without the parameter, rosout and type-description endpoints
+    that every node has, it adds nothing else for the fleet's discovery to exchange."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    return rclpy.create_node(name, context=context, enable_rosout=False, start_parameter_services=False,
+                             parameter_overrides=[Parameter("start_type_description_service", value=False)])
+
+
 class SwitchedNode:
     """A node whose subscriptions reach Python only while it is switched on (on the executor).
 
@@ -93,8 +103,6 @@ class ControllerNode:
                  gather_timeout_s: float = 0.2, policy_path: str = "", loader=None):
         import av_msgs.msg
         import av_msgs.srv
-        import rclpy
-        from rclpy.parameter import Parameter
 
         self.node, self.slot, self.pool = node, slot, pool
         self.policy = policy
@@ -116,12 +124,7 @@ class ControllerNode:
         self.cmd_pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(slot), qos)
         node.create_subscription(av_msgs.msg.Observation, topics.observation(slot),
                                  lambda m: self._on_observation(slot, m), qos)
-        # Only subscriptions: without the parameter, rosout and type-description endpoints that every
-        # node has, it adds nothing else for the fleet's discovery to exchange.
-        listen_node = rclpy.create_node(
-            f"{node.get_name()}_listen", context=node.context, enable_rosout=False, start_parameter_services=False,
-            parameter_overrides=[Parameter("start_type_description_service", value=False)])
-        self.listen = SwitchedNode(listen_node, executor)
+        self.listen = SwitchedNode(listening_node(f"{node.get_name()}_listen", node.context), executor)
         self.listen.node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
         for s in range(pool):
             if s != slot:

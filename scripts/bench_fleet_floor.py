@@ -40,18 +40,10 @@ def _cpu_s() -> float:
     return t.user + t.system
 
 
-def _node(rclpy, ctx, name):
-    from rclpy.parameter import Parameter
-
-    return rclpy.create_node(name, context=ctx, enable_rosout=False, start_parameter_services=False,
-                             parameter_overrides=[Parameter("start_type_description_service", value=False)])
-
-
-def _observation(m, slot: int, step: int):
+def _observation(m, slot: int, step: int, feature_names: list[str]):
     return m.Observation(episode=0, step=step, vehicle_id=f"rl_inflow_highway.{slot}", slot=slot,
                          position=100.0 + 10 * slot, speed=12.0, edge_id="inflow_highway", lane_index=0,
-                         features=FEATURES, feature_names=["speed", "lead_speed_diff", "lead_gap",
-                                                           "follow_speed_diff", "follow_gap"])
+                         features=FEATURES, feature_names=feature_names)
 
 
 def controller(slot: int, pool: int, bound: int) -> None:
@@ -64,8 +56,11 @@ def controller(slot: int, pool: int, bound: int) -> None:
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental.events_executor import EventsExecutor
 
+    from av_agent_node.node import listening_node
+
     ex = EventsExecutor(context=ctx)
-    main, listen = _node(rclpy, ctx, f"floor_ctrl_{slot}"), _node(rclpy, ctx, f"floor_ctrl_{slot}_listen")
+    main = rclpy.create_node(f"floor_ctrl_{slot}", context=ctx)
+    listen = listening_node(f"floor_ctrl_{slot}_listen", ctx)
     qos = topics.reliable()
     pub = main.create_publisher(m.AccelCmd, topics.accel_cmd(slot), qos)
     heard: dict[int, int] = {}  # step -> messages of that step so far
@@ -113,7 +108,10 @@ def bridge(pool: int, bound: int, steps: int, warmup: int) -> None:
     from rosgraph_msgs.msg import Clock
 
     ex = EventsExecutor(context=ctx)
-    node = _node(rclpy, ctx, "floor_bridge")
+    from sumo_bridge_node.scenario import FEATURE_NAMES
+
+    names = list(FEATURE_NAMES)
+    node = rclpy.create_node("floor_bridge", context=ctx)
     ex.add_node(node)
     qos = topics.reliable()
     clock = node.create_publisher(Clock, topics.CLOCK, topics.clock())
@@ -143,7 +141,7 @@ def bridge(pool: int, bound: int, steps: int, warmup: int) -> None:
         clock.publish(Clock(clock=stamp))
         roster.publish(m.FleetRoster(episode=0, step=step, stamp=stamp, entries=entries))
         for s in range(bound):
-            obs[s].publish(_observation(m, s, step))
+            obs[s].publish(_observation(m, s, step, names))
         while answered["n"] < bound:
             ex.spin_once(timeout_sec=0.5)
     print(json.dumps({"wall_s": time.perf_counter() - t0, "cpu_s": _cpu_s() - c0, "steps": steps}), flush=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -17,7 +18,8 @@ import pytest
 import torch
 
 from av_agent_node.policy import ObservationSpec, PolicyConfig, build_net, load_checkpoint
-from training import ppo
+from training import ppo, value_update
+from training.batch import Batch, make_batch, pad_batch
 from training.envs import EnvSpec
 from training.evaluate import evaluate
 from training.rollout import Job, RolloutPool, numpy_actor, run_episode
@@ -65,8 +67,8 @@ def test_ppo_loss_on_a_tiny_batch_matches_hand_computation():
     old_v = torch.tensor([0.1, 0.0], dtype=torch.float64)
     mb = {"obs": obs, "pos": pos, "mask": mask, "ctl": mask, "actions": actions, "edges": None,
           "pi_graph": None, "vf_graph": None}
-    loss, stats = ppo.ppo_loss(net, mb, old_logp, old_mean, old_lv, old_v, adv, ret, torch.tensor(0.2),
-                               0.3, 0.5, None, 0.01)
+    loss, stats = ppo.policy_loss(net, mb, old_logp, old_mean, old_lv, adv, torch.tensor(0.2), 0.3, 0.01)
+    v_loss = value_update.critic_loss(net, mb, old_v, ret, None)
     with torch.no_grad():
         out = net(obs, pos, mask)
         new_logp = torch.where(mask, normal(out.mean, out.log_var).log_prob(actions), 0).sum(-1)
@@ -79,20 +81,88 @@ def test_ppo_loss_on_a_tiny_batch_matches_hand_computation():
         v = net.value(obs, pos, mask, normalised=True)
         l_v = 0.5 * float(((v - ret) ** 2).mean())
     assert float(stats[0]) == pytest.approx(l_clip, rel=1e-9)
-    assert float(stats[1]) == pytest.approx(l_v, rel=1e-9)
-    assert float(stats[2]) == pytest.approx(ent, rel=1e-9)
-    assert float(stats[3]) == pytest.approx(kl, rel=1e-9)
-    assert float(loss.detach()) == pytest.approx(l_clip + 0.5 * l_v - 0.01 * ent + 0.2 * kl, rel=1e-9)
+    assert float(stats[1]) == pytest.approx(ent, rel=1e-9)
+    assert float(stats[2]) == pytest.approx(kl, rel=1e-9)
+    assert float(v_loss.detach()) == pytest.approx(l_v, rel=1e-9)
+    assert float(loss.detach()) == pytest.approx(l_clip - 0.01 * ent + 0.2 * kl, rel=1e-9)
+
+
+def _split_and_joint_updates(iterations: int):
+    """One tiny batch updated twice: with the joint loss on one Adam, and as the trainer does it (the
+    policy's half here, the value's half by ``run_value_update`` on another copy of the network)."""
+    torch.manual_seed(1)
+    net = build_net(PolicyConfig(), ObservationSpec(FEATURE_NAMES)).double()
+    T, N = 6, 3
+    counts = torch.tensor([1, 2, 3, 3, 2, 1])
+    mask = torch.arange(N)[None] < counts[:, None]
+    b = Batch(torch.rand(T, N, 5, dtype=torch.float64), torch.rand(T, N, dtype=torch.float64) * 100, mask, mask,
+                  torch.randn(T, N, dtype=torch.float64), None, counts, np.zeros(T), [slice(0, T)])
+    b.add_graphs(net)
+    with torch.no_grad():
+        out0 = net(b.obs, b.pos, b.mask)
+    old_mean, old_lv = out0.mean + 0.05, out0.log_var - 0.1
+    old_logp = ppo.D.joint_log_prob(b.actions, old_mean, old_lv, mask)
+    adv, ret, old_v = torch.randn(T, dtype=torch.float64), torch.randn(T, dtype=torch.float64), torch.zeros(T, dtype=torch.float64)
+    cfg = ppo.PPOConfig(minibatch_steps=3, vf_coef=0.5, max_grad_norm=0.5, compile=False)
+    perms = torch.stack([torch.randperm(T, generator=torch.Generator().manual_seed(e)) for e in range(2)])
+
+    def minibatches():
+        for perm in perms:
+            for k in range(2):
+                idx = perm[k * 3:(k + 1) * 3]
+                mb = b.minibatch(idx)
+                n = mb["obs"].shape[1]
+                yield idx, mb, (old_logp[idx], old_mean[idx, :n], old_lv[idx, :n], adv[idx], torch.tensor(0.2), 0.3, 0.01)
+
+    joint = copy.deepcopy(net)
+    joint_opt = torch.optim.Adam(joint.parameters(), lr=1e-2, eps=1e-5, fused=True)
+    split = copy.deepcopy(net)
+    split_opt = torch.optim.Adam(split.parameters(), lr=1e-2, eps=1e-5, fused=True)
+    worker = copy.deepcopy(net)  # rollout worker 0's own copy
+    for _ in range(iterations):
+        for idx, mb, args in minibatches():
+            loss = ppo.policy_loss(joint, mb, *args)[0] + 0.5 * value_update.critic_loss(joint, mb, old_v[idx], ret[idx], None)
+            joint_opt.zero_grad()
+            loss.backward()
+            for params in ([p for k, p in joint.named_parameters() if not k.startswith("vf")],
+                           [p for k, p in joint.named_parameters() if k.startswith("vf")]):
+                torch.nn.utils.clip_grad_norm_(params, 0.5)
+            joint_opt.step()
+        job = value_update.value_job(split, split_opt, b, old_v, ret, perms, 2, None, cfg)
+        for idx, mb, args in minibatches():
+            loss = ppo.policy_loss(split, mb, *args)[0]
+            split_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_([p for k, p in split.named_parameters() if not k.startswith("vf")], 0.5)
+            split_opt.step()
+        value_update.apply_result(split, split_opt, value_update.run_value_update(worker, job, {}))
+    return net, joint, joint_opt, split, split_opt
+
+
+@pytest.mark.parametrize("iterations", [1, 2])
+def test_split_update_equals_the_joint_update(iterations):
+    """Policy and value share no parameter: updating them apart (the value in another process) is the
+    joint PPO update, Adam state included, from one iteration to the next."""
+    before, joint, joint_opt, split, split_opt = _split_and_joint_updates(iterations)
+    moved = 0
+    for (k, a), b in zip(joint.named_parameters(), split.parameters()):
+        torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12, msg=k)
+        sa, sb = joint_opt.state[a], split_opt.state[b]
+        assert float(sb["step"]) == float(sa["step"]) == 4 * iterations, k
+        torch.testing.assert_close(sb["exp_avg"], sa["exp_avg"], rtol=1e-12, atol=1e-12, msg=k)
+        torch.testing.assert_close(sb["exp_avg_sq"], sa["exp_avg_sq"], rtol=1e-12, atol=1e-12, msg=k)
+        moved += k.startswith("vf") and not torch.equal(a, dict(before.named_parameters())[k])
+    assert moved > 0  # the value network did learn
 
 
 def test_value_loss_clipping():
     v, ret, old = torch.tensor([3.0, 0.0]), torch.tensor([0.0, 0.0]), torch.tensor([0.0, 0.5])
-    assert float(ppo.value_loss(v, ret, old, None)) == pytest.approx(0.5 * (9 + 0) / 2)
+    assert float(value_update.value_loss(v, ret, old, None)) == pytest.approx(0.5 * (9 + 0) / 2)
     # clip 1: step 0's clipped value is 1 -> max(9, 1) = 9; step 1: clipped 0 -> max(0, 0)
-    assert float(ppo.value_loss(v, ret, old, 1.0)) == pytest.approx(0.5 * (9 + 0) / 2)
+    assert float(value_update.value_loss(v, ret, old, 1.0)) == pytest.approx(0.5 * (9 + 0) / 2)
     v2 = torch.tensor([-0.2, 0.0])
     old2 = torch.tensor([-3.0, 0.0])  # clipped prediction -2.0 is worse than -0.2: it counts
-    assert float(ppo.value_loss(v2, ret, old2, 1.0)) == pytest.approx(0.5 * (4.0 + 0) / 2)
+    assert float(value_update.value_loss(v2, ret, old2, 1.0)) == pytest.approx(0.5 * (4.0 + 0) / 2)
 
 
 def test_gae_matches_hand_computation():
@@ -143,7 +213,7 @@ def test_make_batch_pads_every_step():
     net = _net()
     env = ToyRoad()
     trajs = [run_episode(env, numpy_actor(net), Job(e, 20 + e, e, edge_dropout=0.2), (-1.5, 1.5)) for e in range(3)]
-    b = ppo.make_batch(trajs)
+    b = make_batch(trajs)
     assert len(b) == sum(t.steps for t in trajs)
     assert b.obs.shape[1] == max(int(t.counts.max()) for t in trajs)
     t1 = trajs[1]
@@ -163,7 +233,7 @@ def test_make_batch_pads_every_step():
         out = net(b.obs[k:k + 1, :n], b.pos[k:k + 1, :n], None, b.edges[k:k + 1, :n, :n])
     torch.testing.assert_close(mean[k, :n], out.mean[0])
     # padding to a fixed width (compiled path) changes no number
-    pb = ppo.pad_batch(b, b.obs.shape[1] + 3)
+    pb = pad_batch(b, b.obs.shape[1] + 3)
     mb = pb.minibatch(torch.tensor([k]), pb.obs.shape[1])
     with torch.no_grad():
         out2 = net(mb["obs"], mb["pos"], mb["mask"], mb["edges"], graph=mb["pi_graph"])

@@ -10,7 +10,9 @@ One iteration:
   5. ``update_epochs`` epochs of minibatch SGD on
          L = L_clip + vf_coef * L_V - ent_coef * H + kl_coef * KL
      where, per step, log-ratio = sum over AVs of (log pi_new - log pi_old), H and KL are sums
-     over AVs, and the expectation is the mean over the minibatch's steps;
+     over AVs, and the expectation is the mean over the minibatch's steps. Policy and value share
+     no parameter, so L_V's epochs run in rollout worker 0 at the same time as the rest's, on the
+     same minibatches (``value_update``): the same update, on both cores;
   6. adaptive KL coefficient (RLlib's rule: x1.5 above 2*kl_target, x0.5 below kl_target/2);
   7. logs (CSV, TensorBoard), trainer state (every iteration, atomically) and policy checkpoints.
 """
@@ -34,7 +36,9 @@ from av_agent_node.policy import ActionSpec, ObservationSpec, Policy, PolicyConf
 from av_agent_node.policy import distributions as D
 
 from .envs import EnvSpec
+from .batch import Batch, _bucket, epoch_minibatches, make_batch, pad_batch
 from .rollout import Job, RolloutPool, Trajectory
+from .value_update import VALUE_PREFIX, apply_result, value_job
 
 TRAIN_SEED_BASE = 100_000_000  # training episodes use env seeds >= this; evaluate on seeds below it
 STATE_FILE = "trainer_state.pt"
@@ -113,15 +117,6 @@ def clipped_surrogate_loss(ratio: torch.Tensor, adv: torch.Tensor, clip: float) 
     return -torch.min(ratio * adv, torch.clamp(ratio, 1 - clip, 1 + clip) * adv).mean()
 
 
-def value_loss(v: torch.Tensor, ret: torch.Tensor, v_old: torch.Tensor, clip: float | None) -> torch.Tensor:
-    """0.5 E[(V - R)^2], with RLlib's clipping of the value change to +-clip when given."""
-    unclipped = (v - ret) ** 2
-    if clip is None:
-        return 0.5 * unclipped.mean()
-    v_clipped = v_old + torch.clamp(v - v_old, -clip, clip)
-    return 0.5 * torch.max(unclipped, (v_clipped - ret) ** 2).mean()
-
-
 def update_kl_coef(kl_coef: float, kl: float, target: float) -> float:
     if kl > 2.0 * target:
         return kl_coef * 1.5
@@ -130,11 +125,10 @@ def update_kl_coef(kl_coef: float, kl: float, target: float) -> float:
     return kl_coef
 
 
-def ppo_loss(net, mb: dict, old_logp, old_mean, old_lv, old_v, adv, ret, kl_coef, clip_coef: float,
-             vf_coef: float, vf_clip: float | None, ent_coef: float):
-    """The PPO objective on one minibatch of steps; returns (loss, stats). Per step, the log-ratio,
-    entropy and KL are sums over the AVs the policy controls; the mean is over steps. ``ret`` and
-    ``old_v`` are in the value network's normalised units."""
+def policy_loss(net, mb: dict, old_logp, old_mean, old_lv, adv, kl_coef, clip_coef: float, ent_coef: float):
+    """The policy's half of the PPO objective on one minibatch: L_pi = L_clip - ent_coef * H + kl_coef * KL;
+    returns (loss, stats). Per step, the log-ratio, entropy and KL are sums over the AVs the policy
+    controls; the mean is over steps. The value's half, vf_coef * L_V, is ``value_update.critic_loss``."""
     out = net(mb["obs"], mb["pos"], mb["mask"], mb["edges"], graph=mb["pi_graph"])
     new_logp = D.joint_log_prob(mb["actions"], out.mean, out.log_var, mb["ctl"])  # sum over AVs
     logratio = new_logp - old_logp
@@ -142,107 +136,14 @@ def ppo_loss(net, mb: dict, old_logp, old_mean, old_lv, old_v, adv, ret, kl_coef
     pg_loss = clipped_surrogate_loss(ratio, adv, clip_coef)
     entropy = D.joint_entropy(out.log_var, mb["ctl"]).mean()
     kl = D.joint_kl(old_mean, old_lv, out.mean, out.log_var, mb["ctl"]).mean()
-    v = net.value(mb["obs"], mb["pos"], mb["mask"], graph=mb["vf_graph"], normalised=True)
-    v_loss = value_loss(v, ret, old_v, vf_clip)  # in normalised units (PopArt statistics)
-    loss = pg_loss + vf_coef * v_loss - ent_coef * entropy + kl_coef * kl
+    loss = pg_loss - ent_coef * entropy + kl_coef * kl
     with torch.no_grad():
         approx_kl = ((ratio - 1) - logratio).mean()
         clipfrac = ((ratio - 1).abs() > clip_coef).float().mean()
-    return loss, torch.stack([pg_loss.detach(), v_loss.detach(), entropy.detach(), kl.detach(), approx_kl, clipfrac])
+    return loss, torch.stack([pg_loss.detach(), entropy.detach(), kl.detach(), approx_kl, clipfrac])
 
 
-STAT_NAMES = ("policy_loss", "value_loss", "entropy", "kl", "approx_kl", "clipfrac")
-
-
-def _bucket(n: int, step: int = 4) -> int:
-    return max(step, -(-n // step) * step)
-
-
-# -- batching --------------------------------------------------------------------------------------
-@dataclass
-class Batch:
-    obs: torch.Tensor        # (T, N, D)
-    pos: torch.Tensor        # (T, N) float64
-    mask: torch.Tensor       # (T, N) AVs present
-    ctl: torch.Tensor        # (T, N) AVs controlled
-    actions: torch.Tensor    # (T, N)
-    edges: torch.Tensor | None  # (T, N, N)
-    counts: torch.Tensor     # (T,)
-    rewards: np.ndarray      # (T,)
-    episode_slices: list[slice]
-    pi_graph: tuple | None = None  # the policy's attention graph (with the dropped edges), per step
-    vf_graph: tuple | None = None  # the value's (all edges)
-
-    def __len__(self) -> int:
-        return len(self.counts)
-
-    def add_graphs(self, net) -> None:
-        """Edge classes and context masks depend only on positions and masks: computed once."""
-        self.pi_graph = net.graph(self.pos, self.mask, self.edges)
-        self.vf_graph = self.pi_graph if self.edges is None else net.graph(self.pos, self.mask, None)
-
-    def minibatch(self, idx: torch.Tensor, width: int | None = None) -> dict[str, Any]:
-        """Steps ``idx``, padded to ``width`` AVs (default: the most AVs among those steps)."""
-        n = (int(self.counts[idx].max()) if len(idx) else 0) if width is None else width
-        g = lambda gr: None if gr is None else tuple(x[idx, :n, :n] for x in gr)  # noqa: E731
-        return {
-            "obs": self.obs[idx, :n], "pos": self.pos[idx, :n], "mask": self.mask[idx, :n], "ctl": self.ctl[idx, :n],
-            "actions": self.actions[idx, :n], "edges": None if self.edges is None else self.edges[idx, :n, :n],
-            "pi_graph": g(self.pi_graph), "vf_graph": g(self.vf_graph),
-        }
-
-
-def _pad_rows(counts: np.ndarray, rows: np.ndarray, width: int, fill=0) -> np.ndarray:
-    """Scatter concatenated per-step rows (S, ...) into a padded (T, width, ...) array."""
-    T = len(counts)
-    out = np.full((T, width, *rows.shape[1:]), fill, dtype=rows.dtype)
-    if len(rows):
-        step = np.repeat(np.arange(T), counts)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        slot = np.arange(len(rows)) - np.repeat(starts, counts)
-        out[step, slot] = rows
-    return out
-
-
-def make_batch(trajs: Sequence[Trajectory]) -> Batch:
-    counts = np.concatenate([t.counts for t in trajs]).astype(np.int64)
-    width = int(counts.max()) if len(counts) else 0
-    obs = _pad_rows(counts, np.concatenate([t.obs for t in trajs]), width)
-    pos = _pad_rows(counts, np.concatenate([t.pos for t in trajs]), width)
-    act = _pad_rows(counts, np.concatenate([t.actions for t in trajs]), width)
-    ctl = _pad_rows(counts, np.concatenate([t.controlled for t in trajs]), width, False)
-    mask = np.arange(width)[None, :] < counts[:, None]
-    edges = None
-    if trajs and trajs[0].edges is not None:
-        edges = np.zeros((len(counts), width, width), bool)
-        flat = np.concatenate([t.edges for t in trajs])
-        off = 0
-        for k, n in enumerate(counts):
-            if n:
-                edges[k, :n, :n] = flat[off:off + n * n].reshape(n, n)
-                off += n * n
-    slices, start = [], 0
-    for t in trajs:
-        slices.append(slice(start, start + t.steps))
-        start += t.steps
-    return Batch(torch.from_numpy(obs), torch.from_numpy(pos), torch.from_numpy(mask), torch.from_numpy(ctl),
-                 torch.from_numpy(act), None if edges is None else torch.from_numpy(edges), torch.from_numpy(counts),
-                 np.concatenate([t.rewards for t in trajs]), slices)
-
-
-def pad_batch(b: Batch, width: int) -> Batch:
-    """``b`` with the agent axis padded to ``width`` (fixed shapes for the compiled loss)."""
-    extra = width - b.obs.shape[1]
-    F = torch.nn.functional
-    p2 = lambda x: F.pad(x, (0, extra))  # noqa: E731
-    pad_graph = lambda g: None if g is None else (F.pad(g[0], (0, extra, 0, extra)),  # noqa: E731
-                                                   F.pad(g[1], (0, extra, 0, extra)) | torch.eye(width, dtype=torch.bool))
-    nb = Batch(F.pad(b.obs, (0, 0, 0, extra)), p2(b.pos), p2(b.mask), p2(b.ctl), p2(b.actions),
-               None if b.edges is None else F.pad(b.edges, (0, extra, 0, extra)), b.counts, b.rewards,
-               b.episode_slices)
-    nb.pi_graph = pad_graph(b.pi_graph)
-    nb.vf_graph = nb.pi_graph if b.vf_graph is b.pi_graph else pad_graph(b.vf_graph)
-    return nb
+POLICY_STATS = ("policy_loss", "entropy", "kl", "approx_kl", "clipfrac")
 
 
 @torch.no_grad()
@@ -361,14 +262,13 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
                            training=training_meta(0, 0))
     net = policy.net
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
-    pi_params = [p for k, p in net.named_parameters() if not k.startswith("vf")]
-    vf_params = [p for k, p in net.named_parameters() if k.startswith("vf")]
-    loss_fn = ppo_loss
+    pi_params = [p for k, p in net.named_parameters() if not k.startswith(VALUE_PREFIX)]
+    loss_fn = policy_loss
     if cfg.compile:
         import torch._dynamo as dynamo
 
         dynamo.config.cache_size_limit = 64
-        loss_fn = torch.compile(ppo_loss, dynamic=False)
+        loss_fn = torch.compile(policy_loss, dynamic=False)
     if state is not None:
         net.load_state_dict(state["net"])
         optimizer.load_state_dict(state["optimizer"])
@@ -438,39 +338,41 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
                 b = pad_batch(b, width)
                 old_mean, old_lv = (torch.nn.functional.pad(x, (0, width - x.shape[1])) for x in (old_mean, old_lv))
             n_mb = max(len(b) // cfg.minibatch_steps, 1)  # equal minibatches; the remainder sits out the epoch
+            perms = torch.stack([torch.randperm(len(b), generator=gen) for _ in range(cfg.update_epochs)])
+            # The value's epochs run in rollout worker 0 meanwhile, on the same minibatches (value_update)
+            pool.start_value_update(value_job(net, optimizer, b, old_v, ret_t, perms, n_mb, width, cfg))
             kl_coef_t = torch.tensor(kl_coef)
-            stats_sum = torch.zeros(len(STAT_NAMES))
+            stats_sum = torch.zeros(len(POLICY_STATS))
             last_epoch_kl = torch.zeros(())
-            for epoch in range(cfg.update_epochs):
-                perm = torch.randperm(len(b), generator=gen)
+            per_step = {**b.tensors(), "old_logp": old_logp, "old_mean": old_mean, "old_lv": old_lv, "adv": adv_t}
+            for perm in perms:
                 last_epoch_kl = torch.zeros(())
-                for k in range(n_mb):
-                    idx = perm[k * cfg.minibatch_steps:(k + 1) * cfg.minibatch_steps]
-                    mb = b.minibatch(idx, width)
-                    n = mb["obs"].shape[1]
-                    mb_adv = adv_t[idx]
-                    if cfg.norm_adv and len(idx) > 1:
+                for mb in epoch_minibatches(per_step, b.counts, perm, cfg.minibatch_steps, n_mb, width):
+                    mb_adv = mb["adv"]
+                    if cfg.norm_adv and len(mb_adv) > 1:
                         mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                    args = (net, mb, old_logp[idx], old_mean[idx, :n], old_lv[idx, :n], old_v[idx], mb_adv,
-                            ret_t[idx], kl_coef_t, cfg.clip_coef, cfg.vf_coef, cfg.vf_clip, cfg.ent_coef)
+                    args = (net, mb, mb["old_logp"], mb["old_mean"], mb["old_lv"], mb_adv, kl_coef_t,
+                            cfg.clip_coef, cfg.ent_coef)
                     try:
                         loss, st = loss_fn(*args)
                     except Exception as e:  # torch.compile unavailable here (no compiler, ...): run eagerly
-                        if loss_fn is ppo_loss:
+                        if loss_fn is policy_loss:
                             raise
                         warnings.warn(f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
                                       "continuing without it")
-                        loss_fn = ppo_loss
+                        loss_fn = policy_loss
                         loss, st = loss_fn(*args)
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     if cfg.max_grad_norm is not None:
                         torch.nn.utils.clip_grad_norm_(pi_params, cfg.max_grad_norm)
-                        torch.nn.utils.clip_grad_norm_(vf_params, cfg.max_grad_norm)
-                    optimizer.step()
+                    optimizer.step()  # the value parameters have no gradient here: Adam leaves them alone
                     stats_sum += st
-                    last_epoch_kl += st[3]
-            stats = {k: float(v) / (n_mb * cfg.update_epochs) for k, v in zip(STAT_NAMES, stats_sum)}
+                    last_epoch_kl += st[2]
+            value_result = pool.finish_value_update()
+            apply_result(net, optimizer, value_result)
+            stats = {k: float(v) / (n_mb * cfg.update_epochs) for k, v in zip(POLICY_STATS, stats_sum)}
+            stats["value_loss"] = value_result.mean_loss
 
             # 6. adaptive KL coefficient (on the last epoch's mean KL) ----------------------
             mean_kl = float(last_epoch_kl) / n_mb

@@ -10,6 +10,9 @@ A trajectory stores, per control step, the AVs present (features, positions), th
 Gaussian sample of every controlled AV, which AVs were controlled, the kept edges when edge
 dropout is on, and the shared reward. Log-probabilities and values are *not* computed here: the
 trainer recomputes them in one batched pass with the very network it optimises.
+
+Once an iteration's rollouts are in, worker 0 also runs the value network's half of the PPO update
+(``value_update``) while the trainer runs the policy's half.
 """
 
 from __future__ import annotations
@@ -178,8 +181,11 @@ def _build(config_dict, obs_dict):
 def _worker_main(conn, index: int, env_spec: EnvSpec, config_dict, obs_dict, accel_bounds, threads: int) -> None:
     import torch
 
+    from .value_update import run_value_update
+
     torch.set_num_threads(threads)
     env = None
+    compiled: dict = {}  # the value update's compiled loss, kept between iterations
     try:
         net = _build(config_dict, obs_dict)
         dim = net.config.obs_dim
@@ -200,6 +206,8 @@ def _worker_main(conn, index: int, env_spec: EnvSpec, config_dict, obs_dict, acc
                     traj = run_episode(env, actor, msg[1], accel_bounds, dim)
                     traj.worker = index
                     conn.send(("traj", traj))
+                elif kind == "value":
+                    conn.send(("value", run_value_update(net, msg[1], compiled)))
                 else:
                     conn.send(("error", f"unknown message {kind!r}"))
             except Exception:
@@ -232,6 +240,8 @@ class RolloutPool:
     _procs: list = field(default_factory=list)
     _conns: list = field(default_factory=list)
     _local: Any = None
+    _value_job: Any = None  # with no workers: the value update waiting to run here
+    _compiled: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.workers == 0:
@@ -300,6 +310,23 @@ class RolloutPool:
                     c.send(("job", pending.pop(0)))
                     busy[c] += 1
         return [results[j.episode] for j in jobs]
+
+    def start_value_update(self, job) -> None:
+        """Start the value network's half of the PPO update (``value_update.ValueJob``) in worker 0,
+        which is idle once the rollouts are in; with no workers it runs in ``finish_value_update``."""
+        if self._local is not None:
+            self._value_job = job
+            return
+        self._conns[0].send(("value", job))
+
+    def finish_value_update(self):
+        """Wait for the value update; returns its ``value_update.ValueResult``."""
+        if self._local is not None:
+            from .value_update import run_value_update
+
+            job, self._value_job = self._value_job, None
+            return run_value_update(self._local[1], job, self._compiled)
+        return self._recv(self._conns[0])[1]
 
     def close(self) -> None:
         if self._local is not None:

@@ -1,0 +1,145 @@
+"""The training batch: every control step of an iteration's episodes, padded to one AV width.
+
+A step holds a variable number of AVs; the batch pads them into (steps, AVs, ...) tensors with
+masks, and an epoch of SGD cuts it into minibatches. Both the policy's and the value's half of
+the PPO update (``value_update``) take their minibatches through ``epoch_minibatches``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+import torch
+
+from .rollout import Trajectory
+
+
+def _bucket(n: int, step: int = 4) -> int:
+    return max(step, -(-n // step) * step)
+
+
+@dataclass
+class Batch:
+    obs: torch.Tensor        # (T, N, D)
+    pos: torch.Tensor        # (T, N) float64
+    mask: torch.Tensor       # (T, N) AVs present
+    ctl: torch.Tensor        # (T, N) AVs controlled
+    actions: torch.Tensor    # (T, N)
+    edges: torch.Tensor | None  # (T, N, N)
+    counts: torch.Tensor     # (T,)
+    rewards: np.ndarray      # (T,)
+    episode_slices: list[slice]
+    pi_graph: tuple | None = None  # the policy's attention graph (with the dropped edges), per step
+    vf_graph: tuple | None = None  # the value's (all edges)
+
+    def __len__(self) -> int:
+        return len(self.counts)
+
+    def add_graphs(self, net) -> None:
+        """Edge classes and context masks depend only on positions and masks: computed once."""
+        self.pi_graph = net.graph(self.pos, self.mask, self.edges)
+        self.vf_graph = self.pi_graph if self.edges is None else net.graph(self.pos, self.mask, None)
+
+    def tensors(self) -> dict[str, Any]:
+        """The per-step tensors a loss reads, by the names ``minibatch`` gives them."""
+        return {"obs": self.obs, "pos": self.pos, "mask": self.mask, "ctl": self.ctl, "actions": self.actions,
+                "edges": self.edges, "pi_graph": self.pi_graph, "vf_graph": self.vf_graph}
+
+    def minibatch(self, idx: torch.Tensor, width: int | None = None) -> dict[str, Any]:
+        """Steps ``idx``, padded to ``width`` AVs (default: the most AVs among those steps)."""
+        n = (int(self.counts[idx].max()) if len(idx) else 0) if width is None else width
+        g = lambda gr: None if gr is None else tuple(x[idx, :n, :n] for x in gr)  # noqa: E731
+        return {
+            "obs": self.obs[idx, :n], "pos": self.pos[idx, :n], "mask": self.mask[idx, :n], "ctl": self.ctl[idx, :n],
+            "actions": self.actions[idx, :n], "edges": None if self.edges is None else self.edges[idx, :n, :n],
+            "pi_graph": g(self.pi_graph), "vf_graph": g(self.vf_graph),
+        }
+
+
+def _pad_rows(counts: np.ndarray, rows: np.ndarray, width: int, fill=0) -> np.ndarray:
+    """Scatter concatenated per-step rows (S, ...) into a padded (T, width, ...) array."""
+    T = len(counts)
+    out = np.full((T, width, *rows.shape[1:]), fill, dtype=rows.dtype)
+    if len(rows):
+        step = np.repeat(np.arange(T), counts)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.arange(len(rows)) - np.repeat(starts, counts)
+        out[step, slot] = rows
+    return out
+
+
+def make_batch(trajs: Sequence[Trajectory]) -> Batch:
+    counts = np.concatenate([t.counts for t in trajs]).astype(np.int64)
+    width = int(counts.max()) if len(counts) else 0
+    obs = _pad_rows(counts, np.concatenate([t.obs for t in trajs]), width)
+    pos = _pad_rows(counts, np.concatenate([t.pos for t in trajs]), width)
+    act = _pad_rows(counts, np.concatenate([t.actions for t in trajs]), width)
+    ctl = _pad_rows(counts, np.concatenate([t.controlled for t in trajs]), width, False)
+    mask = np.arange(width)[None, :] < counts[:, None]
+    edges = None
+    if trajs and trajs[0].edges is not None:
+        edges = np.zeros((len(counts), width, width), bool)
+        flat = np.concatenate([t.edges for t in trajs])
+        off = 0
+        for k, n in enumerate(counts):
+            if n:
+                edges[k, :n, :n] = flat[off:off + n * n].reshape(n, n)
+                off += n * n
+    slices, start = [], 0
+    for t in trajs:
+        slices.append(slice(start, start + t.steps))
+        start += t.steps
+    return Batch(torch.from_numpy(obs), torch.from_numpy(pos), torch.from_numpy(mask), torch.from_numpy(ctl),
+                 torch.from_numpy(act), None if edges is None else torch.from_numpy(edges), torch.from_numpy(counts),
+                 np.concatenate([t.rewards for t in trajs]), slices)
+
+
+def pad_batch(b: Batch, width: int) -> Batch:
+    """``b`` with the agent axis padded to ``width`` (fixed shapes for the compiled loss)."""
+    extra = width - b.obs.shape[1]
+    F = torch.nn.functional
+    p2 = lambda x: F.pad(x, (0, extra))  # noqa: E731
+    pad_graph = lambda g: None if g is None else (F.pad(g[0], (0, extra, 0, extra)),  # noqa: E731
+                                                   F.pad(g[1], (0, extra, 0, extra)) | torch.eye(width, dtype=torch.bool))
+    nb = Batch(F.pad(b.obs, (0, 0, 0, extra)), p2(b.pos), p2(b.mask), p2(b.ctl), p2(b.actions),
+               None if b.edges is None else F.pad(b.edges, (0, extra, 0, extra)), b.counts, b.rewards,
+               b.episode_slices)
+    nb.pi_graph = pad_graph(b.pi_graph)
+    nb.vf_graph = nb.pi_graph if b.vf_graph is b.pi_graph else pad_graph(b.vf_graph)
+    return nb
+
+
+# per-step tensors with two agent axes (T, N, N); every other one has one, (T, N, ...), or none, (T,)
+SQUARE = ("edges", "pi_graph", "vf_graph")
+
+
+def _cut(x, rows: slice, n: int, square: bool):
+    """Rows ``rows`` of a per-step tensor (or tuple of them), its agent axes cut to ``n``."""
+    if x is None:
+        return None
+    if isinstance(x, tuple):
+        return tuple(_cut(g, rows, n, square) for g in x)
+    if x.dim() == 1:
+        return x[rows]
+    return x[rows, :n, :n] if square else x[rows, :n]
+
+
+def epoch_minibatches(tensors: dict[str, Any], counts: torch.Tensor, perm: torch.Tensor, steps: int,
+                      minibatches: int, width: int | None) -> Iterator[dict[str, Any]]:
+    """One epoch's minibatches of ``steps`` steps in the order ``perm`` (the remainder sits out).
+
+    ``tensors``: per-step tensors by name (graphs as tuples; the names in ``SQUARE`` have two agent
+    axes). Each is gathered once in the epoch's order and the minibatches are slices of that
+    (views): one gather per tensor per epoch instead of one per minibatch. ``width``: the
+    minibatches' agent width (None: each one's largest AV set).
+    """
+    order = perm[:minibatches * steps]
+    gathered = {k: None if v is None else (tuple(g[order] for g in v) if isinstance(v, tuple) else v[order])
+                for k, v in tensors.items()}
+    counts = counts[order]
+    for k in range(minibatches):
+        rows = slice(k * steps, (k + 1) * steps)
+        n = (int(counts[rows].max()) if len(counts[rows]) else 0) if width is None else width
+        yield {name: _cut(v, rows, n, name in SQUARE) for name, v in gathered.items()}

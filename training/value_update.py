@@ -1,0 +1,147 @@
+"""The value network's half of a PPO update, run beside the policy's half.
+
+The policy and the value function are separate networks (DESIGN §3-§4: no shared parameter), so
+the gradient of the PPO objective L = L_pi + vf_coef * L_V splits: the policy's parameters only
+ever see dL_pi, the value's only vf_coef * dL_V, and Adam treats every parameter on its own. The
+value's epochs can therefore run in another process at the same time as the policy's, on the
+same minibatches, and give what the joint update gives. On two cores that is what makes the
+update fast: the two halves cost about the same, and compiled torch code holds the GIL, so two
+threads of one process cannot overlap them.
+
+``ValueJob`` carries everything the half needs (the batch, the minibatch order, the value
+weights and their Adam state); ``run_value_update`` is the one implementation, called in rollout
+worker 0 while the trainer runs the policy's epochs, or in the trainer itself with no workers.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+
+from .batch import epoch_minibatches
+
+VALUE_PREFIX = "vf"  # the value network's parameters are named vf* (trunk and head)
+
+
+def value_parameters(net) -> list[tuple[str, torch.nn.Parameter]]:
+    return [(k, p) for k, p in net.named_parameters() if k.startswith(VALUE_PREFIX)]
+
+
+def value_loss(v: torch.Tensor, ret: torch.Tensor, v_old: torch.Tensor, clip: float | None) -> torch.Tensor:
+    """0.5 E[(V - R)^2], with RLlib's clipping of the value change to +-clip when given."""
+    unclipped = (v - ret) ** 2
+    if clip is None:
+        return 0.5 * unclipped.mean()
+    v_clipped = v_old + torch.clamp(v - v_old, -clip, clip)
+    return 0.5 * torch.max(unclipped, (v_clipped - ret) ** 2).mean()
+
+
+def critic_loss(net, mb: dict, old_v, ret, vf_clip: float | None) -> torch.Tensor:
+    """L_V on one minibatch; ``ret`` and ``old_v`` in the value network's normalised units (PopArt)."""
+    v = net.value(mb["obs"], mb["pos"], mb["mask"], graph=mb["vf_graph"], normalised=True)
+    return value_loss(v, ret, old_v, vf_clip)
+
+
+@dataclass
+class ValueJob:
+    weights: dict[str, torch.Tensor]       # the value parameters, by name
+    adam_state: dict[str, dict]            # their Adam state, by name ({} before the first update)
+    adam_group: dict[str, Any]             # lr, betas, eps, ... of the trainer's optimiser
+    obs: torch.Tensor                      # (T, N, D) the padded batch
+    pos: torch.Tensor
+    mask: torch.Tensor
+    graph: tuple | None                    # the value's attention graph (all edges)
+    counts: torch.Tensor                   # (T,) AVs present per step
+    width: int | None                      # minibatch agent width (None: each minibatch's largest AV set)
+    old_v: torch.Tensor                    # (T,) normalised
+    ret: torch.Tensor                      # (T,) normalised
+    perms: torch.Tensor                    # (epochs, T): each epoch's order of the steps
+    minibatches: int                       # per epoch (the remainder of a permutation sits out)
+    minibatch_steps: int
+    vf_coef: float
+    vf_clip: float | None
+    max_grad_norm: float | None
+    compile: bool
+
+
+@dataclass
+class ValueResult:
+    weights: dict[str, torch.Tensor]
+    adam_state: dict[str, dict]
+    mean_loss: float                       # L_V averaged over every minibatch step
+
+
+def run_value_update(net, job: ValueJob, compiled: dict) -> ValueResult:
+    """The value's epochs on ``net`` (its value parameters are overwritten with ``job.weights``).
+
+    ``compiled`` caches the compiled loss between calls (compiling takes seconds)."""
+    params = dict(value_parameters(net))
+    with torch.no_grad():
+        for k, w in job.weights.items():
+            params[k].copy_(w)
+    opt = torch.optim.Adam(list(params.values()), **job.adam_group, fused=True)
+    for k, s in job.adam_state.items():
+        opt.state[params[k]] = {n: t.clone() for n, t in s.items()}
+    loss_fn = _loss_fn(job.compile, compiled)
+    net.train()
+    total = torch.zeros(())
+    tensors = {"obs": job.obs, "pos": job.pos, "mask": job.mask, "vf_graph": job.graph, "old_v": job.old_v,
+               "ret": job.ret}
+    for perm in job.perms:
+        for mb in epoch_minibatches(tensors, job.counts, perm, job.minibatch_steps, job.minibatches, job.width):
+            args = (net, mb, mb["old_v"], mb["ret"], job.vf_clip)
+            try:
+                loss = loss_fn(*args)
+            except Exception as e:  # torch.compile unavailable here (no compiler, ...): run eagerly
+                if loss_fn is critic_loss:
+                    raise
+                warnings.warn(f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); continuing without it")
+                loss_fn = compiled["fn"] = critic_loss
+                loss = loss_fn(*args)
+            opt.zero_grad(set_to_none=True)
+            (job.vf_coef * loss).backward()
+            if job.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(list(params.values()), job.max_grad_norm)
+            opt.step()
+            total += loss.detach()
+    net.eval()
+    steps = len(job.perms) * job.minibatches
+    return ValueResult(weights={k: p.detach().clone() for k, p in params.items()},
+                       adam_state={k: {n: t.clone() for n, t in opt.state[p].items()} for k, p in params.items()},
+                       mean_loss=float(total) / max(steps, 1))
+
+
+def _loss_fn(compile_: bool, compiled: dict) -> Callable:
+    if not compile_:
+        return critic_loss
+    if "fn" not in compiled:
+        compiled["fn"] = torch.compile(critic_loss, dynamic=False)
+    return compiled["fn"]
+
+
+def value_job(net, optimizer, batch, old_v, ret, perms, minibatches: int, width: int | None, cfg) -> ValueJob:
+    """The job for the trainer's ``net`` and joint ``optimizer`` on one (padded) batch."""
+    params = value_parameters(net)
+    group = {k: v for k, v in optimizer.param_groups[0].items()
+             if k in ("lr", "betas", "eps", "weight_decay", "amsgrad")}
+    return ValueJob(
+        weights={k: p.detach().clone() for k, p in params},
+        adam_state={k: {n: t.clone() for n, t in optimizer.state[p].items()}
+                    for k, p in params if p in optimizer.state},
+        adam_group=group, obs=batch.obs, pos=batch.pos, mask=batch.mask, graph=batch.vf_graph,
+        counts=batch.counts, width=width, old_v=old_v, ret=ret, perms=perms, minibatches=minibatches,
+        minibatch_steps=cfg.minibatch_steps, vf_coef=cfg.vf_coef, vf_clip=cfg.vf_clip,
+        max_grad_norm=cfg.max_grad_norm, compile=cfg.compile)
+
+
+def apply_result(net, optimizer, result: ValueResult) -> None:
+    """Put the updated value weights and their Adam state back into the trainer's net and optimiser."""
+    params = dict(value_parameters(net))
+    with torch.no_grad():
+        for k, w in result.weights.items():
+            params[k].copy_(w)
+    for k, s in result.adam_state.items():
+        optimizer.state[params[k]] = s

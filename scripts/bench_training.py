@@ -4,7 +4,8 @@
     .venv/bin/python scripts/bench_training.py --scenario merge0 --arch attention --json bench.json
 
 Measures, one after the other on this machine:
-  raw_1proc    one process stepping the scenario with every AV on IDM (no policy, no observations)
+  raw_1proc    one process stepping the scenario with every AV on IDM (no policy, no observations),
+               timed first and again last; the faster of the two is the baseline
   raw_2proc    two such processes at once (the ceiling for two rollout workers on this machine)
   rollout      the trainer's 2 rollout workers running episodes with the policy (collection only)
   train        full PPO iterations with 2 workers: collection + update, steady state (the first
@@ -190,7 +191,7 @@ def main(argv=None) -> int:
                              "torch": torch.__version__, "loadavg_start": os.getloadavg()}}
     what = "untrained policy" if args.from_run is None else f"a copy of {args.from_run}"
     print(f"bench {args.scenario} {args.arch} ({what}): raw SUMO, 1 process ...", flush=True)
-    res["raw_1proc"] = _raw(args.scenario, args.raw_episodes, 1000, overrides)
+    raw_runs = [_raw(args.scenario, args.raw_episodes, 1000, overrides)]
     print("  raw SUMO, 2 processes ...", flush=True)
     res["raw_2proc"] = raw_parallel(args.scenario, args.raw_episodes, overrides, 2)
     print(f"  rollouts, {args.workers} workers ...", flush=True)
@@ -198,6 +199,12 @@ def main(argv=None) -> int:
     print(f"  training, {args.iterations} iterations ...", flush=True)
     res["train"] = train_run(args.scenario, args.arch, args.iterations, args.episodes_per_iter, overrides,
                              not args.no_compile, args.workers, args.threads, run)
+    print("  raw SUMO, 1 process, again ...", flush=True)
+    raw_runs.append(_raw(args.scenario, args.raw_episodes, 1000, overrides))
+    # This VM's speed drifts by 10-20% within minutes: the baseline is the faster of the two
+    # raw runs (before and after the rest), so a slow moment cannot flatter the ratios.
+    res["raw_1proc_runs"] = raw_runs
+    res["raw_1proc"] = max(raw_runs, key=lambda r: r["steps_per_s"])
     res["machine"]["loadavg_end"] = os.getloadavg()
     raw = res["raw_1proc"]["steps_per_s"]
     res["ratios_vs_raw_1proc"] = {"rollout": res["rollout"]["steps_per_s"] / raw,
@@ -208,7 +215,8 @@ def main(argv=None) -> int:
     from avfleet import report
 
     t = res["train"]
-    rows = [("raw SUMO, 1 process (IDM)", res["raw_1proc"]["steps_per_s"], 1.0),
+    runs = ", ".join(f"{r['steps_per_s']:.0f}" for r in raw_runs)
+    rows = [(f"raw SUMO, 1 process (IDM; faster of {runs})", res["raw_1proc"]["steps_per_s"], 1.0),
             ("raw SUMO, 2 processes (IDM)", res["raw_2proc"]["steps_per_s"], res["ratios_vs_raw_1proc"]["raw_2proc"]),
             (f"rollouts only, {args.workers} workers", res["rollout"]["steps_per_s"], res["ratios_vs_raw_1proc"]["rollout"]),
             (f"training (rollouts + PPO update), {args.workers} workers", t["steps_per_s"],

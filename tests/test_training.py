@@ -95,12 +95,13 @@ def _split_and_joint_updates(iterations: int):
     T, N = 6, 3
     counts = torch.tensor([1, 2, 3, 3, 2, 1])
     mask = torch.arange(N)[None] < counts[:, None]
-    b = Batch(torch.rand(T, N, 5, dtype=torch.float64), torch.rand(T, N, dtype=torch.float64) * 100, mask, mask,
-                  torch.randn(T, N, dtype=torch.float64), None, counts, np.zeros(T), [slice(0, T)])
-    b.add_graphs(net)
+    obs, pos = torch.rand(T, N, 5, dtype=torch.float64), torch.rand(T, N, dtype=torch.float64) * 100
     with torch.no_grad():
-        out0 = net(b.obs, b.pos, b.mask)
+        out0 = net(obs, pos, mask)
     old_mean, old_lv = out0.mean + 0.05, out0.log_var - 0.1
+    b = Batch(obs, pos, mask, mask, torch.randn(T, N, dtype=torch.float64), old_mean, old_lv, None, counts,
+              np.zeros(T), [slice(0, T)])
+    b.add_graphs(net)
     old_logp = ppo.D.joint_log_prob(b.actions, old_mean, old_lv, mask)
     adv, ret, old_v = torch.randn(T, dtype=torch.float64), torch.randn(T, dtype=torch.float64), torch.zeros(T, dtype=torch.float64)
     cfg = ppo.PPOConfig(minibatch_steps=3, vf_coef=0.5, max_grad_norm=0.5, compile=False)
@@ -226,12 +227,19 @@ def test_make_batch_pads_every_step():
     assert torch.all(b.obs[k, n:] == 0)
     e_off = int((t1.counts[:7] ** 2).sum())
     assert torch.equal(b.edges[k, :n, :n], torch.from_numpy(t1.edges[e_off:e_off + n * n].reshape(n, n)))
-    # the batched old-policy pass equals per-step calls
+    # the Gaussians the workers sampled from (numpy) are the torch network's, and the batched
+    # value pass equals per-step calls
     b.add_graphs(net)
-    mean, lv, logp, v = ppo.old_policy_pass(net, b, chunk=50)
+    v = ppo.old_values(net, b, chunk=50)
     with torch.no_grad():
         out = net(b.obs[k:k + 1, :n], b.pos[k:k + 1, :n], None, b.edges[k:k + 1, :n, :n])
-    torch.testing.assert_close(mean[k, :n], out.mean[0])
+        v_k = net.value(b.obs[k:k + 1, :n], b.pos[k:k + 1, :n])
+    torch.testing.assert_close(b.old_mean[k, :n], out.mean[0])
+    torch.testing.assert_close(b.old_lv[k, :n], out.log_var[0])
+    torch.testing.assert_close(v[k:k + 1], v_k)
+    with torch.no_grad():
+        full = net(b.obs, b.pos, b.mask, b.edges)
+    torch.testing.assert_close(b.old_mean, full.mean)  # every step, padding included (zeros)
     # padding to a fixed width (compiled path) changes no number
     pb = pad_batch(b, b.obs.shape[1] + 3)
     mb = pb.minibatch(torch.tensor([k]), pb.obs.shape[1])

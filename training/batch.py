@@ -27,6 +27,8 @@ class Batch:
     mask: torch.Tensor       # (T, N) AVs present
     ctl: torch.Tensor        # (T, N) AVs controlled
     actions: torch.Tensor    # (T, N)
+    old_mean: torch.Tensor   # (T, N) the behaviour policy: the Gaussian each action was sampled from
+    old_lv: torch.Tensor     # (T, N)
     edges: torch.Tensor | None  # (T, N, N)
     counts: torch.Tensor     # (T,)
     rewards: np.ndarray      # (T,)
@@ -45,17 +47,13 @@ class Batch:
     def tensors(self) -> dict[str, Any]:
         """The per-step tensors a loss reads, by the names ``minibatch`` gives them."""
         return {"obs": self.obs, "pos": self.pos, "mask": self.mask, "ctl": self.ctl, "actions": self.actions,
-                "edges": self.edges, "pi_graph": self.pi_graph, "vf_graph": self.vf_graph}
+                "old_mean": self.old_mean, "old_lv": self.old_lv, "edges": self.edges, "pi_graph": self.pi_graph,
+                "vf_graph": self.vf_graph}
 
     def minibatch(self, idx: torch.Tensor, width: int | None = None) -> dict[str, Any]:
         """Steps ``idx``, padded to ``width`` AVs (default: the most AVs among those steps)."""
         n = (int(self.counts[idx].max()) if len(idx) else 0) if width is None else width
-        g = lambda gr: None if gr is None else tuple(x[idx, :n, :n] for x in gr)  # noqa: E731
-        return {
-            "obs": self.obs[idx, :n], "pos": self.pos[idx, :n], "mask": self.mask[idx, :n], "ctl": self.ctl[idx, :n],
-            "actions": self.actions[idx, :n], "edges": None if self.edges is None else self.edges[idx, :n, :n],
-            "pi_graph": g(self.pi_graph), "vf_graph": g(self.vf_graph),
-        }
+        return {k: _cut(_take(v, idx), slice(None), n, k in SQUARE) for k, v in self.tensors().items()}
 
 
 def _pad_rows(counts: np.ndarray, rows: np.ndarray, width: int, fill=0) -> np.ndarray:
@@ -76,6 +74,8 @@ def make_batch(trajs: Sequence[Trajectory]) -> Batch:
     obs = _pad_rows(counts, np.concatenate([t.obs for t in trajs]), width)
     pos = _pad_rows(counts, np.concatenate([t.pos for t in trajs]), width)
     act = _pad_rows(counts, np.concatenate([t.actions for t in trajs]), width)
+    old_mean = _pad_rows(counts, np.concatenate([t.means for t in trajs]), width)
+    old_lv = _pad_rows(counts, np.concatenate([t.log_vars for t in trajs]), width)
     ctl = _pad_rows(counts, np.concatenate([t.controlled for t in trajs]), width, False)
     mask = np.arange(width)[None, :] < counts[:, None]
     edges = None
@@ -92,7 +92,7 @@ def make_batch(trajs: Sequence[Trajectory]) -> Batch:
         slices.append(slice(start, start + t.steps))
         start += t.steps
     return Batch(torch.from_numpy(obs), torch.from_numpy(pos), torch.from_numpy(mask), torch.from_numpy(ctl),
-                 torch.from_numpy(act), None if edges is None else torch.from_numpy(edges), torch.from_numpy(counts),
+                 torch.from_numpy(act), torch.from_numpy(old_mean), torch.from_numpy(old_lv), None if edges is None else torch.from_numpy(edges), torch.from_numpy(counts),
                  np.concatenate([t.rewards for t in trajs]), slices)
 
 
@@ -103,7 +103,8 @@ def pad_batch(b: Batch, width: int) -> Batch:
     p2 = lambda x: F.pad(x, (0, extra))  # noqa: E731
     pad_graph = lambda g: None if g is None else (F.pad(g[0], (0, extra, 0, extra)),  # noqa: E731
                                                    F.pad(g[1], (0, extra, 0, extra)) | torch.eye(width, dtype=torch.bool))
-    nb = Batch(F.pad(b.obs, (0, 0, 0, extra)), p2(b.pos), p2(b.mask), p2(b.ctl), p2(b.actions),
+    nb = Batch(F.pad(b.obs, (0, 0, 0, extra)), p2(b.pos), p2(b.mask), p2(b.ctl), p2(b.actions), p2(b.old_mean),
+               p2(b.old_lv),
                None if b.edges is None else F.pad(b.edges, (0, extra, 0, extra)), b.counts, b.rewards,
                b.episode_slices)
     nb.pi_graph = pad_graph(b.pi_graph)
@@ -113,6 +114,13 @@ def pad_batch(b: Batch, width: int) -> Batch:
 
 # per-step tensors with two agent axes (T, N, N); every other one has one, (T, N, ...), or none, (T,)
 SQUARE = ("edges", "pi_graph", "vf_graph")
+
+
+def _take(x, idx: torch.Tensor):
+    """Steps ``idx`` of a per-step tensor (or tuple of them)."""
+    if x is None:
+        return None
+    return tuple(g[idx] for g in x) if isinstance(x, tuple) else x[idx]
 
 
 def _cut(x, rows: slice, n: int, square: bool):
@@ -136,8 +144,7 @@ def epoch_minibatches(tensors: dict[str, Any], counts: torch.Tensor, perm: torch
     minibatches' agent width (None: each one's largest AV set).
     """
     order = perm[:minibatches * steps]
-    gathered = {k: None if v is None else (tuple(g[order] for g in v) if isinstance(v, tuple) else v[order])
-                for k, v in tensors.items()}
+    gathered = {k: _take(v, order) for k, v in tensors.items()}
     counts = counts[order]
     for k in range(minibatches):
         rows = slice(k * steps, (k + 1) * steps)

@@ -4,8 +4,8 @@ One iteration:
   1. rollouts: ``episodes_per_iter`` whole episodes in the worker processes, actions sampled from
      the current policy (optionally with edge dropout);
   2. the batch: every control step of those episodes, padded to the largest AV set;
-  3. old-policy quantities: per-AV Gaussian parameters, the step's joint log-probability
-     (a sum over the AVs present) and the attentional value V(s), from one batched pass;
+  3. old-policy quantities: the step's joint log-probability (a sum over the AVs present) under
+     the Gaussians the workers sampled from, and the attentional value V(s), from one batched pass;
   4. GAE(gamma, lambda) per episode; a collision is terminal, the horizon bootstraps with V;
   5. ``update_epochs`` epochs of minibatch SGD on
          L = L_clip + vf_coef * L_V - ent_coef * H + kl_coef * KL
@@ -147,20 +147,13 @@ POLICY_STATS = ("policy_loss", "entropy", "kl", "approx_kl", "clipfrac")
 
 
 @torch.no_grad()
-def old_policy_pass(net, b: Batch, chunk: int = 2048):
-    """Per-AV mean/log-var, the joint log-prob of the taken actions and V(s) for every step."""
-    means, lvs, logps, values = [], [], [], []
+def old_values(net, b: Batch, chunk: int = 2048) -> torch.Tensor:
+    """V(s) of every step (return units), before this iteration's update, in one batched pass."""
+    values = []
     for s in range(0, len(b), chunk):
         mb = b.minibatch(torch.arange(s, min(s + chunk, len(b))))
-        out = net(mb["obs"], mb["pos"], mb["mask"], mb["edges"], graph=mb["pi_graph"])
-        full_n = b.obs.shape[1]
-        pad = lambda x: torch.nn.functional.pad(x, (0, full_n - x.shape[1]))  # noqa: E731
-        means.append(pad(out.mean))
-        lvs.append(pad(out.log_var))
-        logps.append(D.joint_log_prob(mb["actions"], out.mean, out.log_var, mb["ctl"]))
-        values.append(net.value(mb["obs"], mb["pos"], mb["mask"], graph=mb["vf_graph"]))  # return units
-    cat = lambda xs: torch.cat(xs) if xs else torch.zeros(0)  # noqa: E731
-    return cat(means), cat(lvs), cat(logps), cat(values)
+        values.append(net.value(mb["obs"], mb["pos"], mb["mask"], graph=mb["vf_graph"]))
+    return torch.cat(values) if values else torch.zeros(0)
 
 
 @torch.no_grad()
@@ -307,7 +300,9 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
             net.eval()
             b = make_batch(trajs)
             b.add_graphs(net)
-            old_mean, old_lv, old_logp, old_v = old_policy_pass(net, b)
+            old_v = old_values(net, b)
+            # the joint log-probability of each step's actions under the Gaussians they were drawn from
+            old_logp = D.joint_log_prob(b.actions, b.old_mean, b.old_lv, b.ctl)
             boot = bootstrap_values(net, trajs)
 
             # 4. GAE per episode ------------------------------------------------------------
@@ -336,7 +331,6 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
             width = _bucket(int(b.counts.max())) if cfg.compile else None
             if width is not None and width > b.obs.shape[1]:
                 b = pad_batch(b, width)
-                old_mean, old_lv = (torch.nn.functional.pad(x, (0, width - x.shape[1])) for x in (old_mean, old_lv))
             n_mb = max(len(b) // cfg.minibatch_steps, 1)  # equal minibatches; the remainder sits out the epoch
             perms = torch.stack([torch.randperm(len(b), generator=gen) for _ in range(cfg.update_epochs)])
             # The value's epochs run in rollout worker 0 meanwhile, on the same minibatches (value_update)
@@ -344,7 +338,7 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
             kl_coef_t = torch.tensor(kl_coef)
             stats_sum = torch.zeros(len(POLICY_STATS))
             last_epoch_kl = torch.zeros(())
-            per_step = {**b.tensors(), "old_logp": old_logp, "old_mean": old_mean, "old_lv": old_lv, "adv": adv_t}
+            per_step = {**b.tensors(), "old_logp": old_logp, "adv": adv_t}
             for perm in perms:
                 last_epoch_kl = torch.zeros(())
                 for mb in epoch_minibatches(per_step, b.counts, perm, cfg.minibatch_steps, n_mb, width):

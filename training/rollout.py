@@ -7,9 +7,10 @@ and its own sampling seed, so the trajectories (and hence training) do not depen
 workers there are or which worker ran which episode.
 
 A trajectory stores, per control step, the AVs present (features, positions), the unclipped
-Gaussian sample of every controlled AV, which AVs were controlled, the kept edges when edge
-dropout is on, and the shared reward. Log-probabilities and values are *not* computed here: the
-trainer recomputes them in one batched pass with the very network it optimises.
+Gaussian sample of every controlled AV and the Gaussian it was drawn from (mean, log-variance:
+the behaviour policy PPO's ratio and KL are taken against), which AVs were controlled, the kept
+edges when edge dropout is on, and the shared reward. Values are *not* computed here: the
+trainer computes them in one batched pass with the value network it optimises.
 
 Once an iteration's rollouts are in, worker 0 also runs the value network's half of the PPO update
 (``value_update``) while the trainer runs the policy's half.
@@ -47,6 +48,8 @@ class Trajectory:
     obs: np.ndarray             # float32 (S, D): all AV rows of all steps, S = counts.sum()
     pos: np.ndarray             # float64 (S,)
     actions: np.ndarray         # float32 (S,): unclipped samples (0 where not controlled)
+    means: np.ndarray           # float32 (S,): the policy's mean for each sample (0 where not controlled)
+    log_vars: np.ndarray        # float32 (S,): and its log-variance
     controlled: np.ndarray      # bool (S,)
     rewards: np.ndarray         # float64 (T,)
     edges: np.ndarray | None    # bool (sum counts**2,): kept edges per step, row-major; None without dropout
@@ -104,7 +107,7 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
 
         comm, links = parse_comm(job.comm), {}
     masked = job.edge_dropout > 0 or comm is not None
-    counts, obs_l, pos_l, act_l, ctl_l, rew_l, edge_l = [], [], [], [], [], [], []
+    counts, obs_l, pos_l, act_l, mean_l, lv_l, ctl_l, rew_l, edge_l = [], [], [], [], [], [], [], [], []
     env_s = policy_s = 0.0
     t0 = time.perf_counter()
     env.reset(job.seed)
@@ -126,6 +129,8 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
             if keep is not None:
                 edge_l.append(keep.reshape(-1))
             mean, log_var, ctl = actor(f, p, keep)
+            mean_l.append(mean.astype(np.float32))
+            lv_l.append(log_var.astype(np.float32))
             mean = mean.astype(np.float64)
             if job.deterministic:
                 a = mean
@@ -162,7 +167,8 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
     return Trajectory(
         episode=job.episode, seed=job.seed, counts=np.asarray(counts, np.int32),
         obs=cat(obs_l, (0, dim), np.float32), pos=cat(pos_l, (0,), np.float64),
-        actions=cat(act_l, (0,), np.float32), controlled=cat(ctl_l, (0,), bool),
+        actions=cat(act_l, (0,), np.float32), means=cat(mean_l, (0,), np.float32),
+        log_vars=cat(lv_l, (0,), np.float32), controlled=cat(ctl_l, (0,), bool),
         rewards=np.asarray(rew_l, np.float64),
         edges=cat(edge_l, (0,), bool) if masked else None,
         terminated=terminated, final_obs=ff, final_pos=fp, metrics=metrics, env_s=env_s, policy_s=policy_s,

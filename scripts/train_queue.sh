@@ -3,7 +3,7 @@
 # Sequential (each run uses both cores through 2 rollout workers), resumable: rerunning the script
 # resumes an interrupted run from its last finished iteration and skips finished ones; rerunning it
 # with a larger TIMESTEPS extends every run from where it stopped (the same run, continued).
-#   [THREADS=2] scripts/train_queue.sh [TIMESTEPS [DROPOUT_TIMESTEPS]]   logs in runs/train/<name>/train.log
+#   [THREADS=1] scripts/train_queue.sh [TIMESTEPS [DROPOUT_TIMESTEPS]]   logs in runs/train/<name>/train.log
 # TIMESTEPS (default 300000) is the budget of issue 4's attention/MLP runs, DROPOUT_TIMESTEPS
 # (default 300000) that of issue 6's edge-dropout runs, so one set can be extended alone;
 # MERGE0_STEPS=N gives issue 4's merge0 pair a budget of its own (each pair shares one budget).
@@ -13,9 +13,9 @@ ISSUE4_STEPS=${1:-300000}
 ISSUE6_STEPS=${2:-300000}
 declare -A PAIR_STEPS=([merge2]=$ISSUE4_STEPS [merge0]=${MERGE0_STEPS:-$ISSUE4_STEPS})
 AVFLEET=.venv/bin/avfleet
-# Torch threads for the PPO update (the rollout workers are idle meanwhile). 2 makes the update
-# about 1.45x faster on an otherwise idle 2-core machine, but OpenMP's spin-waiting makes it
-# several times slower than 1 as soon as anything else runs: THREADS=2 only on a machine of its own.
+# Torch threads for the policy's half of the PPO update. Its value half runs at the same time in
+# rollout worker 0, so on a 2-core machine 1 keeps both cores busy and 2 is slower (docs/training.md);
+# more only on a machine with more cores.
 THREADS=${THREADS:-1}
 export OMP_NUM_THREADS=$THREADS
 

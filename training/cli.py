@@ -43,8 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="torch.compile the PPO loss (default: on for SUMO scenarios)")
     p.add_argument("--no-compile", dest="compile", action="store_false")
     p.add_argument("--threads", type=int, default=1,
-                   help="torch threads for the PPO update (default 1: on a shared machine more threads can "
-                        "be 10-100x slower; 2 gains ~1.3x on an otherwise idle 2-core machine)")
+                   help="torch threads for the policy's half of the PPO update (default 1; the value's half "
+                        "runs beside it in rollout worker 0, so on 2 cores 1 is fastest and more threads are slower)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 

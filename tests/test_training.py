@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -271,6 +272,38 @@ def test_worker_failure_is_reported():
                      workers=1) as pool:
         with pytest.raises(Exception, match="rollout worker failed"):
             pool.run([Job(0, 1, 1)])
+
+
+def test_value_update_runs_the_same_in_worker_0_and_reports_its_failure():
+    net = _net()
+    spec = ObservationSpec(FEATURE_NAMES)
+    env = ToyRoad()
+    b = make_batch([run_episode(env, numpy_actor(net), Job(e, 40 + e, e), (-1.5, 1.5)) for e in range(2)])
+    b.add_graphs(net)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3, eps=1e-5, fused=True)
+    perms = torch.stack([torch.randperm(len(b), generator=torch.Generator().manual_seed(e)) for e in range(2)])
+    cfg = ppo.PPOConfig(minibatch_steps=32, compile=False)
+    job = value_update.value_job(net, opt, b, torch.zeros(len(b)), torch.randn(len(b)), perms, len(b) // 32, None, cfg)
+    results, threads = [], torch.get_num_threads()
+    torch.set_num_threads(1)  # as in a worker: the same reduction order
+    try:
+        for workers in (0, 1):
+            with RolloutPool(EnvSpec("toy"), net.config.to_dict(), spec.to_dict(), (-1.5, 1.5), workers=workers) as pool:
+                pool.start_value_update(job)
+                results.append(pool.finish_value_update())
+    finally:
+        torch.set_num_threads(threads)
+    local, remote = results
+    assert local.mean_loss == remote.mean_loss > 0
+    for k, w in local.weights.items():
+        assert torch.equal(w, remote.weights[k]), k
+        assert not torch.equal(w, job.weights[k]), k  # it learned
+        assert float(local.adam_state[k]["step"]) == 2 * (len(b) // 32)
+    bad = dataclasses.replace(job, perms=perms + len(b))  # steps that do not exist
+    with RolloutPool(EnvSpec("toy"), net.config.to_dict(), spec.to_dict(), (-1.5, 1.5), workers=1) as pool:
+        pool.start_value_update(bad)
+        with pytest.raises(Exception, match="rollout worker failed:(.|\n)*index"):
+            pool.finish_value_update()
 
 
 # -- training runs ---------------------------------------------------------------------------------

@@ -157,6 +157,37 @@ def test_split_update_equals_the_joint_update(iterations):
     assert moved > 0  # the value network did learn
 
 
+def test_compiled_losses_equal_the_eager_ones():
+    """Compiled, the attention's products are broadcast-multiply-sums instead of matmuls: the same
+    numbers (to float32 rounding), gradients included."""
+    torch.manual_seed(2)
+    net = build_net(PolicyConfig(), ObservationSpec(FEATURE_NAMES))
+    B, N = 16, 5
+    counts = torch.randint(1, N + 1, (B,))
+    mask = torch.arange(N)[None] < counts[:, None]
+    obs, pos = torch.rand(B, N, 5), torch.rand(B, N, dtype=torch.float64) * 100
+    with torch.no_grad():
+        out0 = net(obs, pos, mask)
+    b = Batch(obs, pos, mask, mask, torch.randn(B, N), out0.mean + 0.05, out0.log_var - 0.1, None, counts,
+              np.zeros(B), [slice(0, B)])
+    b.add_graphs(net)
+    mb = b.minibatch(torch.arange(B))
+    old_logp = ppo.D.joint_log_prob(b.actions, b.old_mean, b.old_lv, mask)
+    adv, ret = torch.randn(B), torch.randn(B)
+    halves = [(ppo.policy_loss, lambda f: f(net, mb, old_logp, b.old_mean, b.old_lv, adv, torch.tensor(0.2), 0.3, 0.01)[0]),
+              (value_update.critic_loss, lambda f: f(net, mb, torch.zeros(B), ret, None))]
+    for fn, call in halves:
+        grads = []
+        for f in (fn, torch.compile(fn, dynamic=False)):
+            net.zero_grad(set_to_none=True)
+            loss = call(f)
+            loss.backward()
+            grads.append([loss.detach()] + [p.grad.clone() for p in net.parameters() if p.grad is not None])
+        assert len(grads[0]) == len(grads[1]) > 1
+        for eager, compiled in zip(*grads):
+            torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)
+
+
 def test_value_loss_clipping():
     v, ret, old = torch.tensor([3.0, 0.0]), torch.tensor([0.0, 0.0]), torch.tensor([0.0, 0.5])
     assert float(value_update.value_loss(v, ret, old, None)) == pytest.approx(0.5 * (9 + 0) / 2)

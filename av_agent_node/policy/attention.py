@@ -59,12 +59,17 @@ class RelativeMultiHeadAttention(nn.Module):
         w_qa = torch.einsum("hmd,chm->dhc", self.w_q.weight.view(h, m, d), self.a_k).reshape(d, h * self.num_classes)
         q_ak = (x_q @ w_qa).view(b, nq, h, self.num_classes).transpose(1, 2)  # B,H,Nq,C
         idx = classes[:, None].expand(b, h, nq, n)
-        scores = (torch.matmul(q, k.transpose(-1, -2)) + torch.gather(q_ak, 3, idx)) / math.sqrt(m)
+        # Compiled (training), the two attention products are broadcast-multiply-sums, which inductor
+        # fuses into its kernels: that beats batched matmuls over B*H tiny matrices at every width
+        # (docs/training.md). Eager torch would materialise them, so it keeps the matmuls.
+        fused = torch.compiler.is_compiling()
+        qk = (q[..., :, None, :] * k[..., None, :, :]).sum(-1) if fused else torch.matmul(q, k.transpose(-1, -2))
+        scores = (qk + torch.gather(q_ak, 3, idx)) / math.sqrt(m)
         scores = scores.masked_fill(~mask[:, None], float("-inf"))
         alpha = torch.softmax(scores, dim=-1)  # B,H,Nq,N; exactly 0 outside the context
 
         # z_i = sum_j alpha_ij v_j + sum_c (sum_{j: c(i,j)=c} alpha_ij) a_V[c]
-        out = torch.matmul(alpha, v)
+        out = (alpha[..., None] * v[:, :, None]).sum(-2) if fused else torch.matmul(alpha, v)
         alpha_c = alpha.new_zeros(b, h, nq, self.num_classes).scatter_add(3, idx, alpha)
         out = out + torch.einsum("bhic,chm->bhim", alpha_c, self.a_v)
         return out.transpose(1, 2).reshape(b, nq, h * m)

@@ -103,10 +103,9 @@ def pad_batch(b: Batch, width: int) -> Batch:
     p2 = lambda x: F.pad(x, (0, extra))  # noqa: E731
     pad_graph = lambda g: None if g is None else (F.pad(g[0], (0, extra, 0, extra)),  # noqa: E731
                                                    F.pad(g[1], (0, extra, 0, extra)) | torch.eye(width, dtype=torch.bool))
-    nb = Batch(F.pad(b.obs, (0, 0, 0, extra)), p2(b.pos), p2(b.mask), p2(b.ctl), p2(b.actions), p2(b.old_mean),
-               p2(b.old_lv),
-               None if b.edges is None else F.pad(b.edges, (0, extra, 0, extra)), b.counts, b.rewards,
-               b.episode_slices)
+    nb = Batch(F.pad(b.obs, (0, 0, 0, extra)), p2(b.pos), p2(b.mask), p2(b.ctl), p2(b.actions),
+               p2(b.old_mean), p2(b.old_lv), None if b.edges is None else F.pad(b.edges, (0, extra, 0, extra)),
+               b.counts, b.rewards, b.episode_slices)
     nb.pi_graph = pad_graph(b.pi_graph)
     nb.vf_graph = nb.pi_graph if b.vf_graph is b.pi_graph else pad_graph(b.vf_graph)
     return nb

@@ -21,6 +21,7 @@ import torch
 from av_agent_node.policy import ObservationSpec, PolicyConfig, build_net, load_checkpoint
 from training import ppo, value_update
 from training.batch import Batch, make_batch, pad_batch
+from training.compiled import CompiledLoss
 from training.envs import EnvSpec
 from training.evaluate import evaluate
 from training.rollout import Job, RolloutPool, numpy_actor, run_episode
@@ -137,7 +138,7 @@ def _split_and_joint_updates(iterations: int):
             loss.backward()
             torch.nn.utils.clip_grad_norm_([p for k, p in split.named_parameters() if not k.startswith("vf")], 0.5)
             split_opt.step()
-        value_update.apply_result(split, split_opt, value_update.run_value_update(worker, job, {}))
+        value_update.apply_result(split, split_opt, value_update.run_value_update(worker, job, CompiledLoss(value_update.critic_loss, False)))
     return net, joint, joint_opt, split, split_opt
 
 
@@ -186,6 +187,19 @@ def test_compiled_losses_equal_the_eager_ones():
         assert len(grads[0]) == len(grads[1]) > 1
         for eager, compiled in zip(*grads):
             torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)
+
+
+def test_compiled_loss_falls_back_to_eager_once_and_keeps_real_errors(monkeypatch):
+    def broken(*args):
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(torch, "compile", lambda fn, dynamic: broken)
+    loss = CompiledLoss(lambda x: 2 * x, compile=True)
+    with pytest.warns(UserWarning, match="torch.compile failed.*no C.. compiler"):
+        assert loss(3) == 6
+    assert loss.fn is loss.eager and loss(4) == 8  # eager from then on
+    with pytest.raises(TypeError):  # an error of the loss itself is not hidden
+        loss(None)
 
 
 def test_value_loss_clipping():

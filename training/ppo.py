@@ -24,7 +24,6 @@ import dataclasses
 import json
 import os
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -37,6 +36,7 @@ from av_agent_node.policy import distributions as D
 
 from .envs import EnvSpec
 from .batch import Batch, _bucket, epoch_minibatches, make_batch, pad_batch
+from .compiled import CompiledLoss
 from .rollout import Job, RolloutPool, Trajectory
 from .value_update import VALUE_PREFIX, apply_result, value_job
 
@@ -256,12 +256,7 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
     net = policy.net
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     pi_params = [p for k, p in net.named_parameters() if not k.startswith(VALUE_PREFIX)]
-    loss_fn = policy_loss
-    if cfg.compile:
-        import torch._dynamo as dynamo
-
-        dynamo.config.cache_size_limit = 64
-        loss_fn = torch.compile(policy_loss, dynamic=False)
+    loss_fn = CompiledLoss(policy_loss, cfg.compile)
     if state is not None:
         net.load_state_dict(state["net"])
         optimizer.load_state_dict(state["optimizer"])
@@ -347,15 +342,7 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
                         mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
                     args = (net, mb, mb["old_logp"], mb["old_mean"], mb["old_lv"], mb_adv, kl_coef_t,
                             cfg.clip_coef, cfg.ent_coef)
-                    try:
-                        loss, st = loss_fn(*args)
-                    except Exception as e:  # torch.compile unavailable here (no compiler, ...): run eagerly
-                        if loss_fn is policy_loss:
-                            raise
-                        warnings.warn(f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
-                                      "continuing without it")
-                        loss_fn = policy_loss
-                        loss, st = loss_fn(*args)
+                    loss, st = loss_fn(*args)
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     if cfg.max_grad_norm is not None:

@@ -187,11 +187,12 @@ def _build(config_dict, obs_dict):
 def _worker_main(conn, index: int, env_spec: EnvSpec, config_dict, obs_dict, accel_bounds, threads: int) -> None:
     import torch
 
-    from .value_update import run_value_update
+    from .compiled import CompiledLoss
+    from .value_update import critic_loss, run_value_update
 
     torch.set_num_threads(threads)
     env = None
-    compiled: dict = {}  # the value update's compiled loss, kept between iterations
+    value_loss = None  # the value update's (compiled) loss, kept between iterations
     try:
         net = _build(config_dict, obs_dict)
         dim = net.config.obs_dim
@@ -213,7 +214,8 @@ def _worker_main(conn, index: int, env_spec: EnvSpec, config_dict, obs_dict, acc
                     traj.worker = index
                     conn.send(("traj", traj))
                 elif kind == "value":
-                    conn.send(("value", run_value_update(net, msg[1], compiled)))
+                    value_loss = value_loss or CompiledLoss(critic_loss, msg[1].compile)
+                    conn.send(("value", run_value_update(net, msg[1], value_loss)))
                 else:
                     conn.send(("error", f"unknown message {kind!r}"))
             except Exception:
@@ -247,7 +249,7 @@ class RolloutPool:
     _conns: list = field(default_factory=list)
     _local: Any = None
     _value_job: Any = None  # with no workers: the value update waiting to run here
-    _compiled: dict = field(default_factory=dict)
+    _value_loss: Any = None
 
     def __post_init__(self) -> None:
         if self.workers == 0:
@@ -328,10 +330,12 @@ class RolloutPool:
     def finish_value_update(self):
         """Wait for the value update; returns its ``value_update.ValueResult``."""
         if self._local is not None:
-            from .value_update import run_value_update
+            from .compiled import CompiledLoss
+            from .value_update import critic_loss, run_value_update
 
             job, self._value_job = self._value_job, None
-            return run_value_update(self._local[1], job, self._compiled)
+            self._value_loss = self._value_loss or CompiledLoss(critic_loss, job.compile)
+            return run_value_update(self._local[1], job, self._value_loss)
         return self._recv(self._conns[0])[1]
 
     def close(self) -> None:

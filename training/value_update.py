@@ -15,13 +15,13 @@ worker 0 while the trainer runs the policy's epochs, or in the trainer itself wi
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import torch
 
 from .batch import epoch_minibatches
+from .compiled import CompiledLoss
 
 VALUE_PREFIX = "vf"  # the value network's parameters are named vf* (trunk and head)
 
@@ -74,33 +74,21 @@ class ValueResult:
     mean_loss: float                       # L_V averaged over every minibatch step
 
 
-def run_value_update(net, job: ValueJob, compiled: dict) -> ValueResult:
+def run_value_update(net, job: ValueJob, loss_fn: CompiledLoss) -> ValueResult:
     """The value's epochs on ``net`` (its value parameters are overwritten with ``job.weights``).
 
-    ``compiled`` caches the compiled loss between calls (compiling takes seconds)."""
-    params = dict(value_parameters(net))
-    with torch.no_grad():
-        for k, w in job.weights.items():
-            params[k].copy_(w)
+    ``loss_fn``: ``critic_loss`` as a ``CompiledLoss``, kept between calls (compiling takes seconds)."""
+    params = _load_weights(net, job.weights)
     opt = torch.optim.Adam(list(params.values()), **job.adam_group, fused=True)
     for k, s in job.adam_state.items():
         opt.state[params[k]] = {n: t.clone() for n, t in s.items()}
-    loss_fn = _loss_fn(job.compile, compiled)
     net.train()
     total = torch.zeros(())
     tensors = {"obs": job.obs, "pos": job.pos, "mask": job.mask, "vf_graph": job.graph, "old_v": job.old_v,
                "ret": job.ret}
     for perm in job.perms:
         for mb in epoch_minibatches(tensors, job.counts, perm, job.minibatch_steps, job.minibatches, job.width):
-            args = (net, mb, mb["old_v"], mb["ret"], job.vf_clip)
-            try:
-                loss = loss_fn(*args)
-            except Exception as e:  # torch.compile unavailable here (no compiler, ...): run eagerly
-                if loss_fn is critic_loss:
-                    raise
-                warnings.warn(f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); continuing without it")
-                loss_fn = compiled["fn"] = critic_loss
-                loss = loss_fn(*args)
+            loss = loss_fn(net, mb, mb["old_v"], mb["ret"], job.vf_clip)
             opt.zero_grad(set_to_none=True)
             (job.vf_coef * loss).backward()
             if job.max_grad_norm is not None:
@@ -114,12 +102,13 @@ def run_value_update(net, job: ValueJob, compiled: dict) -> ValueResult:
                        mean_loss=float(total) / max(steps, 1))
 
 
-def _loss_fn(compile_: bool, compiled: dict) -> Callable:
-    if not compile_:
-        return critic_loss
-    if "fn" not in compiled:
-        compiled["fn"] = torch.compile(critic_loss, dynamic=False)
-    return compiled["fn"]
+def _load_weights(net, weights: dict[str, torch.Tensor]) -> dict[str, torch.nn.Parameter]:
+    """Copy ``weights`` into ``net``'s value parameters; returns those parameters by name."""
+    params = dict(value_parameters(net))
+    with torch.no_grad():
+        for k, w in weights.items():
+            params[k].copy_(w)
+    return params
 
 
 def value_job(net, optimizer, batch, old_v, ret, perms, minibatches: int, width: int | None, cfg) -> ValueJob:
@@ -139,9 +128,6 @@ def value_job(net, optimizer, batch, old_v, ret, perms, minibatches: int, width:
 
 def apply_result(net, optimizer, result: ValueResult) -> None:
     """Put the updated value weights and their Adam state back into the trainer's net and optimiser."""
-    params = dict(value_parameters(net))
-    with torch.no_grad():
-        for k, w in result.weights.items():
-            params[k].copy_(w)
+    params = _load_weights(net, result.weights)
     for k, s in result.adam_state.items():
         optimizer.state[params[k]] = s

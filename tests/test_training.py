@@ -20,7 +20,7 @@ import torch
 
 from av_agent_node.policy import ObservationSpec, PolicyConfig, build_net, load_checkpoint
 from training import ppo, value_update
-from training.batch import Batch, make_batch, pad_batch
+from training.batch import Batch, epoch_minibatches, make_batch, pad_batch
 from training.compiled import CompiledLoss
 from training.envs import EnvSpec
 from training.evaluate import evaluate
@@ -131,7 +131,7 @@ def _split_and_joint_updates(iterations: int):
                            [p for k, p in joint.named_parameters() if k.startswith("vf")]):
                 torch.nn.utils.clip_grad_norm_(params, 0.5)
             joint_opt.step()
-        job = value_update.value_job(split, split_opt, b, old_v, ret, perms, 2, None, cfg)
+        job = value_update.value_job(split, split_opt, b, old_v, ret, perms, 2, cfg)
         for idx, mb, args in minibatches():
             loss = ppo.policy_loss(split, mb, *args)[0]
             split_opt.zero_grad(set_to_none=True)
@@ -294,6 +294,24 @@ def test_make_batch_pads_every_step():
     torch.testing.assert_close(out2.mean[0, :n], out.mean[0])
 
 
+def test_each_minibatch_is_cut_to_its_own_largest_av_set():
+    # one step with 9 AVs among steps of at most 5: only its minibatch is wide
+    counts = torch.tensor([2, 5, 1, 9, 3, 4, 0, 2, 5, 1, 2, 3])
+    T, N = len(counts), 12  # padded to the bucket of 9, as the trainer pads for compiled losses
+    obs = torch.arange(T * N, dtype=torch.float32).view(T, N, 1)
+    graph = (torch.arange(T * N * N).view(T, N, N), torch.ones(T, N, N, dtype=torch.bool))
+    tensors = {"obs": obs, "vf_graph": graph, "ret": torch.arange(T, dtype=torch.float32)}
+    perm = torch.tensor([3, 0, 7, 11, 1, 4, 5, 8, 2, 6, 9, 10])
+    for bucketed, widths in ((True, [12, 8, 4]), (False, [9, 5, 2])):
+        mbs = list(epoch_minibatches(tensors, counts, perm, 4, 3, bucketed))
+        assert [mb["obs"].shape[1] for mb in mbs] == widths
+        for k, mb in enumerate(mbs):
+            rows, n = perm[4 * k:4 * (k + 1)], widths[k]
+            assert torch.equal(mb["obs"], obs[rows, :n])
+            assert torch.equal(mb["vf_graph"][0], graph[0][rows, :n, :n])
+            assert torch.equal(mb["ret"], tensors["ret"][rows])
+
+
 def test_worker_pool_gives_the_same_trajectories_as_in_process():
     net = _net()
     spec = ObservationSpec(FEATURE_NAMES)
@@ -328,7 +346,7 @@ def test_value_update_runs_the_same_in_worker_0_and_reports_its_failure():
     opt = torch.optim.Adam(net.parameters(), lr=1e-3, eps=1e-5, fused=True)
     perms = torch.stack([torch.randperm(len(b), generator=torch.Generator().manual_seed(e)) for e in range(2)])
     cfg = ppo.PPOConfig(minibatch_steps=32, compile=False)
-    job = value_update.value_job(net, opt, b, torch.zeros(len(b)), torch.randn(len(b)), perms, len(b) // 32, None, cfg)
+    job = value_update.value_job(net, opt, b, torch.zeros(len(b)), torch.randn(len(b)), perms, len(b) // 32, cfg)
     results, threads = [], torch.get_num_threads()
     torch.set_num_threads(1)  # as in a worker: the same reduction order
     try:

@@ -17,6 +17,8 @@ from .rollout import Trajectory
 
 
 def _bucket(n: int, step: int = 4) -> int:
+    """The padded agent width of a minibatch with at most ``n`` AVs when the loss is compiled: one
+    compiled variant per bucket, not per AV count."""
     return max(step, -(-n // step) * step)
 
 
@@ -134,18 +136,21 @@ def _cut(x, rows: slice, n: int, square: bool):
 
 
 def epoch_minibatches(tensors: dict[str, Any], counts: torch.Tensor, perm: torch.Tensor, steps: int,
-                      minibatches: int, width: int | None) -> Iterator[dict[str, Any]]:
+                      minibatches: int, bucketed: bool) -> Iterator[dict[str, Any]]:
     """One epoch's minibatches of ``steps`` steps in the order ``perm`` (the remainder sits out).
 
     ``tensors``: per-step tensors by name (graphs as tuples; the names in ``SQUARE`` have two agent
     axes). Each is gathered once in the epoch's order and the minibatches are slices of that
-    (views): one gather per tensor per epoch instead of one per minibatch. ``width``: the
-    minibatches' agent width (None: each one's largest AV set).
+    (views): one gather per tensor per epoch instead of one per minibatch. Each minibatch is cut
+    to its own largest AV set, rounded up to ``_bucket`` if ``bucketed`` (the compiled losses; the
+    tensors must then be padded to the bucket of the batch's largest set). Not to the batch's
+    largest set: one step with a rare wide set would widen every minibatch, and a step's cost
+    grows with the width (docs/training.md).
     """
     order = perm[:minibatches * steps]
     gathered = {k: _take(v, order) for k, v in tensors.items()}
     counts = counts[order]
     for k in range(minibatches):
         rows = slice(k * steps, (k + 1) * steps)
-        n = (int(counts[rows].max()) if len(counts[rows]) else 0) if width is None else width
-        yield {name: _cut(v, rows, n, name in SQUARE) for name, v in gathered.items()}
+        n = int(counts[rows].max()) if len(counts[rows]) else 0
+        yield {name: _cut(v, rows, _bucket(n) if bucketed else n, name in SQUARE) for name, v in gathered.items()}

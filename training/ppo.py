@@ -323,20 +323,19 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
             # 5. PPO epochs ------------------------------------------------------------------
             net.train()
             gen = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, iteration, 11]).generate_state(1)[0]))
-            width = _bucket(int(b.counts.max())) if cfg.compile else None
-            if width is not None and width > b.obs.shape[1]:
-                b = pad_batch(b, width)
+            if cfg.compile and _bucket(int(b.counts.max())) > b.obs.shape[1]:
+                b = pad_batch(b, _bucket(int(b.counts.max())))
             n_mb = max(len(b) // cfg.minibatch_steps, 1)  # equal minibatches; the remainder sits out the epoch
             perms = torch.stack([torch.randperm(len(b), generator=gen) for _ in range(cfg.update_epochs)])
             # The value's epochs run in rollout worker 0 meanwhile, on the same minibatches (value_update)
-            pool.start_value_update(value_job(net, optimizer, b, old_v, ret_t, perms, n_mb, width, cfg))
+            pool.start_value_update(value_job(net, optimizer, b, old_v, ret_t, perms, n_mb, cfg))
             kl_coef_t = torch.tensor(kl_coef)
             stats_sum = torch.zeros(len(POLICY_STATS))
             last_epoch_kl = torch.zeros(())
             per_step = {**b.tensors(), "old_logp": old_logp, "adv": adv_t}
             for perm in perms:
                 last_epoch_kl = torch.zeros(())
-                for mb in epoch_minibatches(per_step, b.counts, perm, cfg.minibatch_steps, n_mb, width):
+                for mb in epoch_minibatches(per_step, b.counts, perm, cfg.minibatch_steps, n_mb, cfg.compile):
                     mb_adv = mb["adv"]
                     if cfg.norm_adv and len(mb_adv) > 1:
                         mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)

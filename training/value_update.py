@@ -55,7 +55,7 @@ class ValueJob:
     mask: torch.Tensor
     graph: tuple | None                    # the value's attention graph (all edges)
     counts: torch.Tensor                   # (T,) AVs present per step
-    width: int | None                      # minibatch agent width (None: each minibatch's largest AV set)
+    bucketed: bool                         # minibatch widths rounded up to buckets (compiled loss)
     old_v: torch.Tensor                    # (T,) normalised
     ret: torch.Tensor                      # (T,) normalised
     perms: torch.Tensor                    # (epochs, T): each epoch's order of the steps
@@ -87,7 +87,7 @@ def run_value_update(net, job: ValueJob, loss_fn: CompiledLoss) -> ValueResult:
     tensors = {"obs": job.obs, "pos": job.pos, "mask": job.mask, "vf_graph": job.graph, "old_v": job.old_v,
                "ret": job.ret}
     for perm in job.perms:
-        for mb in epoch_minibatches(tensors, job.counts, perm, job.minibatch_steps, job.minibatches, job.width):
+        for mb in epoch_minibatches(tensors, job.counts, perm, job.minibatch_steps, job.minibatches, job.bucketed):
             loss = loss_fn(net, mb, mb["old_v"], mb["ret"], job.vf_clip)
             opt.zero_grad(set_to_none=True)
             (job.vf_coef * loss).backward()
@@ -111,7 +111,7 @@ def _load_weights(net, weights: dict[str, torch.Tensor]) -> dict[str, torch.nn.P
     return params
 
 
-def value_job(net, optimizer, batch, old_v, ret, perms, minibatches: int, width: int | None, cfg) -> ValueJob:
+def value_job(net, optimizer, batch, old_v, ret, perms, minibatches: int, cfg) -> ValueJob:
     """The job for the trainer's ``net`` and joint ``optimizer`` on one (padded) batch."""
     params = value_parameters(net)
     group = {k: v for k, v in optimizer.param_groups[0].items()
@@ -121,7 +121,7 @@ def value_job(net, optimizer, batch, old_v, ret, perms, minibatches: int, width:
         adam_state={k: {n: t.clone() for n, t in optimizer.state[p].items()}
                     for k, p in params if p in optimizer.state},
         adam_group=group, obs=batch.obs, pos=batch.pos, mask=batch.mask, graph=batch.vf_graph,
-        counts=batch.counts, width=width, old_v=old_v, ret=ret, perms=perms, minibatches=minibatches,
+        counts=batch.counts, bucketed=cfg.compile, old_v=old_v, ret=ret, perms=perms, minibatches=minibatches,
         minibatch_steps=cfg.minibatch_steps, vf_coef=cfg.vf_coef, vf_clip=cfg.vf_clip,
         max_grad_norm=cfg.max_grad_norm, compile=cfg.compile)
 

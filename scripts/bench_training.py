@@ -16,7 +16,9 @@ An untrained policy keeps many more AVs on the road than a trained one (merge2: 
 5), and the update's cost grows with the AV count. ``--from-run runs/train/NAME`` times the
 rollouts and iterations of a copy of that training run instead (its weights, optimiser state and
 settings, resumed in a temporary folder; the run itself is not touched): the throughput of that
-stage of training.
+stage of training. It also prints the run's own whole-run throughput from its progress.csv
+(every iteration it logged, the untrained first ones included) against the raw SUMO measured
+now: that figure was timed when the run trained, with the code of that day.
 """
 
 from __future__ import annotations
@@ -88,6 +90,19 @@ def read_run(path: Path) -> Run:
                torch.load(path / STATE_FILE, weights_only=True))
 
 
+def whole_run(path: Path) -> dict:
+    """The run's own throughput from start to its last iteration, from its progress.csv: every
+    iteration's collection and update time, the first iterations (untrained, compiling) included."""
+    import csv
+
+    with open(path / "progress.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    wall = sum(float(r["collect_s"]) + float(r["update_s"]) for r in rows)
+    steps = int(rows[-1]["timesteps"]) if rows else 0
+    return {"iterations": len(rows), "timesteps": steps, "collect_update_s": wall,
+            "steps_per_s": steps / wall if wall else float("nan")}
+
+
 def rollout(scenario: str, arch: str, episodes: int, overrides: dict, workers: int, run: Run | None) -> dict:
     from av_agent_node.policy import ObservationSpec, PolicyConfig, Policy
     from training.envs import EnvSpec
@@ -157,7 +172,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="merge0")
     ap.add_argument("--arch", default="attention", choices=["attention", "mlp"])
-    ap.add_argument("--iterations", type=int, default=3, help="PPO iterations to time (the first is warm-up)")
+    ap.add_argument("--iterations", type=int, default=8,
+                    help="PPO iterations to time (the first is warm-up; each new padded width compiles once, "
+                         "in the first iteration that meets it)")
     ap.add_argument("--episodes-per-iter", type=int, default=20)
     ap.add_argument("--raw-episodes", type=int, default=10)
     ap.add_argument("--workers", type=int, default=2)
@@ -211,6 +228,9 @@ def main(argv=None) -> int:
                                   "train": res["train"]["steps_per_s"] / raw,
                                   "raw_2proc": res["raw_2proc"]["steps_per_s"] / raw}
     res["train_vs_raw_2proc"] = res["train"]["steps_per_s"] / res["raw_2proc"]["steps_per_s"]
+    if args.from_run is not None:
+        res["run_log"] = whole_run(args.from_run)
+        res["ratios_vs_raw_1proc"]["run_log"] = res["run_log"]["steps_per_s"] / raw
 
     from avfleet import report
 
@@ -221,6 +241,10 @@ def main(argv=None) -> int:
             (f"rollouts only, {args.workers} workers", res["rollout"]["steps_per_s"], res["ratios_vs_raw_1proc"]["rollout"]),
             (f"training (rollouts + PPO update), {args.workers} workers", t["steps_per_s"],
              res["ratios_vs_raw_1proc"]["train"])]
+    if args.from_run is not None:
+        w = res["run_log"]
+        rows.append((f"the run itself, whole run ({w['timesteps']} steps; its own log, its own code and day)",
+                     w["steps_per_s"], res["ratios_vs_raw_1proc"]["run_log"]))
     print(report.format_table(["what", "env steps/s", "vs raw 1 proc"], rows))
     print(f"per iteration ({args.episodes_per_iter} episodes): collect {t['collect_s_per_iter']:.2f} s, "
           f"update {t['update_s_per_iter']:.2f} s; first iteration {t['first_iteration']['collect_s']:.1f} + "

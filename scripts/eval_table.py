@@ -7,7 +7,8 @@ Every ``<scenario>_<arch>_s<seed>/policy`` under --runs is evaluated (determinis
 mean) with `avfleet eval` on merge0 and merge2 (its own scenario and the other one: the paper's
 cross-context test), on traffic seeds seed..seed+episodes-1, which no training run used (training
 seeds start at 10^8). Attention policies decide per vehicle, as the ROS fleet does; the MLP is
-centralised. The IDM baseline runs on the same seeds.
+centralised. The IDM baseline runs on the same seeds. Where both architectures were trained on a
+scenario, Welch's t compares them over their training seeds.
 """
 
 from __future__ import annotations
@@ -35,6 +36,32 @@ def run_json(args: list[str]) -> dict:
         subprocess.run([str(Path(sys.executable).with_name("avfleet")), *args, "--json", str(out)],
                        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         return json.loads(out.read_text())
+
+
+def welch_lines(table: dict, groups: list[str], results: dict) -> list[str]:
+    """Attention against the MLP trained on the same scenario: Welch's t over the training seeds,
+    per evaluated scenario and measure (uncorrected for the several tests); also into ``results``."""
+    from scipy import stats
+
+    lines, results["welch"] = [], []
+    for g in groups:
+        if not g.endswith("_attention") or g.replace("_attention", "_mlp") not in groups:
+            continue
+        mlp = g.replace("_attention", "_mlp")
+        for scen in SCENARIOS:
+            a, b = table.get((g, scen), []), table.get((mlp, scen), [])
+            if len(a) < 2 or len(b) < 2:
+                continue
+            for k in ("mean_speed", "return", "outflow_veh_per_hour"):
+                t, pv = stats.ttest_ind([r[k] for r in a], [r[k] for r in b], equal_var=False)
+                results["welch"].append({"attention": g, "mlp": mlp, "scenario": scen, "measure": k,
+                                         "seeds": [len(a), len(b)], "t": float(t), "p": float(pv)})
+                lines.append(f"| {g.split('_')[0]} | {scen} | {k} | {len(a)} vs {len(b)} | {t:.2f} | {pv:.3f} |")
+    if lines:
+        lines = ["", "Attention against the MLP trained on the same scenario (Welch's t over training seeds, "
+                 "uncorrected for the several tests; t > 0: attention ahead):", "",
+                 "| trained on | evaluated on | measure | seeds | t | p |", "|---|---|---|---|---|---|", *lines]
+    return lines
 
 
 def main() -> int:
@@ -87,6 +114,7 @@ def main() -> int:
             lines.append(f"| {g.replace('_', ' / ')} | {scen} | {len(rows)} | {ms:.2f} ± {mci:.2f} | "
                          f"{ms / idm['mean_speed']:.2f} | {of:.0f} ± {oci:.0f} | {rt:.1f} ± {rci:.1f} | "
                          f"{sum(r['collisions'] for r in rows)} |")
+    lines += welch_lines(table, groups, results)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(results, indent=2) + "\n")

@@ -189,6 +189,25 @@ def test_compiled_losses_equal_the_eager_ones():
             torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)
 
 
+def test_old_values_in_compiled_bucketed_chunks_equal_one_eager_pass():
+    torch.manual_seed(3)
+    net = build_net(PolicyConfig(), ObservationSpec(FEATURE_NAMES))
+    B, N = 14, 6
+    counts = torch.randint(0, N + 1, (B,))
+    mask = torch.arange(N)[None] < counts[:, None]
+    obs, pos = torch.rand(B, N, 5), torch.rand(B, N, dtype=torch.float64) * 100
+    b = Batch(obs, pos, mask, mask, torch.zeros(B, N), torch.zeros(B, N), torch.zeros(B, N), None, counts,
+              np.zeros(B), [slice(0, B)])
+    b.add_graphs(net)
+    with torch.no_grad():
+        expected = net.value(obs, pos, mask)
+    pb = pad_batch(b, 8)  # as the trainer pads it for compiled code
+    # chunks of 4 steps, widths cut to their buckets; the last chunk is 2 steps padded to 4
+    compiled = ppo.old_values(net, pb, CompiledLoss(ppo.state_values, True), bucketed=True, chunk=4)
+    torch.testing.assert_close(compiled, expected, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(ppo.old_values(net, b, chunk=5), expected)
+
+
 def test_compiled_loss_falls_back_to_eager_once_and_keeps_real_errors(monkeypatch):
     def broken(*args):
         raise RuntimeError("no C++ compiler")

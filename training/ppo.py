@@ -146,13 +146,24 @@ def policy_loss(net, mb: dict, old_logp, old_mean, old_lv, adv, kl_coef, clip_co
 POLICY_STATS = ("policy_loss", "entropy", "kl", "approx_kl", "clipfrac")
 
 
+def state_values(net, mb: dict) -> torch.Tensor:
+    """V(s) of a minibatch's steps, in return units."""
+    return net.value(mb["obs"], mb["pos"], mb["mask"], graph=mb["vf_graph"])
+
+
 @torch.no_grad()
-def old_values(net, b: Batch, chunk: int = 2048) -> torch.Tensor:
-    """V(s) of every step (return units), before this iteration's update, in one batched pass."""
+def old_values(net, b: Batch, value_fn=state_values, bucketed: bool = False, chunk: int = 512) -> torch.Tensor:
+    """V(s) of every step before this iteration's update, in chunks of ``chunk`` steps.
+
+    ``value_fn``: ``state_values``, or it as a ``CompiledLoss`` with ``bucketed`` widths (as
+    ``epoch_minibatches`` cuts them). The last chunk repeats the last step up to ``chunk`` steps,
+    so a compiled ``value_fn`` sees one shape per width whatever the batch's length."""
     values = []
     for s in range(0, len(b), chunk):
-        mb = b.minibatch(torch.arange(s, min(s + chunk, len(b))))
-        values.append(net.value(mb["obs"], mb["pos"], mb["mask"], graph=mb["vf_graph"]))
+        idx = torch.arange(s, s + chunk).clamp(max=len(b) - 1)
+        n = int(b.counts[idx].max())
+        mb = b.minibatch(idx, _bucket(n) if bucketed else n)
+        values.append(value_fn(net, mb)[:len(b) - s])
     return torch.cat(values) if values else torch.zeros(0)
 
 
@@ -257,6 +268,7 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     pi_params = [p for k, p in net.named_parameters() if not k.startswith(VALUE_PREFIX)]
     loss_fn = CompiledLoss(policy_loss, cfg.compile)
+    value_fn = CompiledLoss(state_values, cfg.compile)
     if state is not None:
         net.load_state_dict(state["net"])
         optimizer.load_state_dict(state["optimizer"])
@@ -295,7 +307,9 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
             net.eval()
             b = make_batch(trajs)
             b.add_graphs(net)
-            old_v = old_values(net, b)
+            if cfg.compile and _bucket(int(b.counts.max())) > b.obs.shape[1]:
+                b = pad_batch(b, _bucket(int(b.counts.max())))  # compiled code cuts bucketed widths from it
+            old_v = old_values(net, b, value_fn, cfg.compile)
             # the joint log-probability of each step's actions under the Gaussians they were drawn from
             old_logp = D.joint_log_prob(b.actions, b.old_mean, b.old_lv, b.ctl)
             boot = bootstrap_values(net, trajs)
@@ -323,8 +337,6 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
             # 5. PPO epochs ------------------------------------------------------------------
             net.train()
             gen = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, iteration, 11]).generate_state(1)[0]))
-            if cfg.compile and _bucket(int(b.counts.max())) > b.obs.shape[1]:
-                b = pad_batch(b, _bucket(int(b.counts.max())))
             n_mb = max(len(b) // cfg.minibatch_steps, 1)  # equal minibatches; the remainder sits out the epoch
             perms = torch.stack([torch.randperm(len(b), generator=gen) for _ in range(cfg.update_epochs)])
             # The value's epochs run in rollout worker 0 meanwhile, on the same minibatches (value_update)

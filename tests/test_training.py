@@ -21,7 +21,7 @@ import torch
 from av_agent_node.policy import ObservationSpec, PolicyConfig, build_net, load_checkpoint
 from training import ppo, value_update
 from training.batch import Batch, epoch_minibatches, make_batch, pad_batch
-from training.compiled import CompiledLoss
+from training.compiled import Compiled
 from training.envs import EnvSpec
 from training.evaluate import evaluate
 from training.rollout import Job, RolloutPool, numpy_actor, run_episode
@@ -138,7 +138,7 @@ def _split_and_joint_updates(iterations: int):
             loss.backward()
             torch.nn.utils.clip_grad_norm_([p for k, p in split.named_parameters() if not k.startswith("vf")], 0.5)
             split_opt.step()
-        value_update.apply_result(split, split_opt, value_update.run_value_update(worker, job, CompiledLoss(value_update.critic_loss, False)))
+        value_update.apply_result(split, split_opt, value_update.run_value_update(worker, job, Compiled(value_update.critic_loss, False)))
     return net, joint, joint_opt, split, split_opt
 
 
@@ -203,7 +203,7 @@ def test_old_values_in_compiled_bucketed_chunks_equal_one_eager_pass():
         expected = net.value(obs, pos, mask)
     pb = pad_batch(b, 8)  # as the trainer pads it for compiled code
     # chunks of 4 steps, widths cut to their buckets; the last chunk is 2 steps padded to 4
-    compiled = ppo.old_values(net, pb, CompiledLoss(ppo.state_values, True), bucketed=True, chunk=4)
+    compiled = ppo.old_values(net, pb, Compiled(ppo.state_values, True), bucketed=True, chunk=4)
     torch.testing.assert_close(compiled, expected, rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(ppo.old_values(net, b, chunk=5), expected)
 
@@ -213,7 +213,7 @@ def test_compiled_loss_falls_back_to_eager_once_and_keeps_real_errors(monkeypatc
         raise RuntimeError("no C++ compiler")
 
     monkeypatch.setattr(torch, "compile", lambda fn, dynamic: broken)
-    loss = CompiledLoss(lambda x: 2 * x, compile=True)
+    loss = Compiled(lambda x: 2 * x, compile=True)
     with pytest.warns(UserWarning, match="torch.compile failed.*no C.. compiler"):
         assert loss(3) == 6
     assert loss.fn is loss.eager and loss(4) == 8  # eager from then on

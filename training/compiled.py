@@ -1,4 +1,5 @@
-"""A loss function under torch.compile that falls back to eager torch where compiling fails."""
+"""A training function (a loss, the value pass) under torch.compile that falls back to eager torch
+where compiling fails."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from typing import Callable
 import torch
 
 
-class CompiledLoss:
+class Compiled:
     """``fn`` compiled (when ``compile``), called like ``fn``. If compiled code cannot run here (no
     C++ compiler, ...), it warns once and runs ``fn`` eagerly from then on."""
 
@@ -17,7 +18,7 @@ class CompiledLoss:
         if compile:
             import torch._dynamo as dynamo
 
-            # one graph per batch width (the agent axis is padded to a multiple of 4) over a whole run
+            # one graph per padded minibatch width (a multiple of 4) over a whole run
             dynamo.config.cache_size_limit = max(dynamo.config.cache_size_limit, 64)
             self.fn = torch.compile(fn, dynamic=False)
 

@@ -36,7 +36,7 @@ from av_agent_node.policy import distributions as D
 
 from .envs import EnvSpec
 from .batch import Batch, _bucket, epoch_minibatches, make_batch, pad_batch
-from .compiled import CompiledLoss
+from .compiled import Compiled
 from .rollout import Job, RolloutPool, Trajectory
 from .value_update import VALUE_PREFIX, apply_result, value_job
 
@@ -155,7 +155,7 @@ def state_values(net, mb: dict) -> torch.Tensor:
 def old_values(net, b: Batch, value_fn=state_values, bucketed: bool = False, chunk: int = 512) -> torch.Tensor:
     """V(s) of every step before this iteration's update, in chunks of ``chunk`` steps.
 
-    ``value_fn``: ``state_values``, or it as a ``CompiledLoss`` with ``bucketed`` widths (as
+    ``value_fn``: ``state_values``, or it as a ``Compiled`` with ``bucketed`` widths (as
     ``epoch_minibatches`` cuts them). The last chunk repeats the last step up to ``chunk`` steps,
     so a compiled ``value_fn`` sees one shape per width whatever the batch's length."""
     values = []
@@ -267,8 +267,8 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
     net = policy.net
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     pi_params = [p for k, p in net.named_parameters() if not k.startswith(VALUE_PREFIX)]
-    loss_fn = CompiledLoss(policy_loss, cfg.compile)
-    value_fn = CompiledLoss(state_values, cfg.compile)
+    loss_fn = Compiled(policy_loss, cfg.compile)
+    value_fn = Compiled(state_values, cfg.compile)
     if state is not None:
         net.load_state_dict(state["net"])
         optimizer.load_state_dict(state["optimizer"])

@@ -187,7 +187,7 @@ def _build(config_dict, obs_dict):
 def _worker_main(conn, index: int, env_spec: EnvSpec, config_dict, obs_dict, accel_bounds, threads: int) -> None:
     import torch
 
-    from .compiled import CompiledLoss
+    from .compiled import Compiled
     from .value_update import critic_loss, run_value_update
 
     torch.set_num_threads(threads)
@@ -214,7 +214,7 @@ def _worker_main(conn, index: int, env_spec: EnvSpec, config_dict, obs_dict, acc
                     traj.worker = index
                     conn.send(("traj", traj))
                 elif kind == "value":
-                    value_loss = value_loss or CompiledLoss(critic_loss, msg[1].compile)
+                    value_loss = value_loss or Compiled(critic_loss, msg[1].compile)
                     conn.send(("value", run_value_update(net, msg[1], value_loss)))
                 else:
                     conn.send(("error", f"unknown message {kind!r}"))
@@ -330,11 +330,11 @@ class RolloutPool:
     def finish_value_update(self):
         """Wait for the value update; returns its ``value_update.ValueResult``."""
         if self._local is not None:
-            from .compiled import CompiledLoss
+            from .compiled import Compiled
             from .value_update import critic_loss, run_value_update
 
             job, self._value_job = self._value_job, None
-            self._value_loss = self._value_loss or CompiledLoss(critic_loss, job.compile)
+            self._value_loss = self._value_loss or Compiled(critic_loss, job.compile)
             return run_value_update(self._local[1], job, self._value_loss)
         return self._recv(self._conns[0])[1]
 

@@ -21,7 +21,7 @@ from typing import Any
 import torch
 
 from .batch import epoch_minibatches
-from .compiled import CompiledLoss
+from .compiled import Compiled
 
 VALUE_PREFIX = "vf"  # the value network's parameters are named vf* (trunk and head)
 
@@ -74,10 +74,10 @@ class ValueResult:
     mean_loss: float                       # L_V averaged over every minibatch step
 
 
-def run_value_update(net, job: ValueJob, loss_fn: CompiledLoss) -> ValueResult:
+def run_value_update(net, job: ValueJob, loss_fn: Compiled) -> ValueResult:
     """The value's epochs on ``net`` (its value parameters are overwritten with ``job.weights``).
 
-    ``loss_fn``: ``critic_loss`` as a ``CompiledLoss``, kept between calls (compiling takes seconds)."""
+    ``loss_fn``: ``critic_loss`` as a ``Compiled``, kept between calls (compiling takes seconds)."""
     params = _load_weights(net, job.weights)
     opt = torch.optim.Adam(list(params.values()), **job.adam_group, fused=True)
     for k, s in job.adam_state.items():

@@ -158,15 +158,20 @@ def test_split_update_equals_the_joint_update(iterations):
     assert moved > 0  # the value network did learn
 
 
+def _random_steps(seed: int, B: int, N: int, fewest: int):
+    """A fresh attention net and B random steps of ``fewest``..N AVs, padded to N: (net, counts, mask, obs, pos)."""
+    torch.manual_seed(seed)
+    net = build_net(PolicyConfig(), ObservationSpec(FEATURE_NAMES))
+    counts = torch.randint(fewest, N + 1, (B,))
+    mask = torch.arange(N)[None] < counts[:, None]
+    return net, counts, mask, torch.rand(B, N, 5), torch.rand(B, N, dtype=torch.float64) * 100
+
+
 def test_compiled_losses_equal_the_eager_ones():
     """Compiled, the attention's products are broadcast-multiply-sums instead of matmuls: the same
     numbers (to float32 rounding), gradients included."""
-    torch.manual_seed(2)
-    net = build_net(PolicyConfig(), ObservationSpec(FEATURE_NAMES))
     B, N = 16, 5
-    counts = torch.randint(1, N + 1, (B,))
-    mask = torch.arange(N)[None] < counts[:, None]
-    obs, pos = torch.rand(B, N, 5), torch.rand(B, N, dtype=torch.float64) * 100
+    net, counts, mask, obs, pos = _random_steps(2, B, N, fewest=1)
     with torch.no_grad():
         out0 = net(obs, pos, mask)
     b = Batch(obs, pos, mask, mask, torch.randn(B, N), out0.mean + 0.05, out0.log_var - 0.1, None, counts,
@@ -190,12 +195,8 @@ def test_compiled_losses_equal_the_eager_ones():
 
 
 def test_old_values_in_compiled_bucketed_chunks_equal_one_eager_pass():
-    torch.manual_seed(3)
-    net = build_net(PolicyConfig(), ObservationSpec(FEATURE_NAMES))
     B, N = 14, 6
-    counts = torch.randint(0, N + 1, (B,))
-    mask = torch.arange(N)[None] < counts[:, None]
-    obs, pos = torch.rand(B, N, 5), torch.rand(B, N, dtype=torch.float64) * 100
+    net, counts, mask, obs, pos = _random_steps(3, B, N, fewest=0)
     b = Batch(obs, pos, mask, mask, torch.zeros(B, N), torch.zeros(B, N), torch.zeros(B, N), None, counts,
               np.zeros(B), [slice(0, B)])
     b.add_graphs(net)

@@ -22,6 +22,13 @@ def _bucket(n: int, step: int = 4) -> int:
     return max(step, -(-n // step) * step)
 
 
+def width_of(counts: torch.Tensor, bucketed: bool) -> int:
+    """The agent width to cut steps with these AV ``counts`` to: their largest set, rounded up to
+    ``_bucket`` for compiled code."""
+    n = int(counts.max()) if len(counts) else 0
+    return _bucket(n) if bucketed else n
+
+
 @dataclass
 class Batch:
     obs: torch.Tensor        # (T, N, D)
@@ -152,5 +159,5 @@ def epoch_minibatches(tensors: dict[str, Any], counts: torch.Tensor, perm: torch
     counts = counts[order]
     for k in range(minibatches):
         rows = slice(k * steps, (k + 1) * steps)
-        n = int(counts[rows].max()) if len(counts[rows]) else 0
-        yield {name: _cut(v, rows, _bucket(n) if bucketed else n, name in SQUARE) for name, v in gathered.items()}
+        n = width_of(counts[rows], bucketed)
+        yield {name: _cut(v, rows, n, name in SQUARE) for name, v in gathered.items()}

@@ -35,7 +35,7 @@ from av_agent_node.policy import ActionSpec, ObservationSpec, Policy, PolicyConf
 from av_agent_node.policy import distributions as D
 
 from .envs import EnvSpec
-from .batch import Batch, _bucket, epoch_minibatches, make_batch, pad_batch
+from .batch import Batch, epoch_minibatches, make_batch, pad_batch, width_of
 from .compiled import Compiled
 from .rollout import Job, RolloutPool, Trajectory
 from .value_update import VALUE_PREFIX, apply_result, value_job
@@ -161,8 +161,7 @@ def old_values(net, b: Batch, value_fn=state_values, bucketed: bool = False, chu
     values = []
     for s in range(0, len(b), chunk):
         idx = torch.arange(s, s + chunk).clamp(max=len(b) - 1)
-        n = int(b.counts[idx].max())
-        mb = b.minibatch(idx, _bucket(n) if bucketed else n)
+        mb = b.minibatch(idx, width_of(b.counts[idx], bucketed))
         values.append(value_fn(net, mb)[:len(b) - s])
     return torch.cat(values) if values else torch.zeros(0)
 
@@ -307,8 +306,9 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
             net.eval()
             b = make_batch(trajs)
             b.add_graphs(net)
-            if cfg.compile and _bucket(int(b.counts.max())) > b.obs.shape[1]:
-                b = pad_batch(b, _bucket(int(b.counts.max())))  # compiled code cuts bucketed widths from it
+            widest = width_of(b.counts, bucketed=True)
+            if cfg.compile and widest > b.obs.shape[1]:
+                b = pad_batch(b, widest)  # compiled code cuts bucketed widths from it
             old_v = old_values(net, b, value_fn, cfg.compile)
             # the joint log-probability of each step's actions under the Gaussians they were drawn from
             old_logp = D.joint_log_prob(b.actions, b.old_mean, b.old_lv, b.ctl)

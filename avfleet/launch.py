@@ -56,6 +56,7 @@ def _summary(args, cfg, policy_hash: str, bridge: dict) -> dict:
         commands_rejected=bridge["commands_rejected"],
         control_latency_ms=bridge["control_latency_ms"],
         avs_uncontrolled=sum(e["avs_uncontrolled"] for e in eps),
+        clock_slips=sum(e["clock_slips"] for e in eps),
         wall_s=bridge["wall_s"],
     )
 
@@ -84,7 +85,8 @@ def _print_summary(res: dict, out: Path) -> None:
     lat = res["control_latency_ms"]
     fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
     ratio = res["delivered_ratio"]
-    print(f"mode {res['mode']}, {res['sync']}, pool {res['pool']}, policy {res['policy_hash']}; "
+    slips = f" (clock slipped {res['clock_slips']} times)" if res["clock_slips"] else ""
+    print(f"mode {res['mode']}, {res['sync']}{slips}, pool {res['pool']}, policy {res['policy_hash']}; "
           f"comms: {res['comm']}, delivered {'n/a' if ratio is None else f'{ratio:.3f}'}")
     print(f"mean speed {res['mean_speed']:.2f} m/s, outflow {res['outflow_veh_per_hour']:.0f} veh/h, "
           f"return {res['return']:.1f}; control latency p50 {fmt(lat['p50'])} ms, p99 {fmt(lat['p99'])} ms; "

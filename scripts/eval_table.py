@@ -9,6 +9,11 @@ cross-context test), on traffic seeds seed..seed+episodes-1, which no training r
 seeds start at 10^8). Attention policies decide per vehicle, as the ROS fleet does; the MLP is
 centralised. The IDM baseline runs on the same seeds. Where both architectures were trained on a
 scenario, Welch's t compares them over their training seeds.
+
+``--with EARLIER.json`` adds the policies of an earlier run of this script (whose run folders may
+be gone) to the table and the tests. It is refused unless it used the same held-out seeds and
+episodes and its IDM baseline reproduces exactly, so both runs measured the same thing; a run
+folder evaluated now replaces the earlier row of the same group and training seed.
 """
 
 from __future__ import annotations
@@ -64,6 +69,15 @@ def welch_lines(table: dict, groups: list[str], results: dict) -> list[str]:
     return lines
 
 
+def earlier_policies(path: Path, results: dict) -> list[dict]:
+    """The per-policy rows of an earlier evaluation, if it measured what this one measures."""
+    earlier = json.loads(path.read_text())
+    for k in ("seed", "episodes", "idm"):
+        if earlier.get(k) != results[k]:
+            sys.exit(f"eval_table: {path} is not comparable: its {k} is {earlier.get(k)!r}, this run's {results[k]!r}")
+    return earlier["policies"]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", default="runs/train")
@@ -71,6 +85,8 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--groups", default="merge0_attention,merge0_mlp,merge2_attention,merge2_mlp")
     ap.add_argument("--out", default="docs/figures/eval_table")
+    ap.add_argument("--with", dest="earlier", type=Path, metavar="JSON",
+                    help="also count the policies of an earlier run of this script (same seeds and episodes)")
     args = ap.parse_args()
     common = ["--episodes", str(args.episodes), "--seed", str(args.seed)]
 
@@ -80,6 +96,7 @@ def main() -> int:
         results["idm"][scen] = {k: r[k] for k in ("mean_speed", "outflow_veh_per_hour", "return", "collisions")}
         print(f"IDM {scen}: {r['mean_speed']:.2f} m/s", file=sys.stderr)
     groups = args.groups.split(",")
+    earlier = earlier_policies(args.earlier, results) if args.earlier else []
     for d in sorted(Path(args.runs).iterdir()):
         m = re.fullmatch(r"(.+)_s(\d+)", d.name)
         if not m or m.group(1) not in groups or not (d / "policy" / "policy.json").exists():
@@ -92,12 +109,20 @@ def main() -> int:
                                                              "collisions")}})
             print(f"{d.name} on {scen}: {r['mean_speed']:.2f} m/s", file=sys.stderr)
 
+    now = {(p["group"], p["train_seed"]) for p in results["policies"]}
+    kept = [p for p in earlier if p["group"] in groups and (p["group"], p["train_seed"]) not in now]
+    results["policies"] += kept
+    if args.earlier:
+        results["with"] = {"path": str(args.earlier), "policies": len(kept)}
+
     # One row per (trained on, arch, evaluated on): mean and 95% CI over the training seeds.
     table = defaultdict(list)
     for p in results["policies"]:
         table[(p["group"], p["scenario"])].append(p)
     lines = [f"Held-out traffic seeds {args.seed}..{args.seed + args.episodes - 1}, deterministic policies; "
-             "mean ± 95% CI over training seeds (each the mean of its episodes).", "",
+             "mean ± 95% CI over training seeds (each the mean of its episodes)."
+             + (f" {len(kept)} of the policy rows are from {args.earlier} (same seeds and episodes; its IDM "
+                "baseline reproduced exactly)." if args.earlier else ""), "",
              "| trained on / arch | evaluated on | seeds | mean speed (m/s) | x IDM | outflow (veh/h) | return | collisions |",
              "|---|---|---|---|---|---|---|---|"]
     for scen in SCENARIOS:

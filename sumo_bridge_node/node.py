@@ -6,6 +6,12 @@ which ones count) and applies them through the same ``MergeSimulation.step`` the
 evaluator use. In lockstep it waits for every bound slot's command up to a deadline; in free-run it
 steps on a wall-clock timer and whatever came late is stale. AVs without a command are driven by
 SUMO's IDM and counted.
+
+In free-run the controllers always get at least half a tick after a step's observations are out.
+When the bridge itself runs late, its clock slips (counted as ``clock_slips``) rather than count
+their commands missing. On this machine a step's observations once went out 0.27 s late, as a new
+participant (an ``avfleet swap``) joined the domain; the controllers answered 5 ms after they got
+them, but after the tick, so every bound slot counted a missing command.
 """
 
 from __future__ import annotations
@@ -62,6 +68,7 @@ class EpisodeLog:
     neighbours_used: list[int] = field(default_factory=list)
     policies: list[PolicySpan] = field(default_factory=list)
     avs_uncontrolled: int = 0
+    clock_slips: int = 0  # free-run steps whose observations went out too late to keep the clock
     _open: list[PolicySpan] = field(default_factory=list)
 
     def record_policies(self, step: int, hashes: dict[int, str]) -> None:
@@ -269,9 +276,17 @@ class Bridge:
             if opts.sync == "lockstep":
                 self._collect(time.perf_counter() + opts.deadline_s)
             else:
+                published = time.perf_counter()
                 next_tick += period
-                self._collect(next_tick)
-                next_tick = max(next_tick, self._deadline)  # a swap pauses the clock
+                if published + period / 2 > next_tick:
+                    log.clock_slips += 1
+                    if log.clock_slips == 1:
+                        self.node.get_logger().warning(
+                            f"episode {episode} step {step}: observations out "
+                            f"{(published - next_tick + period) * 1e3:.0f} ms into a {period * 1e3:.0f} ms "
+                            "tick; the clock slips to give the controllers half a tick (later slips are only counted)")
+                self._collect(max(next_tick, published + period / 2))
+                next_tick = max(next_tick, self._deadline)  # a slip or a swap moves the clock
             self.step_timing.append((episode, step, opened_wall, (time.perf_counter() - opened) * 1e3))
             log.commands_applied += len(self.inbox.accepted)
             log.commands_missing += self.inbox.missing
@@ -293,6 +308,7 @@ class Bridge:
             commands_applied=log.commands_applied,
             commands_missing=log.commands_missing,
             avs_uncontrolled=log.avs_uncontrolled,
+            clock_slips=log.clock_slips,
             neighbours_used_mean=float(np.mean(log.neighbours_used)) if log.neighbours_used else None,
             neighbours_used_max=max(log.neighbours_used, default=None),
             policies=[{**vars(p), "slots": sorted(p.slots)} for p in log.policies],

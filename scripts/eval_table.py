@@ -8,7 +8,8 @@ mean) with `avfleet eval` on merge0 and merge2 (its own scenario and the other o
 cross-context test), on traffic seeds seed..seed+episodes-1, which no training run used (training
 seeds start at 10^8). Attention policies decide per vehicle, as the ROS fleet does; the MLP is
 centralised. The IDM baseline runs on the same seeds. Where both architectures were trained on a
-scenario, Welch's t compares them over their training seeds.
+scenario, Welch's t and the Mann-Whitney U test (on ranks: one bad seed cannot carry it) compare
+them over their training seeds.
 
 ``--with EARLIER.json`` adds the policies of an earlier run of this script (whose run folders may
 be gone) to the table and the tests. It is refused unless it used the same held-out seeds and
@@ -43,9 +44,10 @@ def run_json(args: list[str]) -> dict:
         return json.loads(out.read_text())
 
 
-def welch_lines(table: dict, groups: list[str], results: dict) -> list[str]:
-    """Attention against the MLP trained on the same scenario: Welch's t over the training seeds,
-    per evaluated scenario and measure (uncorrected for the several tests); also into ``results``."""
+def comparison_lines(table: dict, groups: list[str], results: dict) -> list[str]:
+    """Attention against the MLP trained on the same scenario: Welch's t and Mann-Whitney U over
+    the training seeds, per evaluated scenario and measure (uncorrected for the several tests);
+    also into ``results["welch"]``."""
     from scipy import stats
 
     lines, results["welch"] = [], []
@@ -58,14 +60,19 @@ def welch_lines(table: dict, groups: list[str], results: dict) -> list[str]:
             if len(a) < 2 or len(b) < 2:
                 continue
             for k in ("mean_speed", "return", "outflow_veh_per_hour"):
-                t, pv = stats.ttest_ind([r[k] for r in a], [r[k] for r in b], equal_var=False)
+                xa, xb = [r[k] for r in a], [r[k] for r in b]
+                t, pv = stats.ttest_ind(xa, xb, equal_var=False)
+                pu = stats.mannwhitneyu(xa, xb, alternative="two-sided").pvalue
                 results["welch"].append({"attention": g, "mlp": mlp, "scenario": scen, "measure": k,
-                                         "seeds": [len(a), len(b)], "t": float(t), "p": float(pv)})
-                lines.append(f"| {g.split('_')[0]} | {scen} | {k} | {len(a)} vs {len(b)} | {t:.2f} | {pv:.3f} |")
+                                         "seeds": [len(a), len(b)], "t": float(t), "p": float(pv),
+                                         "mann_whitney_p": float(pu)})
+                lines.append(f"| {g.split('_')[0]} | {scen} | {k} | {len(a)} vs {len(b)} | {t:.2f} | {pv:.3f} "
+                             f"| {pu:.3f} |")
     if lines:
-        lines = ["", "Attention against the MLP trained on the same scenario (Welch's t over training seeds, "
-                 "uncorrected for the several tests; t > 0: attention ahead):", "",
-                 "| trained on | evaluated on | measure | seeds | t | p |", "|---|---|---|---|---|---|", *lines]
+        lines = ["", "Attention against the MLP trained on the same scenario (Welch's t and Mann-Whitney U over "
+                 "training seeds, uncorrected for the several tests; t > 0: attention ahead):", "",
+                 "| trained on | evaluated on | measure | seeds | t | Welch p | Mann-Whitney p |",
+                 "|---|---|---|---|---|---|---|", *lines]
     return lines
 
 
@@ -139,7 +146,7 @@ def main() -> int:
             lines.append(f"| {g.replace('_', ' / ')} | {scen} | {len(rows)} | {ms:.2f} ± {mci:.2f} | "
                          f"{ms / idm['mean_speed']:.2f} | {of:.0f} ± {oci:.0f} | {rt:.1f} ± {rci:.1f} | "
                          f"{sum(r['collisions'] for r in rows)} |")
-    lines += welch_lines(table, groups, results)
+    lines += comparison_lines(table, groups, results)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(results, indent=2) + "\n")

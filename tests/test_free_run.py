@@ -32,26 +32,26 @@ def _bridge_with_stall(stall_at: int | None):
                 time.sleep(STALL_S)
             super()._publish_step(episode, step)
 
+    cfg = get_scenario("merge2", seed=0, horizon=24)
     context = rosenv.init()
     node = rclpy.create_node("sumo_bridge", context=context)
     controller = rclpy.create_node("controller_0", context=context)
     executor = EventsExecutor(context=context)
     executor.add_node(node)
     executor.add_node(controller)
-    cfg = get_scenario("merge2", seed=0, horizon=24)
     sim = MergeSimulation(cfg)
-    options = BridgeOptions(pool=1, sync="free-run", real_time_factor=cfg.control_dt / PERIOD_S,
-                            wait_for_agents=False)
-    bridge = StallingBridge(node, executor, sim, options)
-    cmd_pub = controller.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(0), topics.reliable())
-    controller.create_subscription(av_msgs.msg.Observation, topics.observation(0), lambda m: cmd_pub.publish(
-        av_msgs.msg.AccelCmd(episode=m.episode, step=m.step, vehicle_id=m.vehicle_id, slot=0, accel=0.5,
-                             policy_hash="test", neighbours_used=0)), topics.reliable())
-    deadline = time.monotonic() + 30
-    while not (bridge.obs_pubs[0].get_subscription_count() and cmd_pub.get_subscription_count()):
-        assert time.monotonic() < deadline, "the two nodes did not match"
-        executor.spin_once(timeout_sec=0.05)
     try:
+        options = BridgeOptions(pool=1, sync="free-run", real_time_factor=cfg.control_dt / PERIOD_S,
+                                wait_for_agents=False)
+        bridge = StallingBridge(node, executor, sim, options)
+        cmd_pub = controller.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(0), topics.reliable())
+        controller.create_subscription(av_msgs.msg.Observation, topics.observation(0), lambda m: cmd_pub.publish(
+            av_msgs.msg.AccelCmd(episode=m.episode, step=m.step, vehicle_id=m.vehicle_id, slot=0, accel=0.5,
+                                 policy_hash="test", neighbours_used=0)), topics.reliable())
+        deadline = time.monotonic() + 30
+        while not (bridge.obs_pubs[0].get_subscription_count() and cmd_pub.get_subscription_count()):
+            assert time.monotonic() < deadline, "the two nodes did not match"
+            executor.spin_once(timeout_sec=0.05)
         t0 = time.perf_counter()
         ep = bridge.run_episode(0, 0)
         return ep, time.perf_counter() - t0

@@ -114,13 +114,12 @@ class CliForkServer:
     """Starts ``avfleet`` subcommands as separate OS processes forked from a preloaded server.
 
     Importing torch costs about 2 s of CPU per process; twenty controller processes on two cores
-    would take most of a minute to start. The fork server imports the heavy modules once (and
-    runs nothing in them, so forking stays safe); every child is forked from it ready to go.
+    would take most of a minute to start. The fork server imports everything a controller loads
+    once (and runs nothing in it, so forking stays safe); every child is forked from it ready to go.
     The server inherits ``os.environ`` as it is when the first child starts.
     """
 
-    PRELOAD = ["torch", "rclpy", "numpy", "av_agent_node.agent_main", "av_agent_node.node",
-               "av_agent_node.policy", "avfleet.cli"]
+    PRELOAD = ["av_agent_node.fork_preload"]  # torch, rclpy and all else a controller loads
 
     def __init__(self):
         import multiprocessing

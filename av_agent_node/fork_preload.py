@@ -6,7 +6,7 @@ children imports again while they share two cores at launch. Importing torch and
 roots alone left each child about 140 modules to import (rclpy's node, executor and parameter
 services, the message packages and their type-support libraries, safetensors, the policy
 networks, the scenario's constants) and about 0.18 s of CPU to spend before its node existed;
-with this module preloaded it is about 0.05 s (docs/fleet.md, "Fleet ready").
+with this module preloaded it is about 0.04 s (docs/fleet.md, "Fleet ready").
 ``tests/test_fork_preload.py`` fails if a controller imports something this leaves out.
 
 Importing loads code and shared libraries only; it starts no thread, so forking stays safe.
@@ -21,7 +21,6 @@ import rclpy.node  # noqa: F401
 import safetensors.torch  # noqa: F401
 from rclpy.type_support import check_for_type_support
 
-import av_agent_node.agent_main  # noqa: F401
 import av_agent_node.node  # noqa: F401
 import av_agent_node.policy.attention  # noqa: F401
 import av_agent_node.policy.mlp  # noqa: F401

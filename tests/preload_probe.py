@@ -4,6 +4,7 @@ preload, then runs on until stopped."""
 
 import importlib
 import json
+import os
 import sys
 
 from avfleet.processes import CliForkServer
@@ -17,8 +18,9 @@ real_spin = av_agent_node.node.spin
 
 
 def spin_after_report(*args):
-    with open(sys.argv[1], "w") as f:
+    with open(sys.argv[1] + ".part", "w") as f:
         json.dump(sorted(set(sys.modules) - preloaded), f)
+    os.replace(sys.argv[1] + ".part", sys.argv[1])  # the test sees all of it or nothing
     real_spin(*args)
 
 

@@ -16,13 +16,13 @@ CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "merge2_atten
 
 def test_a_controller_imports_nothing_beyond_the_preload(spawn, ros_env, tmp_path):
     report = tmp_path / "imported.json"
-    env = ros_env | {"PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), ros_env.get("PYTHONPATH", "")])}
+    path = [str(Path(__file__).parent)] + [p for p in [ros_env.get("PYTHONPATH")] if p]
+    env = ros_env | {"PYTHONPATH": os.pathsep.join(path)}
     proc = spawn("preload_probe", str(report), "agent", "--slot", "1", "--pool", "3", "--policy", str(CHECKPOINT),
                  env=env)
     deadline = time.monotonic() + 60
     while not report.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
     assert report.exists(), f"the controller never reached its spin loop; log:\n{proc.log_path.read_text()}"
-    time.sleep(0.2)  # written in one call; let it close
     imported = json.loads(report.read_text())
     assert imported == [], f"add these to av_agent_node/fork_preload.py: {imported}"

@@ -47,10 +47,10 @@ def run_json(args: list[str]) -> dict:
 def comparison_lines(table: dict, groups: list[str], results: dict) -> list[str]:
     """Attention against the MLP trained on the same scenario: Welch's t and Mann-Whitney U over
     the training seeds, per evaluated scenario and measure (uncorrected for the several tests);
-    also into ``results["welch"]``."""
+    also into ``results["comparisons"]``."""
     from scipy import stats
 
-    lines, results["welch"] = [], []
+    lines, results["comparisons"] = [], []
     for g in groups:
         if not g.endswith("_attention") or g.replace("_attention", "_mlp") not in groups:
             continue
@@ -63,9 +63,9 @@ def comparison_lines(table: dict, groups: list[str], results: dict) -> list[str]
                 xa, xb = [r[k] for r in a], [r[k] for r in b]
                 t, pv = stats.ttest_ind(xa, xb, equal_var=False)
                 pu = stats.mannwhitneyu(xa, xb, alternative="two-sided").pvalue
-                results["welch"].append({"attention": g, "mlp": mlp, "scenario": scen, "measure": k,
-                                         "seeds": [len(a), len(b)], "t": float(t), "p": float(pv),
-                                         "mann_whitney_p": float(pu)})
+                results["comparisons"].append({"attention": g, "mlp": mlp, "scenario": scen, "measure": k,
+                                               "seeds": [len(a), len(b)], "t": float(t), "welch_p": float(pv),
+                                               "mann_whitney_p": float(pu)})
                 lines.append(f"| {g.split('_')[0]} | {scen} | {k} | {len(a)} vs {len(b)} | {t:.2f} | {pv:.3f} "
                              f"| {pu:.3f} |")
     if lines:

@@ -1,0 +1,66 @@
+"""scripts/eval_table.py's statistics: which groups it compares, its Welch's t, and `--with`'s refusals."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "eval_table.py"
+spec = importlib.util.spec_from_file_location("eval_table", SCRIPT)
+eval_table = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(eval_table)
+
+
+def rows(speeds, scenario="merge2"):
+    return [{"mean_speed": v, "return": 30 * v, "outflow_veh_per_hour": 1500.0 + i, "scenario": scenario}
+            for i, v in enumerate(speeds)]
+
+
+def welch_t(a, b):
+    def var(x):
+        m = sum(x) / len(x)
+        return sum((v - m) ** 2 for v in x) / (len(x) - 1)
+    return (sum(a) / len(a) - sum(b) / len(b)) / math.sqrt(var(a) / len(a) + var(b) / len(b))
+
+
+def test_attention_is_compared_with_the_mlp_of_its_own_training_scenario_only():
+    att, mlp = [17.0, 18.0, 17.5], [16.0, 16.5, 16.8, 15.5]
+    table = {("merge2_attention", "merge2"): rows(att), ("merge2_mlp", "merge2"): rows(mlp),
+             # one seed cannot be tested, and merge0's attention has no MLP to be compared with
+             ("merge2_attention", "merge0"): rows([9.0], "merge0"), ("merge2_mlp", "merge0"): rows([8.0], "merge0"),
+             ("merge0_attention", "merge0"): rows([15.0, 14.0], "merge0")}
+    groups = ["merge0_attention", "merge2_attention", "merge2_mlp"]
+    results = {}
+    lines = eval_table.comparison_lines(table, groups, results)
+    tests = results["comparisons"]
+    assert [(t["attention"], t["mlp"], t["scenario"]) for t in tests] == [("merge2_attention", "merge2_mlp", "merge2")] * 3
+    assert [t["measure"] for t in tests] == ["mean_speed", "return", "outflow_veh_per_hour"]
+    speed = tests[0]
+    assert speed["seeds"] == [3, 4]
+    assert speed["t"] == pytest.approx(welch_t(att, mlp))  # 3.20 by hand: attention ahead
+    assert speed["t"] > 0 and 0 < speed["welch_p"] < 0.05
+    assert tests[1]["t"] == pytest.approx(speed["t"])  # return is 30x the speed here: same t
+    # every attention seed beats every MLP seed (no ties): the exact two-sided rank p is 2 / C(7, 3)
+    assert speed["mann_whitney_p"] == pytest.approx(2 / math.comb(7, 3))
+    assert sum(line.startswith("| merge2 | merge2 |") for line in lines) == 3
+
+
+def test_nothing_to_compare_gives_no_lines():
+    results = {}
+    assert eval_table.comparison_lines({("merge2_mlp", "merge2"): rows([1.0, 2.0])}, ["merge2_mlp"], results) == []
+    assert results["comparisons"] == []
+
+
+@pytest.mark.parametrize("key, value", [("seed", 2000), ("episodes", 3), ("idm", {"merge2": {"mean_speed": 8.1}})])
+def test_with_refuses_an_earlier_evaluation_that_measured_something_else(tmp_path, key, value):
+    now = {"seed": 1000, "episodes": 5, "idm": {"merge2": {"mean_speed": 8.0}}}
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text(json.dumps({**now, key: value, "policies": [{"group": "merge2_mlp"}]}))
+    with pytest.raises(SystemExit, match=f"not comparable: its {key}"):
+        eval_table.earlier_policies(earlier, now)
+    earlier.write_text(json.dumps({**now, "policies": [{"group": "merge2_mlp"}]}))
+    assert eval_table.earlier_policies(earlier, now) == [{"group": "merge2_mlp"}]

@@ -1,4 +1,5 @@
-"""Command-line options shared by `avfleet run`, `avfleet bridge` and `avfleet agent`.
+"""Command-line options shared by `avfleet run`, `avfleet bridge` and `avfleet agent` (and, for
+the communication model and the outputs, `avfleet eval`).
 
 The launcher passes the same options on to the bridge and controller processes it starts, so a
 fleet started by hand with the same flags behaves exactly like one started by `avfleet run`.
@@ -63,3 +64,43 @@ def add_agent(p: argparse.ArgumentParser) -> None:
     add_comm(p)
     p.add_argument("--gather-timeout", type=float, default=0.2, metavar="S",
                    help="longest wait for neighbour observations before acting (default 0.2 s)")
+
+
+def add_outputs(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sumo-output", metavar="DIR",
+                   help="write SUMO's summary, tripinfo and fcd outputs of each episode under DIR")
+    p.add_argument("--vs-idm", action="store_true",
+                   help="also run the IDM baseline on the same seeds and give every metric's ratio to it")
+
+
+def output_dir(path: str | None, flag: str) -> Path | None:
+    """``path`` as a folder created now, so that an unwritable one fails before any run."""
+    import os
+
+    from avfleet.cli import CommandError
+
+    if path is None:
+        return None
+    out = Path(path).absolute()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CommandError(f"{flag} {path}: {e.strerror}") from None
+    if not os.access(out, os.W_OK):
+        raise CommandError(f"{flag} {path}: not writable")
+    return out
+
+
+def compare_with_idm(result: dict, cfg, seeds: list[int], progress: bool) -> None:
+    """Add the IDM baseline on ``seeds`` to ``result`` (an ``episodes_result``): its summary as
+    ``idm`` and the ratios to it as ``x_idm``."""
+    from tqdm import tqdm
+
+    from avfleet import report
+    from sumo_bridge_node.scenario import run_idm
+
+    with tqdm(total=len(seeds) * cfg.horizon, unit="step", desc="IDM baseline", disable=not progress,
+              leave=False) as bar:
+        idm = report.episodes_result(cfg.name, "idm", cfg.to_dict(), run_idm(cfg, seeds, progress=bar))
+    result["idm"] = {k: idm[k] for k in (*report.SUMMARY_KEYS, "ci95", "collisions")}
+    result["x_idm"] = report.ratios(result, idm)

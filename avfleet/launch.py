@@ -33,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="longest wait for the controllers to be discovered (default 60 s)")
     p.add_argument("--out", help="directory for logs and results (default runs/run-<time>)")
     p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
+    fleet_options.add_outputs(p)
     p.set_defaults(func=run)
 
 
@@ -74,11 +75,9 @@ def _delivered_ratio(out: Path) -> float | None:
 
 
 def _print_summary(res: dict, out: Path) -> None:
-    rows = [(e["seed"], e["mean_speed"], e["outflow_veh_per_hour"], e["return"], e["collisions"],
-             e["max_avs"], e["commands_applied"], e["commands_missing"], e["avs_uncontrolled"])
-            for e in res["episodes"]]
-    print(report.format_table(["seed", "mean speed m/s", "outflow veh/h", "return", "collisions",
-                               "max AVs", "cmds applied", "cmds missing", "AVs on IDM"], rows))
+    print(report.episode_table(res["episodes"], [("cmds applied", "commands_applied"),
+                                                 ("cmds missing", "commands_missing"),
+                                                 ("AVs on IDM", "avs_uncontrolled")]))
     for e in res["episodes"]:
         spans = "; ".join(f"{p['policy_hash']} steps {p['first_step']}-{p['last_step']}" for p in e["policies"])
         print(f"episode {e['episode']}: policies used: {spans or 'none (no AV was controlled)'}")
@@ -88,9 +87,12 @@ def _print_summary(res: dict, out: Path) -> None:
     slips = f" (clock slipped {res['clock_slips']} times)" if res["clock_slips"] else ""
     print(f"mode {res['mode']}, {res['sync']}{slips}, pool {res['pool']}, policy {res['policy_hash']}; "
           f"comms: {res['comm']}, delivered {'n/a' if ratio is None else f'{ratio:.3f}'}")
-    print(f"mean speed {res['mean_speed']:.2f} m/s, outflow {res['outflow_veh_per_hour']:.0f} veh/h, "
+    print(f"outflow {res['outflow_veh_per_hour']:.0f} veh/h, system speed {res['system_mean_speed']:.2f} m/s, "
+          f"backlog {res['insertion_backlog']:.1f}, mean speed {res['mean_speed']:.2f} m/s, "
           f"return {res['return']:.1f}; control latency p50 {fmt(lat['p50'])} ms, p99 {fmt(lat['p99'])} ms; "
           f"commands rejected {res['commands_rejected']['total']}; fleet ready in {res['fleet_ready_s']:.1f} s")
+    if "x_idm" in res:
+        print(report.ratio_line(res, res["idm"]))
     print(f"results and logs in {out}")
 
 
@@ -113,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
     policy = load_policy(args.policy)  # refuse a bad checkpoint before starting anything
     out = Path(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
+    sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
     if args.domain_id is not None:
         os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
     os.environ["ROS_LOG_DIR"] = str(out / "ros_log")
@@ -137,7 +140,8 @@ def run(args: argparse.Namespace) -> int:
             ["bridge", *common, "--scenario", args.scenario, "--episodes", str(args.episodes),
              "--seed", str(args.seed), "--out", str(out / "bridge"), "--progress",
              "--ready-timeout", str(args.ready_timeout),
-             *_passthrough(args, ["horizon", "sync", "deadline", "real-time-factor"])],
+             *_passthrough(args, ["horizon", "sync", "deadline", "real-time-factor"]),
+             *(["--sumo-output", str(sumo_output)] if sumo_output else [])],
             env=env, stdout=subprocess.PIPE, stderr=bridge_log)
         server = processes.CliForkServer()
         for slots in groups:
@@ -200,6 +204,8 @@ def run(args: argparse.Namespace) -> int:
     res["comm"] = comm.describe()
     res["delivered_ratio"] = _delivered_ratio(out)
     res["fleet_ready_s"] = first_step_s  # from launch to the first step, as a user waits
+    if args.vs_idm:
+        fleet_options.compare_with_idm(res, cfg, [e["seed"] for e in res["episodes"]], progress=True)
     report.write_json(out / "results.json", res)
     if args.json:
         report.write_json(args.json, res)

@@ -55,7 +55,19 @@ def write_json(path: str | os.PathLike, obj: object) -> None:
         raise
 
 
-SUMMARY_KEYS = ("mean_speed", "outflow_veh_per_hour", "return")
+# The per-episode metrics every evaluating command summarises (sumo_bridge_node.scenario.metrics
+# defines them), in the order tables show them: the ones that count the whole demand first, so that
+# no figure is read from the speed of the vehicles inside the network alone.
+SUMMARY_KEYS = ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_waiting",
+                "mean_delay_s", "total_time_spent_veh_h", "mean_speed", "return")
+LABELS = {
+    "outflow_veh_per_hour": "outflow veh/h", "system_mean_speed": "system speed m/s",
+    "insertion_backlog": "backlog", "mean_waiting": "mean waiting", "mean_delay_s": "delay s",
+    "total_time_spent_veh_h": "TTS veh-h", "mean_speed": "mean speed m/s", "return": "return",
+}
+# The ratios a result states against IDM on the same seeds ("x IDM"), with their short names.
+RATIO_KEYS = {"outflow_veh_per_hour": "outflow", "system_mean_speed": "system speed",
+              "insertion_backlog": "backlog", "mean_speed": "mean speed"}
 
 
 def episodes_result(scenario: str, controller: str, config: dict, episodes: list[dict], **extra) -> dict:
@@ -74,11 +86,33 @@ def episodes_result(scenario: str, controller: str, config: dict, episodes: list
     }
 
 
+def episode_table(episodes: list[dict], extra: Sequence[tuple[str, str]] = ()) -> str:
+    """One row per episode: its seed, every SUMMARY_KEYS metric, collisions, max AVs, and the
+    ``extra`` (header, key) columns."""
+    headers = ["seed", *(LABELS[k] for k in SUMMARY_KEYS), "collisions", "max AVs", *(h for h, _ in extra)]
+    rows = [(e["seed"], *(e[k] for k in SUMMARY_KEYS), e["collisions"], e["max_avs"], *(e[k] for _, k in extra))
+            for e in episodes]
+    return format_table(headers, rows)
+
+
+def ratios(result: dict, idm: dict) -> dict:
+    """result / IDM for each RATIO_KEYS metric (both results of ``episodes_result`` on the same
+    seeds); None where IDM's value is 0 (a backlog of 0 has no ratio)."""
+    return {k: result[k] / idm[k] if idm[k] else None for k in RATIO_KEYS}
+
+
+def ratio_line(result: dict, idm: dict) -> str:
+    """'x IDM: outflow 1.12, system speed 1.45, ...' for ``ratios``."""
+    r = ratios(result, idm)
+    cells = ", ".join(f"{name} " + ("n/a" if r[k] is None else f"{r[k]:.2f}") for k, name in RATIO_KEYS.items())
+    return f"x IDM: {cells}"
+
+
 def ci_line(result: dict) -> str:
     """'mean ± 95% CI over episodes: ...' for a result of ``episodes_result``."""
     def ci(k):
         half = result["ci95"][k]
         return f"{result[k]:.3f}" if math.isnan(half) else f"{result[k]:.3f} ± {half:.3f}"
 
-    return (f"mean ± 95% CI over episodes: mean speed {ci('mean_speed')} m/s, "
-            f"outflow {ci('outflow_veh_per_hour')} veh/h, return {ci('return')}, collisions {result['collisions']}")
+    return ("mean ± 95% CI over episodes: " + ", ".join(f"{LABELS[k]} {ci(k)}" for k in SUMMARY_KEYS)
+            + f", collisions {result['collisions']}")

@@ -6,8 +6,9 @@
 Every rate runs the same traffic seeds (seed .. seed+episodes-1) and the same communication
 seed, so the rates differ only in what is lost. Through the real ROS fleet by default
 (`avfleet run`, lockstep), or in-process (`training.decentralised`, the same decisions without
-ROS). Writes ``DIR/results.csv``, ``DIR/results.json`` (per rate: mean and 95% CI of mean speed,
-return and outflow, and the delivered ratio; Welch's t-test between every pair of rates) and
+ROS). Writes ``DIR/results.csv``, ``DIR/results.json`` (per rate: mean and 95% CI of outflow,
+system mean speed, end backlog, mean speed and return, and the delivered ratio; Welch's t-test
+between every pair of rates) and
 ``DIR/loss_sweep.png``. Resumable: each finished rate is kept in ``DIR/rates/<rate>.json``, and a
 rerun skips it.
 """
@@ -24,8 +25,8 @@ from pathlib import Path
 
 from avfleet import fleet_options, report
 
-METRICS = ("mean_speed", "return", "outflow_veh_per_hour")
-LABELS = {"mean_speed": "mean speed (m/s)", "return": "return", "outflow_veh_per_hour": "outflow (veh/h)"}
+# What each rate reports (mean and 95% CI over episodes), the metrics that count the whole demand first.
+METRICS = ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_speed", "return")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -136,7 +137,7 @@ def welch_tests(raws: dict[float, dict]) -> list[dict]:
 
     tests = []
     for a, b in itertools.combinations(sorted(raws), 2):
-        for k in ("mean_speed", "return"):
+        for k in METRICS:
             xa = [e[k] for e in raws[a]["episodes"]]
             xb = [e[k] for e in raws[b]["episodes"]]
             if len(xa) < 2 or len(xb) < 2:
@@ -153,12 +154,12 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    fig, axes = plt.subplots(1, len(METRICS), figsize=(4.2 * len(METRICS), 3.8))
     rates = [r["rate"] for r in rows]
     for ax, k in zip(axes, METRICS):
         ax.errorbar(rates, [r[k] for r in rows], yerr=[r[f"{k}_ci95"] for r in rows], marker="o", capsize=4)
         ax.set_xlabel("loss rate")
-        ax.set_ylabel(LABELS[k])
+        ax.set_ylabel(report.LABELS[k])
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
@@ -229,13 +230,12 @@ def run(args: argparse.Namespace) -> int:
     plot(rows, out / "loss_sweep.png", f"{args.scenario}, policy {policy_hash}, {args.model} loss, via {args.via}")
 
     print(report.format_table(
-        ["loss", "delivered", "mean speed m/s", "±95%", "return", "±95%", "outflow veh/h", "±95%", "collisions"],
-        [(r["rate"], "n/a" if r["delivered_ratio"] is None else r["delivered_ratio"], r["mean_speed"],
-          r["mean_speed_ci95"], r["return"], r["return_ci95"], r["outflow_veh_per_hour"],
-          r["outflow_veh_per_hour_ci95"], r["collisions"]) for r in rows]))
-    print("Welch's t-test on mean speed (p-values):")
+        ["loss", "delivered", *(h for k in METRICS for h in (report.LABELS[k], "±95%")), "collisions"],
+        [(r["rate"], "n/a" if r["delivered_ratio"] is None else r["delivered_ratio"],
+          *(v for k in METRICS for v in (r[k], r[f"{k}_ci95"])), r["collisions"]) for r in rows]))
+    print("Welch's t-test on outflow and system mean speed (p-values):")
     for t in results["welch"]:
-        if t["metric"] == "mean_speed":
-            print(f"  {t['rate_a']} vs {t['rate_b']}: t = {t['t']:.2f}, p = {t['p']:.3g}")
+        if t["metric"] in ("outflow_veh_per_hour", "system_mean_speed"):
+            print(f"  {t['rate_a']} vs {t['rate_b']}, {report.LABELS[t['metric']]}: t = {t['t']:.2f}, p = {t['p']:.3g}")
     print(f"results in {out}: results.csv, results.json, loss_sweep.png")
     return 0

@@ -34,6 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--progress", action="store_true",
                    help="print machine-readable 'progress EPISODE STEP' lines on stdout (for the launcher)")
     p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
+    p.add_argument("--sumo-output", metavar="DIR",
+                   help="write SUMO's summary, tripinfo and fcd outputs of each episode under DIR")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,12 +63,13 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(e)) from None
     if args.episodes < 1:
         raise CommandError(f"--episodes must be >= 1, got {args.episodes}")
+    sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
 
     context = rosenv.init(log_dir=out / "ros_log")
     node = rclpy.create_node("sumo_bridge", context=context)
     executor = EventsExecutor(context=context)
     executor.add_node(node)
-    sim = MergeSimulation(cfg)
+    sim = MergeSimulation(cfg, sumo_output=sumo_output)
     bridge = Bridge(node, executor, sim, options)
     episodes = []
     results = {}
@@ -105,8 +108,9 @@ def run(args: argparse.Namespace) -> int:
         report.write_json(args.json, results)
     if not args.progress:
         for ep in episodes:
-            print(f"episode {ep['episode']} (seed {ep['seed']}): mean speed {ep['mean_speed']:.2f} m/s, "
-                  f"outflow {ep['outflow_veh_per_hour']:.0f} veh/h, return {ep['return']:.1f}, "
+            print(f"episode {ep['episode']} (seed {ep['seed']}): outflow {ep['outflow_veh_per_hour']:.0f} veh/h, "
+                  f"system speed {ep['system_mean_speed']:.2f} m/s, backlog {ep['insertion_backlog']}, "
+                  f"mean speed {ep['mean_speed']:.2f} m/s, return {ep['return']:.1f}, "
                   f"commands applied {ep['commands_applied']}, missing {ep['commands_missing']}")
         print(f"bridge: results in {out / 'bridge.json'}")
     return 0

@@ -13,8 +13,6 @@ from pathlib import Path
 
 from avfleet.cli import parse_sets
 
-EPISODE_DIR = "episode_{index:03d}_seed_{seed}"
-
 
 def _group(sub: argparse._SubParsersAction, name: str, help: str) -> argparse._SubParsersAction:
     """The sub-subcommand action of command ``name``, created if no other module made it yet
@@ -150,7 +148,7 @@ def cmd_baseline(args: argparse.Namespace) -> int:
 
     from avfleet import report
     from avfleet.cli import CommandError
-    from sumo_bridge_node.scenario import MergeSimulation
+    from sumo_bridge_node.scenario import run_idm
 
     if args.episodes < 1:
         raise CommandError(f"--episodes must be >= 1, got {args.episodes}")
@@ -160,38 +158,15 @@ def cmd_baseline(args: argparse.Namespace) -> int:
         raise CommandError("--seed + --episodes exceeds the largest SUMO seed")
     out_root = Path(args.sumo_output) if args.sumo_output else None
 
-    episodes = []
     t0 = time.perf_counter()
-    sim = MergeSimulation(cfg)
-    bar = tqdm(total=args.episodes * cfg.horizon, unit="step", desc=f"baseline {cfg.name}",
-               disable=args.no_progress, leave=False)
-    try:
-        for i, seed in enumerate(seeds):
-            out_dir = None
-            if out_root is not None:
-                out_dir = out_root / EPISODE_DIR.format(index=i, seed=seed)
-                out_dir.mkdir(parents=True, exist_ok=True)
-                (out_dir / "scenario.json").write_text(
-                    json.dumps(cfg.replace(seed=seed).to_dict(), indent=2) + "\n")
-            t = time.perf_counter()
-            m = sim.run_episode(None, seed, sumo_output=out_dir, progress=bar)
-            ep = m.to_dict()
-            ep["wall_s"] = time.perf_counter() - t
-            episodes.append(ep)
-            bar.update(cfg.horizon - m.steps)  # an episode cut short by a collision
-            if out_dir is not None:
-                report.write_json(out_dir / "metrics.json", ep)
-    finally:
-        bar.close()
-        sim.close()  # also completes the last episode's SUMO output files
+    with tqdm(total=args.episodes * cfg.horizon, unit="step", desc=f"baseline {cfg.name}",
+              disable=args.no_progress, leave=False) as bar:
+        episodes = run_idm(cfg, seeds, sumo_output=out_root, progress=bar)
 
     result = report.episodes_result(cfg.name, "idm", cfg.to_dict(), episodes, wall_s=time.perf_counter() - t0)
-    rows = [(e["seed"], e["mean_speed"], e["outflow_veh_per_hour"], e["return"], e["collisions"],
-             e["max_avs"], e["insertion_backlog"]) for e in episodes]
-    headers = ["seed", "mean speed m/s", "outflow veh/h", "return", "collisions", "max AVs", "backlog"]
     print(f"IDM baseline, {cfg.name}, {args.episodes} episode(s) of {cfg.horizon} steps "
           f"({result['wall_s']:.1f} s)")
-    print(report.format_table(headers, rows))
+    print(report.episode_table(episodes))
     print(report.ci_line(result))
     if out_root is not None:
         report.write_json(out_root / "baseline.json", result)

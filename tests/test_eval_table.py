@@ -16,8 +16,8 @@ spec.loader.exec_module(eval_table)
 
 
 def rows(speeds, scenario="merge2"):
-    return [{"mean_speed": v, "return": 30 * v, "outflow_veh_per_hour": 1500.0 + i, "scenario": scenario}
-            for i, v in enumerate(speeds)]
+    return [{"mean_speed": v, "return": 30 * v, "outflow_veh_per_hour": 1500.0 + i, "system_mean_speed": v / 2,
+             "insertion_backlog": 60 - i, "scenario": scenario} for i, v in enumerate(speeds)]
 
 
 def welch_t(a, b):
@@ -35,23 +35,26 @@ def test_attention_is_compared_with_the_mlp_of_its_own_training_scenario_only():
              ("merge0_attention", "merge0"): rows([15.0, 14.0], "merge0")}
     groups = ["merge0_attention", "merge2_attention", "merge2_mlp"]
     results = {}
-    lines = eval_table.comparison_lines(table, groups, results)
+    lines = eval_table.comparison_lines(table, groups, ["merge0", "merge2"], results)
     tests = results["comparisons"]
-    assert [(t["attention"], t["mlp"], t["scenario"]) for t in tests] == [("merge2_attention", "merge2_mlp", "merge2")] * 3
-    assert [t["measure"] for t in tests] == ["mean_speed", "return", "outflow_veh_per_hour"]
-    speed = tests[0]
+    assert [(t["attention"], t["mlp"], t["scenario"]) for t in tests] == [("merge2_attention", "merge2_mlp", "merge2")] * 5
+    assert [t["measure"] for t in tests] == ["outflow_veh_per_hour", "system_mean_speed", "insertion_backlog",
+                                             "mean_speed", "return"]
+    speed = tests[3]
     assert speed["seeds"] == [3, 4]
     assert speed["t"] == pytest.approx(welch_t(att, mlp))  # 3.20 by hand: attention ahead
     assert speed["t"] > 0 and 0 < speed["welch_p"] < 0.05
-    assert tests[1]["t"] == pytest.approx(speed["t"])  # return is 30x the speed here: same t
+    assert tests[4]["t"] == pytest.approx(speed["t"])  # return is 30x the speed here: same t
+    assert tests[1]["t"] == pytest.approx(speed["t"])  # and the system speed half of it
     # every attention seed beats every MLP seed (no ties): the exact two-sided rank p is 2 / C(7, 3)
     assert speed["mann_whitney_p"] == pytest.approx(2 / math.comb(7, 3))
-    assert sum(line.startswith("| merge2 | merge2 |") for line in lines) == 3
+    assert sum(line.startswith("| merge2 | merge2 |") for line in lines) == 5
 
 
 def test_nothing_to_compare_gives_no_lines():
     results = {}
-    assert eval_table.comparison_lines({("merge2_mlp", "merge2"): rows([1.0, 2.0])}, ["merge2_mlp"], results) == []
+    assert eval_table.comparison_lines({("merge2_mlp", "merge2"): rows([1.0, 2.0])}, ["merge2_mlp"], ["merge2"],
+                                       results) == []
     assert results["comparisons"] == []
 
 

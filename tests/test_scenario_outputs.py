@@ -60,8 +60,7 @@ def test_summary_output_agrees_with_reported_mean_speed_and_plot(env, tmp_path):
     cfg = get_scenario("merge1")
     for i, ep in enumerate(res["episodes"]):
         d = out / f"episode_{i:03d}_seed_{ep['seed']}"
-        for name in (outputs.SUMMARY_FILE, outputs.TRIPINFO_FILE, outputs.FCD_FILE, "scenario.json",
-                     "metrics.json"):
+        for name in (outputs.SUMMARY_FILE, outputs.TRIPINFO_FILE, outputs.FCD_FILE, outputs.SCENARIO_FILE):
             assert (d / name).exists(), name
         rows = outputs.read_summary(d / outputs.SUMMARY_FILE)
         # SUMO's own summary, sampled at the control-step instants, weighted by running vehicles.

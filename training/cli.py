@@ -12,6 +12,7 @@ import json
 
 from avfleet import fleet_options
 from avfleet.cli import parse_sets
+from sumo_bridge_node.scenario.reward import REWARDS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,6 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--comm", metavar="SPEC",
                    help="train under a communication model, e.g. 'model=gilbert-elliott,p_gb=0.05,p_bg=0.25' "
                         "or 'loss=0.5,range_m=200' (loss models and range; see docs/comms.md)")
+    p.add_argument("--reward", choices=REWARDS, default="demand",
+                   help="the step reward: 'demand' (default) counts every vehicle of the demand, those waiting "
+                        "to enter at 0 m/s; 'flow' is Flow's and the paper's (docs/training.md, 'Rewards')")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last finished iteration")
     p.add_argument("--episodes-per-iter", type=int, default=20, help="episodes per PPO iteration (default 20)")
     p.add_argument("--lr", type=float, default=5e-4)
@@ -64,6 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     fleet_options.add_comm(p)
     p.add_argument("--horizon", type=int, default=None)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    fleet_options.add_outputs(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval)
 
@@ -89,7 +94,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from avfleet import report
     from avfleet.cli import CommandError
 
-    from .ppo import PPOConfig, TrainingError, train
+    from .ppo import EPISODE_METRICS, PPOConfig, TrainingError, train
 
     if args.timesteps <= 0:
         raise CommandError(f"--timesteps must be > 0, got {args.timesteps}")
@@ -113,9 +118,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     if min(args.episodes_per_iter, args.checkpoint_every, args.minibatch_steps, args.update_epochs) < 1:
         raise CommandError("--episodes-per-iter, --checkpoint-every, --minibatch-steps and --update-epochs must be >= 1")
     spec = _env_spec(args)
+    if "reward" in spec.overrides:
+        raise CommandError("give the training reward with --reward, not --set reward=...")
     cfg = PPOConfig(
         scenario=args.scenario, arch=args.arch, timesteps=args.timesteps, seed=args.seed, out=args.out,
         workers=args.workers, max_rel_pos=args.max_rel_pos, edge_dropout=args.edge_dropout, comm=args.comm,
+        reward=args.reward,
         episodes_per_iter=args.episodes_per_iter, lr=args.lr, minibatch_steps=args.minibatch_steps,
         update_epochs=args.update_epochs, ent_coef=args.ent_coef, kl_target=args.kl_target,
         checkpoint_every=args.checkpoint_every, env_overrides=spec.overrides, progress=not args.no_progress,
@@ -130,9 +138,10 @@ def cmd_train(args: argparse.Namespace) -> int:
           f"{res['episodes']} episodes")
     if last:
         print(report.format_table(
-            ["iteration", "steps", "return", "mean speed m/s", "outflow veh/h", "collisions", "steps/s"],
-            [(last["iteration"], last["timesteps"], last["episode_return_mean"], last["mean_speed"],
-              last["outflow_veh_per_hour"], last["collisions"], last["steps_per_s"])]))
+            ["iteration", "steps", f"return ({args.reward})", *(report.LABELS[k] for k in EPISODE_METRICS),
+             "collisions", "steps/s"],
+            [(last["iteration"], last["timesteps"], last["episode_return_mean"], *(last[k] for k in EPISODE_METRICS),
+              last["collisions"], last["steps_per_s"])]))
     print(f"policy {res['policy_hash']} -> {res['policy']}")
     print(f"logs: {args.out}/progress.csv, {args.out}/episodes.csv, tensorboard --logdir {args.out}/tb")
     return 0
@@ -163,18 +172,25 @@ def cmd_eval(args: argparse.Namespace) -> int:
                            "(an attention policy, without --batched/--stochastic)")
     if args.pool < 0:
         raise CommandError(f"--pool must be >= 0, got {args.pool}")
+    if spec.is_toy and (args.sumo_output or args.vs_idm):
+        raise CommandError("--sumo-output and --vs-idm need a SUMO scenario")
+    sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
     res = evaluate(policy, spec, args.episodes, args.seed, deterministic=not args.stochastic,
-                   progress=not args.no_progress, fleet=(args.pool, comm) if decentralised else None)
+                   progress=not args.no_progress, fleet=(args.pool, comm) if decentralised else None,
+                   sumo_output=sumo_output)
+    if args.vs_idm:
+        fleet_options.compare_with_idm(res, spec.config(), [e["seed"] for e in res["episodes"]], not args.no_progress)
     eps = res["episodes"]
     trained = policy.training.get("scenario")
     print(f"{policy.arch} policy {policy.policy_hash} (trained on {trained}, {policy.training.get('steps')} steps) "
           f"on {args.scenario}, {args.episodes} episode(s), {'stochastic' if args.stochastic else 'deterministic'}, "
           f"{res['evaluation']}" + (f" (pool {args.pool}; comms: {comm.describe()})" if decentralised else ""))
-    print(report.format_table(
-        ["seed", "mean speed m/s", "outflow veh/h", "return", "collisions", "max AVs"],
-        [(e["seed"], e["mean_speed"], e["outflow_veh_per_hour"], e["return"], e["collisions"], e["max_avs"])
-         for e in eps]))
+    print(report.episode_table(eps))
     print(report.ci_line(res))
+    if args.vs_idm:
+        print(report.ratio_line(res, res["idm"]))
+    if sumo_output is not None:
+        print(f"SUMO outputs under {sumo_output}/ (summary.xml, tripinfo.xml, fcd.xml per episode)")
     if args.json:
         report.write_json(args.json, res)
     return 0

@@ -31,14 +31,17 @@ class EnvSpec:
 
         return get_scenario(self.scenario, **self.overrides)
 
-    def make(self):
+    def make(self, sumo_output=None):
+        """The environment; ``sumo_output``: a folder for SUMO's outputs of every episode."""
         if self.is_toy:
             from .toy import ToyRoad
 
+            if sumo_output is not None:
+                raise ValueError("the toy road writes no SUMO output")
             return ToyRoad(**self.overrides)
         from sumo_bridge_node.scenario import MergeSimulation
 
-        return MergeSimulation(self.config())
+        return MergeSimulation(self.config(), sumo_output=sumo_output)
 
     def feature_names(self) -> tuple[str, ...]:
         if self.is_toy:

@@ -17,10 +17,12 @@ from .envs import EnvSpec
 from .rollout import Job, run_episode, torch_actor
 
 def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, deterministic: bool = True,
-             progress: bool = False, sample_seed: int = 0, fleet: tuple | None = None) -> dict[str, Any]:
+             progress: bool = False, sample_seed: int = 0, fleet: tuple | None = None,
+             sumo_output=None) -> dict[str, Any]:
     """``fleet=(pool, comm)``: decentralised, as the ROS fleet runs it (``training.decentralised``):
     each AV with a slot decides alone from what its receiver hears; otherwise one batched forward
-    over all AVs (the trainer's rollout path)."""
+    over all AVs (the trainer's rollout path). ``sumo_output``: a folder for SUMO's outputs of
+    each episode (``episode_<i>_seed_<seed>/``)."""
     import torch
     from tqdm import tqdm
 
@@ -28,7 +30,7 @@ def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, determinist
 
     torch.set_num_threads(1)  # per-step inference on one small set: threads only add overhead
     policy.net.eval()
-    env = env_spec.make()
+    env = env_spec.make(sumo_output)
     actor = torch_actor(policy.net)
     bounds = (policy.action_spec.low, policy.action_spec.high)
     rows = []

@@ -57,6 +57,7 @@ class PPOConfig:
     max_rel_pos: int = 3
     edge_dropout: float = 0.0
     comm: str | None = None  # a --comm spec (loss models, range): what the policy hears while training
+    reward: str = "demand"   # the scenario's step reward (sumo_bridge_node.scenario.reward)
     # Flow's / the paper's PPO settings (DESIGN §4)
     episodes_per_iter: int = 20
     gamma: float = 0.99
@@ -82,7 +83,7 @@ class PPOConfig:
     compile: bool = False  # torch.compile the PPO loss (needs a C++ compiler; ~1.6x faster updates)
 
     # fields that must match when resuming (the rest may change: timesteps, workers, logging)
-    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "episodes_per_iter", "gamma",
+    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "episodes_per_iter", "gamma",
                    "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef", "kl_coef_init", "kl_target",
                    "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate", "env_overrides")
 
@@ -213,12 +214,15 @@ class CsvLog:
             os.fsync(f.fileno())
 
 
+# The episode metrics each iteration logs (their mean over the iteration's episodes), demand first.
+EPISODE_METRICS = ["outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_waiting", "mean_delay_s",
+                   "mean_speed"]
 PROGRESS_FIELDS = ["iteration", "timesteps", "episodes", "wall_s", "episode_return_mean", "episode_return_min",
-                   "episode_return_max", "mean_speed", "outflow_veh_per_hour", "collisions", "max_avs",
+                   "episode_return_max", *EPISODE_METRICS, "collisions", "max_avs",
                    "policy_loss", "value_loss", "entropy", "kl", "kl_coef", "approx_kl", "clipfrac",
                    "explained_variance", "steps_per_s", "collect_steps_per_s", "collect_s", "update_s",
                    "env_s", "policy_s", "policy_hash"]
-EPISODE_FIELDS = ["iteration", "episode", "seed", "timesteps", "return", "mean_speed", "outflow_veh_per_hour",
+EPISODE_FIELDS = ["iteration", "episode", "seed", "timesteps", "return", *EPISODE_METRICS,
                   "collisions", "max_avs", "steps", "worker"]
 
 
@@ -235,12 +239,13 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     state_path = out / STATE_FILE
-    env_spec = EnvSpec(cfg.scenario, dict(cfg.env_overrides))
+    env_spec = EnvSpec(cfg.scenario, dict(cfg.env_overrides) | ({} if cfg.scenario == "toy" else {"reward": cfg.reward}))
     obs_spec = ObservationSpec(env_spec.feature_names())
     lo, hi = env_spec.accel_bounds()
     policy_cfg = PolicyConfig(arch=cfg.arch, max_rel_pos=cfg.max_rel_pos, num_rl=env_spec.num_rl())
     training_meta = lambda it, steps: {  # noqa: E731
         "scenario": cfg.scenario, "steps": int(steps), "seed": cfg.seed, "algorithm": "ppo", "iteration": it,
+        "reward": cfg.reward,
         "edge_dropout": cfg.edge_dropout, "comm": cfg.comm, "scenario_config": env_spec.describe(),
         "hyperparameters": {k: cfg.to_dict()[k] for k in PPOConfig.RESUME_KEYS if k not in ("scenario", "arch", "seed")},
     }
@@ -255,7 +260,7 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
             state = torch.load(state_path, weights_only=True)
         except Exception as e:  # truncated or foreign file: say so instead of a pickle traceback
             raise TrainingError(f"cannot resume {out}: {state_path} is unreadable ({type(e).__name__}: {e})") from None
-        old = state["config"]
+        old = {"reward": "flow", **state["config"]}  # runs saved before rewards were selectable used Flow's
         diff = {k: (old.get(k), cfg.to_dict()[k]) for k in PPOConfig.RESUME_KEYS if old.get(k) != cfg.to_dict()[k]}
         if diff:
             raise TrainingError(f"cannot resume {out}: settings differ from the run's: "
@@ -381,16 +386,15 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
             for t in trajs:
                 m = t.metrics
                 ep_rows.append({"iteration": iteration, "episode": t.episode, "seed": t.seed, "timesteps": global_step,
-                                "return": m["return"], "mean_speed": m["mean_speed"],
-                                "outflow_veh_per_hour": m["outflow_veh_per_hour"], "collisions": m["collisions"],
-                                "max_avs": m["max_avs"], "steps": t.steps, "worker": t.worker})
+                                "return": m["return"], **{k: m[k] for k in EPISODE_METRICS},
+                                "collisions": m["collisions"], "max_avs": m["max_avs"], "steps": t.steps,
+                                "worker": t.worker})
             rets = [r["return"] for r in ep_rows]
             row = {
                 "iteration": iteration, "timesteps": global_step, "episodes": episodes_done, "wall_s": round(wall, 2),
                 "episode_return_mean": float(np.mean(rets)), "episode_return_min": float(np.min(rets)),
                 "episode_return_max": float(np.max(rets)),
-                "mean_speed": float(np.mean([r["mean_speed"] for r in ep_rows])),
-                "outflow_veh_per_hour": float(np.mean([r["outflow_veh_per_hour"] for r in ep_rows])),
+                **{k: float(np.mean([r[k] for r in ep_rows])) for k in EPISODE_METRICS},
                 "collisions": int(sum(r["collisions"] for r in ep_rows)),
                 "max_avs": int(max(r["max_avs"] for r in ep_rows)),
                 **stats,
@@ -405,7 +409,7 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
             row["policy_hash"] = policy.policy_hash
             episode_log.append(ep_rows)
             progress_log.append([row])
-            for k in ("episode_return_mean", "mean_speed", "outflow_veh_per_hour", "collisions", "policy_loss",
+            for k in ("episode_return_mean", *EPISODE_METRICS, "collisions", "policy_loss",
                       "value_loss", "entropy", "kl", "kl_coef", "approx_kl", "clipfrac", "explained_variance",
                       "steps_per_s", "collect_steps_per_s"):
                 writer.add_scalar(f"train/{k}", row[k], global_step)
@@ -420,7 +424,8 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
                 "config": cfg.to_dict(), "policy_hash": row["policy_hash"],
             }, state_path)
             last = row
-            bar.set_postfix(it=iteration, ret=f"{row['episode_return_mean']:.1f}", v=f"{row['mean_speed']:.2f}",
+            bar.set_postfix(it=iteration, ret=f"{row['episode_return_mean']:.1f}", out=f"{row['outflow_veh_per_hour']:.0f}",
+                            vsys=f"{row['system_mean_speed']:.2f}", v=f"{row['mean_speed']:.2f}",
                             kl=f"{row['kl']:.3f}", sps=f"{row['steps_per_s']:.0f}")
     finally:
         bar.close()

@@ -131,6 +131,9 @@ class ToyMetrics:
     max_avs: int
 
     def to_dict(self) -> dict:
+        # Nothing waits to enter the toy road: the demand-counting metrics equal the plain ones.
         return {"scenario": "toy", "seed": self.seed, "steps": self.steps, "mean_speed": self.mean_speed,
+                "system_mean_speed": self.mean_speed, "insertion_backlog": 0, "mean_waiting": 0.0,
+                "mean_delay_s": 0.0, "total_time_spent_veh_h": 0.0,
                 "outflow_veh_per_hour": self.outflow_veh_per_hour, "return": self.episode_return,
                 "collisions": self.collisions, "max_avs": self.max_avs, "terminated": False, "truncated": True}

@@ -19,10 +19,10 @@ from .config import ACCEL_BOUNDS, SCENARIOS, ScenarioConfig, ScenarioError, get_
 from .metrics import EpisodeMetrics
 from .network import NetworkInfo, scenario_files
 from .observation import FEATURE_NAMES, AVObservation
-from .simulation import MergeSimulation, SimulationStateError, StepResult
+from .simulation import MergeSimulation, SimulationStateError, StepResult, run_idm
 
 __all__ = [
     "ACCEL_BOUNDS", "FEATURE_NAMES", "SCENARIOS", "AVObservation", "EpisodeMetrics",
     "MergeSimulation", "NetworkInfo", "ScenarioConfig", "ScenarioError", "SimulationStateError",
-    "StepResult", "get_scenario", "scenario_files",
+    "StepResult", "get_scenario", "run_idm", "scenario_files",
 ]

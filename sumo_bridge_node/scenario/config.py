@@ -14,6 +14,8 @@ import re
 from dataclasses import dataclass, fields
 from typing import Any
 
+from .reward import REWARDS
+
 # Acceleration bounds of an AV action (m/s^2), DESIGN §2: Flow's max_accel = max_decel = 1.5.
 ACCEL_BOUNDS = (-1.5, 1.5)
 
@@ -73,14 +75,19 @@ class ScenarioConfig:
     # --- control / reward ---
     speed_mode: int = 9       # applied to every vehicle at departure (DESIGN §2)
     target_velocity: float = 20.0  # the reward's desired speed (m/s)
+    # The step reward (scenario.reward): "flow", the benchmark's and the paper's, counts the
+    # vehicles in the network; "demand" counts the vehicles waiting to enter too.
+    reward: str = "flow"
 
     seed: int = 0
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", self.name):
             raise ScenarioError("name", f"must be 1-64 letters, digits, '_', '.', '-', got {self.name!r}")
+        if self.reward not in REWARDS:
+            raise ScenarioError("reward", f"must be one of {', '.join(REWARDS)}, got {self.reward!r}")
         for f in fields(self):
-            if f.name == "name":
+            if f.name in ("name", "reward"):
                 continue
             value = getattr(self, f.name)
             integer = f.type in ("int", int)

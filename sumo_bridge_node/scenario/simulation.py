@@ -28,6 +28,7 @@ vehicles (docs/scenario.md, scripts/bench_scenario.py --calls).
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from pathlib import Path
@@ -36,11 +37,11 @@ from typing import Mapping, NamedTuple
 
 import numpy as np
 
-from . import network
+from . import network, outputs
 from .config import ACCEL_BOUNDS, MIN_GAP, ScenarioConfig
 from .metrics import EpisodeMetrics, MetricsAccumulator
 from .observation import AVObservation, compute_features, feature_row
-from .reward import desired_velocity, headway_term, step_reward
+from .reward import desired_velocity, headway_term, step_reward, system_speed_term
 
 _owner: "MergeSimulation | None" = None  # the live simulation of this process, if any
 
@@ -55,6 +56,7 @@ _FAST = {
     "departed": ("simulation", "getDepartedIDList"), "arrived": ("simulation", "getArrivedIDList"),
     "colliding": ("simulation", "getCollidingVehiclesNumber"),
     "collisions": ("simulation", "getCollisions"), "time": ("simulation", "getTime"),
+    "pending": ("simulation", "getPendingVehicles"),
 }
 
 
@@ -96,13 +98,14 @@ class StepResult(NamedTuple):
     time: float                # simulation time at the end of the step (s)
     episode: int               # episode counter of this MergeSimulation (increments on reset)
     reward: float              # shared by all AVs
-    c1: float                  # desired-velocity term
+    c1: float                  # speed term of the scenario's reward (scenario.reward)
     c2: float                  # AV headway penalty term
     collided: bool
     terminated: bool           # ended by a collision
     truncated: bool            # ended by the horizon
     done: bool
     num_vehicles: int
+    waiting: int               # vehicles waiting to enter at the end of the step
     num_avs: int               # AVs present at the end of the step
     controlled: tuple[str, ...]       # AVs whose action was applied this step
     idm_avs: tuple[str, ...]          # AVs present at the start of the step with no action
@@ -154,8 +157,9 @@ class _Episode:
 class MergeSimulation:
     """The merge scenario on libsumo. See the module docstring for the guarantees.
 
-    ``sumo_output``: a folder for SUMO's summary/tripinfo/fcd outputs of every episode
-    (overwritten per episode; ``reset(sumo_output=...)`` picks one per episode instead).
+    ``sumo_output``: a folder under which every episode writes SUMO's summary, tripinfo and fcd
+    outputs and its scenario.json, in ``episode_<index>_seed_<seed>/`` (outputs.EPISODE_DIR);
+    ``reset(sumo_output=...)`` names one episode's folder instead.
     ``cache_dir``: where the generated files live (default $AVFLEET_CACHE_DIR or ~/.cache/avfleet).
     ``sumo_args``: extra SUMO options, e.g. more outputs. Options that make SUMO remove vehicles
     other than at the exit (teleporting, ``--collision.action remove``) are not supported: the
@@ -194,17 +198,20 @@ class MergeSimulation:
 
     def sumo_command(self, seed: int, sumo_output: Path | None = None) -> list[str]:
         """The arguments SUMO is started with (after the binary name)."""
+        # Every vehicle carries a tripinfo device, so that metrics() can read the time loss and
+        # depart delay of the vehicles that have left, with or without tripinfo output. SUMO
+        # formats those totals (and its output files) with --precision decimals: one fixed
+        # value keeps the metrics the same whether or not outputs are written.
         args = ["-c", str(self.files.sumocfg), "--seed", str(seed),
                 "--end", repr(self.cfg.episode_seconds), "--no-step-log", "true",
-                "--no-warnings", "true"]
+                "--no-warnings", "true", "--device.tripinfo.probability", "1", "--precision", "6"]
         if sumo_output is not None:
-            sumo_output.mkdir(parents=True, exist_ok=True)
             args += ["--summary-output", str(sumo_output / "summary.xml"),
                      "--tripinfo-output", str(sumo_output / "tripinfo.xml"),
                      "--tripinfo-output.write-unfinished", "true",
+                     "--tripinfo-output.write-undeparted", "true",
                      "--fcd-output", str(sumo_output / "fcd.xml"),
-                     "--fcd-output.attributes", "id,type,speed,lane,pos",
-                     "--precision", "4"]
+                     "--fcd-output.attributes", "id,type,speed,lane,pos"]
         return args + list(self.sumo_args)
 
     def reset(self, seed: int | None = None, *, sumo_output: str | os.PathLike | None = None) -> None:
@@ -216,7 +223,15 @@ class MergeSimulation:
         seed = self.cfg.seed if seed is None else int(seed)
         if not 0 <= seed <= 2**31 - 1:
             raise ValueError(f"seed must be in [0, 2^31 - 1], got {seed}")
-        out = Path(sumo_output) if sumo_output else self.sumo_output
+        if sumo_output:
+            out = Path(sumo_output)
+        elif self.sumo_output:
+            out = self.sumo_output / outputs.EPISODE_DIR.format(index=self._episode_counter + 1, seed=seed)
+        else:
+            out = None
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / outputs.SCENARIO_FILE).write_text(json.dumps(self.cfg.replace(seed=seed).to_dict(), indent=2) + "\n")
         args = self.sumo_command(seed, out)
         if self._started:
             self._ls.load(args)
@@ -370,16 +385,21 @@ class MergeSimulation:
         ep.av_ids = av_ids = [r[1] for r in rows]
         ep.observations = None
         speeds = snap.speeds
-        c1 = desired_velocity(speeds, cfg.target_velocity)
+        speed_sum = sum(speeds)
+        waiting = len(f.pending())
+        if cfg.reward == "flow":
+            c1 = desired_velocity(speeds, cfg.target_velocity)
+        else:
+            c1 = system_speed_term(speed_sum, len(speeds) + waiting, cfg.target_velocity)
         c2 = snap.c2
         reward = step_reward(c1, c2, collided)
 
         ep.terminated = collided
         ep.truncated = ep.step_index >= cfg.horizon and not collided
         ep.done = done = collided or ep.truncated
-        m.record_step(sum(speeds), len(speeds), len(av_ids), len(controlled), len(idm_avs), reward)
+        m.record_step(speed_sum, len(speeds), waiting, len(av_ids), len(controlled), len(idm_avs), reward)
         return StepResult(ep.step_index, ep.time, ep.index, reward, c1, c2, collided, collided,
-                          ep.truncated, done, len(speeds), len(av_ids), controlled, idm_avs,
+                          ep.truncated, done, len(speeds), waiting, len(av_ids), controlled, idm_avs,
                           tuple(ignored), tuple(departed_avs), tuple(arrived_avs), arrivals,
                           collisions)
 
@@ -447,9 +467,25 @@ class MergeSimulation:
     def metrics(self) -> EpisodeMetrics:
         """Metrics of the current episode so far (final once done)."""
         ep = self._episode()
-        backlog = len(self._S.getPendingVehicles())
-        return ep.metrics.finish(self.cfg.name, ep.seed, ep.step_index * self.cfg.control_dt,
-                                 backlog, ep.terminated, ep.truncated)
+        return ep.metrics.finish(self.cfg.name, ep.seed, self.cfg.control_dt, self._total_delay(),
+                                 ep.terminated, ep.truncated)
+
+    def _total_delay(self) -> float:
+        """SUMO's timeLoss + departDelay summed over every scheduled vehicle: those that left
+        (the tripinfo devices' totals), those in the network and those still waiting to enter
+        (whose depart delay is the time they have waited so far), as tripinfo output would
+        write them with unfinished and undeparted trips."""
+        S, V = self._S, self._V
+        arrived = int(S.getParameter("", "device.tripinfo.count"))
+        total = 0.0
+        if arrived:
+            total += arrived * float(S.getParameter("", "device.tripinfo.timeLoss"))
+            total += float(S.getParameter("", "device.tripinfo.totalDepartDelay"))
+        for vid in self._episode().present:
+            total += V.getTimeLoss(vid) + V.getDepartDelay(vid)
+        for vid in S.getPendingVehicles():
+            total += V.getDepartDelay(vid)
+        return total
 
     def run_episode(self, policy=None, seed: int | None = None, *,
                     sumo_output: str | os.PathLike | None = None, progress=None) -> EpisodeMetrics:
@@ -460,3 +496,21 @@ class MergeSimulation:
             if progress is not None:
                 progress.update(1)
         return self.metrics()
+
+
+def run_idm(cfg: ScenarioConfig, seeds, *, sumo_output: str | os.PathLike | None = None,
+            progress=None) -> list[dict]:
+    """The IDM baseline (every AV driven by SUMO's car-following model): one episode per seed,
+    each episode's metrics as a dict with its ``wall_s``. Opens and closes this process's one
+    simulation."""
+    import time
+
+    episodes = []
+    with MergeSimulation(cfg, sumo_output=sumo_output) as sim:
+        for seed in seeds:
+            t = time.perf_counter()
+            m = sim.run_episode(None, seed, progress=progress)
+            episodes.append(m.to_dict() | {"wall_s": time.perf_counter() - t})
+            if progress is not None:
+                progress.update(cfg.horizon - m.steps)  # an episode cut short by a collision
+    return episodes

@@ -1,4 +1,4 @@
-"""CLI commands of the scenario core: `avfleet scenario ...`, `avfleet baseline`, `avfleet plot timespace`.
+"""CLI commands of the scenario core: `avfleet scenario ...`, `avfleet baseline`, `avfleet plot timespace|queue`.
 
 Heavy imports (libsumo, matplotlib) happen inside the command functions so `avfleet --help`
 stays fast. User errors (bad scenario fields, missing files) raise avfleet.cli.CommandError.
@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 from avfleet.cli import parse_sets
@@ -60,19 +61,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_baseline)
 
     plot = _group(sub, "plot", "figures")
-    p = plot.add_parser("timespace", help="time-space diagram of the merge from an fcd file")
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--fcd", metavar="FILE", help="an fcd.xml written with --sumo-output")
-    src.add_argument("--run", metavar="DIR",
-                     help="an episode folder of --sumo-output (or the --sumo-output folder itself)")
+    p = plot.add_parser("timespace", help="time-space diagram of the merge from fcd files, runs side by side")
+    _plot_sources(p, "fcd", "an fcd.xml written with --sumo-output")
+    p.set_defaults(func=cmd_timespace)
+    p = plot.add_parser("queue", help="vehicles in the network and waiting to enter over time, runs overlaid")
+    _plot_sources(p, "summary", "a summary.xml written with --sumo-output")
+    p.set_defaults(func=cmd_queue)
+
+
+def _plot_sources(p: argparse.ArgumentParser, kind: str, file_help: str) -> None:
+    """The options of a plot of one or several runs' SUMO outputs."""
+    p.add_argument(f"--{kind}", action="append", metavar="FILE", help=f"{file_help} (repeat to compare)")
+    p.add_argument("--run", action="append", metavar="DIR",
+                     help="an episode folder of --sumo-output, or the --sumo-output folder itself (repeat to "
+                          "compare, e.g. IDM and a policy on the same seed)")
+    p.add_argument("--label", action="append", metavar="NAME",
+                   help="a name for each run, in order: the files given as FILE first, then the --run folders "
+                        "(default: the folder names)")
     p.add_argument("--episode", type=int, default=0, help="with --run on a multi-episode folder: which (default 0)")
     p.add_argument("--out", required=True, metavar="PNG")
     p.add_argument("--scenario", default=None,
-                   help="scenario of the fcd (default: scenario.json beside it, else merge0)")
+                   help="scenario of the runs (default: scenario.json beside the first, else merge0)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--title", default=None)
     p.add_argument("--dpi", type=int, default=120, help="resolution of the PNG (default 120)")
-    p.set_defaults(func=cmd_timespace)
+
 
 
 # ------------------------------------------------------------------------------------------
@@ -176,25 +189,35 @@ def cmd_baseline(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_timespace(args: argparse.Namespace) -> int:
+def _plot_inputs(args: argparse.Namespace, kind: str, filename: str):
+    """[(label, file)] and the scenario of the runs a plot command names."""
     from avfleet.cli import CommandError
     from sumo_bridge_node.scenario import outputs
     from sumo_bridge_node.scenario.config import ScenarioConfig, ScenarioError
-    from sumo_bridge_node.scenario.plot import plot_timespace
 
-    if args.fcd:
-        fcd = Path(args.fcd)
-    else:
-        run = Path(args.run)
-        fcd = run / outputs.FCD_FILE
-        if not fcd.exists():
+    files = []
+    for path in getattr(args, kind) or []:
+        files.append(Path(path))
+    for run in args.run or []:
+        run = Path(run)
+        f = run / filename
+        if not f.exists():
             episodes = sorted(run.glob("episode_*"))
             if args.episode >= len(episodes):
-                raise CommandError(f"{run}: no {outputs.FCD_FILE} and no episode {args.episode} folder")
-            fcd = episodes[args.episode] / outputs.FCD_FILE
-    if not fcd.exists():
-        raise CommandError(f"{fcd}: no such file")
-    meta = fcd.parent / "scenario.json"
+                raise CommandError(f"{run}: no {filename} and no episode {args.episode} folder")
+            f = episodes[args.episode] / filename
+        files.append(f)
+    if not files:
+        raise CommandError(f"name the runs to plot with --run or --{kind}")
+    for f in files:
+        if not f.exists():
+            raise CommandError(f"{f}: no such file")
+    labels = args.label or []
+    if labels and len(labels) != len(files):
+        raise CommandError(f"--label given {len(labels)} times for {len(files)} runs")
+    names = labels or [f.parent.parent.name if f.parent.name.startswith("episode_") else f.parent.name
+                       for f in files]
+    meta = files[0].parent / outputs.SCENARIO_FILE
     if args.scenario is None and meta.exists():
         try:
             cfg = ScenarioConfig.from_dict(json.loads(meta.read_text()))
@@ -204,9 +227,32 @@ def cmd_timespace(args: argparse.Namespace) -> int:
             raise CommandError(f"{meta}: {e}") from None
     else:
         cfg = _config(args, scenario=args.scenario or "merge0")
+    return list(zip(names, files)), cfg
+
+
+def cmd_timespace(args: argparse.Namespace) -> int:
+    from avfleet.cli import CommandError
+    from sumo_bridge_node.scenario import outputs
+    from sumo_bridge_node.scenario.plot import plot_timespace
+
+    runs, cfg = _plot_inputs(args, "fcd", outputs.FCD_FILE)
     try:
-        out = plot_timespace(fcd, args.out, cfg, title=args.title, dpi=args.dpi)
+        out = plot_timespace(runs, args.out, cfg, title=args.title, dpi=args.dpi)
     except ValueError as e:
         raise CommandError(str(e)) from None
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_queue(args: argparse.Namespace) -> int:
+    from avfleet.cli import CommandError
+    from sumo_bridge_node.scenario import outputs
+    from sumo_bridge_node.scenario.plot import plot_queue
+
+    runs, cfg = _plot_inputs(args, "summary", outputs.SUMMARY_FILE)
+    try:
+        out = plot_queue(runs, args.out, cfg, title=args.title, dpi=args.dpi)
+    except (ValueError, ET.ParseError) as e:
+        raise CommandError(f"{e}") from None
     print(f"wrote {out}")
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -12,11 +13,14 @@ import pytest
 
 from fleet_util import AVFLEET, avfleet, make_policy, run_fleet
 from avfleet import processes
+from sumo_bridge_node.scenario import EpisodeMetrics, outputs
 
 pytestmark = pytest.mark.ros
 
 EVAL_KEYS = {"scenario", "controller", "episodes", "mean_speed", "outflow_veh_per_hour", "return",
              "policy_hash"}
+# Every per-episode metric (EpisodeMetrics.to_dict's keys).
+METRIC_KEYS = ["return" if f.name == "episode_return" else f.name for f in dataclasses.fields(EpisodeMetrics)]
 FLEET_KEYS = {"mode", "pool", "loss", "commands_applied", "commands_missing", "commands_rejected",
               "control_latency_ms", "avs_uncontrolled"}
 
@@ -43,12 +47,17 @@ def _inprocess(policy_dir, scenario, horizon, seed, pool, loss=0.0):
 
 def test_lockstep_fleet_reproduces_the_inprocess_fleet(ros_env, tmp_path, policy_dir):
     res = run_fleet(ros_env, tmp_path / "run", "--scenario", "merge2", "--horizon", "80",
-                    "--pool", "10", "--mode", "threads", "--seed", "5", "--policy", str(policy_dir))
+                    "--pool", "10", "--mode", "threads", "--seed", "5", "--policy", str(policy_dir),
+                    "--sumo-output", str(tmp_path / "sumo"))
     assert EVAL_KEYS | FLEET_KEYS <= res.keys()
     ref = _inprocess(policy_dir, "merge2", 80, 5, 10)
     (ep,) = res["episodes"]
-    for key in ("mean_speed", "outflow_veh_per_hour", "return", "collisions", "max_avs"):
+    for key in METRIC_KEYS:
         assert ep[key] == ref[key], key
+    assert ref["mean_waiting"] > 0  # the waiting vehicles are in the comparison
+    # the bridge wrote SUMO's outputs of the episode
+    summary = outputs.read_summary(tmp_path / "sumo" / "episode_000_seed_5" / outputs.SUMMARY_FILE)
+    assert summary[-1].time == pytest.approx(79.5)
     assert ep["commands_applied"] == ref["commands_applied"] > 0
     assert res["commands_missing"] == 0 and res["commands_rejected"]["total"] == 0
     assert ep["neighbours_used_max"] > 0

@@ -79,6 +79,18 @@ def test_summary_output_agrees_with_reported_mean_speed_and_plot(env, tmp_path):
     png2 = tmp_path / "ts2.png"
     avfleet(env, "plot", "timespace", "--fcd", str(out / "episode_000_seed_7" / "fcd.xml"), "--out", str(png2))
     assert png2.exists()
+    # Two runs side by side, and their queues overlaid.
+    png3 = tmp_path / "ts3.png"
+    avfleet(env, "plot", "timespace", "--run", str(out), "--run", str(out / "episode_001_seed_8"),
+            "--label", "seed 7", "--label", "seed 8", "--out", str(png3))
+    assert png3.stat().st_size > png.stat().st_size
+    q = tmp_path / "queue.png"
+    avfleet(env, "plot", "queue", "--run", str(out), "--summary", str(out / "episode_001_seed_8" / "summary.xml"),
+            "--out", str(q))
+    assert q.read_bytes()[:4] == b"\x89PNG"
+    p = avfleet(env, "plot", "queue", "--run", str(out), "--label", "a", "--label", "b", "--out", str(q),
+                check=False)
+    assert p.returncode == 2 and "--label given 2 times for 1 runs" in p.stderr
 
 
 def test_export_runs_in_plain_sumo(env, tmp_path):

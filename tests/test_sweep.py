@@ -44,9 +44,10 @@ def test_inprocess_sweep_writes_csv_json_plot_and_resumes(tmp_path, policy_dir):
     assert [row["rate"] for row in res["rates"]] == [0.0, 1.0]
     zero, one = res["rates"]
     assert zero["delivered_ratio"] == 1.0 and one["delivered_ratio"] == 0.0
-    assert {"mean_speed", "mean_speed_ci95", "return_ci95", "outflow_veh_per_hour_ci95"} <= zero.keys()
-    assert {(t["rate_a"], t["rate_b"], t["metric"]) for t in res["welch"]} == {(0.0, 1.0, "mean_speed"),
-                                                                               (0.0, 1.0, "return")}
+    assert {"mean_speed", "mean_speed_ci95", "return_ci95", "outflow_veh_per_hour_ci95", "system_mean_speed_ci95",
+            "insertion_backlog_ci95"} <= zero.keys()
+    assert {(t["rate_a"], t["rate_b"], t["metric"]) for t in res["welch"]} == {
+        (0.0, 1.0, k) for k in ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_speed", "return")}
     rows = list(csv.DictReader(open(out / "results.csv")))
     assert [float(row["rate"]) for row in rows] == [0.0, 1.0]
     assert float(rows[0]["mean_speed"]) == pytest.approx(zero["mean_speed"])

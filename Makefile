@@ -10,7 +10,7 @@ setup:
 
 # A full decentralised fleet episode on merge2 with the bundled trained policy.
 run: setup
-	$(BIN)/avfleet run --scenario merge2 --out runs/make-run
+	$(BIN)/avfleet run --scenario merge2 --vs-idm --out runs/make-run
 
 test: setup
 	$(BIN)/python -m pytest

@@ -35,8 +35,8 @@ from avfleet.report import RATIO_KEYS, mean_ci95  # noqa: E402
 
 # The measures of the table and of the tests: the ones that count the whole demand first.
 MEASURES = ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_speed", "return")
-UNITS = {"outflow_veh_per_hour": "veh/h", "system_mean_speed": "m/s", "insertion_backlog": "veh",
-         "mean_speed": "m/s", "return": ""}
+HEADERS = {"outflow_veh_per_hour": "outflow (veh/h)", "system_mean_speed": "system speed (m/s)",
+           "insertion_backlog": "backlog (veh)", "mean_speed": "mean speed (m/s)", "return": "return"}
 
 
 def run_json(args: list[str]) -> dict:
@@ -146,7 +146,7 @@ def main() -> int:
              + (f" {len(kept)} of the policy rows are from {args.earlier} (same seeds and episodes; its IDM "
                 "baseline reproduced exactly)." if args.earlier else ""), "",
              "| trained on / arch | evaluated on | seeds | "
-             + " | ".join(f"{k} ({UNITS[k]})" if UNITS[k] else k for k in MEASURES) + " | collisions |",
+             + " | ".join(HEADERS[k] for k in MEASURES) + " | collisions |",
              "|---|---|---|" + "---|" * len(MEASURES) + "---|"]
     for scen in scenarios:
         idm = results["idm"][scen]

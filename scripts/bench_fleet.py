@@ -24,6 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from avfleet.fleet_options import DEFAULT_POLICY  # noqa: E402
+from sumo_bridge_node.scenario.metrics import METRIC_KEYS  # noqa: E402
 
 INPROCESS = """
 import json, sys, time
@@ -75,7 +76,7 @@ def main() -> int:
             total = time.perf_counter() - t0
             res = json.loads((run_out / "results.json").read_text())
             (ep,) = res["episodes"]
-            same = all(ep[k] == ref[k] for k in ("mean_speed", "outflow_veh_per_hour", "return"))
+            same = all(ep[k] == ref[k] for k in METRIC_KEYS)
             lat = res["control_latency_ms"]
             rows.append((f"{mode} {pool}", res["wall_s"], res["wall_s"] / ref["wall_s"], lat["p50"], lat["p99"],
                          res["fleet_ready_s"], same))

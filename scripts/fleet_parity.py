@@ -7,9 +7,9 @@ RESULTS.json is what `avfleet run --json` (or `--out DIR`, as DIR/results.json) 
 episode it replays the same seed and episode index in-process (`training.decentralised`, what
 `avfleet eval` does) with the same scenario settings, policy, pool and communication options
 (give `--policy` and the comm options the run was started with; the results file keeps the
-policy's hash and the comms only as text, and both are checked), and compares mean
-speed, outflow and return, which are equal to the last bit when the run was in lockstep and every
-command arrived in time. Prints one line per episode that differs and a total; exits 1 if any
+policy's hash and the comms only as text, and both are checked), and compares every episode
+metric (EpisodeMetrics: outflow, backlog, system and mean speed, delay, return, ...), which are
+equal to the last bit when the run was in lockstep and every command arrived in time. Prints one line per episode that differs and a total; exits 1 if any
 differs, 2 if the run cannot be replayed (free-run, another policy or other comms).
 """
 
@@ -22,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-KEYS = ("mean_speed", "outflow_veh_per_hour", "return")
+from sumo_bridge_node.scenario.metrics import METRIC_KEYS as KEYS  # noqa: E402
 
 
 def main() -> int:
@@ -58,11 +58,12 @@ def main() -> int:
     try:
         for ep in tqdm(res["episodes"], desc="in-process replay", unit="episode", file=sys.stderr):
             ref = run_episode(sim, policy, pool=res["pool"], comm=comm, seed=ep["seed"], episode=ep["episode"])
-            if any(ep[k] != ref[k] for k in KEYS):
+            keys = [k for k in KEYS if ep[k] != ref[k]]
+            if keys:
                 differ += 1
                 print(f"episode {ep['episode']} (seed {ep['seed']}): fleet "
-                      + ", ".join(f"{k} {ep[k]:.4f}" for k in KEYS) + "; in-process "
-                      + ", ".join(f"{k} {ref[k]:.4f}" for k in KEYS)
+                      + ", ".join(f"{k} {ep[k]!r}" for k in keys) + "; in-process "
+                      + ", ".join(f"{k} {ref[k]!r}" for k in keys)
                       + f"; commands missing {ep['commands_missing']}")
     finally:
         sim.close()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import signal
@@ -13,14 +12,13 @@ import pytest
 
 from fleet_util import AVFLEET, avfleet, make_policy, run_fleet
 from avfleet import processes
-from sumo_bridge_node.scenario import EpisodeMetrics, outputs
+from sumo_bridge_node.scenario import outputs
+from sumo_bridge_node.scenario.metrics import METRIC_KEYS
 
 pytestmark = pytest.mark.ros
 
 EVAL_KEYS = {"scenario", "controller", "episodes", "mean_speed", "outflow_veh_per_hour", "return",
              "policy_hash"}
-# Every per-episode metric (EpisodeMetrics.to_dict's keys).
-METRIC_KEYS = ["return" if f.name == "episode_return" else f.name for f in dataclasses.fields(EpisodeMetrics)]
 FLEET_KEYS = {"mode", "pool", "loss", "commands_applied", "commands_missing", "commands_rejected",
               "control_latency_ms", "avs_uncontrolled"}
 

@@ -22,7 +22,7 @@ included). tests/test_scenario_outputs.py checks each against SUMO's files.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,10 @@ class EpisodeMetrics:
         d = asdict(self)
         d["return"] = d.pop("episode_return")
         return d
+
+
+# The keys of EpisodeMetrics.to_dict(): what two runs of one episode must agree on.
+METRIC_KEYS = tuple("return" if f.name == "episode_return" else f.name for f in fields(EpisodeMetrics))
 
 
 class MetricsAccumulator:

@@ -1,6 +1,6 @@
 # Two commands set everything up on a fresh machine; both create and reuse .venv.
 #   make run   - the main job
-#   make test  - the full test suite
+#   make test  - the lint gate and the full test suite
 VENV := .venv
 BIN := $(VENV)/bin
 
@@ -12,5 +12,7 @@ setup:
 run: setup
 	$(BIN)/avfleet run --scenario merge2 --vs-idm --out runs/make-run
 
+# The lint gate first (ruff, configured in pyproject.toml), then the suite.
 test: setup
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest

@@ -1,5 +1,5 @@
-"""av_agent_node: the per-vehicle AV controller.
+"""The per-vehicle AV controller node: a thin ROS adapter over ``fleet_control`` and ``fleet_policy``.
 
-``av_agent_node.policy`` is pure torch (no ROS): the shared attention policy, the centralised MLP
-baseline and the checkpoint format. The ROS node that runs one controller per vehicle builds on it.
+node (one ControllerNode per slot: hears its neighbours' observations, decides, publishes its
+command, swaps policies live). `avfleet agent` runs it.
 """

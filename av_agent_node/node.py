@@ -29,9 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from av_agent_node.comms import CommConfig, LinkStats
-from av_agent_node.controller import Heard, VehicleController
-from avfleet import topics
+from fleet_contract import topics
+from fleet_control.comms import CommConfig, LinkStats
+from fleet_control.controller import Heard, VehicleController
 
 # How long a bound step may wait for its roster or neighbours before the subscriptions are polled.
 REPOLL_S = 0.02
@@ -138,7 +138,7 @@ class ControllerNode:
     # -- live policy swaps ---------------------------------------------------------------------
     def stage(self, path: str, at_step: int = -1) -> tuple[bool, str]:
         """Validate and load ``path`` now; it drives from ``at_step``. Returns (ok, message)."""
-        from av_agent_node.policy import CheckpointError
+        from fleet_policy import CheckpointError
 
         if self._loader is None:
             return False, f"slot {self.slot}: this node cannot load policies"

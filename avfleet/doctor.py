@@ -14,7 +14,8 @@ import subprocess
 import time
 import uuid
 
-from avfleet import processes, report, rosenv
+from avfleet import processes
+from fleet_contract import report, rosenv
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -14,24 +14,128 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_POLICY = REPO_ROOT / "checkpoints" / "merge2_attention"
 
 
-def add_scenario(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="merge2", help="merge0, merge1 or merge2 (default merge2)")
-    p.add_argument("--horizon", type=int, help="control steps per episode (default: the scenario's)")
-    p.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="traffic seed of the first episode; episode e uses seed+e")
+SEED_MAX = 2**31 - 1  # SUMO's largest seed
+DOMAIN_ID_MAX = 232   # the largest ROS_DOMAIN_ID Fast DDS maps to ports
+
+
+def bounded_int(low: int, high: int | None = None):
+    """An argparse type: an integer in [low, high], refused at parse time with the bounds named."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(
+                f"must be {'>= ' + str(low) if high is None else f'in [{low}, {high}]'}, got {value}")
+        return value
+
+    parse.__name__ = "integer"  # what argparse names in its messages
+    return parse
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def add_scenario(p: argparse.ArgumentParser, *, episodes: int | None = 1,
+                 seed_help: str = "traffic seed of the first episode; episode e uses seed+e") -> None:
+    """The scenario and its episodes: --scenario, --horizon, --set, --seed and (unless ``episodes``
+    is None) --episodes. ``scenario_config`` reads them back."""
+    from merge_scenario.config import DEFAULT_SCENARIO
+
+    p.add_argument("--scenario", default=DEFAULT_SCENARIO,
+                   help=f"merge0, merge1 or merge2 (default {DEFAULT_SCENARIO})")
+    p.add_argument("--horizon", type=bounded_int(1), help="control steps per episode (default: the scenario's)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override any scenario field, e.g. --set av_share=0.2 --set pre_merge_length=300")
+    p.add_argument("--seed", type=bounded_int(0, SEED_MAX), default=0, help=f"{seed_help} (default 0)")
+    if episodes is not None:
+        p.add_argument("--episodes", type=bounded_int(1), default=episodes,
+                       help=f"episodes to run (default {episodes})")
+
+
+def scenario_overrides(args: argparse.Namespace) -> dict:
+    """The scenario fields the options of ``add_scenario`` change (--set, --horizon, --seed)."""
+    from avfleet.commandline import parse_sets
+
+    check_seeds(args)
+    overrides = parse_sets(args.set) | {"seed": args.seed}
+    if args.horizon is not None:
+        overrides["horizon"] = args.horizon
+    return overrides
+
+
+def check_seeds(args: argparse.Namespace) -> None:
+    """Episode e runs on seed + e: the last one must still be a SUMO seed."""
+    from avfleet.commandline import CommandError
+
+    if args.seed + getattr(args, "episodes", 1) - 1 > SEED_MAX:
+        raise CommandError(f"--seed + --episodes exceeds the largest SUMO seed ({SEED_MAX})")
+
+
+def scenario_config(args: argparse.Namespace):
+    """The validated ScenarioConfig of the options of ``add_scenario``; a bad value is a CommandError."""
+    from avfleet.commandline import CommandError
+    from merge_scenario import ScenarioError, get_scenario
+
+    try:
+        return get_scenario(args.scenario, **scenario_overrides(args))
+    except ScenarioError as e:
+        raise CommandError(str(e)) from None
 
 
 def add_fleet(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--pool", type=int, default=20,
+    p.add_argument("--pool", type=bounded_int(1), default=20,
                    help="controller slots; AVs beyond them are driven by IDM and counted (default 20)")
-    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's, else 0)")
+    p.add_argument("--domain-id", type=bounded_int(0, DOMAIN_ID_MAX),
+                   help="ROS_DOMAIN_ID (default: the environment's, else 0)")
+
+
+def apply_domain_id(args: argparse.Namespace) -> None:
+    """--domain-id, when given, is this process's (and its children's) ROS_DOMAIN_ID."""
+    import os
+
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+
+
+def forward(args: argparse.Namespace, add_arguments, exclude: tuple[str, ...] = ()) -> list[str]:
+    """The command line that gives a child process the options of ``args`` that the child's parser
+    (built by ``add_arguments``) also declares and that differ from its defaults, so that the
+    launcher needs no list of option names of its own. ``exclude``: destinations not to pass."""
+    child = argparse.ArgumentParser(add_help=False)
+    add_arguments(child)
+    argv: list[str] = []
+    for action in child._actions:
+        if not action.option_strings or action.dest in exclude or not hasattr(args, action.dest):
+            continue
+        value = getattr(args, action.dest)
+        if value is None or value == action.default:
+            continue
+        flag = action.option_strings[0]
+        if isinstance(action, argparse._StoreTrueAction):
+            argv.append(flag)
+        elif isinstance(action, argparse._AppendAction):
+            for v in value:
+                argv += [flag, str(v)]
+        else:
+            argv += [flag, str(value)]
+    return argv
 
 
 def add_bridge(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sync", choices=["lockstep", "free-run"], default="lockstep")
-    p.add_argument("--deadline", type=float, default=0.5, metavar="S",
+    p.add_argument("--deadline", type=positive_float, default=0.5, metavar="S",
                    help="lockstep: longest wait for one step's commands (default 0.5 s)")
-    p.add_argument("--real-time-factor", type=float, default=1.0, metavar="X",
+    p.add_argument("--real-time-factor", type=positive_float, default=1.0, metavar="X",
                    help="free-run: simulated seconds per wall-clock second (default 1)")
 
 
@@ -49,8 +153,8 @@ def add_comm(p: argparse.ArgumentParser) -> None:
 
 def comm_config(args: argparse.Namespace):
     """The CommConfig the comm options describe; a bad value is a CommandError."""
-    from av_agent_node.comms import CommError, parse_comm
-    from avfleet.cli import CommandError
+    from avfleet.commandline import CommandError
+    from fleet_control.comms import CommError, parse_comm
 
     try:
         return parse_comm(args.comm, loss=args.loss, range_m=args.comm_range, seed=args.comm_seed)
@@ -62,7 +166,7 @@ def add_agent(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default=str(DEFAULT_POLICY), metavar="CKPT",
                    help=f"policy checkpoint directory (default: the bundled {DEFAULT_POLICY.name})")
     add_comm(p)
-    p.add_argument("--gather-timeout", type=float, default=0.2, metavar="S",
+    p.add_argument("--gather-timeout", type=positive_float, default=0.2, metavar="S",
                    help="longest wait for neighbour observations before acting (default 0.2 s)")
 
 
@@ -77,7 +181,7 @@ def output_dir(path: str | None, flag: str) -> Path | None:
     """``path`` as a folder created now, so that an unwritable one fails before any run."""
     import os
 
-    from avfleet.cli import CommandError
+    from avfleet.commandline import CommandError
 
     if path is None:
         return None
@@ -96,8 +200,8 @@ def compare_with_idm(result: dict, cfg, seeds: list[int], progress: bool) -> Non
     ``idm`` and the ratios to it as ``x_idm``."""
     from tqdm import tqdm
 
-    from avfleet import report
-    from sumo_bridge_node.scenario import run_idm
+    from fleet_contract import report
+    from merge_scenario import run_idm
 
     with tqdm(total=len(seeds) * cfg.horizon, unit="step", desc="IDM baseline", disable=not progress,
               leave=False) as bar:

@@ -18,32 +18,28 @@ import sys
 import time
 from pathlib import Path
 
-from avfleet import fleet_options, processes, report, rosenv
+from avfleet import agent_cmd, bridge_cmd, fleet_options, processes
+from fleet_contract import report, rosenv
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run a decentralised fleet episode (bridge + controller nodes)")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
     fleet_options.add_scenario(p)
     fleet_options.add_fleet(p)
     fleet_options.add_bridge(p)
     fleet_options.add_agent(p)
     p.add_argument("--mode", choices=["processes", "threads"], default="processes",
                    help="one OS process per controller node (default), or all nodes in one process")
-    p.add_argument("--ready-timeout", type=float, default=60.0, metavar="S",
+    p.add_argument("--ready-timeout", type=fleet_options.positive_float, default=60.0, metavar="S",
                    help="longest wait for the controllers to be discovered (default 60 s)")
     p.add_argument("--out", help="directory for logs and results (default runs/run-<time>)")
     p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
     fleet_options.add_outputs(p)
-    p.set_defaults(func=run)
-
-
-def _passthrough(args: argparse.Namespace, names: list[str]) -> list[str]:
-    out = []
-    for name in names:
-        value = getattr(args, name.replace("-", "_"))
-        if value is not None:
-            out += [f"--{name}", str(value)]
-    return out
 
 
 def _summary(args, cfg, policy_hash: str, bridge: dict) -> dict:
@@ -99,33 +95,21 @@ def _print_summary(res: dict, out: Path) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from av_agent_node.agent_main import load_policy
-    from avfleet.cli import CommandError
-    from sumo_bridge_node.scenario import ScenarioError, get_scenario
-
-    try:
-        overrides = {"seed": args.seed} | ({"horizon": args.horizon} if args.horizon else {})
-        cfg = get_scenario(args.scenario, **overrides)
-    except ScenarioError as e:
-        raise CommandError(str(e)) from None
-    if args.pool < 1:
-        raise CommandError(f"--pool must be >= 1, got {args.pool}")
-    if args.episodes < 1:
-        raise CommandError(f"--episodes must be >= 1, got {args.episodes}")
-    policy = load_policy(args.policy)  # refuse a bad checkpoint before starting anything
+    cfg = fleet_options.scenario_config(args)
+    policy = agent_cmd.load_policy(args.policy)  # refuse a bad checkpoint before starting anything
     out = Path(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
-    if args.domain_id is not None:
-        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    fleet_options.apply_domain_id(args)
     os.environ["ROS_LOG_DIR"] = str(out / "ros_log")
     rosenv.prepare()
     env = dict(os.environ)
 
-    common = ["--pool", str(args.pool)]
     comm = fleet_options.comm_config(args)
-    agent_args = common + _passthrough(args, ["policy", "loss", "comm-range", "comm-seed", "comm",
-                                              "gather-timeout"])
+    # The children get the launcher's options that their own commands declare (the launcher's
+    # own outputs stay the launcher's).
+    mine = ("out", "json", "sumo_output")
+    agent_args = fleet_options.forward(args, agent_cmd.add_arguments, exclude=mine + ("slot", "stats"))
     groups = ([str(s) for s in range(args.pool)] if args.mode == "processes" else [f"0-{args.pool - 1}"])
     agents: dict[str, processes.ForkedChild] = {}
     bridge = None
@@ -137,10 +121,8 @@ def run(args: argparse.Namespace) -> int:
         logs.append(bridge_log)
         bridge = processes.start_python(
             "avfleet.cli",
-            ["bridge", *common, "--scenario", args.scenario, "--episodes", str(args.episodes),
-             "--seed", str(args.seed), "--out", str(out / "bridge"), "--progress",
-             "--ready-timeout", str(args.ready_timeout),
-             *_passthrough(args, ["horizon", "sync", "deadline", "real-time-factor"]),
+            ["bridge", *fleet_options.forward(args, bridge_cmd.add_arguments, exclude=mine),
+             "--out", str(out / "bridge"), "--progress",
              *(["--sumo-output", str(sumo_output)] if sumo_output else [])],
             env=env, stdout=subprocess.PIPE, stderr=bridge_log)
         server = processes.CliForkServer()

@@ -6,7 +6,7 @@ import os
 import signal
 import subprocess
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 
 def batch_scheduling() -> None:
@@ -92,6 +92,10 @@ class ForkedChild:
         return self._p.exitcode
 
 
+# The console script's entry point (pyproject.toml), which every forked child runs.
+CLI_ENTRY = "avfleet.cli:main"
+
+
 def _run_cli_child(argv: list[str], log_path: str) -> None:
     # Own session, so a Ctrl-C in the launcher's terminal reaches only the launcher, which then
     # stops its children in order; output goes to the child's own log file.
@@ -102,9 +106,10 @@ def _run_cli_child(argv: list[str], log_path: str) -> None:
     os.close(fd)
     sys.stdout = open(1, "w", buffering=1, closefd=False)
     sys.stderr = open(2, "w", buffering=1, closefd=False)
-    from avfleet.cli import main
+    import importlib
 
-    code = main(argv)
+    module, function = CLI_ENTRY.split(":")
+    code = getattr(importlib.import_module(module), function)(argv)
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
@@ -119,7 +124,7 @@ class CliForkServer:
     The server inherits ``os.environ`` as it is when the first child starts.
     """
 
-    PRELOAD = ["av_agent_node.fork_preload"]  # torch, rclpy and all else a controller loads
+    PRELOAD = ["avfleet.fork_preload"]  # torch, rclpy and all else a controller loads
 
     def __init__(self):
         import multiprocessing

@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 import hashlib
 
-from avfleet import rosenv
-from avfleet.topics import reliable as echo_qos
+from fleet_contract import rosenv
+from fleet_contract.topics import reliable as echo_qos
 
 MESSAGE_TYPES = ("Observation", "AccelCmd", "FleetRoster", "RosterEntry")
 

@@ -14,7 +14,8 @@ import os
 import time
 from pathlib import Path
 
-from avfleet import report, rosenv, topics
+from avfleet import fleet_options
+from fleet_contract import report, rosenv, topics
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,8 +23,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", required=True, metavar="CKPT", help="checkpoint directory to load")
     p.add_argument("--at-step", type=int, default=-1, metavar="K",
                    help="first step driven by the new policy (default: the next step)")
-    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the fleet")
-    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the fleet (default 60)")
+    p.add_argument("--domain-id", type=fleet_options.bounded_int(0, fleet_options.DOMAIN_ID_MAX),
+                   help="ROS_DOMAIN_ID of the fleet")
+    p.add_argument("--timeout", type=fleet_options.positive_float, default=60.0,
+                   help="seconds to wait for the fleet (default 60)")
     p.add_argument("--json", metavar="PATH", help="also write the answer as JSON")
     p.set_defaults(func=run)
 
@@ -32,10 +35,9 @@ def run(args: argparse.Namespace) -> int:
     import rclpy
     from av_msgs.srv import LoadPolicy
 
-    from avfleet.cli import CommandError
+    from avfleet.commandline import CommandError
 
-    if args.domain_id is not None:
-        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    fleet_options.apply_domain_id(args)
     # Controllers resolve the path themselves; give them an absolute one.
     path = str(Path(args.policy).resolve())
     context = rosenv.init()

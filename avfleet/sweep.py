@@ -5,7 +5,7 @@
 
 Every rate runs the same traffic seeds (seed .. seed+episodes-1) and the same communication
 seed, so the rates differ only in what is lost. Through the real ROS fleet by default
-(`avfleet run`, lockstep), or in-process (`training.decentralised`, the same decisions without
+(`avfleet run`, lockstep), or in-process (`fleet_control.decentralised`, the same decisions without
 ROS). Writes ``DIR/results.csv``, ``DIR/results.json`` (per rate: mean and 95% CI of outflow,
 system mean speed, end backlog, mean speed and return, and the delivered ratio; Welch's t-test
 between every pair of rates) and
@@ -23,7 +23,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from avfleet import fleet_options, report
+from avfleet import fleet_options, launch
+from fleet_contract import report
 
 # What each rate reports (mean and 95% CI over episodes), the metrics that count the whole demand first.
 METRICS = ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_speed", "return")
@@ -31,26 +32,22 @@ METRICS = ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "me
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sweep-loss", help="sweep the communication loss rate through the fleet")
-    p.add_argument("--scenario", default="merge2")
+    fleet_options.add_scenario(p, episodes=3)
     p.add_argument("--policy", default=str(fleet_options.DEFAULT_POLICY), metavar="CKPT")
     p.add_argument("--rates", default="0,0.2,0.5,0.8", help="comma-separated loss rates in [0, 1]")
-    p.add_argument("--episodes", type=int, default=3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--horizon", type=int, help="control steps per episode (default: the scenario's)")
     p.add_argument("--model", choices=["bernoulli", "gilbert-elliott"], default="bernoulli")
     p.add_argument("--burst", type=float, default=4.0,
                    help="gilbert-elliott: mean burst length in steps (default 4)")
     p.add_argument("--via", choices=["ros", "inprocess"], default="ros")
-    p.add_argument("--pool", type=int, default=20)
+    fleet_options.add_fleet(p)
     p.add_argument("--mode", choices=["processes", "threads"], default="processes")
-    p.add_argument("--domain-id", type=int)
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--json", metavar="PATH", help="also write results.json to PATH")
     p.set_defaults(func=run)
 
 
 def parse_rates(text: str) -> list[float]:
-    from avfleet.cli import CommandError
+    from avfleet.commandline import CommandError
 
     try:
         rates = [float(r) for r in text.split(",") if r.strip()]
@@ -76,19 +73,16 @@ def comm_spec(model: str, rate: float, burst: float) -> str:
 
 
 def _run_rate_ros(args, rate: float, spec: str, out: Path) -> dict:
-    from avfleet.cli import CommandError
+    from avfleet.commandline import CommandError
 
-    cmd = [sys.executable, "-m", "avfleet.cli", "run", "--scenario", args.scenario, "--policy", args.policy,
-           "--episodes", str(args.episodes), "--seed", str(args.seed), "--pool", str(args.pool),
-           "--mode", args.mode, "--comm", spec, "--out", str(out)]
-    if args.horizon:
-        cmd += ["--horizon", str(args.horizon)]
-    if args.domain_id is not None:
-        cmd += ["--domain-id", str(args.domain_id)]
+    cmd = [sys.executable, "-m", "avfleet.cli", "run",
+           *fleet_options.forward(args, launch.add_arguments, exclude=("out", "json", "policy")),
+           "--policy", args.policy, "--comm", spec, "--out", str(out)]
     with open(out.parent / f"{out.name}.log", "w") as log:
         code = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL).returncode
     if code != 0:
-        raise CommandError(f"the fleet run for loss {rate} failed (exit {code}); see {out.parent / (out.name + '.log')}")
+        log = out.parent / (out.name + ".log")
+        raise CommandError(f"the fleet run for loss {rate} failed (exit {code}); see {log}")
     res = json.loads((out / "results.json").read_text())
     return {"episodes": res["episodes"], "delivered_ratio": res["delivered_ratio"], "comm": res["comm"]}
 
@@ -97,16 +91,15 @@ class _InProcess:
     """One simulation for the whole sweep (libsumo allows one per process)."""
 
     def __init__(self, args):
-        from av_agent_node.agent_main import load_policy
-        from sumo_bridge_node.scenario import MergeSimulation, get_scenario
+        from avfleet.agent_cmd import load_policy
+        from merge_scenario import MergeSimulation
 
-        overrides = {"horizon": args.horizon} if args.horizon else {}
-        self.sim = MergeSimulation(get_scenario(args.scenario, **overrides))
+        self.sim = MergeSimulation(fleet_options.scenario_config(args))
         self.policy = load_policy(args.policy)
 
     def run_rate(self, args, spec: str, on_episode) -> dict:
-        from av_agent_node.comms import parse_comm
-        from training.decentralised import run_episode
+        from fleet_control.comms import parse_comm
+        from fleet_control.decentralised import run_episode
 
         comm = parse_comm(spec)
         eps = []
@@ -170,12 +163,10 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from av_agent_node.agent_main import load_policy
-    from avfleet.cli import CommandError
+    from avfleet.agent_cmd import load_policy
+    from avfleet.commandline import CommandError
 
     rates = parse_rates(args.rates)
-    if args.episodes < 1:
-        raise CommandError(f"--episodes must be >= 1, got {args.episodes}")
     try:
         specs = {r: comm_spec(args.model, r, args.burst) for r in rates}
     except ValueError as e:
@@ -185,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
     (out / "rates").mkdir(parents=True, exist_ok=True)
     settings = {"scenario": args.scenario, "policy_hash": policy_hash, "episodes": args.episodes,
                 "seed": args.seed, "horizon": args.horizon, "model": args.model, "burst": args.burst,
-                "via": args.via, "pool": args.pool, "mode": args.mode}
+                "via": args.via, "pool": args.pool, "mode": args.mode, **({"set": args.set} if args.set else {})}
 
     raws: dict[float, dict] = {}
     todo = []

@@ -1,14 +1,15 @@
 """Benchmark: a full merge2 episode through the ROS fleet against the in-process fleet.
 
-    .venv/bin/python scripts/bench_fleet.py [--policy CKPT] [--seed 0] [--pool 20[,8,...]] [--repeat 3] [--out runs/bench_fleet]
+    .venv/bin/python scripts/bench_fleet.py [--policy CKPT] [--seed 0] [--pool 20[,8,...]] [--repeat 3] \
+        [--out runs/bench_fleet]
 
 Runs, in this order and on the same seed and checkpoint: the in-process decentralised episode
-(`training.decentralised`, what `avfleet eval` does; `--repeat` times, the median is the baseline,
+(`fleet_control.decentralised`, what `avfleet eval` does; `--repeat` times, the median is the baseline,
 since one ~1 s episode on this VM varies by up to 30%), then `avfleet run` in lockstep in processes
 mode and in threads mode. Prints each one's wall time, the ratio to the in-process time, the
 control-loop latency (p50/p99) and the time from launch to the first step, and whether the
 metrics are identical (they must be: lockstep with no loss is bit-for-bit parity).
-Targets (issue 5): processes mode <= 3x in-process, latency p99 < 20 ms, fleet ready < 10 s.
+Targets: processes mode <= 3x in-process, latency p99 < 20 ms, fleet ready < 10 s.
 """
 
 from __future__ import annotations
@@ -20,18 +21,17 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from avfleet.fleet_options import DEFAULT_POLICY
+from merge_scenario.metrics import METRIC_KEYS
 
-from avfleet.fleet_options import DEFAULT_POLICY  # noqa: E402
-from sumo_bridge_node.scenario.metrics import METRIC_KEYS  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 INPROCESS = """
 import json, sys, time
-from av_agent_node.agent_main import load_policy
-from av_agent_node.comms import CommConfig
-from sumo_bridge_node.scenario import MergeSimulation, get_scenario
-from training.decentralised import run_episode
+from avfleet.agent_cmd import load_policy
+from fleet_control.comms import CommConfig
+from merge_scenario import MergeSimulation, get_scenario
+from fleet_control.decentralised import run_episode
 policy = load_policy(sys.argv[1])
 sim = MergeSimulation(get_scenario("merge2"))
 walls = []
@@ -65,7 +65,8 @@ def main() -> int:
                            capture_output=True, text=True, check=True)
         ref = json.loads(r.stdout.strip().splitlines()[-1])
         rows.append((f"in-process {pool}", ref["wall_s"], 1.0, None, None, None, True))
-        print(f"  (in-process, pool {pool}: " + ", ".join(f"{w:.2f}" for w in ref["walls_s"]) + " s; median is the baseline)",
+        walls = ", ".join(f"{w:.2f}" for w in ref["walls_s"])
+        print(f"  (in-process, pool {pool}: {walls} s; median is the baseline)",
               file=sys.stderr)
         for mode in ("processes", "threads"):
             t0 = time.perf_counter()

@@ -15,7 +15,7 @@ decision, no validation. Same QoS, message types, `SCHED_BATCH` and EventsExecut
 Beside it, in the same run, the in-process episode of `scripts/bench_fleet.py` (seed 0, bundled
 policy, the median of `--repeat`) is the baseline: the script prints the skeleton's time for
 `--steps` steps against it. If the skeleton alone is near or above 3x the in-process episode,
-issue 5's processes-mode target cannot be met on this machine with one topic per vehicle.
+the processes-mode target of scripts/bench_fleet.py cannot be met on this machine with one topic per vehicle.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 FEATURES = [0.4, 0.0, 0.05, 0.0, 0.05]
 
@@ -47,7 +46,8 @@ def _observation(m, slot: int, step: int, feature_names: list[str]):
 
 
 def controller(slot: int, pool: int, bound: int) -> None:
-    from avfleet import processes, rosenv, topics
+    from avfleet import processes
+    from fleet_contract import rosenv, topics
 
     processes.batch_scheduling()
     ctx = rosenv.init()
@@ -97,7 +97,8 @@ def controller(slot: int, pool: int, bound: int) -> None:
 
 
 def bridge(pool: int, bound: int, steps: int, warmup: int) -> None:
-    from avfleet import processes, rosenv, topics
+    from avfleet import processes
+    from fleet_contract import rosenv, topics
 
     processes.batch_scheduling()
     ctx = rosenv.init()
@@ -108,7 +109,7 @@ def bridge(pool: int, bound: int, steps: int, warmup: int) -> None:
     from rosgraph_msgs.msg import Clock
 
     ex = EventsExecutor(context=ctx)
-    from sumo_bridge_node.scenario import FEATURE_NAMES
+    from merge_scenario import FEATURE_NAMES
 
     names = list(FEATURE_NAMES)
     node = rclpy.create_node("floor_bridge", context=ctx)
@@ -149,7 +150,8 @@ def bridge(pool: int, bound: int, steps: int, warmup: int) -> None:
 
 
 def skeleton(pool: int, bound: int, steps: int, domain_id: int) -> dict:
-    from avfleet import processes, rosenv
+    from avfleet import processes
+    from fleet_contract import rosenv
 
     log_dir = tempfile.mkdtemp(prefix="avfleet_floor_")
     env = rosenv.child_env(ROS_DOMAIN_ID=str(domain_id), ROS_LOG_DIR=log_dir)
@@ -186,8 +188,8 @@ def main() -> int:
         bridge(int(args.pool), args.bound, args.steps, warmup=50)
         return 0
 
-    from scripts.bench_fleet import INPROCESS
     from avfleet.fleet_options import DEFAULT_POLICY
+    from scripts.bench_fleet import INPROCESS
 
     print(f"fleet traffic alone: {args.bound} bound slots, {args.steps} steps, lockstep; baseline: in-process merge2 "
           f"episode (seed 0, {DEFAULT_POLICY.name})")

@@ -16,18 +16,15 @@ import argparse
 import multiprocessing as mp
 import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _stepper(width: int, half: str, steps: int, eager: bool):
     """A function doing one minibatch step of ``half`` ("policy" or "value")."""
     import torch
 
-    from av_agent_node.policy import PolicyConfig
-    from av_agent_node.policy.attention import AttentionActorCritic
-    from av_agent_node.policy.config import ObservationSpec
+    from fleet_policy import PolicyConfig
+    from fleet_policy.attention import AttentionActorCritic
+    from fleet_policy.config import ObservationSpec
     from training import ppo, value_update
     from training.envs import EnvSpec
 

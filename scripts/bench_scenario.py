@@ -4,7 +4,7 @@
 "Raw" loads the very same cached .sumocfg into libsumo with the same seed and calls
 simulationStep() sims_per_step * horizon times. Its only Python per vehicle is the speed mode
 (and lane-change mode) set once at each departure: without that the traffic is a different,
-much slower flow (DESIGN §2) and the comparison would be meaningless. Both runs are checked to
+much slower flow (docs/scenario.md) and the comparison would be meaningless. Both runs are checked to
 produce the same number of arrivals, i.e. the same traffic.
 
 "MergeSimulation" runs what `avfleet baseline` runs -- reset, step() to the horizon with no
@@ -29,7 +29,7 @@ import time
 def raw_episode(cfg, files) -> tuple[float, float, int]:
     import libsumo
 
-    from sumo_bridge_node.scenario import network
+    from merge_scenario import network
 
     w0, c0 = time.perf_counter(), time.process_time()
     libsumo.start(["sumo", "-c", str(files.sumocfg), "--seed", str(cfg.seed),
@@ -52,7 +52,7 @@ def raw_episode(cfg, files) -> tuple[float, float, int]:
 
 
 def sim_episode(cfg, command_all: bool = False) -> tuple[float, float, int, dict]:
-    from sumo_bridge_node.scenario import MergeSimulation
+    from merge_scenario import MergeSimulation
 
     w0, c0 = time.perf_counter(), time.process_time()
     sim = MergeSimulation(cfg)
@@ -75,7 +75,7 @@ def time_calls(cfg) -> dict[str, float]:
     import libsumo
     from libsumo import _libsumo as core
 
-    from sumo_bridge_node.scenario import MergeSimulation
+    from merge_scenario import MergeSimulation
 
     sim = MergeSimulation(cfg)
     sim.reset()
@@ -123,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args(argv)
 
-    from avfleet import report
-    from sumo_bridge_node.scenario import get_scenario, scenario_files
+    from fleet_contract import report
+    from merge_scenario import get_scenario, scenario_files
 
     overrides = {"seed": args.seed}
     if args.horizon:

@@ -6,7 +6,7 @@ Starts `avfleet run` with policy A, waits until it is stepping, then asks `avfle
 policy B (then A, then B...) a few times. For each swap prints: the time from the request to
 the first step driven by the new policy, the time the controllers took to validate and load,
 and the bridge's collect time (the control-loop latency) of the step during which the swap
-loaded, against the median of the normal steps. Target (issue 7): no step slower than the
+loaded, against the median of the normal steps. Target: no step slower than the
 lockstep deadline while a swap loads.
 """
 
@@ -20,10 +20,9 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from avfleet.fleet_options import DEFAULT_POLICY
 
-from avfleet.fleet_options import DEFAULT_POLICY  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 
 def main() -> int:

@@ -32,11 +32,9 @@ import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 
 def _raw(scenario: str, episodes: int, seed0: int, overrides: dict, q=None) -> dict:
-    from sumo_bridge_node.scenario import MergeSimulation, get_scenario
+    from merge_scenario import MergeSimulation, get_scenario
 
     sim = MergeSimulation(get_scenario(scenario, **overrides))
     steps = 0
@@ -71,7 +69,7 @@ class Run(NamedTuple):
     """A training run folder, read once: its settings, policy architecture and trainer state."""
     path: Path
     config: Any    # training.ppo.PPOConfig
-    policy: Any    # av_agent_node.policy.PolicyConfig
+    policy: Any    # fleet_policy.PolicyConfig
     state: dict
 
 
@@ -81,7 +79,7 @@ def read_run(path: Path) -> Run:
 
     import torch
 
-    from av_agent_node.policy import PolicyConfig
+    from fleet_policy import PolicyConfig
     from training.ppo import STATE_FILE, PPOConfig
 
     saved = json.loads((path / "config.json").read_text())
@@ -104,7 +102,7 @@ def whole_run(path: Path) -> dict:
 
 
 def rollout(scenario: str, arch: str, episodes: int, overrides: dict, workers: int, run: Run | None) -> dict:
-    from av_agent_node.policy import ObservationSpec, PolicyConfig, Policy
+    from fleet_policy import ObservationSpec, Policy, PolicyConfig
     from training.envs import EnvSpec
     from training.rollout import Job, RolloutPool
 
@@ -232,7 +230,7 @@ def main(argv=None) -> int:
         res["run_log"] = whole_run(args.from_run)
         res["ratios_vs_raw_1proc"]["run_log"] = res["run_log"]["steps_per_s"] / raw
 
-    from avfleet import report
+    from fleet_contract import report
 
     t = res["train"]
     runs = ", ".join(f"{r['steps_per_s']:.0f}" for r in raw_runs)

@@ -19,7 +19,6 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def main() -> int:
@@ -33,8 +32,8 @@ def main() -> int:
 
     import torch
 
-    from av_agent_node.policy import CheckpointError, load_checkpoint
-    from sumo_bridge_node.scenario import FEATURE_NAMES, MergeSimulation, get_scenario
+    from fleet_policy import CheckpointError, load_checkpoint
+    from merge_scenario import FEATURE_NAMES, MergeSimulation, get_scenario
 
     torch.set_num_threads(1)
     try:

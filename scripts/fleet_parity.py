@@ -1,16 +1,18 @@
 #!/usr/bin/env python
 """Check a fleet run against the in-process fleet, episode by episode.
 
-    .venv/bin/python scripts/fleet_parity.py RESULTS.json [--policy CKPT] [--loss P] [--comm-range M] [--comm-seed S] [--comm SPEC]
+    .venv/bin/python scripts/fleet_parity.py RESULTS.json [--policy CKPT] [--loss P] [--comm-range M] \
+        [--comm-seed S] [--comm SPEC]
 
 RESULTS.json is what `avfleet run --json` (or `--out DIR`, as DIR/results.json) wrote. For every
-episode it replays the same seed and episode index in-process (`training.decentralised`, what
+episode it replays the same seed and episode index in-process (`fleet_control.decentralised`, what
 `avfleet eval` does) with the same scenario settings, policy, pool and communication options
 (give `--policy` and the comm options the run was started with; the results file keeps the
 policy's hash and the comms only as text, and both are checked), and compares every episode
 metric (EpisodeMetrics: outflow, backlog, system and mean speed, delay, return, ...), which are
-equal to the last bit when the run was in lockstep and every command arrived in time. Prints one line per episode that differs and a total; exits 1 if any
-differs, 2 if the run cannot be replayed (free-run, another policy or other comms).
+equal to the last bit when the run was in lockstep and every command arrived in time. Prints one
+line per episode that differs and a total; exits 1 if any differs, 2 if the run cannot be replayed
+(free-run, another policy or other comms).
 """
 
 from __future__ import annotations
@@ -20,9 +22,7 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from sumo_bridge_node.scenario.metrics import METRIC_KEYS as KEYS  # noqa: E402
+from merge_scenario.metrics import METRIC_KEYS as KEYS
 
 
 def main() -> int:
@@ -45,9 +45,9 @@ def main() -> int:
 
     from tqdm import tqdm
 
-    from av_agent_node.agent_main import load_policy
-    from sumo_bridge_node.scenario import MergeSimulation, ScenarioConfig
-    from training.decentralised import run_episode
+    from avfleet.agent_cmd import load_policy
+    from fleet_control.decentralised import run_episode
+    from merge_scenario import MergeSimulation, ScenarioConfig
 
     policy = load_policy(args.policy)
     if policy.policy_hash != res["policy_hash"]:

@@ -5,8 +5,8 @@
 
 Reads the trainer's ``progress.csv`` of every run ``<group>_s<seed>``: a run folder holding one
 (``runs/train/<run>/progress.csv``) or a copy named ``<run>.progress.csv`` (the committed logs of
-the bundled checkpoints). One panel per scenario prefix (``merge0``, ``merge2``), one line per group. Seeds are aligned on the
-iteration; the CI is Student-t over the seeds that reached it.
+the bundled checkpoints). One panel per scenario prefix (``merge0``, ``merge2``), one line per
+group. Seeds are aligned on the iteration; the CI is Student-t over the seeds that reached it.
 """
 
 from __future__ import annotations
@@ -19,10 +19,9 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from fleet_contract.report import mean_ci95
 
-from avfleet.report import mean_ci95  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 
 def load(runs: Path, groups: list[str], metric: str) -> dict[str, list[list[tuple[int, float]]]]:

@@ -17,9 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from avfleet.report import mean_ci95, write_json  # noqa: E402
+from fleet_contract.report import mean_ci95, write_json
 
 METRICS = ("mean_speed", "return")
 

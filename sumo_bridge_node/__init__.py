@@ -1,6 +1,5 @@
-"""The SUMO side of avfleet.
+"""The SUMO bridge node: a thin ROS adapter over ``merge_scenario`` (the pure simulation core).
 
-``sumo_bridge_node.scenario`` is the pure-libsumo merge benchmark (network, traffic, observations,
-reward, metrics) that the trainer, the evaluator and the ROS bridge node all share. Nothing in
-this package imports ROS; the bridge node that does lives beside it and imports the scenario.
+node (the Bridge: publishes observations, roster and /clock, applies the commands it accepts),
+inbox (the per-step command inbox and its rejection reasons). `avfleet bridge` runs it.
 """

@@ -18,14 +18,14 @@ from __future__ import annotations
 
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
-from avfleet import topics
+from fleet_contract import topics
+from fleet_control.slots import SlotPool
 from sumo_bridge_node.inbox import REJECT_REASONS, CommandInbox
-from sumo_bridge_node.slots import SlotPool
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,7 @@ class Bridge:
         import av_msgs.msg
         import rosgraph_msgs.msg
 
-        from sumo_bridge_node.scenario import ACCEL_BOUNDS, FEATURE_NAMES
+        from merge_scenario import ACCEL_BOUNDS, FEATURE_NAMES
 
         self.node, self.executor, self.sim, self.options = node, executor, sim, options
         self._msg = av_msgs.msg
@@ -162,7 +162,8 @@ class Bridge:
             response.message = f"step {at} has already started (now at step {current})"
             return response
         slots = range(self.options.pool)
-        answers = self._controllers_call({s: self._load_type.Request(path=request.path, at_step=at) for s in slots}, 30.0)
+        requests = {s: self._load_type.Request(path=request.path, at_step=at) for s in slots}
+        answers = self._controllers_call(requests, 30.0)
         lines = [a.message if a is not None else f"slot {s}: no answer" for s, a in answers.items()]
         ok = all(a is not None and a.success for a in answers.values())
         hashes = {a.policy_hash for a in answers.values() if a is not None and a.success}

@@ -2,7 +2,7 @@
 
 Every ROS test takes the ``ros_env`` fixture: it reserves a ROS_DOMAIN_ID no other test (in this
 or a concurrent pytest run) holds, points ROS_LOG_DIR at a temp dir, prepares loopback-only
-discovery through ``avfleet.rosenv`` and, at teardown, stops every process the test started by
+discovery through ``fleet_contract.rosenv`` and, at teardown, stops every process the test started by
 its PID (``spawn``), fails the test if any of them (or their children) is still alive, and removes
 the Fast DDS shared-memory files left by dead participants.
 """
@@ -17,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from avfleet import processes, rosenv
+from avfleet import processes
+from fleet_contract import rosenv
 
 DOMAIN_LOCK_DIR = Path("/tmp/avfleet-test-domains")
 # Domains 0-99 are left to users; tests take 100-232.

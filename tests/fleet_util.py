@@ -14,13 +14,13 @@ def make_policy(path: Path, seed: int = 3, max_rel_pos: int = 3) -> Path:
     """A random attention policy with a strong head, so its actions differ from IDM and each other."""
     import torch
 
-    from av_agent_node.policy import Policy, PolicyConfig
-    from sumo_bridge_node.scenario import FEATURE_NAMES
+    from fleet_policy import Policy, PolicyConfig, save_checkpoint
+    from merge_scenario import FEATURE_NAMES
 
     policy = Policy.create(PolicyConfig(max_rel_pos=max_rel_pos), list(FEATURE_NAMES), seed=seed)
     with torch.no_grad():
         policy.net.pi_head.weight.mul_(100.0)
-    policy.save(path, overwrite=True)
+    save_checkpoint(path, policy, overwrite=True)
     return path
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import time
 
-from avfleet import rosenv
+from fleet_contract import rosenv
 
 
 @contextlib.contextmanager

@@ -6,7 +6,6 @@ from __future__ import annotations
 import time
 
 import pytest
-
 from fleet_util import make_policy
 from rosutil import ros_node, spin_until
 
@@ -18,8 +17,8 @@ GATHER_S = 0.4
 def test_agent_acts_after_the_gather_timeout_without_a_lost_neighbour(spawn, tmp_path):
     import av_msgs.msg
 
-    from avfleet import topics
-    from sumo_bridge_node.scenario import FEATURE_NAMES
+    from fleet_contract import topics
+    from merge_scenario import FEATURE_NAMES
 
     policy = make_policy(tmp_path / "policy")
     agent = spawn("avfleet.cli", "agent", "--slot", "0", "--pool", "2", "--policy", str(policy),

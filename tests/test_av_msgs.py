@@ -3,7 +3,6 @@
 import math
 
 import pytest
-
 from rosutil import ros_node, spin_until
 
 pytestmark = pytest.mark.ros

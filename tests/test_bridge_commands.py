@@ -6,8 +6,8 @@ import json
 import math
 
 import pytest
-
 from rosutil import ros_node, spin_until
+
 from sumo_bridge_node.inbox import CommandInbox
 
 BOUNDS = (-1.5, 1.5)
@@ -51,7 +51,7 @@ def test_inbox_accepts_the_first_valid_command_per_slot():
 def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path):
     import av_msgs.msg
 
-    from avfleet import topics
+    from fleet_contract import topics
 
     bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", "25", "--pool", "1",
                    "--deadline", "0.2", "--out", str(tmp_path / "bridge"), name="bridge")

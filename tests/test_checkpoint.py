@@ -10,9 +10,17 @@ import numpy as np
 import pytest
 import torch
 
-from av_agent_node.policy import (ActionSpec, CheckpointError, ObservationSpec, Policy, PolicyConfig,
-                                  load_checkpoint, read_metadata, save_checkpoint)
-from av_agent_node.policy.checkpoint import META_FILE, WEIGHTS_FILE, compute_content_hash
+from fleet_policy import (
+    ActionSpec,
+    CheckpointError,
+    ObservationSpec,
+    Policy,
+    PolicyConfig,
+    load_checkpoint,
+    read_metadata,
+    save_checkpoint,
+)
+from fleet_policy.serialise import META_FILE, WEIGHTS_FILE, compute_content_hash
 
 NAMES = ("v/30", "(v_lead-v)/30", "lead_gap/L", "(v-v_follow)/30", "follow_gap/L")
 TRAINING = {"scenario": "merge0", "steps": 12345, "seed": 7, "algorithm": "ppo"}

@@ -15,9 +15,9 @@ import time
 from types import SimpleNamespace
 
 import pytest
-
-from avfleet import rosenv, topics
 from fleet_util import make_policy
+
+from fleet_contract import rosenv, topics
 
 pytestmark = pytest.mark.ros
 
@@ -30,10 +30,10 @@ def fleet(ros_env, tmp_path):
     import rclpy
     from rclpy.experimental.events_executor import EventsExecutor
 
-    from av_agent_node.comms import CommConfig
     from av_agent_node.node import ControllerNode
-    from av_agent_node.policy_loading import load_for_controller
-    from sumo_bridge_node.scenario import ACCEL_BOUNDS, FEATURE_NAMES
+    from fleet_control.comms import CommConfig
+    from fleet_control.policy_loading import load_for_controller
+    from merge_scenario import ACCEL_BOUNDS, FEATURE_NAMES
 
     policy = load_for_controller(str(make_policy(tmp_path / "policy")), FEATURE_NAMES, ACCEL_BOUNDS)
     context = rosenv.init()

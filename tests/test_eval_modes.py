@@ -3,7 +3,6 @@
 import json
 
 import pytest
-
 from fleet_util import avfleet, make_policy
 
 

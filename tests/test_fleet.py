@@ -9,11 +9,11 @@ import subprocess
 import time
 
 import pytest
-
 from fleet_util import AVFLEET, avfleet, make_policy, run_fleet
+
 from avfleet import processes
-from sumo_bridge_node.scenario import outputs
-from sumo_bridge_node.scenario.metrics import METRIC_KEYS
+from merge_scenario import outputs
+from merge_scenario.metrics import METRIC_KEYS
 
 pytestmark = pytest.mark.ros
 

@@ -1,7 +1,7 @@
 """The fork server's preload covers all a controller process imports before its node runs.
 
 What it leaves out, each of a fleet's forked controllers imports again at launch, on two shared
-cores (av_agent_node/fork_preload.py says what that cost). A real controller, real rclpy.
+cores (avfleet/fork_preload.py says what that cost). A real controller, real rclpy.
 """
 
 from __future__ import annotations
@@ -25,4 +25,4 @@ def test_a_controller_imports_nothing_beyond_the_preload(spawn, ros_env, tmp_pat
         time.sleep(0.1)
     assert report.exists(), f"the controller never reached its spin loop; log:\n{proc.log_path.read_text()}"
     imported = json.loads(report.read_text())
-    assert imported == [], f"add these to av_agent_node/fork_preload.py: {imported}"
+    assert imported == [], f"add these to avfleet/fork_preload.py: {imported}"

@@ -18,13 +18,13 @@ STALL_S = 0.6    # more than two ticks
 
 
 def _bridge_with_stall(stall_at: int | None):
+    import av_msgs.msg
     import rclpy
     from rclpy.experimental.events_executor import EventsExecutor
 
-    import av_msgs.msg
-    from avfleet import rosenv, topics
+    from fleet_contract import rosenv, topics
+    from merge_scenario import MergeSimulation, get_scenario
     from sumo_bridge_node.node import Bridge, BridgeOptions
-    from sumo_bridge_node.scenario import MergeSimulation, get_scenario
 
     class StallingBridge(Bridge):
         def _publish_step(self, episode, step):

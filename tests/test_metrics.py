@@ -17,9 +17,9 @@ import sys
 
 import pytest
 
-from sumo_bridge_node.scenario import MergeSimulation, get_scenario, outputs
-from sumo_bridge_node.scenario.metrics import MetricsAccumulator
-from sumo_bridge_node.scenario.reward import system_speed_term
+from merge_scenario import MergeSimulation, get_scenario, outputs
+from merge_scenario.metrics import MetricsAccumulator
+from merge_scenario.reward import system_speed_term
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 POLICY = os.path.join(REPO, "checkpoints", "merge2_attention")

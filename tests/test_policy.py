@@ -1,4 +1,4 @@
-"""The attention policy, its value function and the MLP baseline (DESIGN §3), on real torch."""
+"""The attention policy, its value function and the MLP baseline, on real torch."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from av_agent_node.policy import ObservationSpec, Policy, PolicyConfig, build_net, edge_classes
-from av_agent_node.policy import distributions as D
+from fleet_policy import ObservationSpec, Policy, PolicyConfig, build_net, edge_classes
+from fleet_policy import distributions as D
 
 NAMES = ("v", "dv_lead", "gap_lead", "dv_follow", "gap_follow")
 SPEC = ObservationSpec(NAMES)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from av_agent_node.policy import ObservationSpec, PolicyConfig, build_net
-from av_agent_node.policy.numpy_forward import NumpyForward
+from fleet_policy import ObservationSpec, PolicyConfig, build_net
+from fleet_policy.numpy_forward import NumpyForward
 
 SPEC = ObservationSpec(("a", "b", "c", "d", "e"), shift=(0.1, 0, 0, 0, 0.2), scale=(0.5, 1, 1, 2, 1))
 
@@ -58,7 +58,7 @@ def test_value_normalisation_keeps_the_value():
 @pytest.mark.parametrize("write", ["optimiser", "load_state_dict"])
 def test_act_one_and_hash_follow_weights_written_in_place(write):
     """Policy caches its numpy snapshot and content hash; a weight update must invalidate both."""
-    from av_agent_node.policy import Policy
+    from fleet_policy import Policy
 
     policy = Policy(noisy_net("attention"), SPEC)
     obs, pos = np.full(5, 0.3, np.float32), 100.0

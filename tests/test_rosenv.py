@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from avfleet import rosenv
+from fleet_contract import rosenv
 
 
 def test_defaults_use_the_shipped_loopback_profile(tmp_path):

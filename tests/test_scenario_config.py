@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from sumo_bridge_node.scenario import ACCEL_BOUNDS, FEATURE_NAMES, SCENARIOS, ScenarioConfig, ScenarioError, get_scenario
+from merge_scenario import ACCEL_BOUNDS, FEATURE_NAMES, SCENARIOS, ScenarioConfig, ScenarioError, get_scenario
 
 
 def test_flow_benchmarks_as_data():
@@ -73,7 +73,7 @@ def test_unknown_field_and_scenario():
 
 
 def test_cache_keys_follow_the_parameters():
-    from sumo_bridge_node.scenario import network
+    from merge_scenario import network
 
     a = get_scenario("merge0")
     # Seed and horizon are passed per run; they must not fork the file cache.
@@ -93,9 +93,9 @@ def test_scenario_core_imports_no_ros():
     import subprocess
     import sys
 
-    code = ("import sys, sumo_bridge_node, sumo_bridge_node.scenario, sumo_bridge_node.commands;"
-            "import sumo_bridge_node.scenario.pettingzoo_env, sumo_bridge_node.scenario.export,"
-            " sumo_bridge_node.scenario.plot, sumo_bridge_node.scenario.outputs;"
+    code = ("import sys, sumo_bridge_node, merge_scenario, avfleet.scenario_cmds;"
+            "import merge_scenario.pettingzoo_env, merge_scenario.export,"
+            " merge_scenario.plot, merge_scenario.outputs;"
             "bad = [m for m in sys.modules if m.startswith(('rclpy', 'rosidl', 'av_msgs'))];"
             "print(bad); sys.exit(1 if bad else 0)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -6,7 +6,7 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
-from sumo_bridge_node.scenario import get_scenario, network
+from merge_scenario import get_scenario, network
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -30,12 +30,12 @@ def test_edge_lengths_and_internal_lanes():
                       "center": 100.0}
     for e in edges.values():
         assert len(e.findall("lane")) == 1  # single lanes everywhere
-    for k, v in normal.items():
+    for k in normal:
         assert float(edges[k].find("lane").get("speed")) == 30.0
     info = network.network_info(str(files.net))
     assert info.highway_lanes == ("inflow_highway_0", ":left_0_0", "left_0", ":center_1_0", "center_0")
     assert info.ramp_lanes == ("inflow_merge_0", ":bottom_0_0", "bottom_0", ":center_0_0", "center_0")
-    # L: every lane, internal ones included (DESIGN: about 948 m).
+    # L: every lane, internal ones included (about 948 m).
     assert info.total_length == pytest.approx(947.68, abs=0.01)
     assert info.highway_route_length == pytest.approx(724.63, abs=0.01)
     assert info.ramp_route_length == pytest.approx(323.05, abs=0.01)
@@ -53,7 +53,7 @@ def test_ramp_has_priority_at_the_merge_and_a_capped_internal_lane():
     assert state == {"bottom": "M", "left": "m"}  # M: major link (right of way), m: minor (yields)
     assert info.merge_priority == "ramp"
     ramp, highway = info.internal_lane("ramp"), info.internal_lane("highway")
-    assert info.lane_speed[ramp] == pytest.approx(15.67, abs=0.01)  # curvature cap (DESIGN: ~15.7)
+    assert info.lane_speed[ramp] == pytest.approx(15.67, abs=0.01)  # curvature cap (about 15.7 m/s)
     assert info.lane_speed[highway] == 30.0
     junction = next(j for j in root.iter("junction") if j.get("id") == "center")
     assert junction.get("type") == "priority" and float(junction.get("radius")) == 10.0
@@ -116,7 +116,7 @@ def test_concurrent_builders_share_one_cache_entry(tmp_path):
     import sys
 
     env = dict(os.environ, AVFLEET_CACHE_DIR=str(tmp_path))
-    code = ("from sumo_bridge_node.scenario import get_scenario, scenario_files;"
+    code = ("from merge_scenario import get_scenario, scenario_files;"
             "f = scenario_files(get_scenario('merge1', pre_merge_length=444));"
             "print(f.directory)")
     procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, text=True)

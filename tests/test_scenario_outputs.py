@@ -14,8 +14,8 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
-from sumo_bridge_node.scenario import get_scenario, network, outputs
-from sumo_bridge_node.scenario.export import run_plain_sumo
+from merge_scenario import get_scenario, outputs
+from merge_scenario.export import run_plain_sumo
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +46,7 @@ def test_baseline_merge0_three_episodes(env, tmp_path):
         assert e["collisions"] == 0
     for key in ("mean_speed", "outflow_veh_per_hour", "return"):
         assert res[key] == pytest.approx(sum(e[key] for e in res["episodes"]) / 3)
-    # Acceptance (issue 3): mean speed within 7.5-9.5 m/s and no collisions.
+    # The baseline's acceptance band: mean speed within 7.5-9.5 m/s and no collisions.
     assert 7.5 <= res["mean_speed"] <= 9.5
     assert res["collisions"] == 0
     assert "mean ± 95% CI" in proc.stdout and "merge0" in proc.stdout

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from sumo_bridge_node.scenario.pettingzoo_env import MergeParallelEnv, possible_av_ids
-from sumo_bridge_node.scenario import get_scenario
-from sumo_bridge_node.scenario.simulation import active_simulation
+from merge_scenario import get_scenario
+from merge_scenario.pettingzoo_env import MergeParallelEnv, possible_av_ids
+from merge_scenario.simulation import active_simulation
 
 
 @pytest.fixture

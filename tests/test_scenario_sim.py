@@ -12,9 +12,8 @@ import libsumo
 import numpy as np
 import pytest
 
-from sumo_bridge_node.scenario import (ACCEL_BOUNDS, MergeSimulation, SimulationStateError,
-                                       get_scenario)
-from sumo_bridge_node.scenario.simulation import active_simulation
+from merge_scenario import ACCEL_BOUNDS, MergeSimulation, SimulationStateError, get_scenario
+from merge_scenario.simulation import active_simulation
 
 MIN_GAP = 2.5
 LENGTH = 5.0
@@ -102,12 +101,12 @@ def test_full_merge0_episode_and_per_step_invariants(sims):
     assert m.steps == 750 and m.sim_time == 750.0 and m.truncated and not m.terminated
     assert m.mean_speed == pytest.approx(speed_sum / vehicle_steps, rel=1e-12)
     assert m.arrivals == arrivals and m.outflow_veh_per_hour == pytest.approx(arrivals * 3600 / 750)
-    # Acceptance anchor (issue 3): 7.5-9.5 m/s, no collisions; return in [0, 750].
+    # The baseline's acceptance band: 7.5-9.5 m/s, no collisions; return in [0, 750].
     assert 7.5 <= m.mean_speed <= 9.5
     assert m.collisions == 0
     assert 0 < m.episode_return < 750
     assert 1 <= m.max_avs <= 10 and m.max_controlled == 0 and m.idm_av_steps > 0
-    assert m.insertion_backlog > 0  # demand exceeds the merge's capacity (DESIGN §2)
+    assert m.insertion_backlog > 0  # demand exceeds the merge's capacity (docs/scenario.md)
     d = m.to_dict()
     assert {"mean_speed", "outflow_veh_per_hour", "return", "collisions", "max_avs", "mean_avs",
             "arrivals", "insertion_backlog"} <= set(d)
@@ -180,7 +179,6 @@ def test_usage_errors(sims):
 
 def test_no_leader_no_follower(sims):
     sim = empty_road(sims)
-    L = sim.network_length
     place("av", "left", 200, 10)
     res = sim.step()
     assert res.departed_avs == ("av",) and sim.av_ids == ["av"]
@@ -233,7 +231,6 @@ def test_leader_across_the_merge_junction(sims):
 
 def test_av_leaving_mid_step_leaks_nothing(sims):
     sim = empty_road(sims)
-    L = sim.network_length
     place("av_exit", "center", 85, 20)  # leaves during the first sub-step of the 2nd step
     place("av_back", "center", 40, 20)
     sim.step()
@@ -296,7 +293,7 @@ def test_collision_ends_the_episode_with_zero_reward(sims):
 # ----------------------------------------------------------------------------- reward
 
 def _hand_reward(target=20.0):
-    """The reward of the state SUMO is in now, from libsumo calls alone (DESIGN §2)."""
+    """The reward of the state SUMO is in now, from libsumo calls alone (docs/scenario.md)."""
     ids = libsumo.vehicle.getIDList()
     speeds = np.array([libsumo.vehicle.getSpeed(v) for v in ids])
     norm_target = np.linalg.norm(np.full(len(ids), target))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from av_agent_node.comms import CommConfig, CommError, Link, Receiver, mean_burst_length_ge
-from sumo_bridge_node.slots import SlotPool
+from fleet_control.comms import CommConfig, CommError, Link, Receiver, mean_burst_length_ge
+from fleet_control.slots import SlotPool
 
 
 def test_slots_bind_for_life_and_free_on_exit():

@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import json
-import time
 
 import pytest
-
 from fleet_util import avfleet, make_policy
 from test_fleet import _wait_for
 
@@ -70,9 +68,9 @@ def test_bad_checkpoint_is_refused_and_driving_continues(spawn, ros_env, tmp_pat
         w.write_bytes(w.read_bytes()[: len(w.read_bytes()) // 2])
         reason = "corrupt"
     else:
-        from av_agent_node.policy import Policy, PolicyConfig
+        from fleet_policy import Policy, PolicyConfig, save_checkpoint
 
-        Policy.create(PolicyConfig(), ["a", "b", "c", "d", "e"], seed=4).save(bad)
+        save_checkpoint(bad, Policy.create(PolicyConfig(), ["a", "b", "c", "d", "e"], seed=4))
         reason = "observation"
     bridge = _fleet(spawn, tmp_path, old)
     r = avfleet(ros_env, "swap", "--policy", str(bad))
@@ -86,7 +84,6 @@ def test_bad_checkpoint_is_refused_and_driving_continues(spawn, ros_env, tmp_pat
 def test_policy_path_parameter_swaps_only_that_node(spawn, tmp_path, policies):
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
-
     from rosutil import ros_node, spin_until
 
     old, new = policies

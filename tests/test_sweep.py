@@ -6,10 +6,10 @@ import csv
 import json
 
 import pytest
-
-from av_agent_node.comms import parse_comm
-from avfleet.sweep import comm_spec
 from fleet_util import avfleet, make_policy
+
+from avfleet.sweep import comm_spec
+from fleet_control.comms import parse_comm
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from avfleet import rosenv, topics
+from fleet_contract import rosenv, topics
 
 
 @pytest.fixture

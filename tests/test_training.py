@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from av_agent_node.policy import ObservationSpec, PolicyConfig, build_net, load_checkpoint
+from fleet_policy import ObservationSpec, PolicyConfig, build_net, load_checkpoint
 from training import ppo, value_update
 from training.batch import Batch, epoch_minibatches, make_batch, pad_batch
 from training.compiled import Compiled
@@ -132,7 +132,7 @@ def _split_and_joint_updates(iterations: int):
                 torch.nn.utils.clip_grad_norm_(params, 0.5)
             joint_opt.step()
         job = value_update.value_job(split, split_opt, b, old_v, ret, perms, 2, cfg)
-        for idx, mb, args in minibatches():
+        for _, mb, args in minibatches():
             loss = ppo.policy_loss(split, mb, *args)[0]
             split_opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from av_agent_node.comms import CommConfig, CommError, Receiver, check_trainable, parse_comm, training_mask
-from av_agent_node.policy import Policy, PolicyConfig
+from fleet_control.comms import CommConfig, CommError, Receiver, check_trainable, parse_comm, training_mask
+from fleet_policy import Policy, PolicyConfig
 from training.rollout import Job, numpy_actor, run_episode
 from training.toy import FEATURE_NAMES, ToyRoad
 

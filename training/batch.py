@@ -7,13 +7,14 @@ the PPO update (``value_update``) take their minibatches through ``epoch_minibat
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
-from .rollout import Trajectory
+from .trajectory import Trajectory
 
 
 def _bucket(n: int, step: int = 4) -> int:
@@ -101,7 +102,8 @@ def make_batch(trajs: Sequence[Trajectory]) -> Batch:
         slices.append(slice(start, start + t.steps))
         start += t.steps
     return Batch(torch.from_numpy(obs), torch.from_numpy(pos), torch.from_numpy(mask), torch.from_numpy(ctl),
-                 torch.from_numpy(act), torch.from_numpy(old_mean), torch.from_numpy(old_lv), None if edges is None else torch.from_numpy(edges), torch.from_numpy(counts),
+                 torch.from_numpy(act), torch.from_numpy(old_mean), torch.from_numpy(old_lv),
+                 None if edges is None else torch.from_numpy(edges), torch.from_numpy(counts),
                  np.concatenate([t.rewards for t in trajs]), slices)
 
 
@@ -110,8 +112,9 @@ def pad_batch(b: Batch, width: int) -> Batch:
     extra = width - b.obs.shape[1]
     F = torch.nn.functional
     p2 = lambda x: F.pad(x, (0, extra))  # noqa: E731
+    eye = torch.eye(width, dtype=torch.bool)
     pad_graph = lambda g: None if g is None else (F.pad(g[0], (0, extra, 0, extra)),  # noqa: E731
-                                                   F.pad(g[1], (0, extra, 0, extra)) | torch.eye(width, dtype=torch.bool))
+                                                   F.pad(g[1], (0, extra, 0, extra)) | eye)
     nb = Batch(F.pad(b.obs, (0, 0, 0, extra)), p2(b.pos), p2(b.mask), p2(b.ctl), p2(b.actions),
                p2(b.old_mean), p2(b.old_lv), None if b.edges is None else F.pad(b.edges, (0, extra, 0, extra)),
                b.counts, b.rewards, b.episode_slices)

@@ -4,7 +4,7 @@ where compiling fails."""
 from __future__ import annotations
 
 import warnings
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
@@ -28,6 +28,7 @@ class Compiled:
         except Exception as e:
             if self.fn is self.eager:
                 raise
-            warnings.warn(f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); continuing without it")
+            warnings.warn(f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); continuing without it",
+                          stacklevel=2)
             self.fn = self.eager
             return self.fn(*args)

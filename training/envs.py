@@ -1,6 +1,6 @@
 """Which simulation a trainer or evaluator runs: a picklable description, built inside each worker.
 
-``EnvSpec("merge0")`` is the SUMO merge scenario from ``sumo_bridge_node.scenario`` (one libsumo
+``EnvSpec("merge0")`` is the SUMO merge scenario from ``merge_scenario`` (one libsumo
 simulation per process, so it is only ever built inside a rollout worker or the evaluator);
 ``EnvSpec("toy")`` is ``training.toy.ToyRoad``, a pure-numpy stand-in with the same interface
 used by the fast learning tests.
@@ -27,7 +27,7 @@ class EnvSpec:
         """The scenario's validated config (None for the toy)."""
         if self.is_toy:
             return None
-        from sumo_bridge_node.scenario import get_scenario
+        from merge_scenario import get_scenario
 
         return get_scenario(self.scenario, **self.overrides)
 
@@ -39,7 +39,7 @@ class EnvSpec:
             if sumo_output is not None:
                 raise ValueError("the toy road writes no SUMO output")
             return ToyRoad(**self.overrides)
-        from sumo_bridge_node.scenario import MergeSimulation
+        from merge_scenario import MergeSimulation
 
         return MergeSimulation(self.config(), sumo_output=sumo_output)
 
@@ -47,14 +47,14 @@ class EnvSpec:
         if self.is_toy:
             from .toy import FEATURE_NAMES
         else:
-            from sumo_bridge_node.scenario import FEATURE_NAMES
+            from merge_scenario import FEATURE_NAMES
         return tuple(FEATURE_NAMES)
 
     def accel_bounds(self) -> tuple[float, float]:
         if self.is_toy:
             from .toy import ACCEL_BOUNDS
         else:
-            from sumo_bridge_node.scenario import ACCEL_BOUNDS
+            from merge_scenario import ACCEL_BOUNDS
         return tuple(float(x) for x in ACCEL_BOUNDS)  # type: ignore[return-value]
 
     def num_rl(self) -> int:

@@ -12,21 +12,23 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from . import decentralised
+from fleet_control import decentralised
+
 from .envs import EnvSpec
 from .rollout import Job, run_episode, torch_actor
+
 
 def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, deterministic: bool = True,
              progress: bool = False, sample_seed: int = 0, fleet: tuple | None = None,
              sumo_output=None) -> dict[str, Any]:
-    """``fleet=(pool, comm)``: decentralised, as the ROS fleet runs it (``training.decentralised``):
+    """``fleet=(pool, comm)``: decentralised, as the ROS fleet runs it (``fleet_control.decentralised``):
     each AV with a slot decides alone from what its receiver hears; otherwise one batched forward
     over all AVs (the trainer's rollout path). ``sumo_output``: a folder for SUMO's outputs of
     each episode (``episode_<i>_seed_<seed>/``)."""
     import torch
     from tqdm import tqdm
 
-    from avfleet import report
+    from fleet_contract import report
 
     torch.set_num_threads(1)  # per-step inference on one small set: threads only add overhead
     policy.net.eval()

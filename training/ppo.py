@@ -1,4 +1,4 @@
-"""PPO for the shared AV policy, in CleanRL's single-file style (Wright & Horowitz 2019, §6; DESIGN §4).
+"""PPO for the shared AV policy, in CleanRL's single-file style (Wright & Horowitz 2019, §6).
 
 One iteration:
   1. rollouts: ``episodes_per_iter`` whole episodes in the worker processes, actions sampled from
@@ -20,75 +20,31 @@ One iteration:
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
-from av_agent_node.policy import ActionSpec, ObservationSpec, Policy, PolicyConfig, save_checkpoint
-from av_agent_node.policy import distributions as D
+from fleet_policy import ActionSpec, ObservationSpec, Policy, PolicyConfig, save_checkpoint
+from fleet_policy import distributions as D
 
-from .envs import EnvSpec
 from .batch import Batch, epoch_minibatches, make_batch, pad_batch, width_of
 from .compiled import Compiled
-from .rollout import Job, RolloutPool, Trajectory
+from .config import PPOConfig
+from .envs import EnvSpec
+from .rollout import Job, RolloutPool
+from .trajectory import Trajectory
 from .value_update import VALUE_PREFIX, apply_result, value_job
 
 TRAIN_SEED_BASE = 100_000_000  # training episodes use env seeds >= this; evaluate on seeds below it
 STATE_FILE = "trainer_state.pt"
 PROGRESS_CSV = "progress.csv"
 EPISODES_CSV = "episodes.csv"
-
-
-@dataclass
-class PPOConfig:
-    scenario: str = "merge0"
-    arch: str = "attention"
-    timesteps: int = 5_000_000
-    seed: int = 0
-    out: str = "runs/train"
-    workers: int = 2
-    max_rel_pos: int = 3
-    edge_dropout: float = 0.0
-    comm: str | None = None  # a --comm spec (loss models, range): what the policy hears while training
-    reward: str = "demand"   # the scenario's step reward (sumo_bridge_node.scenario.reward)
-    # Flow's / the paper's PPO settings (DESIGN §4)
-    episodes_per_iter: int = 20
-    gamma: float = 0.99
-    gae_lambda: float = 0.97
-    lr: float = 5e-4
-    update_epochs: int = 10
-    minibatch_steps: int = 128
-    clip_coef: float = 0.3
-    kl_coef_init: float = 0.2
-    kl_target: float = 0.02
-    vf_coef: float = 1.0
-    vf_clip: float | None = None  # RLlib's 10.0 was in return units; the value here is normalised
-    ent_coef: float = 0.0
-    max_grad_norm: float | None = None
-    norm_adv: bool = True
-    # bookkeeping
-    checkpoint_every: int = 10
-    env_overrides: dict[str, Any] = field(default_factory=dict)
-    progress: bool = True
-    resume: bool = False
-    value_stats_rate: float = 0.1  # PopArt: rate of the running return mean/std the value predicts in
-    threads: int | None = None  # torch threads for the update (None: torch's default, one per core)
-    compile: bool = False  # torch.compile the PPO loss (needs a C++ compiler; ~1.6x faster updates)
-
-    # fields that must match when resuming (the rest may change: timesteps, workers, logging)
-    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "episodes_per_iter", "gamma",
-                   "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef", "kl_coef_init", "kl_target",
-                   "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate", "env_overrides")
-
-    def to_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
 # -- pure pieces (tested by hand computation) ------------------------------------------------------
@@ -235,11 +191,11 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
+    torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     state_path = out / STATE_FILE
-    env_spec = EnvSpec(cfg.scenario, dict(cfg.env_overrides) | ({} if cfg.scenario == "toy" else {"reward": cfg.reward}))
+    reward = {} if cfg.scenario == "toy" else {"reward": cfg.reward}
+    env_spec = EnvSpec(cfg.scenario, dict(cfg.env_overrides) | reward)
     obs_spec = ObservationSpec(env_spec.feature_names())
     lo, hi = env_spec.accel_bounds()
     policy_cfg = PolicyConfig(arch=cfg.arch, max_rel_pos=cfg.max_rel_pos, num_rl=env_spec.num_rl())
@@ -247,7 +203,8 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
         "scenario": cfg.scenario, "steps": int(steps), "seed": cfg.seed, "algorithm": "ppo", "iteration": it,
         "reward": cfg.reward,
         "edge_dropout": cfg.edge_dropout, "comm": cfg.comm, "scenario_config": env_spec.describe(),
-        "hyperparameters": {k: cfg.to_dict()[k] for k in PPOConfig.RESUME_KEYS if k not in ("scenario", "arch", "seed")},
+        "hyperparameters": {k: cfg.to_dict()[k] for k in PPOConfig.RESUME_KEYS
+                            if k not in ("scenario", "arch", "seed")},
     }
 
     # ---- start or resume ----
@@ -255,7 +212,8 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
     state = None
     if state_path.exists():
         if not cfg.resume:
-            raise TrainingError(f"{out} already holds a training run; pass --resume to continue it or pick another --out")
+            raise TrainingError(f"{out} already holds a training run; pass --resume to continue it "
+                                "or pick another --out")
         try:
             state = torch.load(state_path, weights_only=True)
         except Exception as e:  # truncated or foreign file: say so instead of a pickle traceback
@@ -341,7 +299,8 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
 
             # 5. PPO epochs ------------------------------------------------------------------
             net.train()
-            gen = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, iteration, 11]).generate_state(1)[0]))
+            seed = int(np.random.SeedSequence([cfg.seed, iteration, 11]).generate_state(1)[0])
+            gen = torch.Generator().manual_seed(seed)
             n_mb = max(len(b) // cfg.minibatch_steps, 1)  # equal minibatches; the remainder sits out the epoch
             perms = torch.stack([torch.randperm(len(b), generator=gen) for _ in range(cfg.update_epochs)])
             # The value's epochs run in rollout worker 0 meanwhile, on the same minibatches (value_update)
@@ -424,7 +383,8 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
                 "config": cfg.to_dict(), "policy_hash": row["policy_hash"],
             }, state_path)
             last = row
-            bar.set_postfix(it=iteration, ret=f"{row['episode_return_mean']:.1f}", out=f"{row['outflow_veh_per_hour']:.0f}",
+            bar.set_postfix(it=iteration, ret=f"{row['episode_return_mean']:.1f}",
+                            out=f"{row['outflow_veh_per_hour']:.0f}",
                             vsys=f"{row['system_mean_speed']:.2f}", v=f"{row['mean_speed']:.2f}",
                             kl=f"{row['kl']:.3f}", sps=f"{row['steps_per_s']:.0f}")
     finally:
@@ -434,8 +394,8 @@ def train(cfg: PPOConfig) -> dict[str, Any]:
     if not last and global_step >= cfg.timesteps and not (out / "policy").exists():
         policy.training = training_meta(iteration, global_step)
         save_checkpoint(out / "policy", policy, overwrite=True)
-    from av_agent_node.policy import read_metadata
-    from av_agent_node.policy.checkpoint import HASH_CHARS
+    from fleet_policy import read_metadata
+    from fleet_policy.serialise import HASH_CHARS
 
     final_hash = read_metadata(out / "policy")["content_hash"][:HASH_CHARS]
     return {"out": str(out), "iterations": iteration, "timesteps": global_step, "episodes": episodes_done,

@@ -1,10 +1,10 @@
 """Rollouts: run whole episodes with the current policy, in parallel worker processes.
 
 libsumo allows one simulation per process, so each worker process owns one simulation and a
-copy of the policy (its forward pass in numpy, see av_agent_node.policy.numpy_forward). The
-trainer broadcasts the weights once per iteration, then hands out episodes one by one; every episode carries its own environment seed
-and its own sampling seed, so the trajectories (and hence training) do not depend on how many
-workers there are or which worker ran which episode.
+copy of the policy (its forward pass in numpy, see fleet_policy.numpy_forward). The trainer
+broadcasts the weights once per iteration, then hands out episodes one by one; every episode
+carries its own environment seed and its own sampling seed, so the trajectories (and hence
+training) do not depend on how many workers there are or which worker ran which episode.
 
 A trajectory stores, per control step, the AVs present (features, positions), the unclipped
 Gaussian sample of every controlled AV and the Gaussian it was drawn from (mean, log-variance:
@@ -21,13 +21,15 @@ from __future__ import annotations
 import multiprocessing as mp
 import time
 import traceback
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
 from .envs import EnvSpec
+from .trajectory import Trajectory
 
 
 @dataclass(frozen=True)
@@ -38,32 +40,6 @@ class Job:
     deterministic: bool = False
     edge_dropout: float = 0.0
     comm: str | None = None    # a --comm spec: receiver-side loss/range masks the attention edges
-
-
-@dataclass
-class Trajectory:
-    episode: int
-    seed: int
-    counts: np.ndarray          # int32 (T,): AVs present at each step
-    obs: np.ndarray             # float32 (S, D): all AV rows of all steps, S = counts.sum()
-    pos: np.ndarray             # float64 (S,)
-    actions: np.ndarray         # float32 (S,): unclipped samples (0 where not controlled)
-    means: np.ndarray           # float32 (S,): the policy's mean for each sample (0 where not controlled)
-    log_vars: np.ndarray        # float32 (S,): and its log-variance
-    controlled: np.ndarray      # bool (S,)
-    rewards: np.ndarray         # float64 (T,)
-    edges: np.ndarray | None    # bool (sum counts**2,): kept edges per step, row-major; None without dropout
-    terminated: bool            # ended by a collision: no bootstrap
-    final_obs: np.ndarray       # float32 (Nf, D): the state after the last step (for bootstrapping)
-    final_pos: np.ndarray       # float64 (Nf,)
-    metrics: dict[str, Any]
-    env_s: float = 0.0          # seconds in env.reset/step/observations
-    policy_s: float = 0.0       # seconds in the policy
-    worker: int = -1
-
-    @property
-    def steps(self) -> int:
-        return len(self.counts)
 
 
 def _stack(obs_map, dim: int) -> tuple[np.ndarray, np.ndarray, list]:
@@ -91,7 +67,7 @@ def torch_actor(net):
 
 def numpy_actor(net):
     """An actor with the numpy forward pass (rollouts: several times cheaper per step)."""
-    from av_agent_node.policy.numpy_forward import NumpyForward
+    from fleet_policy.numpy_forward import NumpyForward
 
     return NumpyForward(net)
 
@@ -103,7 +79,7 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
     rng = np.random.default_rng(job.sample_seed)
     comm = None
     if job.comm:
-        from av_agent_node.comms import parse_comm, training_mask
+        from fleet_control.comms import parse_comm, training_mask
 
         comm, links = parse_comm(job.comm), {}
     masked = job.edge_dropout > 0 or comm is not None
@@ -177,7 +153,7 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
 
 # -- worker processes ------------------------------------------------------------------------------
 def _build(config_dict, obs_dict):
-    from av_agent_node.policy import ObservationSpec, PolicyConfig, build_net
+    from fleet_policy import ObservationSpec, PolicyConfig, build_net
 
     net = build_net(PolicyConfig.from_dict(config_dict), ObservationSpec.from_dict(obs_dict))
     net.eval()
@@ -359,7 +335,7 @@ class RolloutPool:
             c.close()
         self._procs, self._conns = [], []
 
-    def __enter__(self) -> "RolloutPool":
+    def __enter__(self) -> RolloutPool:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -1,6 +1,6 @@
 """The value network's half of a PPO update, run beside the policy's half.
 
-The policy and the value function are separate networks (DESIGN §3-§4: no shared parameter), so
+The policy and the value function are separate networks (no shared parameter), so
 the gradient of the PPO objective L = L_pi + vf_coef * L_V splits: the policy's parameters only
 ever see dL_pi, the value's only vf_coef * dL_V, and Adam treats every parameter on its own. The
 value's epochs can therefore run in another process at the same time as the policy's, on the

@@ -1,4 +1,4 @@
-# An acceleration command from the controller of one slot, published on /av/<slot>/accel_cmd.
+# An acceleration command from the controller of one slot, published on /av/slot_<k>/accel_cmd.
 
 # Episode index within the run (0-based); steps restart at 0 each episode.
 uint32 episode
@@ -8,7 +8,8 @@ uint64 step
 string vehicle_id
 # Controller slot that produced the command.
 uint32 slot
-# Requested longitudinal acceleration (m/s^2); the bridge rejects non-finite values and clips to the action bounds.
+# Requested longitudinal acceleration (m/s^2); the bridge rejects a non-finite value or one outside the
+# action bounds [-1.5, 1.5] (counted as nonfinite / out_of_range) and never clips it.
 float64 accel
 # Content hash of the policy checkpoint that produced the command.
 string policy_hash

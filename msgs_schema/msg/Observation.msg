@@ -1,4 +1,4 @@
-# One AV's observation at one control step, published by the bridge on /av/<slot>/observation.
+# One AV's observation at one control step, published by the bridge on /av/slot_<k>/observation.
 
 # Episode index within the run (0-based); steps restart at 0 each episode.
 uint32 episode

@@ -1,0 +1,111 @@
+"""`avfleet agent`: controller nodes for one or more vehicle slots, in this process.
+
+    avfleet agent --slot 3 --pool 20            # one node (what `avfleet run` starts per slot)
+    avfleet agent --slot 0-19 --pool 20         # twenty nodes on one executor (threads mode)
+
+Runs until interrupted (Ctrl-C / SIGINT / SIGTERM), then shuts down cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from avfleet import fleet_options, processes
+from fleet_contract import rosenv
+
+
+def parse_slots(text: str) -> list[int]:
+    """'3' -> [3]; '0-3' -> [0, 1, 2, 3]; '1,4,6-7' -> [1, 4, 6, 7]."""
+    slots: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.partition("-")
+            slots.extend(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a slot list: {text!r} (e.g. 3, 0-19, 1,4,6-7)") from None
+    if not slots or min(slots) < 0 or len(set(slots)) != len(slots):
+        raise argparse.ArgumentTypeError(f"not a slot list: {text!r}")
+    return slots
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("agent", help="run controller node(s) for vehicle slot(s)")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--slot", type=parse_slots, required=True, metavar="SLOTS",
+                   help="slot, range or list of slots to control (e.g. 3, 0-19)")
+    fleet_options.add_fleet(p)
+    fleet_options.add_agent(p)
+    p.add_argument("--log-dir", help="ROS_LOG_DIR for this process")
+    p.add_argument("--stats", metavar="PATH", help="on exit, write the delivered-message counts as JSON")
+
+
+def load_for_node(path: str):
+    """The validated policy at ``path`` for this scenario's observation and action (CheckpointError)."""
+    from fleet_control.policy_loading import load_for_controller
+    from merge_scenario import ACCEL_BOUNDS, FEATURE_NAMES
+
+    return load_for_controller(path, FEATURE_NAMES, ACCEL_BOUNDS)
+
+
+def load_policy(path: str):
+    """Load and validate a checkpoint; a refusal becomes a one-line CommandError."""
+    from avfleet.commandline import CommandError
+    from fleet_policy import CheckpointError
+
+    try:
+        return load_for_node(path)
+    except (CheckpointError, OSError) as e:
+        raise CommandError(f"cannot use policy {path}: {e}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    import rclpy
+    import torch
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.experimental.events_executor import EventsExecutor
+
+    from av_agent_node.node import ControllerNode, spin
+    from avfleet.commandline import CommandError
+
+    processes.batch_scheduling()  # before rclpy starts its threads, so they inherit it
+    # Many controller processes share two cores: one intra-op thread each.
+    torch.set_num_threads(1)
+    fleet_options.apply_domain_id(args)
+    if max(args.slot) >= args.pool:
+        raise CommandError(f"slot {max(args.slot)} is outside a pool of {args.pool}")
+    comm = fleet_options.comm_config(args)
+    policy = load_policy(args.policy)
+
+    context = rosenv.init(log_dir=args.log_dir)
+    executor = EventsExecutor(context=context)
+    nodes, controllers = [], []
+    for slot in args.slot:
+        node = rclpy.create_node(f"av_controller_{slot}", context=context)
+        controllers.append(ControllerNode(node, executor, slot, args.pool, policy, comm, args.gather_timeout,
+                                          policy_path=args.policy, loader=load_for_node))
+        executor.add_node(node)
+        nodes.append(node)
+    nodes[0].get_logger().info(
+        f"controlling slot(s) {args.slot} with policy {policy.policy_hash}; comms: {comm.describe()}")
+    try:
+        spin(executor, controllers, context)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        for c in controllers:
+            c.release()
+        if args.stats:
+            from fleet_contract.report import write_json
+
+            write_json(args.stats, {str(c.slot): {"offered": c.link_totals.offered,
+                                                      "delivered": c.link_totals.delivered}
+                                    for c in controllers})
+        executor.shutdown()
+        for node in nodes + [c.listen.node for c in controllers]:
+            node.destroy_node()
+        context.try_shutdown()
+    return 0

@@ -1,0 +1,113 @@
+"""`avfleet bridge`: the SUMO bridge as a process of its own (started by `avfleet run`, or by hand).
+
+    avfleet bridge --scenario merge2 --pool 20 --episodes 1 --seed 0 --out runs/fleet
+
+Waits for the controllers of every slot to be discovered, runs the episodes, and writes
+``<out>/bridge.json`` with each episode's metrics and the fleet counters.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from avfleet import fleet_options, processes
+from fleet_contract import report, rosenv
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bridge", help="run the SUMO bridge node (the fleet's simulation side)")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    fleet_options.add_scenario(p)
+    fleet_options.add_fleet(p)
+    fleet_options.add_bridge(p)
+    p.add_argument("--ready-timeout", type=fleet_options.positive_float, default=60.0, metavar="S",
+                   help="longest wait for the controllers to be discovered (default 60 s)")
+    p.add_argument("--no-wait", action="store_true", help="start stepping without waiting for controllers")
+    p.add_argument("--out", default="runs/bridge", help="directory for bridge.json (default runs/bridge)")
+    p.add_argument("--progress", action="store_true",
+                   help="print machine-readable 'progress EPISODE STEP' lines on stdout (for the launcher)")
+    p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
+    p.add_argument("--sumo-output", metavar="DIR",
+                   help="write SUMO's summary, tripinfo and fcd outputs of each episode under DIR")
+
+
+def run(args: argparse.Namespace) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    # The C++ events executor: far less Python work per message than SingleThreadedExecutor.
+    from rclpy.experimental.events_executor import EventsExecutor
+
+    from avfleet.commandline import CommandError
+    from merge_scenario import MergeSimulation
+    from sumo_bridge_node.node import Bridge, BridgeOptions
+
+    processes.batch_scheduling()  # before rclpy starts its threads, so they inherit it
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fleet_options.apply_domain_id(args)
+    cfg = fleet_options.scenario_config(args)
+    try:
+        options = BridgeOptions(pool=args.pool, sync=args.sync, deadline_s=args.deadline,
+                                real_time_factor=args.real_time_factor,
+                                ready_timeout_s=args.ready_timeout, wait_for_agents=not args.no_wait)
+    except ValueError as e:
+        raise CommandError(str(e)) from None
+    sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
+
+    context = rosenv.init(log_dir=out / "ros_log")
+    node = rclpy.create_node("sumo_bridge", context=context)
+    executor = EventsExecutor(context=context)
+    executor.add_node(node)
+    sim = MergeSimulation(cfg, sumo_output=sumo_output)
+    bridge = Bridge(node, executor, sim, options)
+    episodes = []
+    results = {}
+    try:
+        ready_s = bridge.wait_for_fleet()
+        node.get_logger().info(f"fleet ready after {ready_s:.2f} s; running {args.episodes} episode(s)")
+        t0 = time.perf_counter()
+
+        def progress(episode):
+            return (lambda step: print(f"progress {episode} {step}", flush=True)) if args.progress else None
+
+        for e in range(args.episodes):
+            episodes.append(bridge.run_episode(e, args.seed + e, on_step=progress(e)))
+        results = {
+            "scenario": cfg.name,
+            "sync": options.sync,
+            "pool": options.pool,
+            "fleet_ready_s": ready_s,
+            "wall_s": time.perf_counter() - t0,
+            "episodes": episodes,
+            **bridge.fleet_counters(),
+            "swaps": bridge.swaps,
+            "step_timing": bridge.step_timing,
+        }
+    except (KeyboardInterrupt, ExternalShutdownException):
+        print("bridge: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        sim.close()
+        bridge.close()
+        executor.shutdown()
+        node.destroy_node()
+        context.try_shutdown()
+    report.write_json(out / "bridge.json", results)
+    if args.json:
+        report.write_json(args.json, results)
+    if not args.progress:
+        for ep in episodes:
+            print(f"episode {ep['episode']} (seed {ep['seed']}): outflow {ep['outflow_veh_per_hour']:.0f} veh/h, "
+                  f"system speed {ep['system_mean_speed']:.2f} m/s, backlog {ep['insertion_backlog']}, "
+                  f"mean speed {ep['mean_speed']:.2f} m/s, return {ep['return']:.1f}, "
+                  f"commands applied {ep['commands_applied']}, missing {ep['commands_missing']}")
+        print(f"bridge: results in {out / 'bridge.json'}")
+    return 0

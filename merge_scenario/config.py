@@ -1,0 +1,213 @@
+"""Scenario parameters: Flow's merge0/merge1/merge2 as data, plus validated user variants.
+
+A ``ScenarioConfig`` is a frozen dataclass so that it can be hashed (it keys the file cache),
+shipped to rollout subprocesses and written to JSON without surprises. Every field is checked in
+``__post_init__``; a bad value raises ``ScenarioError`` naming the field, so a typo in a sweep
+fails at construction, not 700 steps into an episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass, fields
+from typing import Any
+
+from .reward import REWARDS
+
+# Acceleration bounds of an AV action (m/s^2), Flow's max_accel = max_decel = 1.5.
+ACCEL_BOUNDS = (-1.5, 1.5)
+
+# Vehicle geometry shared by humans and AVs (docs/scenario.md). Kept as module constants, not fields:
+# the observation normalisation and the hand-checked tests depend on them.
+VEHICLE_LENGTH = 5.0
+MIN_GAP = 2.5
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario parameter. ``field`` names the offending field."""
+
+    def __init__(self, field_name: str, message: str):
+        super().__init__(f"{field_name}: {message}")
+        self.field = field_name
+
+
+def _number(name: str, value: Any, *, integer: bool = False) -> float:
+    # bool is an int subclass; True as a horizon is always a mistake.
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        kind = "an integer" if integer else "a number"
+        raise ScenarioError(name, f"must be {kind}, got {value!r}")
+    if integer and not (isinstance(value, int) or float(value).is_integer()):
+        raise ScenarioError(name, f"must be an integer, got {value!r}")
+    if not math.isfinite(value):
+        raise ScenarioError(name, f"must be finite, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """Everything that defines one merge scenario. Defaults are Flow's merge0."""
+
+    name: str = "merge0"
+
+    # --- traffic (veh/h) ---
+    highway_inflow: float = 2000.0   # humans + AVs entering at the start of inflow_highway
+    av_share: float = 0.1            # fraction of highway_inflow that is AVs
+    ramp_inflow: float = 100.0       # humans entering at the start of inflow_merge
+    num_rl: int = 5                  # AVs the padded MLP baseline controls (Flow's NUM_RL)
+    initial_vehicles: int = 5        # humans at speed 0 spread evenly over the network at t=0
+    depart_speed_highway: float = 10.0
+    depart_speed_ramp: float = 7.5
+
+    # --- network (m, m/s) ---
+    pre_merge_length: float = 500.0   # edge `left`
+    post_merge_length: float = 100.0  # edge `center`
+    merge_length: float = 100.0       # edge `bottom`
+    inflow_edge_length: float = 100.0  # edges `inflow_highway` and `inflow_merge`
+    speed_limit: float = 30.0
+
+    # --- time ---
+    horizon: int = 750        # control steps per episode
+    sim_step: float = 0.5     # SUMO step length (s)
+    sims_per_step: int = 2    # SUMO steps per control step
+
+    # --- control / reward ---
+    speed_mode: int = 9       # applied to every vehicle at departure (docs/scenario.md)
+    target_velocity: float = 20.0  # the reward's desired speed (m/s)
+    # The step reward (scenario.reward): "flow", the benchmark's and the paper's, counts the
+    # vehicles in the network; "demand" counts the vehicles waiting to enter too.
+    reward: str = "flow"
+
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", self.name):
+            raise ScenarioError("name", f"must be 1-64 letters, digits, '_', '.', '-', got {self.name!r}")
+        if self.reward not in REWARDS:
+            raise ScenarioError("reward", f"must be one of {', '.join(REWARDS)}, got {self.reward!r}")
+        for f in fields(self):
+            if f.name in ("name", "reward"):
+                continue
+            value = getattr(self, f.name)
+            integer = f.type in ("int", int)
+            _number(f.name, value, integer=integer)
+            if integer and not isinstance(value, int):
+                object.__setattr__(self, f.name, int(value))  # 5.0 -> 5, so hashes agree
+            elif not integer and isinstance(value, int):
+                object.__setattr__(self, f.name, float(value))
+
+        def need(name: str, ok: bool, what: str) -> None:
+            if not ok:
+                raise ScenarioError(name, f"{what}, got {getattr(self, name)!r}")
+
+        need("highway_inflow", 0 <= self.highway_inflow <= 10000, "must be in [0, 10000] veh/h")
+        need("av_share", 0 <= self.av_share <= 1, "must be in [0, 1]")
+        need("ramp_inflow", 0 <= self.ramp_inflow <= 10000, "must be in [0, 10000] veh/h")
+        need("num_rl", 0 <= self.num_rl <= 1000, "must be in [0, 1000]")
+        # The junction at `center` has radius 10 m; shorter approach edges make netconvert
+        # produce degenerate geometry.
+        for name in ("pre_merge_length", "post_merge_length", "merge_length", "inflow_edge_length"):
+            need(name, 20 <= getattr(self, name) <= 100000, "must be in [20, 100000] m")
+        need("speed_limit", 1 <= self.speed_limit <= 100, "must be in [1, 100] m/s")
+        need("depart_speed_highway", 0 <= self.depart_speed_highway <= self.speed_limit,
+             "must be in [0, speed_limit]")
+        need("depart_speed_ramp", 0 <= self.depart_speed_ramp <= self.speed_limit,
+             "must be in [0, speed_limit]")
+        need("horizon", 1 <= self.horizon <= 10**7, "must be a positive integer")
+        need("sim_step", 0.01 <= self.sim_step <= 10, "must be in [0.01, 10] s")
+        # SUMO rounds times to milliseconds; a step that is not a whole number of ms drifts.
+        need("sim_step", abs(self.sim_step * 1000 - round(self.sim_step * 1000)) < 1e-6,
+             "must be a whole number of milliseconds")
+        need("sims_per_step", 1 <= self.sims_per_step <= 1000, "must be in [1, 1000]")
+        need("speed_mode", 0 <= self.speed_mode <= 127, "must be a SUMO speed-mode bitset in [0, 127]")
+        need("target_velocity", 0 < self.target_velocity <= 100, "must be in (0, 100] m/s")
+        need("seed", 0 <= self.seed <= 2**31 - 1, "must be in [0, 2^31 - 1]")
+        # Initial vehicles are spread over the network; more than fit bumper to bumper is an error.
+        capacity = int(self.total_edge_length // (VEHICLE_LENGTH + MIN_GAP))
+        need("initial_vehicles", 0 <= self.initial_vehicles <= capacity,
+             f"must be in [0, {capacity}] (vehicles that fit on the network)")
+
+    # --- derived quantities ---
+    @property
+    def control_dt(self) -> float:
+        """Seconds of simulated time per control step."""
+        return self.sim_step * self.sims_per_step
+
+    @property
+    def episode_seconds(self) -> float:
+        return self.horizon * self.control_dt
+
+    @property
+    def av_inflow(self) -> float:
+        """AVs per hour on the highway (Flow: RL_PENETRATION * FLOW_RATE)."""
+        return self.highway_inflow * self.av_share
+
+    @property
+    def human_highway_inflow(self) -> float:
+        return self.highway_inflow * (1.0 - self.av_share)
+
+    @property
+    def total_edge_length(self) -> float:
+        """Sum of the five normal edges (internal lanes excluded)."""
+        return (2 * self.inflow_edge_length + self.pre_merge_length + self.merge_length
+                + self.post_merge_length)
+
+    def network_params(self) -> dict[str, float]:
+        """The fields the net file depends on (they key the netconvert cache)."""
+        return {k: getattr(self, k) for k in
+                ("pre_merge_length", "post_merge_length", "merge_length", "inflow_edge_length",
+                 "speed_limit")}
+
+    def traffic_params(self) -> dict[str, Any]:
+        """The fields the route/additional files depend on (with the network, the file cache key)."""
+        return {k: getattr(self, k) for k in
+                ("highway_inflow", "av_share", "ramp_inflow", "initial_vehicles",
+                 "depart_speed_highway", "depart_speed_ramp", "sim_step")}
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> ScenarioConfig:
+        """A validated copy with some fields changed; unknown fields raise ScenarioError."""
+        _check_known(changes)
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ScenarioConfig:
+        _check_known(data)
+        return cls(**data)
+
+
+_FIELDS = tuple(f.name for f in fields(ScenarioConfig))
+
+
+def _check_known(changes: dict[str, Any]) -> None:
+    for key in changes:
+        if key not in _FIELDS:
+            raise ScenarioError(key, f"unknown scenario field; known fields: {', '.join(_FIELDS)}")
+
+
+# Flow's benchmark definitions (flow/benchmarks/merge{0,1,2}.py): FLOW_RATE 2000 on the highway,
+# RL_PENETRATION 0.1 / 0.25 / 0.333, NUM_RL 5 / 13 / 17, 100 veh/h of humans on the ramp.
+SCENARIOS: dict[str, ScenarioConfig] = {
+    "merge0": ScenarioConfig(name="merge0", av_share=0.1, num_rl=5),
+    "merge1": ScenarioConfig(name="merge1", av_share=0.25, num_rl=13),
+    "merge2": ScenarioConfig(name="merge2", av_share=0.333, num_rl=17),
+}
+
+
+# The scenario every command runs unless told otherwise (the bundled default policy's).
+DEFAULT_SCENARIO = "merge2"
+
+
+def get_scenario(scenario: str | ScenarioConfig, /, **overrides: Any) -> ScenarioConfig:
+    """One of SCENARIOS (or a given config) with validated overrides, e.g. horizon=100, seed=3.
+    (``scenario`` is positional-only so that ``name=...`` can rename a variant.)"""
+    if isinstance(scenario, ScenarioConfig):
+        base = scenario
+    else:
+        if scenario not in SCENARIOS:
+            raise ScenarioError("scenario", f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
+        base = SCENARIOS[scenario]
+    return base.replace(**overrides)

@@ -1,0 +1,517 @@
+"""MergeSimulation: the one libsumo simulation of a process, stepped at the control rate.
+
+This is the only place where actions are applied, observations are read and the reward is
+computed; the trainer's rollout workers, the in-process evaluator, the PettingZoo wrapper and the
+ROS bridge node all drive this object, so a policy sees the same numbers everywhere.
+
+Flow's traps, and what this class does about them:
+
+* Vehicles that leave during a sub-step (-1001 leaks). Arrivals are read after *every* SUMO
+  sub-step; an AV that left is dropped from the AV set and from the pending actions at once, so
+  no later sub-step commands it and no observation is built for it. Observations are only ever
+  read, at the end of the step, from vehicles still in the network.
+* State not cleared on reset. Every per-episode container lives in ``_Episode``; ``reset``
+  builds a new one, so nothing (AV sets, caches, counters) survives from the last episode.
+* Vehicle ids repeat across resets ("rl_highway.0" exists in every episode). Nothing is keyed
+  by id across episodes (see above), and StepResult.episode / MergeSimulation.episode count
+  resets, so a consumer that keeps its own per-id state (the ROS bridge's slot pool) can tell
+  the two apart.
+* libsumo runs ONE simulation per process. A module-level owner guard refuses a second live
+  MergeSimulation with a clear error; parallel rollouts use one subprocess per simulation.
+
+Speed (the acceptance budget is 1.5x raw SUMO stepping): the per-step cost is four libsumo
+getters per AV (lane, position, leader, follower; 0.2-0.8 us each through libsumo's SWIG core)
+plus one getSpeed per vehicle, and plain-float arithmetic (numpy's per-call overhead is larger
+than the work for tens of values). Subscriptions were measured and were slower for this few
+vehicles (docs/scenario.md, scripts/bench_scenario.py --calls).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from types import SimpleNamespace
+from typing import NamedTuple
+
+import numpy as np
+
+from . import network, outputs
+from .config import ACCEL_BOUNDS, MIN_GAP, ScenarioConfig
+from .metrics import EpisodeMetrics, MetricsAccumulator
+from .observation import AVObservation, compute_features, feature_row
+from .reward import desired_velocity, headway_term, step_reward, system_speed_term
+
+_owner: MergeSimulation | None = None  # the live simulation of this process, if any
+
+
+# Hot-loop libsumo calls: attribute name -> (libsumo domain, function).
+_FAST = {
+    "ids": ("vehicle", "getIDList"), "speed": ("vehicle", "getSpeed"),
+    "lane": ("vehicle", "getLaneID"), "pos": ("vehicle", "getLanePosition"),
+    "leader": ("vehicle", "getLeader"), "follower": ("vehicle", "getFollower"),
+    "type_id": ("vehicle", "getTypeID"), "set_speed_mode": ("vehicle", "setSpeedMode"),
+    "set_lc_mode": ("vehicle", "setLaneChangeMode"), "slow_down": ("vehicle", "slowDown"),
+    "departed": ("simulation", "getDepartedIDList"), "arrived": ("simulation", "getArrivedIDList"),
+    "colliding": ("simulation", "getCollidingVehiclesNumber"),
+    "collisions": ("simulation", "getCollisions"), "time": ("simulation", "getTime"),
+    "pending": ("simulation", "getPendingVehicles"),
+}
+
+
+def _fast_calls(libsumo) -> SimpleNamespace:
+    """The libsumo functions of the hot loop, bound to libsumo's SWIG core functions.
+
+    libsumo.vehicle.getSpeed(v) is a Python staticmethod that only forwards to
+    libsumo._libsumo.vehicle_getSpeed(v); calling the core directly halves the cost of the
+    ~50-100 calls per step. getLeader's wrapper also turns ("", -1) into None; the core does not.
+    Falls back to the public methods if a future libsumo lays its core out differently."""
+    core = getattr(libsumo, "_libsumo", None)
+    out = {}
+    for attr, (domain, name) in _FAST.items():
+        fn = getattr(core, f"{domain}_{name}", None) if core is not None else None
+        if fn is None:
+            fn = getattr(getattr(libsumo, domain), name)
+            if name == "getLeader":
+                fn = lambda vid, dist, _f=fn: _f(vid, dist) or ("", -1.0)  # noqa: E731
+        out[attr] = fn
+    # simulationStep stays the public one: it also runs libsumo's step listeners.
+    out["step"] = libsumo.simulationStep
+    return SimpleNamespace(**out)
+
+
+def active_simulation() -> MergeSimulation | None:
+    """The open MergeSimulation of this process, if any (libsumo allows one)."""
+    return _owner if _owner is not None and not _owner.closed else None
+
+
+class SimulationStateError(RuntimeError):
+    """The simulation was used out of order (step before reset, step after done, two sims)."""
+
+
+class StepResult(NamedTuple):
+    """What one control step produced. Observations are read with MergeSimulation.observations().
+    (A NamedTuple because one is built per step and a frozen dataclass is several times slower.)"""
+
+    step_index: int            # control steps completed in this episode (1 after the first step)
+    time: float                # simulation time at the end of the step (s)
+    episode: int               # episode counter of this MergeSimulation (increments on reset)
+    reward: float              # shared by all AVs
+    c1: float                  # speed term of the scenario's reward (scenario.reward)
+    c2: float                  # AV headway penalty term
+    collided: bool
+    terminated: bool           # ended by a collision
+    truncated: bool            # ended by the horizon
+    done: bool
+    num_vehicles: int
+    waiting: int               # vehicles waiting to enter at the end of the step
+    num_avs: int               # AVs present at the end of the step
+    controlled: tuple[str, ...]       # AVs whose action was applied this step
+    idm_avs: tuple[str, ...]          # AVs present at the start of the step with no action
+    ignored_actions: tuple[str, ...]  # ids in `actions` that were not AVs on the road
+    departed_avs: tuple[str, ...]     # AVs that entered during this step
+    arrived_avs: tuple[str, ...]      # AVs that left during this step (no observation for them)
+    arrivals: int                     # all vehicles that left during this step
+    collisions: int                   # collision events during this step
+
+
+class _Snapshot:
+    """What was read at the end of a step: every vehicle's speed, and one row per AV."""
+
+    __slots__ = ("speeds", "rows", "features", "c2")
+
+    def __init__(self, speeds: list[float], rows: list[tuple], c2: float = 0.0):
+        self.speeds = speeds
+        self.c2 = c2  # the reward's headway term, summed while the AV rows were read
+        # (position, id, lane_id, speed, lead_id, lead_gap, lead_speed, follow_id, follow_gap,
+        #  follow_speed, feature_row), closest to the exit first.
+        self.rows = rows
+        self.features: np.ndarray | None = None
+
+
+class _Episode:
+    """All per-episode state; replaced wholesale on reset (Flow's stale-list trap)."""
+
+    def __init__(self, index: int, seed: int):
+        self.index = index
+        self.seed = seed
+        self.step_index = 0
+        self.time = 0.0
+        self.avs: set[str] = set()
+        # Vehicles in the network, in departure order, maintained from SUMO's departed/arrived
+        # lists after every sub-step. Cheaper than getIDList() (no new strings to hash each
+        # step); teleporting is off and collisions only warn, so nothing else removes vehicles
+        # (tests check this against getIDList()).
+        self.present: dict[str, None] = {}
+        self.done = False
+        self.terminated = False
+        self.truncated = False
+        self.metrics = MetricsAccumulator()
+        # Snapshot of the AVs at the end of the last step (sorted closest-to-exit first).
+        self.av_ids: list[str] = []
+        self.snapshot: _Snapshot | None = None
+        self.observations: dict[str, AVObservation] | None = None
+
+
+class MergeSimulation:
+    """The merge scenario on libsumo. See the module docstring for the guarantees.
+
+    ``sumo_output``: a folder under which every episode writes SUMO's summary, tripinfo and fcd
+    outputs and its scenario.json, in ``episode_<index>_seed_<seed>/`` (outputs.EPISODE_DIR);
+    ``reset(sumo_output=...)`` names one episode's folder instead.
+    ``cache_dir``: where the generated files live (default $AVFLEET_CACHE_DIR or ~/.cache/avfleet).
+    ``sumo_args``: extra SUMO options, e.g. more outputs. Options that make SUMO remove vehicles
+    other than at the exit (teleporting, ``--collision.action remove``) are not supported: the
+    vehicle set is kept from SUMO's departed/arrived lists."""
+
+    def __init__(self, cfg: ScenarioConfig, *, sumo_output: str | os.PathLike | None = None,
+                 cache_dir: str | os.PathLike | None = None, sumo_args: tuple[str, ...] = ()):
+        global _owner
+        if _owner is not None and not _owner.closed:
+            raise SimulationStateError(
+                "libsumo runs one simulation per process and another MergeSimulation is open; "
+                "close() it first, or run this one in a subprocess")
+        self.cfg = cfg
+        self.files = network.scenario_files(cfg, Path(cache_dir) if cache_dir else None)
+        self.net = network.network_info(str(self.files.net))
+        self.network_length = self.net.total_length
+        self.sumo_output = Path(sumo_output) if sumo_output else None
+        self.sumo_args = tuple(sumo_args)
+        self.closed = False
+        self._started = False
+        self._episode_counter = -1
+        self._ep: _Episode | None = None
+        self._exit_distance = dict(self.net.exit_distance)
+        _owner = self
+        import libsumo
+
+        self._ls = libsumo
+        self._V = libsumo.vehicle
+        self._S = libsumo.simulation
+        self._fast = _fast_calls(libsumo)
+        # lane id -> (edge id, lane index), so observations need no string parsing per step
+        self._lane_split = {lane: (lane.rpartition('_')[0], int(lane.rpartition('_')[2]))
+                            for lane in self.net.lane_length}
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def sumo_command(self, seed: int, sumo_output: Path | None = None) -> list[str]:
+        """The arguments SUMO is started with (after the binary name)."""
+        # Every vehicle carries a tripinfo device, so that metrics() can read the time loss and
+        # depart delay of the vehicles that have left, with or without tripinfo output. SUMO
+        # formats those totals (and its output files) with --precision decimals: one fixed
+        # value keeps the metrics the same whether or not outputs are written.
+        args = ["-c", str(self.files.sumocfg), "--seed", str(seed),
+                "--end", repr(self.cfg.episode_seconds), "--no-step-log", "true",
+                "--no-warnings", "true", "--device.tripinfo.probability", "1", "--precision", "6"]
+        if sumo_output is not None:
+            args += ["--summary-output", str(sumo_output / "summary.xml"),
+                     "--tripinfo-output", str(sumo_output / "tripinfo.xml"),
+                     "--tripinfo-output.write-unfinished", "true",
+                     "--tripinfo-output.write-undeparted", "true",
+                     "--fcd-output", str(sumo_output / "fcd.xml"),
+                     "--fcd-output.attributes", "id,type,speed,lane,pos"]
+        return args + list(self.sumo_args)
+
+    def reset(self, seed: int | None = None, *, sumo_output: str | os.PathLike | None = None) -> None:
+        """Start a fresh episode. ``seed`` None uses cfg.seed. ``sumo_output`` (a folder) makes SUMO
+        write summary.xml, tripinfo.xml and fcd.xml for this episode; they are complete once the
+        next reset() or close() has run."""
+        if self.closed:
+            raise SimulationStateError("this MergeSimulation is closed")
+        seed = self.cfg.seed if seed is None else int(seed)
+        if not 0 <= seed <= 2**31 - 1:
+            raise ValueError(f"seed must be in [0, 2^31 - 1], got {seed}")
+        if sumo_output:
+            out = Path(sumo_output)
+        elif self.sumo_output:
+            out = self.sumo_output / outputs.EPISODE_DIR.format(index=self._episode_counter + 1, seed=seed)
+        else:
+            out = None
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / outputs.SCENARIO_FILE).write_text(json.dumps(self.cfg.replace(seed=seed).to_dict(), indent=2) + "\n")
+        args = self.sumo_command(seed, out)
+        if self._started:
+            self._ls.load(args)
+        else:
+            if self._S.isLoaded():
+                raise SimulationStateError("a libsumo simulation not owned by MergeSimulation is running")
+            self._ls.start(["sumo"] + args)
+            self._started = True
+        self._episode_counter += 1
+        self._ep = _Episode(self._episode_counter, seed)
+        self._ep.snapshot = _Snapshot([], [])
+
+    def close(self) -> None:
+        """End the simulation (flushes SUMO's output files). Safe to call twice."""
+        global _owner
+        if self.closed:
+            return
+        if self._started:
+            self._ls.close()
+            self._started = False
+        self.closed = True
+        if _owner is self:
+            _owner = None
+
+    def __enter__(self) -> MergeSimulation:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ state
+
+    def _episode(self) -> _Episode:
+        if self._ep is None:
+            raise SimulationStateError("call reset() before using the simulation")
+        return self._ep
+
+    @property
+    def episode(self) -> int:
+        return self._episode().index
+
+    @property
+    def seed(self) -> int:
+        return self._episode().seed
+
+    @property
+    def step_index(self) -> int:
+        return self._episode().step_index
+
+    @property
+    def time(self) -> float:
+        return self._episode().time
+
+    @property
+    def done(self) -> bool:
+        return self._episode().done
+
+    @property
+    def av_ids(self) -> list[str]:
+        """AVs in the network now, closest to the exit first (ties broken by id)."""
+        return list(self._episode().av_ids)
+
+    @property
+    def vehicle_ids(self) -> list[str]:
+        """Every vehicle in the network now, in departure order."""
+        return list(self._episode().present)
+
+    # ------------------------------------------------------------------ stepping
+
+    def step(self, actions: Mapping[str, float] | None = None) -> StepResult:
+        """Advance one control step (cfg.sims_per_step SUMO steps).
+
+        ``actions`` maps AV ids to accelerations (m/s^2), clipped to ACCEL_BOUNDS and applied at
+        every sub-step as slowDown(id, max(v + a*dt, 0), 1e-3), as Flow does. AVs without an
+        action are driven by SUMO's IDM; ids that are not AVs on the road are ignored and listed
+        in StepResult.ignored_actions. A non-finite action is a bug upstream and raises."""
+        ep = self._episode()
+        if ep.done:
+            raise SimulationStateError("the episode is over; call reset()")
+        f = self._fast
+        cfg = self.cfg
+        lo, hi = ACCEL_BOUNDS
+        avs = ep.avs
+        present = ep.present
+        pending: dict[str, float] = {}
+        ignored: list[str] = []
+        if actions:
+            for vid, a in actions.items():
+                if vid not in avs:
+                    ignored.append(vid)
+                    continue
+                a = float(a)
+                if not math.isfinite(a):
+                    raise ValueError(f"non-finite action {a!r} for {vid}")
+                pending[vid] = lo if a < lo else hi if a > hi else a
+            idm_avs = tuple(v for v in ep.av_ids if v not in pending)
+        else:
+            idm_avs = tuple(ep.av_ids)
+        controlled = tuple(pending)
+
+        dt = cfg.sim_step
+        speed_mode = cfg.speed_mode
+        lc_mode = network.LANE_CHANGE_MODE
+        get_speed, slow_down = f.speed, f.slow_down
+        departed_avs: list[str] = []
+        arrived_avs: list[str] = []
+        arrivals = 0
+        collisions = 0
+        m = ep.metrics
+        # The speeds read at the end of the last step are the speeds now: the first sub-step
+        # needs no getSpeed calls.
+        known = {r[1]: r[3] for r in ep.snapshot.rows} if pending else None
+        for sub in range(cfg.sims_per_step):
+            for vid, a in pending.items():
+                v = (known[vid] if sub == 0 else get_speed(vid)) + a * dt
+                slow_down(vid, v if v > 0.0 else 0.0, 1e-3)
+            f.step()
+            departed = f.departed()
+            if departed:
+                m.departures += len(departed)
+                present.update(dict.fromkeys(departed))
+                for vid in departed:
+                    # Flow sets the speed mode of every vehicle as it departs (docs/scenario.md).
+                    f.set_speed_mode(vid, speed_mode)
+                    f.set_lc_mode(vid, lc_mode)
+                    if f.type_id(vid) == network.AV_TYPE:
+                        avs.add(vid)
+                        departed_avs.append(vid)
+                        m.av_departures += 1
+            arrived = f.arrived()
+            if arrived:
+                arrivals += len(arrived)
+                for vid in arrived:
+                    present.pop(vid, None)
+                    if vid in avs:
+                        avs.discard(vid)
+                        pending.pop(vid, None)  # never command a vehicle that has left
+                        arrived_avs.append(vid)
+            if f.colliding():
+                collisions += len(f.collisions()) or 1
+                break  # Flow stops sub-stepping on a crash
+        m.arrivals += arrivals
+        m.collisions += collisions
+        ep.step_index += 1
+        ep.time = f.time()
+        collided = collisions > 0
+
+        snap = self._read_snapshot(present, avs)
+        rows = snap.rows
+        ep.snapshot = snap
+        ep.av_ids = av_ids = [r[1] for r in rows]
+        ep.observations = None
+        speeds = snap.speeds
+        speed_sum = sum(speeds)
+        waiting = len(f.pending())
+        if cfg.reward == "flow":
+            c1 = desired_velocity(speeds, cfg.target_velocity)
+        else:
+            c1 = system_speed_term(speed_sum, len(speeds) + waiting, cfg.target_velocity)
+        c2 = snap.c2
+        reward = step_reward(c1, c2, collided)
+
+        ep.terminated = collided
+        ep.truncated = ep.step_index >= cfg.horizon and not collided
+        ep.done = done = collided or ep.truncated
+        m.record_step(speed_sum, len(speeds), waiting, len(av_ids), len(controlled), len(idm_avs), reward)
+        return StepResult(ep.step_index, ep.time, ep.index, reward, c1, c2, collided, collided,
+                          ep.truncated, done, len(speeds), waiting, len(av_ids), controlled, idm_avs,
+                          tuple(ignored), tuple(departed_avs), tuple(arrived_avs), arrivals,
+                          collisions)
+
+    def _read_snapshot(self, present: dict[str, None], avs: set[str]) -> _Snapshot:
+        """Read everything the reward and the observations need, once, at the end of a step."""
+        f = self._fast
+        get_lane, get_pos, get_leader, get_follower = f.lane, f.pos, f.leader, f.follower
+        L = self.network_length
+        speeds = list(map(f.speed, present))
+        speed_of = dict(zip(present, speeds))  # leader/follower/AV speeds without more calls
+        exit_distance = self._exit_distance
+        rows = []
+        c2 = 0.0
+        for vid in avs:
+            lane = get_lane(vid)
+            v = speed_of[vid]
+            # Raw getLeader: ("", -1) or (id, gap from our front bumper + minGap to its back).
+            lead_id, gap = get_leader(vid, L)
+            if lead_id:
+                lead_gap, lead_speed = gap + MIN_GAP, speed_of[lead_id]
+            else:
+                lead_id = lead_gap = lead_speed = None
+            # getFollower: ("", -1) or (id, gap from its front bumper + minGap to our back).
+            follow_id, gap = get_follower(vid, L)
+            if follow_id:
+                follow_gap, follow_speed = gap + MIN_GAP, speed_of[follow_id]
+            else:
+                follow_id = follow_gap = follow_speed = None
+            c2 += headway_term(v, lead_gap)
+            rows.append((exit_distance[lane] - get_pos(vid), vid, lane, v, lead_id, lead_gap,
+                         lead_speed, follow_id, follow_gap, follow_speed,
+                         feature_row(v, lead_speed, lead_gap, follow_speed, follow_gap, L)))
+        # Closest to the exit first; ties by id, so the order does not depend on set order.
+        rows.sort()  # by position; ties by id (ids are unique, so later fields never compare)
+        return _Snapshot(speeds, rows, c2)
+
+    # ------------------------------------------------------------------ observations
+
+    def features(self) -> np.ndarray:
+        """(N, 5) float32 features of the AVs in av_ids order (the policy's input)."""
+        snap = self._episode().snapshot
+        if snap.features is None:
+            snap.features = compute_features([r[10] for r in snap.rows])
+        return snap.features
+
+    def observations(self) -> dict[str, AVObservation]:
+        """AV id -> AVObservation at the end of the last step, in av_ids order. Computed once per
+        step; only vehicles in the network now appear (an AV that left mid-step is in
+        StepResult.arrived_avs instead)."""
+        ep = self._episode()
+        if ep.observations is None:
+            feats = self.features()
+            lane_split = self._lane_split
+            obs = {}
+            for i, (position, vid, lane_id, v, lead_id, lead_gap, _, follow_id, follow_gap, _,
+                    _) in enumerate(ep.snapshot.rows):
+                edge, index = lane_split[lane_id]
+                obs[vid] = AVObservation(vid, feats[i], position, v, edge, index, lane_id,
+                                         lead_id, lead_gap, follow_id, follow_gap)
+            ep.observations = obs
+        return ep.observations
+
+    # ------------------------------------------------------------------ metrics
+
+    def metrics(self) -> EpisodeMetrics:
+        """Metrics of the current episode so far (final once done)."""
+        ep = self._episode()
+        return ep.metrics.finish(self.cfg.name, ep.seed, self.cfg.control_dt, self._total_delay(),
+                                 ep.terminated, ep.truncated)
+
+    def _total_delay(self) -> float:
+        """SUMO's timeLoss + departDelay summed over every scheduled vehicle: those that left
+        (the tripinfo devices' totals), those in the network and those still waiting to enter
+        (whose depart delay is the time they have waited so far), as tripinfo output would
+        write them with unfinished and undeparted trips."""
+        S, V = self._S, self._V
+        arrived = int(S.getParameter("", "device.tripinfo.count"))
+        total = 0.0
+        if arrived:
+            total += arrived * float(S.getParameter("", "device.tripinfo.timeLoss"))
+            total += float(S.getParameter("", "device.tripinfo.totalDepartDelay"))
+        for vid in self._episode().present:
+            total += V.getTimeLoss(vid) + V.getDepartDelay(vid)
+        for vid in S.getPendingVehicles():
+            total += V.getDepartDelay(vid)
+        return total
+
+    def run_episode(self, policy=None, seed: int | None = None, *,
+                    sumo_output: str | os.PathLike | None = None, progress=None) -> EpisodeMetrics:
+        """Reset and run to the end. ``policy(sim) -> actions dict`` (None: IDM for every AV)."""
+        self.reset(seed, sumo_output=sumo_output)
+        while not self._episode().done:
+            self.step(policy(self) if policy is not None else None)
+            if progress is not None:
+                progress.update(1)
+        return self.metrics()
+
+
+def run_idm(cfg: ScenarioConfig, seeds, *, sumo_output: str | os.PathLike | None = None,
+            progress=None) -> list[dict]:
+    """The IDM baseline (every AV driven by SUMO's car-following model): one episode per seed,
+    each episode's metrics as a dict with its ``wall_s``. Opens and closes this process's one
+    simulation."""
+    import time
+
+    episodes = []
+    with MergeSimulation(cfg, sumo_output=sumo_output) as sim:
+        for seed in seeds:
+            t = time.perf_counter()
+            m = sim.run_episode(None, seed, progress=progress)
+            episodes.append(m.to_dict() | {"wall_s": time.perf_counter() - t})
+            if progress is not None:
+                progress.update(cfg.horizon - m.steps)  # an episode cut short by a collision
+    return episodes

@@ -1,0 +1,106 @@
+"""PPOConfig: every setting of a training run, in one dataclass that is also `avfleet train`'s
+command line (avfleet.commandline.add_config_options generates the options from these fields).
+No torch here, so that building the CLI stays fast."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from fleet_control.comms import CommError, check_trainable, parse_comm
+from merge_scenario.config import DEFAULT_SCENARIO
+from merge_scenario.reward import REWARDS
+
+
+def setting(default: Any = None, help: str = "", **cli: Any) -> Any:
+    """A PPOConfig field: its default, the help text of its `avfleet train` option, and any other
+    argparse keywords (choices, metavar, required); ``cli=False`` keeps it off the command line."""
+    kw = {"default_factory": default} if callable(default) else {"default": default}
+    return field(**kw, metadata={"help": help, **cli})
+
+
+class ConfigError(ValueError):
+    """An invalid PPOConfig value; ``field`` names it."""
+
+    def __init__(self, field_name: str, message: str):
+        super().__init__(f"{field_name}: {message}")
+        self.field = field_name
+        self.message = message
+
+
+@dataclass
+class PPOConfig:
+    """One training run: every setting, its default and its `avfleet train --option` (the CLI is
+    generated from these fields). Flow's / the paper's PPO settings are the defaults."""
+
+    scenario: str = setting(DEFAULT_SCENARIO, "merge0, merge1, merge2 (or 'toy': a tiny numpy task)")
+    arch: str = setting("attention", "the policy network", choices=("attention", "mlp"))
+    timesteps: int = setting(5_000_000, "control steps to train for (e.g. 5000000)", required=True)
+    seed: int = setting(0, "initial weights, traffic and sampling seeds")
+    out: str = setting("runs/train", "run folder: logs, checkpoints, final policy", required=True, metavar="DIR")
+    workers: int = setting(2, "rollout processes (0: in this process)")
+    max_rel_pos: int = setting(3, "relative-position edge classes 2K+1", metavar="K")
+    edge_dropout: float = setting(0.0, "per step, delete each edge i!=j with probability P", metavar="P")
+    comm: str | None = setting(None, "train under a communication model, e.g. 'model=gilbert-elliott,p_gb=0.05,"
+                               "p_bg=0.25' or 'loss=0.5,range_m=200' (docs/comms.md)", metavar="SPEC")
+    reward: str = setting("demand", "the step reward: 'demand' counts every vehicle of the demand, those waiting "
+                          "to enter at 0 m/s; 'flow' is Flow's and the paper's (docs/training.md, 'Rewards')",
+                          choices=REWARDS)
+    episodes_per_iter: int = setting(20, "episodes per PPO iteration")
+    gamma: float = setting(0.99, "discount")
+    gae_lambda: float = setting(0.97, "GAE lambda")
+    lr: float = setting(5e-4, "Adam learning rate")
+    update_epochs: int = setting(10, "SGD epochs per iteration")
+    minibatch_steps: int = setting(128, "steps per SGD minibatch")
+    clip_coef: float = setting(0.3, "PPO's ratio clip")
+    kl_coef_init: float = setting(0.2, "initial coefficient of the adaptive KL penalty")
+    kl_target: float = setting(0.02, "KL the adaptive penalty aims at")
+    vf_coef: float = setting(1.0, "value loss coefficient")
+    vf_clip: float | None = setting(None, "clip of the value update (RLlib's 10.0 was in return units; the value "
+                                    "here is normalised)")
+    ent_coef: float = setting(0.0, "entropy bonus coefficient")
+    max_grad_norm: float | None = setting(None, "clip the policy gradient's norm")
+    norm_adv: bool = setting(True, "normalise advantages per minibatch")
+    value_stats_rate: float = setting(0.1, "PopArt: rate of the running return mean/std the value predicts in")
+    checkpoint_every: int = setting(10, "write a policy checkpoint every ITERS iterations (the state is saved "
+                                    "every one)", metavar="ITERS")
+    env_overrides: dict[str, Any] = setting(dict, cli=False)  # scenario fields (--set, --horizon)
+    progress: bool = setting(True, "progress bar")
+    resume: bool = setting(False, "continue the run in --out from its last finished iteration")
+    threads: int = setting(1, "torch threads for the policy's half of the PPO update (the value's half runs "
+                           "beside it in rollout worker 0, so on 2 cores 1 is fastest)")
+    compile: bool | None = setting(None, "torch.compile the PPO loss (default: on for SUMO scenarios; needs a C++ "
+                                   "compiler, falls back to eager)")
+
+    # fields that must match when resuming (the rest may change: timesteps, workers, logging)
+    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "episodes_per_iter",
+                   "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef", "kl_coef_init",
+                   "kl_target", "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate",
+                   "env_overrides")
+
+    def __post_init__(self) -> None:
+        def need(name: str, ok: bool, what: str) -> None:
+            if not ok:
+                raise ConfigError(name, f"{what}, got {getattr(self, name)!r}")
+
+        need("arch", self.arch in ("attention", "mlp"), "must be attention or mlp")
+        need("reward", self.reward in REWARDS, f"must be one of {', '.join(REWARDS)}")
+        need("timesteps", self.timesteps > 0, "must be > 0")
+        need("edge_dropout", 0.0 <= self.edge_dropout < 1.0, "must be in [0, 1)")
+        need("threads", self.threads >= 1, "must be >= 1")
+        need("workers", self.workers >= 0, "must be >= 0")
+        need("max_rel_pos", self.max_rel_pos >= 0, "must be >= 0")
+        for name in ("episodes_per_iter", "checkpoint_every", "minibatch_steps", "update_epochs"):
+            need(name, getattr(self, name) >= 1, "must be >= 1")
+        if self.comm:
+            need("comm", not self.edge_dropout, "and edge_dropout both mask edges: give one of them")
+            try:
+                check_trainable(parse_comm(self.comm))
+            except CommError as e:
+                raise ConfigError("comm", str(e)) from None
+        if self.compile is None:
+            self.compile = self.scenario != "toy"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}

@@ -92,97 +92,116 @@ def _print_summary(res: dict, out: Path) -> None:
     print(f"results and logs in {out}")
 
 
-def run(args: argparse.Namespace) -> int:
+class Fleet:
+    """The children of one `avfleet run`: the bridge process and the controller processes, and
+    their log files; ``stop`` ends every one of them by its PID."""
+
+    def __init__(self):
+        self.bridge: subprocess.Popen | None = None
+        self.agents: dict[str, processes.ForkedChild] = {}
+        self.logs: list = []
+
+    def stop(self) -> None:
+        for proc in ([self.bridge] if self.bridge else []) + list(self.agents.values()):
+            processes.stop(proc)
+        for log in self.logs:
+            log.close()
+        rosenv.clean_shm()
+
+
+def start_fleet(args: argparse.Namespace, out: Path, sumo_output: Path | None, fleet: Fleet) -> None:
+    """Start the bridge, then one controller process per slot (or one for all, in threads mode),
+    each given the launcher's options that its own command declares; their PIDs go to pids.json."""
+    env = dict(os.environ)
+    mine = ("out", "json", "sumo_output")  # the launcher's own outputs stay the launcher's
+    agent_args = fleet_options.forward(args, agent_cmd.add_arguments, exclude=mine + ("slot", "stats"))
+    groups = ([str(s) for s in range(args.pool)] if args.mode == "processes" else [f"0-{args.pool - 1}"])
+    # The bridge first: its start-up (SUMO) overlaps the fork server's imports (torch).
+    bridge_log = open(out / "bridge.log", "w")
+    fleet.logs.append(bridge_log)
+    fleet.bridge = processes.start_python(
+        "avfleet.cli",
+        ["bridge", *fleet_options.forward(args, bridge_cmd.add_arguments, exclude=mine),
+         "--out", str(out / "bridge"), "--progress", *(["--sumo-output", str(sumo_output)] if sumo_output else [])],
+        env=env, stdout=subprocess.PIPE, stderr=bridge_log)
+    server = processes.CliForkServer()
+    for slots in groups:
+        fleet.agents[slots] = server.start(["agent", "--slot", slots, *agent_args,
+                                            "--stats", str(out / f"agent_{slots}_links.json")],
+                                           out / f"agent_{slots}.log")
+    report.write_json(out / "pids.json", {"agents": {k: p.pid for k, p in fleet.agents.items()},
+                                          "bridge": fleet.bridge.pid})
+
+
+def follow(fleet: Fleet, total_steps: int, horizon: int, episodes: int, out: Path, t_launch: float):
+    """Show the bridge's progress until it closes its output, and say at once when a controller
+    dies. Returns (seconds from launch to the first step, the slots whose controller died)."""
     from tqdm import tqdm
+
+    dead: set[str] = set()
+    first_step_s = None
+    shown_episode = None
+    bridge = fleet.bridge
+    with tqdm(total=total_steps, unit="step", desc="starting fleet", file=sys.stderr, dynamic_ncols=True,
+              mininterval=0.5) as bar:
+        buf = b""
+        while True:
+            ready, _, _ = select.select([bridge.stdout], [], [], 0.5)
+            if ready:
+                chunk = os.read(bridge.stdout.fileno(), 65536)
+                if not chunk:
+                    break
+                buf += chunk
+                *lines, buf = buf.split(b"\n")
+                for line in lines:
+                    parts = line.split()
+                    if parts[:1] == [b"progress"]:
+                        episode, step = int(parts[1]), int(parts[2])
+                        if first_step_s is None:
+                            first_step_s = time.perf_counter() - t_launch
+                            bar.reset(total=total_steps)  # rate from the first step
+                        if episode != shown_episode:
+                            shown_episode = episode
+                            bar.set_description(f"episode {episode + 1}/{episodes}", refresh=False)
+                        bar.update(episode * horizon + step + 1 - bar.n)
+            for slots, proc in fleet.agents.items():
+                if proc.poll() is not None and slots not in dead:
+                    dead.add(slots)
+                    tqdm.write(f"avfleet run: controller {slots} exited with code {proc.returncode}; "
+                               f"its vehicles fall back to IDM (log: {out / f'agent_{slots}.log'})", file=sys.stderr)
+    return first_step_s, dead
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
 
     cfg = fleet_options.scenario_config(args)
     policy = agent_cmd.load_policy(args.policy)  # refuse a bad checkpoint before starting anything
+    comm = fleet_options.comm_config(args)
     out = Path(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
     fleet_options.apply_domain_id(args)
     os.environ["ROS_LOG_DIR"] = str(out / "ros_log")
     rosenv.prepare()
-    env = dict(os.environ)
 
-    comm = fleet_options.comm_config(args)
-    # The children get the launcher's options that their own commands declare (the launcher's
-    # own outputs stay the launcher's).
-    mine = ("out", "json", "sumo_output")
-    agent_args = fleet_options.forward(args, agent_cmd.add_arguments, exclude=mine + ("slot", "stats"))
-    groups = ([str(s) for s in range(args.pool)] if args.mode == "processes" else [f"0-{args.pool - 1}"])
-    agents: dict[str, processes.ForkedChild] = {}
-    bridge = None
-    logs = []
+    fleet = Fleet()
     t_launch = time.perf_counter()
     try:
-        # The bridge first: its start-up (SUMO) overlaps the fork server's imports (torch).
-        bridge_log = open(out / "bridge.log", "w")
-        logs.append(bridge_log)
-        bridge = processes.start_python(
-            "avfleet.cli",
-            ["bridge", *fleet_options.forward(args, bridge_cmd.add_arguments, exclude=mine),
-             "--out", str(out / "bridge"), "--progress",
-             *(["--sumo-output", str(sumo_output)] if sumo_output else [])],
-            env=env, stdout=subprocess.PIPE, stderr=bridge_log)
-        server = processes.CliForkServer()
-        for slots in groups:
-            agents[slots] = server.start(["agent", "--slot", slots, *agent_args,
-                                          "--stats", str(out / f"agent_{slots}_links.json")],
-                                         out / f"agent_{slots}.log")
-        report.write_json(out / "pids.json", {"agents": {k: p.pid for k, p in agents.items()},
-                                              "bridge": bridge.pid})
-
-        dead_agents: set[str] = set()
-        first_step_s = None
-        shown_episode = None
-        with tqdm(total=cfg.horizon * args.episodes, unit="step", desc="starting fleet",
-                  file=sys.stderr, dynamic_ncols=True, mininterval=0.5) as bar:
-            buf = b""
-            while True:
-                ready, _, _ = select.select([bridge.stdout], [], [], 0.5)
-                if ready:
-                    chunk = os.read(bridge.stdout.fileno(), 65536)
-                    if not chunk:
-                        break
-                    buf += chunk
-                    *lines, buf = buf.split(b"\n")
-                    for line in lines:
-                        parts = line.split()
-                        if parts[:1] == [b"progress"]:
-                            episode, step = int(parts[1]), int(parts[2])
-                            if first_step_s is None:
-                                first_step_s = time.perf_counter() - t_launch
-                                bar.reset(total=cfg.horizon * args.episodes)  # rate from the first step
-                            if episode != shown_episode:
-                                shown_episode = episode
-                                bar.set_description(f"episode {episode + 1}/{args.episodes}", refresh=False)
-                            bar.update(episode * cfg.horizon + step + 1 - bar.n)
-                for slots, proc in agents.items():
-                    if proc.poll() is not None and slots not in dead_agents:
-                        dead_agents.add(slots)
-                        tqdm.write(f"avfleet run: controller {slots} exited with code {proc.returncode}; "
-                                   f"its vehicles fall back to IDM (log: {out / f'agent_{slots}.log'})",
-                                   file=sys.stderr)
-        code = bridge.wait()
+        start_fleet(args, out, sumo_output, fleet)
+        first_step_s, dead = follow(fleet, cfg.horizon * args.episodes, cfg.horizon, args.episodes, out, t_launch)
+        code = fleet.bridge.wait()
         if code != 0:
-            print(f"avfleet run: the bridge failed with exit code {code}; see {out / 'bridge.log'}",
-                  file=sys.stderr)
+            print(f"avfleet run: the bridge failed with exit code {code}; see {out / 'bridge.log'}", file=sys.stderr)
             return 1
     except KeyboardInterrupt:
         print("avfleet run: interrupted; stopping the fleet", file=sys.stderr)
         return 130
     finally:
-        for proc in ([bridge] if bridge else []) + list(agents.values()):
-            processes.stop(proc)
-        for log in logs:
-            log.close()
-        rosenv.clean_shm()
-
-    import json
+        fleet.stop()
 
     res = _summary(args, cfg, policy.policy_hash, json.loads((out / "bridge" / "bridge.json").read_text()))
-    res["controllers_failed"] = sorted(dead_agents)
+    res["controllers_failed"] = sorted(dead)
     res["comm"] = comm.describe()
     res["delivered_ratio"] = _delivered_ratio(out)
     res["fleet_ready_s"] = first_step_s  # from launch to the first step, as a user waits

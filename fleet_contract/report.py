@@ -110,7 +110,7 @@ def ratio_line(result: dict, idm: dict) -> str:
 
 def ci_line(result: dict) -> str:
     """'mean ± 95% CI over episodes: ...' for a result of ``episodes_result``."""
-    def ci(k):
+    def ci(k: str) -> str:
         half = result["ci95"][k]
         return f"{result[k]:.3f}" if math.isnan(half) else f"{result[k]:.3f} ± {half:.3f}"
 

@@ -13,8 +13,13 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rclpy.context import Context
 
 PROFILE_PATH = Path(__file__).with_name("fastdds_loopback.xml")
 RMW = "rmw_fastrtps_cpp"
@@ -37,7 +42,7 @@ class RosSettings:
     notes: tuple[str, ...] = ()
 
 
-def default_log_dir(environ=os.environ) -> Path:
+def default_log_dir(environ: Mapping[str, str] = os.environ) -> Path:
     state = environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
     return Path(state) / "avfleet" / "ros_log"
 
@@ -152,7 +157,7 @@ def clean_shm(shm_dir: str = "/dev/shm") -> None:
                 path.unlink(missing_ok=True)
 
 
-def init(args: list[str] | None = None, **prepare_kwargs):
+def init(args: list[str] | None = None, **prepare_kwargs) -> Context:
     """Prepare the environment, then ``rclpy.init``; returns the rclpy Context."""
     prepare(**prepare_kwargs)
     import rclpy

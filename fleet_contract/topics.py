@@ -5,6 +5,11 @@ Documented for users in msgs_schema/README.md ("Topics and QoS").
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rclpy.qos import QoSProfile
+
 ROSTER = "/fleet/roster"
 CLOCK = "/clock"
 LOAD_POLICY = "/fleet/load_policy"
@@ -25,14 +30,14 @@ def controller_load_policy(slot: int) -> str:
     return f"/av/slot_{slot}/load_policy"
 
 
-def reliable():
+def reliable() -> QoSProfile:
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=DEPTH,
                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
-def clock():
+def clock() -> QoSProfile:
     """What rclpy's TimeSource subscribes with (use_sim_time): best effort, depth 1."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,7 +33,7 @@ class CommError(ValueError):
     """An invalid communication setting."""
 
 
-def _prob(name: str, v) -> None:
+def _prob(name: str, v: object) -> None:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
         raise CommError(f"{name} must be a probability in [0, 1], got {v!r}")
 
@@ -190,7 +191,7 @@ class Receiver:
     _inflight: dict[str, list[_Copy]] = field(default_factory=dict)  # delivered, not yet arrived
     _latest: dict[str, _Copy] = field(default_factory=dict)          # newest arrived copy
 
-    def offer(self, sender: str, step: int, item, distance_m: float) -> None:
+    def offer(self, sender: str, step: int, item: object, distance_m: float) -> None:
         """A neighbour's message sent at ``step``; ``distance_m`` between the two vehicles then."""
         link = self._links.get(sender)
         if link is None:
@@ -260,8 +261,8 @@ def parse_comm(spec: str | None, **overrides) -> CommConfig:
     return CommConfig(**values)
 
 
-def training_mask(config: CommConfig, links: dict, ids: list[str], positions, step: int,
-                  episode: int) -> np.ndarray:
+def training_mask(config: CommConfig, links: dict, ids: list[str], positions: np.ndarray | Sequence[float],
+                  step: int, episode: int) -> np.ndarray:
     """The (N, N) kept-edge mask of one step, as the trainer's batched forward needs it.
 
     ``keep[i, j]``: receiver i hears sender j this step, from the same per-link streams a

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
 from fleet_control.comms import CommConfig, Receiver
+
+if TYPE_CHECKING:
+    from fleet_policy.policy import Policy
 
 
 @dataclass(frozen=True)
@@ -34,7 +37,7 @@ class Decision(NamedTuple):
 class VehicleController:
     """The controller state of one vehicle for one episode: its links and its policy."""
 
-    def __init__(self, policy, comm: CommConfig, vehicle_id: str, episode: int):
+    def __init__(self, policy: Policy, comm: CommConfig, vehicle_id: str, episode: int):
         self.policy = policy
         self.vehicle_id = vehicle_id
         self.receiver = Receiver(comm, vehicle_id, episode)

@@ -10,6 +10,7 @@ bit for bit; here it costs no messages, so loss sweeps run fast.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,8 +18,12 @@ from fleet_control.comms import CommConfig, LinkStats
 from fleet_control.controller import Heard, VehicleController
 from fleet_control.slots import SlotPool
 
+if TYPE_CHECKING:
+    from fleet_policy.policy import Policy
+    from merge_scenario.simulation import MergeSimulation
 
-def run_episode(sim, policy, *, pool: int, comm: CommConfig, seed: int, episode: int = 0,
+
+def run_episode(sim: MergeSimulation, policy: Policy, *, pool: int, comm: CommConfig, seed: int, episode: int = 0,
                 on_step: Callable[[int], None] | None = None) -> dict:
     """Run one episode; returns the scenario's metrics plus the fleet's command counters."""
     sim.reset(seed)

@@ -7,10 +7,11 @@ with the same message wherever it comes from.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import numpy as np
 
-from fleet_policy import ActionSpec, CheckpointError, load_checkpoint
+from fleet_policy import ActionSpec, CheckpointError, Policy, load_checkpoint
 
 # A fixed probe context: the AV itself plus three neighbours ahead and behind, in the feature
 # ranges the merge produces (speeds/30, gaps/L in [0, 1]).
@@ -21,7 +22,7 @@ _PROBE_FEATURES = np.array([[0.4, 0.0, 0.05, 0.0, 0.05],
 _PROBE_POSITIONS = np.array([400.0, 380.0, 450.0, 900.0])
 
 
-def load_for_controller(path: str, feature_names, accel_bounds: tuple[float, float]):
+def load_for_controller(path: str, feature_names: Iterable[str], accel_bounds: tuple[float, float]) -> Policy:
     """The validated Policy at ``path``; CheckpointError says why when it may not drive."""
     policy = load_checkpoint(path, expected_spec=list(feature_names),
                              expected_action=ActionSpec(*accel_bounds))

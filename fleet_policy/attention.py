@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .base import ActorCritic, PolicyOutput
+from .base import ActorCritic, Graph, PolicyOutput
 from .config import ObservationSpec, PolicyConfig
 from .distributions import LOG_VAR_MAX, LOG_VAR_MIN
 from .edge_classes import context_mask, rank_offsets
@@ -87,7 +87,7 @@ class AttentionTrunk(nn.Module):
         self.fc = nn.Linear(width, config.hidden)
         self.norm2 = nn.LayerNorm(config.hidden)
 
-    def forward(self, x_q, x_kv, classes, mask) -> torch.Tensor:
+    def forward(self, x_q: torch.Tensor, x_kv: torch.Tensor, classes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         z = self.norm1(F.relu(self.attn(x_q, x_kv, classes, mask)))
         return self.norm2(F.relu(self.fc(z)))
 
@@ -108,7 +108,8 @@ class AttentionActorCritic(ActorCritic):
         nn.init.orthogonal_(self.vf_head.weight, gain=1.0)
         nn.init.zeros_(self.vf_head.bias)
 
-    def graph(self, positions, agent_mask, edge_mask=None):
+    def graph(self, positions: torch.Tensor, agent_mask: torch.Tensor,
+              edge_mask: torch.Tensor | None = None) -> Graph:
         """The attention graph of a batch: edge classes and context mask, each (B, N, N).
 
         It depends only on positions and masks, not on the weights, so a trainer can compute it
@@ -126,14 +127,15 @@ class AttentionActorCritic(ActorCritic):
         log_var = torch.where(controlled, out[..., 1].clamp(LOG_VAR_MIN, LOG_VAR_MAX), zero)
         return PolicyOutput(mean, log_var, controlled)
 
-    def forward(self, obs, positions, agent_mask=None, edge_mask=None, graph=None) -> PolicyOutput:
+    def forward(self, obs: torch.Tensor, positions: torch.Tensor, agent_mask: torch.Tensor | None = None,
+                edge_mask: torch.Tensor | None = None, graph: Graph | None = None) -> PolicyOutput:
         self.check_inputs(obs, positions)
         agent_mask = self.default_mask(obs, agent_mask)
         classes, ctx = self.graph(positions, agent_mask, edge_mask) if graph is None else graph
         x = self.normalise(obs)
         return self._head(self.pi(x, x, classes, ctx), agent_mask)
 
-    def forward_one(self, obs, positions) -> PolicyOutput:
+    def forward_one(self, obs: torch.Tensor, positions: torch.Tensor) -> PolicyOutput:
         """Only the query's row of the attention is computed (what one vehicle's node does)."""
         obs, positions = obs[None], positions[None]
         self.check_inputs(obs, positions)
@@ -147,7 +149,8 @@ class AttentionActorCritic(ActorCritic):
     def value_head(self) -> nn.Linear:
         return self.vf_head
 
-    def value(self, obs, positions, agent_mask=None, graph=None, normalised=False) -> torch.Tensor:
+    def value(self, obs: torch.Tensor, positions: torch.Tensor, agent_mask: torch.Tensor | None = None,
+              graph: Graph | None = None, normalised: bool = False) -> torch.Tensor:
         """Attentional value over the full graph (no edge dropout: a training-time critic).
 
         ``graph``: as returned by ``graph(positions, agent_mask)`` (without an edge mask)."""

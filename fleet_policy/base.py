@@ -9,6 +9,9 @@ from torch import nn
 
 from .config import ObservationSpec, PolicyConfig
 
+# What ``ActorCritic.graph`` returns for the attention network: edge classes and context mask, each (B, N, N).
+Graph = tuple[torch.Tensor, torch.Tensor]
+
 
 class PolicyOutput(NamedTuple):
     """Per-agent Gaussian parameters, shape (B, N), and which agents the policy controls.
@@ -59,10 +62,14 @@ class ActorCritic(nn.Module):
             raise ValueError(f"positions must be {tuple(obs.shape[:2])}, got {tuple(positions.shape)}")
 
     # -- interface ---------------------------------------------------------------------------
-    def forward(self, obs, positions, agent_mask=None, edge_mask=None, graph=None) -> PolicyOutput:  # pragma: no cover
+    def forward(self, obs: torch.Tensor, positions: torch.Tensor,  # pragma: no cover
+                agent_mask: torch.Tensor | None = None, edge_mask: torch.Tensor | None = None,
+                graph: Graph | None = None) -> PolicyOutput:
         raise NotImplementedError
 
-    def value(self, obs, positions, agent_mask=None, graph=None, normalised=False) -> torch.Tensor:  # pragma: no cover
+    def value(self, obs: torch.Tensor, positions: torch.Tensor,  # pragma: no cover
+              agent_mask: torch.Tensor | None = None, graph: Graph | None = None,
+              normalised: bool = False) -> torch.Tensor:
         """State value, shape (B,); ``normalised``: the network's raw output (V - shift) / scale."""
         raise NotImplementedError
 
@@ -85,7 +92,8 @@ class ActorCritic(nn.Module):
         self.value_shift.fill_(shift)
         self.value_scale.fill_(scale)
 
-    def graph(self, positions, agent_mask, edge_mask=None):
+    def graph(self, positions: torch.Tensor, agent_mask: torch.Tensor,
+              edge_mask: torch.Tensor | None = None) -> Graph | None:
         """Weight-independent per-batch structure to pass back as ``graph=`` (None: nothing to cache)."""
         return None
 

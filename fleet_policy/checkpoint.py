@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 
+from .base import ActorCritic
 from .config import ActionSpec, ConfigError, ObservationSpec, PolicyConfig
 from .nets import build_net
 from .policy import Policy
@@ -42,7 +43,7 @@ from .serialise import (
 )
 
 
-def save_checkpoint(path: str | os.PathLike, policy, *, training: Mapping[str, Any] | None = None,
+def save_checkpoint(path: str | os.PathLike, policy: Policy, *, training: Mapping[str, Any] | None = None,
                     overwrite: bool = False) -> str:
     """Write ``policy`` as a checkpoint directory at ``path``; returns its content hash.
 
@@ -99,21 +100,31 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def load_checkpoint(path: str | os.PathLike, expected_spec: ObservationSpec | Sequence[str] | None = None,
-                    expected_action: ActionSpec | None = None):
+                    expected_action: ActionSpec | None = None) -> Policy:
     """Load and validate a checkpoint; returns a :class:`~fleet_policy.Policy`.
 
     ``expected_spec``: the observation the caller will feed (an ObservationSpec or just the
     feature names, in order); a checkpoint trained on other features, or in another order, is
     refused. ``expected_action``: refuse a checkpoint whose action bounds differ.
     """
-    from safetensors import SafetensorError
-    from safetensors.torch import load as st_load
-
-
     d = _resolve(Path(path))
     meta = read_metadata(d)
     where = str(d)
+    _check_format_and_hash(meta, where)
+    raw = _read_weights(d, meta)
+    config, obs_spec, action_spec = _specs(meta, where)
+    _check_expected(obs_spec, action_spec, expected_spec, expected_action, where)
+    net = build_net(config, obs_spec)
+    net.load_state_dict(_weights_for(net, raw, obs_spec, d / WEIGHTS_FILE, where), strict=True)
+    net.eval()
+    policy = Policy(net, obs_spec, action_spec, training=dict(meta["training"]), code_version=meta["code_version"])
+    if policy.content_hash != meta["content_hash"]:  # e.g. a float that does not round-trip
+        raise CheckpointError(f"{where}: the loaded policy does not reproduce the recorded content hash")
+    return policy
 
+
+def _check_format_and_hash(meta: dict[str, Any], where: str) -> None:
+    """The format, its version, every field, and the content hash over the metadata."""
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{where}: not an avfleet policy checkpoint (format {meta.get('format')!r})")
     if meta.get("format_version") != FORMAT_VERSION:
@@ -133,9 +144,12 @@ def load_checkpoint(path: str | os.PathLike, expected_spec: ObservationSpec | Se
             f"recorded, {recomputed[:HASH_CHARS]} computed)"
         )
 
+
+def _read_weights(d: Path, meta: dict[str, Any]) -> bytes:
+    """The weights file's bytes, checked against the SHA-256 the metadata records."""
     wpath = d / str(meta["weights_file"])
     if meta["weights_file"] != WEIGHTS_FILE or not wpath.is_file():
-        raise CheckpointError(f"{where}: weights file {meta['weights_file']!r} is missing")
+        raise CheckpointError(f"{d}: weights file {meta['weights_file']!r} is missing")
     raw = wpath.read_bytes()
     sha = hashlib.sha256(raw).hexdigest()
     if sha != meta["weights_sha256"]:
@@ -143,7 +157,11 @@ def load_checkpoint(path: str | os.PathLike, expected_spec: ObservationSpec | Se
             f"{wpath}: weights are corrupt or were replaced (sha256 {sha[:HASH_CHARS]}, "
             f"metadata records {str(meta['weights_sha256'])[:HASH_CHARS]})"
         )
+    return raw
 
+
+def _specs(meta: dict[str, Any], where: str) -> tuple[PolicyConfig, ObservationSpec, ActionSpec]:
+    """The architecture, observation and action the metadata describes, consistent with each other."""
     try:
         config = PolicyConfig.from_dict(meta["architecture"])
         obs_spec = ObservationSpec.from_dict(meta["observation"])
@@ -154,7 +172,13 @@ def load_checkpoint(path: str | os.PathLike, expected_spec: ObservationSpec | Se
     if obs_spec.dim != config.obs_dim:
         raise CheckpointError(f"{where}: observation spec has {obs_spec.dim} features, "
                               f"architecture expects {config.obs_dim}")
+    return config, obs_spec, action_spec
 
+
+def _check_expected(obs_spec: ObservationSpec, action_spec: ActionSpec,
+                    expected_spec: ObservationSpec | Sequence[str] | None, expected_action: ActionSpec | None,
+                    where: str) -> None:
+    """Refuse a checkpoint that reads other features, or acts within other bounds, than the caller's."""
     if expected_spec is not None:
         exp = ObservationSpec.coerce(expected_spec)
         if exp.feature_names != obs_spec.feature_names:
@@ -169,12 +193,18 @@ def load_checkpoint(path: str | os.PathLike, expected_spec: ObservationSpec | Se
             f"expected [{expected_action.low}, {expected_action.high}]"
         )
 
+
+def _weights_for(net: ActorCritic, raw: bytes, obs_spec: ObservationSpec, wpath: Path,
+                 where: str) -> dict[str, torch.Tensor]:
+    """The decoded tensors, checked to fit ``net`` exactly: names, shapes, float32, finite, and the
+    observation normalisation the metadata records."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load as st_load
+
     try:
         tensors = st_load(raw)
     except (SafetensorError, Exception) as e:  # noqa: B014  (any decoding failure is corruption)
         raise CheckpointError(f"{wpath}: corrupt safetensors file ({e})") from None
-
-    net = build_net(config, obs_spec)
     want = {k: tuple(v.shape) for k, v in net.state_dict().items()}
     got = {k: tuple(v.shape) for k, v in tensors.items()}
     if want != got:
@@ -186,7 +216,7 @@ def load_checkpoint(path: str | os.PathLike, expected_spec: ObservationSpec | Se
         bad = [f"{k} {got[k]} != {want[k]}" for k in sorted(set(want) & set(got)) if want[k] != got[k]]
         if bad:
             problems.append("shape mismatch " + ", ".join(bad))
-        raise CheckpointError(f"{where}: weights do not fit the architecture {config.to_dict()}: "
+        raise CheckpointError(f"{where}: weights do not fit the architecture {net.config.to_dict()}: "
                               + "; ".join(problems))
     for k, v in tensors.items():
         if v.dtype != torch.float32:
@@ -196,12 +226,7 @@ def load_checkpoint(path: str | os.PathLike, expected_spec: ObservationSpec | Se
     for name, values in (("obs_shift", obs_spec.shift), ("obs_scale", obs_spec.scale)):
         if not torch.equal(tensors[name], torch.tensor(values, dtype=torch.float32)):
             raise CheckpointError(f"{where}: normalisation in the weights ({name}) differs from the metadata")
-    net.load_state_dict(tensors, strict=True)
-    net.eval()
-    policy = Policy(net, obs_spec, action_spec, training=dict(meta["training"]), code_version=meta["code_version"])
-    if policy.content_hash != meta["content_hash"]:  # e.g. a float that does not round-trip
-        raise CheckpointError(f"{where}: the loaded policy does not reproduce the recorded content hash")
-    return policy
+    return tensors
 
 
 def is_checkpoint(path: str | os.PathLike) -> bool:

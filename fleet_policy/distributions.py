@@ -37,15 +37,17 @@ def masked_sum(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return torch.where(mask, x, torch.zeros((), dtype=x.dtype, device=x.device)).sum(-1)
 
 
-def joint_log_prob(actions, mean, log_var, mask) -> torch.Tensor:
+def joint_log_prob(actions: torch.Tensor, mean: torch.Tensor, log_var: torch.Tensor,
+                   mask: torch.Tensor) -> torch.Tensor:
     return masked_sum(log_prob(actions, mean, log_var), mask)
 
 
-def joint_entropy(log_var, mask) -> torch.Tensor:
+def joint_entropy(log_var: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return masked_sum(entropy(log_var), mask)
 
 
-def joint_kl(mean_p, log_var_p, mean_q, log_var_q, mask) -> torch.Tensor:
+def joint_kl(mean_p: torch.Tensor, log_var_p: torch.Tensor, mean_q: torch.Tensor, log_var_q: torch.Tensor,
+             mask: torch.Tensor) -> torch.Tensor:
     return masked_sum(kl(mean_p, log_var_p, mean_q, log_var_q), mask)
 
 

@@ -14,7 +14,7 @@ import math
 import torch
 from torch import nn
 
-from .base import ActorCritic, PolicyOutput
+from .base import ActorCritic, Graph, PolicyOutput
 from .config import ObservationSpec, PolicyConfig
 from .distributions import LOG_VAR_MAX, LOG_VAR_MIN
 
@@ -41,7 +41,8 @@ class MLPActorCritic(ActorCritic):
         self.pi = _mlp([n_in, *config.mlp_hidden, 2 * config.num_rl], out_gain=0.01)
         self.vf = _mlp([n_in, *config.mlp_hidden, 1], out_gain=1.0)
 
-    def slots(self, obs, positions, agent_mask):
+    def slots(self, obs: torch.Tensor, positions: torch.Tensor,
+              agent_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The fixed input vector (B, num_rl*obs_dim) and each agent's rank (B, N), closest first."""
         b, n, d = obs.shape
         key = torch.where(agent_mask, positions.to(torch.float64), torch.full((), math.inf, dtype=torch.float64))
@@ -53,7 +54,8 @@ class MLPActorCritic(ActorCritic):
         x = torch.cat([x, x.new_zeros(b, r - n, d)], dim=1) if n < r else x[:, :r]
         return x.reshape(b, r * d), rank
 
-    def forward(self, obs, positions, agent_mask=None, edge_mask=None, graph=None) -> PolicyOutput:
+    def forward(self, obs: torch.Tensor, positions: torch.Tensor, agent_mask: torch.Tensor | None = None,
+                edge_mask: torch.Tensor | None = None, graph: Graph | None = None) -> PolicyOutput:
         """``edge_mask`` and ``graph`` are ignored: the centralised baseline sees every AV it controls."""
         self.check_inputs(obs, positions)
         agent_mask = self.default_mask(obs, agent_mask)
@@ -73,7 +75,8 @@ class MLPActorCritic(ActorCritic):
     def value_head(self) -> nn.Linear:
         return self.vf[-1]
 
-    def value(self, obs, positions, agent_mask=None, graph=None, normalised=False) -> torch.Tensor:
+    def value(self, obs: torch.Tensor, positions: torch.Tensor, agent_mask: torch.Tensor | None = None,
+              graph: Graph | None = None, normalised: bool = False) -> torch.Tensor:
         self.check_inputs(obs, positions)
         agent_mask = self.default_mask(obs, agent_mask)
         x, _ = self.slots(obs, positions, agent_mask)

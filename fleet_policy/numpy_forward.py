@@ -9,9 +9,14 @@ Float32 throughout, like the torch network.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from .distributions import LOG_VAR_MAX, LOG_VAR_MIN
+
+if TYPE_CHECKING:
+    from .base import ActorCritic
 
 
 def _ln(x: np.ndarray, w: np.ndarray, b: np.ndarray, eps: float = 1e-5) -> np.ndarray:
@@ -57,7 +62,7 @@ class NumpyForward:
     Takes a snapshot of the weights: build a new one after the weights change.
     """
 
-    def __init__(self, net):
+    def __init__(self, net: ActorCritic):
         sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in net.state_dict().items()}
         cfg = net.config
         self.arch = cfg.arch

@@ -7,6 +7,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from . import distributions as D
 from .base import ActorCritic
@@ -86,16 +87,18 @@ class Policy:
         return self.content_hash[:HASH_CHARS]
 
     # -- acting --------------------------------------------------------------------------------
-    def _as_tensor(self, x, dtype=torch.float32) -> torch.Tensor:
+    def _as_tensor(self, x: ArrayLike, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x, dtype=np.float32 if dtype == torch.float32 else np.float64), dtype=dtype)
 
-    def _finish(self, mean, log_var, controlled, deterministic, generator) -> tuple[torch.Tensor, torch.Tensor]:
+    def _finish(self, mean: torch.Tensor, log_var: torch.Tensor, controlled: torch.Tensor, deterministic: bool,
+                generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         a = mean if deterministic else D.sample(mean, log_var, generator)
         a = a.clamp(self.action_spec.low, self.action_spec.high)
         return torch.where(controlled, a, torch.zeros_like(a)), controlled
 
     @torch.no_grad()
-    def act(self, features, positions, agent_mask=None, edge_mask=None, *, deterministic: bool = True,
+    def act(self, features: ArrayLike, positions: ArrayLike, agent_mask: ArrayLike | None = None,
+            edge_mask: ArrayLike | None = None, *, deterministic: bool = True,
             generator: torch.Generator | None = None) -> Actions:
         """Actions for every AV of a set: ``features`` (N, D) or (B, N, D), ``positions`` (N,) or (B, N).
 
@@ -119,8 +122,9 @@ class Policy:
         a, c = a.numpy().astype(np.float64), c.numpy()
         return Actions(a[0], c[0]) if single else Actions(a, c)
 
-    def act_one(self, own_features, own_position: float, neighbour_features=None, neighbour_positions=None, *,
-                deterministic: bool = True, generator: torch.Generator | None = None) -> float | None:
+    def act_one(self, own_features: ArrayLike, own_position: float, neighbour_features: ArrayLike | None = None,
+                neighbour_positions: ArrayLike | None = None, *, deterministic: bool = True,
+                generator: torch.Generator | None = None) -> float | None:
         """One AV's acceleration from its own context: itself plus the neighbours it heard.
 
         Returns None when the policy does not control this AV (the MLP baseline, beyond num_rl):

@@ -60,7 +60,9 @@ def _training_meta(training: Mapping[str, Any] | None) -> dict[str, Any]:
     return t
 
 
-def serialise(policy, training: Mapping[str, Any] | None = None) -> tuple[bytes, dict[str, Any]]:
+def serialise(policy: Any, training: Mapping[str, Any] | None = None) -> tuple[bytes, dict[str, Any]]:
+    # ``policy``: a fleet_policy.policy.Policy, which imports this module (importing it here, even for
+    # type checking only, would be an import cycle).
     """The two files' contents for ``policy``: (weights bytes, metadata dict with both hashes)."""
     weights = _weights_bytes(policy.net.state_dict())
     meta: dict[str, Any] = {

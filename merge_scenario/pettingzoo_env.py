@@ -33,7 +33,7 @@ import numpy as np
 
 from .config import ACCEL_BOUNDS, ScenarioConfig, get_scenario
 from .network import AV_FLOW_ID, FLOW_BEGIN
-from .observation import NUM_FEATURES
+from .observation import NUM_FEATURES, AVObservation
 from .simulation import MergeSimulation
 
 try:
@@ -85,12 +85,13 @@ class MergeParallelEnv(ParallelEnv):
             skipped += 1
         return skipped
 
-    def _info(self, obs, skipped: int) -> dict:
+    def _info(self, obs: AVObservation, skipped: int) -> dict:
         return {"position": obs.position, "speed": obs.speed, "edge": obs.edge, "lane": obs.lane,
                 "step": self.sim.step_index, "time": self.sim.time, "skipped_steps": skipped,
                 "left_network": False}
 
-    def reset(self, seed: int | None = None, options: dict | None = None):
+    def reset(self, seed: int | None = None,
+              options: dict | None = None) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
         if seed is not None:
             self._next_seed = int(seed)
         self.sim.reset(self._next_seed)
@@ -102,7 +103,8 @@ class MergeParallelEnv(ParallelEnv):
         infos = {vid: self._info(o, skipped) for vid, o in obs.items()}
         return dict(self._last_obs), infos
 
-    def step(self, actions: dict[str, Any]):
+    def step(self, actions: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, float], dict[str, bool],
+                                                     dict[str, bool], dict[str, dict[str, Any]]]:
         if not self.agents:
             raise RuntimeError("the episode is over; call reset()")
         accel = {}

@@ -17,12 +17,20 @@ from __future__ import annotations
 import os
 from collections import defaultdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from . import network, outputs
 from .config import ScenarioConfig
 
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
-def trajectories(fcd: str | os.PathLike, info: network.NetworkInfo):
+# One vehicle's (times, positions, speeds) on one axis of the time-space diagram.
+Trajectory = tuple[list[float], list[float], list[float]]
+
+
+def trajectories(fcd: str | os.PathLike,
+                 info: network.NetworkInfo) -> tuple[dict[str, Trajectory], dict[str, Trajectory], dict[str, str]]:
     """Per-vehicle (times, positions, speeds) on the highway axis and on the ramp axis."""
     highway_len = info.highway_route_length
     ramp_len = info.ramp_route_length
@@ -126,7 +134,7 @@ def plot_queue(summaries: list[tuple[str, str | os.PathLike]], out: str | os.Pat
     return _save(fig, out, dpi)
 
 
-def _save(fig, out: str | os.PathLike, dpi: int) -> Path:
+def _save(fig: Figure, out: str | os.PathLike, dpi: int) -> Path:
     import matplotlib.pyplot as plt
 
     out = Path(out)

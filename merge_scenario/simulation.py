@@ -31,10 +31,10 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from types import SimpleNamespace
-from typing import NamedTuple
+from types import ModuleType, SimpleNamespace
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -43,6 +43,9 @@ from .config import ACCEL_BOUNDS, MIN_GAP, ScenarioConfig
 from .metrics import EpisodeMetrics, MetricsAccumulator
 from .observation import AVObservation, compute_features, feature_row
 from .reward import desired_velocity, headway_term, step_reward, system_speed_term
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 _owner: MergeSimulation | None = None  # the live simulation of this process, if any
 
@@ -61,7 +64,7 @@ _FAST = {
 }
 
 
-def _fast_calls(libsumo) -> SimpleNamespace:
+def _fast_calls(libsumo: ModuleType) -> SimpleNamespace:
     """The libsumo functions of the hot loop, bound to libsumo's SWIG core functions.
 
     libsumo.vehicle.getSpeed(v) is a Python staticmethod that only forwards to
@@ -115,6 +118,15 @@ class StepResult(NamedTuple):
     arrived_avs: tuple[str, ...]      # AVs that left during this step (no observation for them)
     arrivals: int                     # all vehicles that left during this step
     collisions: int                   # collision events during this step
+
+
+class _Moved(NamedTuple):
+    """What the sub-steps of one control step did to the vehicle set."""
+
+    departed_avs: tuple[str, ...]
+    arrived_avs: tuple[str, ...]
+    arrivals: int
+    collisions: int
 
 
 class _Snapshot:
@@ -312,14 +324,44 @@ class MergeSimulation:
         ep = self._episode()
         if ep.done:
             raise SimulationStateError("the episode is over; call reset()")
-        f = self._fast
         cfg = self.cfg
-        lo, hi = ACCEL_BOUNDS
-        avs = ep.avs
-        present = ep.present
+        pending, ignored = self._pending_actions(ep, actions)
+        idm_avs = tuple(v for v in ep.av_ids if v not in pending)
+        controlled = tuple(pending)
+        moved = self._advance(ep, pending)
+        ep.step_index += 1
+        ep.time = self._fast.time()
+        collided = moved.collisions > 0
+
+        snap = self._read_snapshot(ep.present, ep.avs)
+        ep.snapshot = snap
+        ep.av_ids = av_ids = [r[1] for r in snap.rows]
+        ep.observations = None
+        speeds = snap.speeds
+        speed_sum = sum(speeds)
+        waiting = len(self._fast.pending())
+        if cfg.reward == "flow":
+            c1 = desired_velocity(speeds, cfg.target_velocity)
+        else:
+            c1 = system_speed_term(speed_sum, len(speeds) + waiting, cfg.target_velocity)
+        reward = step_reward(c1, snap.c2, collided)
+
+        ep.terminated = collided
+        ep.truncated = ep.step_index >= cfg.horizon and not collided
+        ep.done = done = collided or ep.truncated
+        ep.metrics.record_step(speed_sum, len(speeds), waiting, len(av_ids), len(controlled), len(idm_avs), reward)
+        return StepResult(ep.step_index, ep.time, ep.index, reward, c1, snap.c2, collided, collided,
+                          ep.truncated, done, len(speeds), waiting, len(av_ids), controlled, idm_avs,
+                          tuple(ignored), moved.departed_avs, moved.arrived_avs, moved.arrivals, moved.collisions)
+
+    @staticmethod
+    def _pending_actions(ep: _Episode, actions: Mapping[str, float] | None) -> tuple[dict[str, float], list[str]]:
+        """The actions for AVs on the road, clipped to ACCEL_BOUNDS, and the ids that are not."""
         pending: dict[str, float] = {}
         ignored: list[str] = []
         if actions:
+            lo, hi = ACCEL_BOUNDS
+            avs = ep.avs
             for vid, a in actions.items():
                 if vid not in avs:
                     ignored.append(vid)
@@ -328,11 +370,14 @@ class MergeSimulation:
                 if not math.isfinite(a):
                     raise ValueError(f"non-finite action {a!r} for {vid}")
                 pending[vid] = lo if a < lo else hi if a > hi else a
-            idm_avs = tuple(v for v in ep.av_ids if v not in pending)
-        else:
-            idm_avs = tuple(ep.av_ids)
-        controlled = tuple(pending)
+        return pending, ignored
 
+    def _advance(self, ep: _Episode, pending: dict[str, float]) -> _Moved:
+        """The SUMO sub-steps of one control step: apply the actions at each, then track who
+        entered (setting their speed and lane-change modes) and who left; stop on a collision."""
+        f = self._fast
+        cfg = self.cfg
+        avs, present, m = ep.avs, ep.present, ep.metrics
         dt = cfg.sim_step
         speed_mode = cfg.speed_mode
         lc_mode = network.LANE_CHANGE_MODE
@@ -341,7 +386,6 @@ class MergeSimulation:
         arrived_avs: list[str] = []
         arrivals = 0
         collisions = 0
-        m = ep.metrics
         # The speeds read at the end of the last step are the speeds now: the first sub-step
         # needs no getSpeed calls.
         known = {r[1]: r[3] for r in ep.snapshot.rows} if pending else None
@@ -376,33 +420,7 @@ class MergeSimulation:
                 break  # Flow stops sub-stepping on a crash
         m.arrivals += arrivals
         m.collisions += collisions
-        ep.step_index += 1
-        ep.time = f.time()
-        collided = collisions > 0
-
-        snap = self._read_snapshot(present, avs)
-        rows = snap.rows
-        ep.snapshot = snap
-        ep.av_ids = av_ids = [r[1] for r in rows]
-        ep.observations = None
-        speeds = snap.speeds
-        speed_sum = sum(speeds)
-        waiting = len(f.pending())
-        if cfg.reward == "flow":
-            c1 = desired_velocity(speeds, cfg.target_velocity)
-        else:
-            c1 = system_speed_term(speed_sum, len(speeds) + waiting, cfg.target_velocity)
-        c2 = snap.c2
-        reward = step_reward(c1, c2, collided)
-
-        ep.terminated = collided
-        ep.truncated = ep.step_index >= cfg.horizon and not collided
-        ep.done = done = collided or ep.truncated
-        m.record_step(speed_sum, len(speeds), waiting, len(av_ids), len(controlled), len(idm_avs), reward)
-        return StepResult(ep.step_index, ep.time, ep.index, reward, c1, c2, collided, collided,
-                          ep.truncated, done, len(speeds), waiting, len(av_ids), controlled, idm_avs,
-                          tuple(ignored), tuple(departed_avs), tuple(arrived_avs), arrivals,
-                          collisions)
+        return _Moved(tuple(departed_avs), tuple(arrived_avs), arrivals, collisions)
 
     def _read_snapshot(self, present: dict[str, None], avs: set[str]) -> _Snapshot:
         """Read everything the reward and the observations need, once, at the end of a step."""
@@ -488,8 +506,9 @@ class MergeSimulation:
             total += V.getDepartDelay(vid)
         return total
 
-    def run_episode(self, policy=None, seed: int | None = None, *,
-                    sumo_output: str | os.PathLike | None = None, progress=None) -> EpisodeMetrics:
+    def run_episode(self, policy: Callable[[MergeSimulation], Mapping[str, float] | None] | None = None,
+                    seed: int | None = None, *, sumo_output: str | os.PathLike | None = None,
+                    progress: tqdm | None = None) -> EpisodeMetrics:
         """Reset and run to the end. ``policy(sim) -> actions dict`` (None: IDM for every AV)."""
         self.reset(seed, sumo_output=sumo_output)
         while not self._episode().done:
@@ -499,8 +518,8 @@ class MergeSimulation:
         return self.metrics()
 
 
-def run_idm(cfg: ScenarioConfig, seeds, *, sumo_output: str | os.PathLike | None = None,
-            progress=None) -> list[dict]:
+def run_idm(cfg: ScenarioConfig, seeds: Iterable[int], *, sumo_output: str | os.PathLike | None = None,
+            progress: tqdm | None = None) -> list[dict]:
     """The IDM baseline (every AV driven by SUMO's car-following model): one episode per seed,
     each episode's metrics as a dict with its ``wall_s``. Opens and closes this process's one
     simulation."""

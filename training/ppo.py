@@ -24,14 +24,17 @@ import json
 import os
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
+from dataclasses import field as dataclass_field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from fleet_policy import ActionSpec, ObservationSpec, Policy, PolicyConfig, save_checkpoint
+from fleet_policy import ActionSpec, ObservationSpec, Policy, PolicyConfig, read_metadata, save_checkpoint
 from fleet_policy import distributions as D
+from fleet_policy.serialise import HASH_CHARS
 
 from .batch import Batch, epoch_minibatches, make_batch, pad_batch, width_of
 from .compiled import Compiled
@@ -186,217 +189,298 @@ class TrainingError(RuntimeError):
     """A user-facing problem with a training run (e.g. resuming with other settings)."""
 
 
-def train(cfg: PPOConfig) -> dict[str, Any]:
-    """Run (or resume) one training; returns a summary. Writes everything under ``cfg.out``."""
+@dataclass
+class Run:
+    """A training run in progress: what it trains, its counters, and where it writes."""
+
+    cfg: PPOConfig
+    out: Path
+    env_spec: EnvSpec
+    policy: Policy
+    optimizer: torch.optim.Optimizer
+    pi_params: list
+    loss_fn: Compiled
+    value_fn: Compiled
+    pool: RolloutPool
+    progress_log: CsvLog
+    episode_log: CsvLog
+    writer: Any
+    bar: Any
+    iteration: int = 0
+    global_step: int = 0
+    episodes_done: int = 0
+    kl_coef: float = 0.0
+    wall_before: float = 0.0
+    t_start: float = 0.0
+    last: dict = dataclass_field(default_factory=dict)
+
+    @property
+    def net(self):
+        return self.policy.net
+
+    def training_meta(self) -> dict[str, Any]:
+        """The provenance every checkpoint of this run carries."""
+        cfg = self.cfg
+        return {"scenario": cfg.scenario, "steps": int(self.global_step), "seed": cfg.seed, "algorithm": "ppo",
+                "iteration": self.iteration, "reward": cfg.reward, "edge_dropout": cfg.edge_dropout,
+                "comm": cfg.comm, "scenario_config": self.env_spec.describe(),
+                "hyperparameters": {k: cfg.to_dict()[k] for k in PPOConfig.RESUME_KEYS
+                                    if k not in ("scenario", "arch", "seed")}}
+
+    def close(self) -> None:
+        self.bar.close()
+        self.writer.close()
+        self.pool.close()
+
+
+def load_state(cfg: PPOConfig, state_path: Path) -> dict | None:
+    """The saved trainer state of ``cfg.out`` if resuming is asked for and allowed, else None;
+    a run that exists without --resume, an unreadable state or other settings are refused."""
+    if not state_path.exists():
+        return None
+    out = state_path.parent
+    if not cfg.resume:
+        raise TrainingError(f"{out} already holds a training run; pass --resume to continue it or pick another --out")
+    try:
+        state = torch.load(state_path, weights_only=True)
+    except Exception as e:  # truncated or foreign file: say so instead of a pickle traceback
+        raise TrainingError(f"cannot resume {out}: {state_path} is unreadable ({type(e).__name__}: {e})") from None
+    old = {"reward": "flow", **state["config"]}  # runs saved before rewards were selectable used Flow's
+    now = cfg.to_dict()
+    diff = {k: (old.get(k), now[k]) for k in PPOConfig.RESUME_KEYS if old.get(k) != now[k]}
+    if diff:
+        raise TrainingError(f"cannot resume {out}: settings differ from the run's: "
+                            + ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in diff.items()))
+    return state
+
+
+def open_run(cfg: PPOConfig) -> Run:
+    """Start a run in ``cfg.out``, or resume it from its last finished iteration."""
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
-    state_path = out / STATE_FILE
+    state = load_state(cfg, out / STATE_FILE)
     reward = {} if cfg.scenario == "toy" else {"reward": cfg.reward}
     env_spec = EnvSpec(cfg.scenario, dict(cfg.env_overrides) | reward)
     obs_spec = ObservationSpec(env_spec.feature_names())
-    lo, hi = env_spec.accel_bounds()
+    bounds = env_spec.accel_bounds()
     policy_cfg = PolicyConfig(arch=cfg.arch, max_rel_pos=cfg.max_rel_pos, num_rl=env_spec.num_rl())
-    training_meta = lambda it, steps: {  # noqa: E731
-        "scenario": cfg.scenario, "steps": int(steps), "seed": cfg.seed, "algorithm": "ppo", "iteration": it,
-        "reward": cfg.reward,
-        "edge_dropout": cfg.edge_dropout, "comm": cfg.comm, "scenario_config": env_spec.describe(),
-        "hyperparameters": {k: cfg.to_dict()[k] for k in PPOConfig.RESUME_KEYS
-                            if k not in ("scenario", "arch", "seed")},
-    }
-
-    # ---- start or resume ----
-    iteration, global_step, episodes_done, kl_coef, wall_before = 0, 0, 0, cfg.kl_coef_init, 0.0
-    state = None
-    if state_path.exists():
-        if not cfg.resume:
-            raise TrainingError(f"{out} already holds a training run; pass --resume to continue it "
-                                "or pick another --out")
-        try:
-            state = torch.load(state_path, weights_only=True)
-        except Exception as e:  # truncated or foreign file: say so instead of a pickle traceback
-            raise TrainingError(f"cannot resume {out}: {state_path} is unreadable ({type(e).__name__}: {e})") from None
-        old = {"reward": "flow", **state["config"]}  # runs saved before rewards were selectable used Flow's
-        diff = {k: (old.get(k), cfg.to_dict()[k]) for k in PPOConfig.RESUME_KEYS if old.get(k) != cfg.to_dict()[k]}
-        if diff:
-            raise TrainingError(f"cannot resume {out}: settings differ from the run's: "
-                                + ", ".join(f"{k} was {a!r}, now {b!r}" for k, (a, b) in diff.items()))
     out.mkdir(parents=True, exist_ok=True)
-    policy = Policy.create(policy_cfg, obs_spec, ActionSpec(lo, hi), seed=cfg.seed,
-                           training=training_meta(0, 0))
+    policy = Policy.create(policy_cfg, obs_spec, ActionSpec(*bounds), seed=cfg.seed)
     net = policy.net
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
-    pi_params = [p for k, p in net.named_parameters() if not k.startswith(VALUE_PREFIX)]
-    loss_fn = Compiled(policy_loss, cfg.compile)
-    value_fn = Compiled(state_values, cfg.compile)
+    counters = {"kl_coef": cfg.kl_coef_init}
     if state is not None:
         net.load_state_dict(state["net"])
         optimizer.load_state_dict(state["optimizer"])
-        iteration, global_step, episodes_done = state["iteration"], state["global_step"], state["episodes_done"]
-        kl_coef, wall_before = state["kl_coef"], state["wall_s"]
-        policy.training = training_meta(iteration, global_step)
+        counters = {"iteration": state["iteration"], "global_step": state["global_step"],
+                    "episodes_done": state["episodes_done"], "kl_coef": state["kl_coef"],
+                    "wall_before": state["wall_s"]}
     (out / "config.json").write_text(json.dumps({**cfg.to_dict(), "policy": policy_cfg.to_dict(),
                                                  "features": list(obs_spec.feature_names)}, indent=2) + "\n")
-    resumed_from = iteration if state is not None else None
-    progress_log = CsvLog(out / PROGRESS_CSV, PROGRESS_FIELDS, resumed_from)
-    episode_log = CsvLog(out / EPISODES_CSV, EPISODE_FIELDS, resumed_from)
-    writer = SummaryWriter(str(out / "tb"), purge_step=global_step + 1 if state is not None else None)
-
-    pool = RolloutPool(env_spec, policy_cfg.to_dict(), obs_spec.to_dict(), (lo, hi), workers=cfg.workers)
-    bar = tqdm(total=cfg.timesteps, initial=min(global_step, cfg.timesteps), unit="step", dynamic_ncols=True,
-               disable=not cfg.progress, desc=f"{cfg.arch} {cfg.scenario} s{cfg.seed}")
+    resumed_from = counters.get("iteration") if state is not None else None
+    global_step = counters.get("global_step", 0)
+    run = Run(
+        cfg=cfg, out=out, env_spec=env_spec, policy=policy, optimizer=optimizer,
+        pi_params=[p for k, p in net.named_parameters() if not k.startswith(VALUE_PREFIX)],
+        loss_fn=Compiled(policy_loss, cfg.compile), value_fn=Compiled(state_values, cfg.compile),
+        pool=RolloutPool(env_spec, policy_cfg.to_dict(), obs_spec.to_dict(), bounds, workers=cfg.workers),
+        progress_log=CsvLog(out / PROGRESS_CSV, PROGRESS_FIELDS, resumed_from),
+        episode_log=CsvLog(out / EPISODES_CSV, EPISODE_FIELDS, resumed_from),
+        writer=SummaryWriter(str(out / "tb"), purge_step=global_step + 1 if state is not None else None),
+        bar=tqdm(total=cfg.timesteps, initial=min(global_step, cfg.timesteps), unit="step", dynamic_ncols=True,
+                 disable=not cfg.progress, desc=f"{cfg.arch} {cfg.scenario} s{cfg.seed}"),
+        **counters)
+    policy.training = run.training_meta()
     if state is not None:
-        bar.write(f"resuming {out} after iteration {iteration} ({global_step} steps, {episodes_done} episodes)")
-    t_start = time.perf_counter()
-    last = {}
+        run.bar.write(f"resuming {out} after iteration {run.iteration} ({run.global_step} steps, "
+                      f"{run.episodes_done} episodes)")
+    return run
+
+
+def collect(run: Run) -> list[Trajectory]:
+    """1. Rollouts: ``episodes_per_iter`` whole episodes with the current policy, each with its own
+    traffic and sampling seed (so the result does not depend on the workers)."""
+    cfg, bar = run.cfg, run.bar
+    jobs = [Job(episode=e, seed=env_seed(cfg.seed, e), sample_seed=sample_seed(cfg.seed, e),
+                deterministic=False, edge_dropout=cfg.edge_dropout, comm=cfg.comm)
+            for e in range(run.episodes_done, run.episodes_done + cfg.episodes_per_iter)]
+    run.pool.set_weights(run.net.state_dict())
+    return run.pool.run(jobs, on_result=lambda t: bar.update(min(t.steps, max(cfg.timesteps - bar.n, 0))))
+
+
+def old_policy_quantities(run: Run, trajs: Sequence[Trajectory]):
+    """2-3. The batch (padded to a bucketed width for compiled code), V(s) of every step and of
+    each episode's last state, and the joint log-probability of each step's actions under the
+    Gaussians they were drawn from."""
+    cfg, net = run.cfg, run.net
+    net.eval()
+    b = make_batch(trajs)
+    b.add_graphs(net)
+    widest = width_of(b.counts, bucketed=True)
+    if cfg.compile and widest > b.obs.shape[1]:
+        b = pad_batch(b, widest)  # compiled code cuts bucketed widths from it
+    old_v = old_values(net, b, run.value_fn, cfg.compile)
+    old_logp = D.joint_log_prob(b.actions, b.old_mean, b.old_lv, b.ctl)
+    return b, old_v, old_logp, bootstrap_values(net, trajs)
+
+
+def advantages(run: Run, b: Batch, trajs: Sequence[Trajectory], old_v: torch.Tensor, boot: np.ndarray):
+    """4. GAE per episode, and the value targets in the value network's normalised units after
+    PopArt has moved its statistics towards this batch's returns (keeping V(s) unchanged; the first
+    iteration just takes this batch's statistics: a fresh value net means nothing). Returns the
+    advantages, the normalised targets and old values, and how much of the returns' variance the
+    old values explained."""
+    cfg, net = run.cfg, run.net
+    adv, ret = np.zeros(len(b)), np.zeros(len(b))
+    v_np = old_v.numpy().astype(np.float64)
+    for k, (sl, t) in enumerate(zip(b.episode_slices, trajs)):
+        adv[sl], ret[sl] = compute_gae(t.rewards, v_np[sl], boot[k], cfg.gamma, cfg.gae_lambda)
+    shift, scale = float(net.value_shift), float(net.value_scale)
+    first = run.iteration == 1
+    if first:
+        shift, scale = float(ret.mean()), max(float(ret.std()), 1e-3)
+    else:
+        shift = (1 - cfg.value_stats_rate) * shift + cfg.value_stats_rate * float(ret.mean())
+        scale = max((1 - cfg.value_stats_rate) * scale + cfg.value_stats_rate * float(ret.std()), 1e-3)
+    net.set_value_normalisation(shift, scale, preserve=not first)
+    ret_t = torch.from_numpy((ret - shift) / scale).float()
+    explained_var = float(1 - np.var(ret - v_np) / np.var(ret)) if np.var(ret) > 0 else float("nan")
+    return torch.from_numpy(adv).float(), ret_t, (old_v - shift) / scale, explained_var
+
+
+def ppo_epochs(run: Run, b: Batch, old_logp: torch.Tensor, adv: torch.Tensor, old_v: torch.Tensor,
+               ret_t: torch.Tensor) -> tuple[dict[str, float], float]:
+    """5. ``update_epochs`` epochs of minibatch SGD on the policy's loss, while rollout worker 0
+    runs the value's epochs on the same minibatches. Returns the mean statistics and the last
+    epoch's mean KL (what the adaptive coefficient follows)."""
+    cfg, net, optimizer = run.cfg, run.net, run.optimizer
+    net.train()
+    seed = int(np.random.SeedSequence([cfg.seed, run.iteration, 11]).generate_state(1)[0])
+    gen = torch.Generator().manual_seed(seed)
+    n_mb = max(len(b) // cfg.minibatch_steps, 1)  # equal minibatches; the remainder sits out the epoch
+    perms = torch.stack([torch.randperm(len(b), generator=gen) for _ in range(cfg.update_epochs)])
+    run.pool.start_value_update(value_job(net, optimizer, b, old_v, ret_t, perms, n_mb, cfg))
+    kl_coef_t = torch.tensor(run.kl_coef)
+    stats_sum = torch.zeros(len(POLICY_STATS))
+    last_epoch_kl = torch.zeros(())
+    per_step = {**b.tensors(), "old_logp": old_logp, "adv": adv}
+    for perm in perms:
+        last_epoch_kl = torch.zeros(())
+        for mb in epoch_minibatches(per_step, b.counts, perm, cfg.minibatch_steps, n_mb, cfg.compile):
+            mb_adv = mb["adv"]
+            if cfg.norm_adv and len(mb_adv) > 1:
+                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+            loss, st = run.loss_fn(net, mb, mb["old_logp"], mb["old_mean"], mb["old_lv"], mb_adv, kl_coef_t,
+                                   cfg.clip_coef, cfg.ent_coef)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(run.pi_params, cfg.max_grad_norm)
+            optimizer.step()  # the value parameters have no gradient here: Adam leaves them alone
+            stats_sum += st
+            last_epoch_kl += st[2]
+    value_result = run.pool.finish_value_update()
+    apply_result(net, optimizer, value_result)
+    stats = {k: float(v) / (n_mb * cfg.update_epochs) for k, v in zip(POLICY_STATS, stats_sum)}
+    stats["value_loss"] = value_result.mean_loss
+    return stats, float(last_epoch_kl) / n_mb
+
+
+def iteration_rows(run: Run, trajs: Sequence[Trajectory], stats: dict, kl_coef_used: float,
+                   explained_var: float, wall: float, t_collect: float, t_update: float) -> tuple[dict, list[dict]]:
+    """The iteration's progress.csv row and its episodes.csv rows."""
+    ep_rows = []
+    for t in trajs:
+        m = t.metrics
+        ep_rows.append({"iteration": run.iteration, "episode": t.episode, "seed": t.seed,
+                        "timesteps": run.global_step, "return": m["return"], **{k: m[k] for k in EPISODE_METRICS},
+                        "collisions": m["collisions"], "max_avs": m["max_avs"], "steps": t.steps,
+                        "worker": t.worker})
+    rets = [r["return"] for r in ep_rows]
+    steps = sum(t.steps for t in trajs)
+    row = {
+        "iteration": run.iteration, "timesteps": run.global_step, "episodes": run.episodes_done,
+        "wall_s": round(wall, 2),
+        "episode_return_mean": float(np.mean(rets)), "episode_return_min": float(np.min(rets)),
+        "episode_return_max": float(np.max(rets)),
+        **{k: float(np.mean([r[k] for r in ep_rows])) for k in EPISODE_METRICS},
+        "collisions": int(sum(r["collisions"] for r in ep_rows)),
+        "max_avs": int(max(r["max_avs"] for r in ep_rows)),
+        **stats,
+        "kl_coef": kl_coef_used, "explained_variance": explained_var,
+        "steps_per_s": steps / (t_collect + t_update), "collect_steps_per_s": steps / t_collect,
+        "collect_s": t_collect, "update_s": t_update,
+        "env_s": sum(t.env_s for t in trajs), "policy_s": sum(t.policy_s for t in trajs),
+    }
+    return row, ep_rows
+
+
+def save_iteration(run: Run, row: dict, ep_rows: list[dict], wall: float) -> None:
+    """7. Logs (CSV, TensorBoard), checkpoints, then the trainer state, each written atomically, in
+    that order, so a kill at any point resumes from a finished iteration."""
+    cfg, policy = run.cfg, run.policy
+    policy.training = run.training_meta()
+    row["policy_hash"] = policy.policy_hash
+    run.episode_log.append(ep_rows)
+    run.progress_log.append([row])
+    for k in ("episode_return_mean", *EPISODE_METRICS, "collisions", "policy_loss", "value_loss", "entropy",
+              "kl", "kl_coef", "approx_kl", "clipfrac", "explained_variance", "steps_per_s", "collect_steps_per_s"):
+        run.writer.add_scalar(f"train/{k}", row[k], run.global_step)
+    run.writer.flush()
+    finished = run.global_step >= cfg.timesteps
+    if run.iteration % cfg.checkpoint_every == 0 or finished:
+        save_checkpoint(run.out / "checkpoints" / f"iter_{run.iteration:05d}", policy, overwrite=True)
+    if finished:
+        save_checkpoint(run.out / "policy", policy, overwrite=True)
+    _atomic_torch_save({
+        "iteration": run.iteration, "global_step": run.global_step, "episodes_done": run.episodes_done,
+        "kl_coef": run.kl_coef, "wall_s": wall, "net": run.net.state_dict(),
+        "optimizer": run.optimizer.state_dict(), "config": cfg.to_dict(), "policy_hash": row["policy_hash"],
+    }, run.out / STATE_FILE)
+
+
+def train(cfg: PPOConfig) -> dict[str, Any]:
+    """Run (or resume) one training; returns a summary. Writes everything under ``cfg.out``."""
+    run = open_run(cfg)
+    run.t_start = time.perf_counter()
     try:
-        while global_step < cfg.timesteps:
-            iteration += 1
+        while run.global_step < cfg.timesteps:
+            run.iteration += 1
             t_iter = time.perf_counter()
-            # 1. rollouts --------------------------------------------------------------------
-            jobs = [Job(episode=e, seed=env_seed(cfg.seed, e), sample_seed=sample_seed(cfg.seed, e),
-                        deterministic=False, edge_dropout=cfg.edge_dropout, comm=cfg.comm)
-                    for e in range(episodes_done, episodes_done + cfg.episodes_per_iter)]
-            pool.set_weights(net.state_dict())
-            trajs = pool.run(jobs, on_result=lambda t: bar.update(min(t.steps, max(cfg.timesteps - bar.n, 0))))
+            trajs = collect(run)
             t_collect = time.perf_counter() - t_iter
-            iter_steps = sum(t.steps for t in trajs)
-
-            # 2-3. batch and old-policy quantities ------------------------------------------
             t_upd = time.perf_counter()
-            net.eval()
-            b = make_batch(trajs)
-            b.add_graphs(net)
-            widest = width_of(b.counts, bucketed=True)
-            if cfg.compile and widest > b.obs.shape[1]:
-                b = pad_batch(b, widest)  # compiled code cuts bucketed widths from it
-            old_v = old_values(net, b, value_fn, cfg.compile)
-            # the joint log-probability of each step's actions under the Gaussians they were drawn from
-            old_logp = D.joint_log_prob(b.actions, b.old_mean, b.old_lv, b.ctl)
-            boot = bootstrap_values(net, trajs)
-
-            # 4. GAE per episode ------------------------------------------------------------
-            adv = np.zeros(len(b))
-            ret = np.zeros(len(b))
-            v_np = old_v.numpy().astype(np.float64)
-            for k, (sl, t) in enumerate(zip(b.episode_slices, trajs)):
-                adv[sl], ret[sl] = compute_gae(t.rewards, v_np[sl], boot[k], cfg.gamma, cfg.gae_lambda)
-            adv_t = torch.from_numpy(adv).float()
-            # PopArt: move the value statistics towards this batch's returns, keeping V(s) unchanged
-            # (the first iteration just takes this batch's statistics: a fresh value net means nothing)
-            shift, scale = float(net.value_shift), float(net.value_scale)
-            first = iteration == 1
-            if first:
-                shift, scale = float(ret.mean()), max(float(ret.std()), 1e-3)
-            else:
-                shift = (1 - cfg.value_stats_rate) * shift + cfg.value_stats_rate * float(ret.mean())
-                scale = max((1 - cfg.value_stats_rate) * scale + cfg.value_stats_rate * float(ret.std()), 1e-3)
-            net.set_value_normalisation(shift, scale, preserve=not first)
-            ret_t = torch.from_numpy((ret - shift) / scale).float()
-            old_v = (old_v - shift) / scale
-
-            # 5. PPO epochs ------------------------------------------------------------------
-            net.train()
-            seed = int(np.random.SeedSequence([cfg.seed, iteration, 11]).generate_state(1)[0])
-            gen = torch.Generator().manual_seed(seed)
-            n_mb = max(len(b) // cfg.minibatch_steps, 1)  # equal minibatches; the remainder sits out the epoch
-            perms = torch.stack([torch.randperm(len(b), generator=gen) for _ in range(cfg.update_epochs)])
-            # The value's epochs run in rollout worker 0 meanwhile, on the same minibatches (value_update)
-            pool.start_value_update(value_job(net, optimizer, b, old_v, ret_t, perms, n_mb, cfg))
-            kl_coef_t = torch.tensor(kl_coef)
-            stats_sum = torch.zeros(len(POLICY_STATS))
-            last_epoch_kl = torch.zeros(())
-            per_step = {**b.tensors(), "old_logp": old_logp, "adv": adv_t}
-            for perm in perms:
-                last_epoch_kl = torch.zeros(())
-                for mb in epoch_minibatches(per_step, b.counts, perm, cfg.minibatch_steps, n_mb, cfg.compile):
-                    mb_adv = mb["adv"]
-                    if cfg.norm_adv and len(mb_adv) > 1:
-                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                    args = (net, mb, mb["old_logp"], mb["old_mean"], mb["old_lv"], mb_adv, kl_coef_t,
-                            cfg.clip_coef, cfg.ent_coef)
-                    loss, st = loss_fn(*args)
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    if cfg.max_grad_norm is not None:
-                        torch.nn.utils.clip_grad_norm_(pi_params, cfg.max_grad_norm)
-                    optimizer.step()  # the value parameters have no gradient here: Adam leaves them alone
-                    stats_sum += st
-                    last_epoch_kl += st[2]
-            value_result = pool.finish_value_update()
-            apply_result(net, optimizer, value_result)
-            stats = {k: float(v) / (n_mb * cfg.update_epochs) for k, v in zip(POLICY_STATS, stats_sum)}
-            stats["value_loss"] = value_result.mean_loss
-
-            # 6. adaptive KL coefficient (on the last epoch's mean KL) ----------------------
-            mean_kl = float(last_epoch_kl) / n_mb
-            kl_coef_used = kl_coef
-            kl_coef = update_kl_coef(kl_coef, mean_kl, cfg.kl_target)
+            b, old_v, old_logp, boot = old_policy_quantities(run, trajs)
+            adv, ret_t, old_v, explained_var = advantages(run, b, trajs, old_v, boot)
+            stats, mean_kl = ppo_epochs(run, b, old_logp, adv, old_v, ret_t)
+            # 6. adaptive KL coefficient (on the last epoch's mean KL)
+            kl_coef_used = run.kl_coef
+            run.kl_coef = update_kl_coef(run.kl_coef, mean_kl, cfg.kl_target)
             t_update = time.perf_counter() - t_upd
-
-            # 7. logs, state, checkpoints ----------------------------------------------------
-            global_step += iter_steps
-            episodes_done += len(trajs)
-            wall = wall_before + time.perf_counter() - t_start
-            explained_var = float(1 - np.var(ret - v_np) / np.var(ret)) if np.var(ret) > 0 else float("nan")
-            ep_rows = []
-            for t in trajs:
-                m = t.metrics
-                ep_rows.append({"iteration": iteration, "episode": t.episode, "seed": t.seed, "timesteps": global_step,
-                                "return": m["return"], **{k: m[k] for k in EPISODE_METRICS},
-                                "collisions": m["collisions"], "max_avs": m["max_avs"], "steps": t.steps,
-                                "worker": t.worker})
-            rets = [r["return"] for r in ep_rows]
-            row = {
-                "iteration": iteration, "timesteps": global_step, "episodes": episodes_done, "wall_s": round(wall, 2),
-                "episode_return_mean": float(np.mean(rets)), "episode_return_min": float(np.min(rets)),
-                "episode_return_max": float(np.max(rets)),
-                **{k: float(np.mean([r[k] for r in ep_rows])) for k in EPISODE_METRICS},
-                "collisions": int(sum(r["collisions"] for r in ep_rows)),
-                "max_avs": int(max(r["max_avs"] for r in ep_rows)),
-                **stats,
-                "kl_coef": kl_coef_used, "explained_variance": explained_var,
-                "steps_per_s": iter_steps / (t_collect + t_update), "collect_steps_per_s": iter_steps / t_collect,
-                "collect_s": t_collect, "update_s": t_update,
-                "env_s": sum(t.env_s for t in trajs), "policy_s": sum(t.policy_s for t in trajs),
-            }
-            periodic = iteration % cfg.checkpoint_every == 0
-            finished = global_step >= cfg.timesteps
-            policy.training = training_meta(iteration, global_step)
-            row["policy_hash"] = policy.policy_hash
-            episode_log.append(ep_rows)
-            progress_log.append([row])
-            for k in ("episode_return_mean", *EPISODE_METRICS, "collisions", "policy_loss",
-                      "value_loss", "entropy", "kl", "kl_coef", "approx_kl", "clipfrac", "explained_variance",
-                      "steps_per_s", "collect_steps_per_s"):
-                writer.add_scalar(f"train/{k}", row[k], global_step)
-            writer.flush()
-            if periodic or finished:
-                save_checkpoint(out / "checkpoints" / f"iter_{iteration:05d}", policy, overwrite=True)
-            if finished:
-                save_checkpoint(out / "policy", policy, overwrite=True)
-            _atomic_torch_save({
-                "iteration": iteration, "global_step": global_step, "episodes_done": episodes_done,
-                "kl_coef": kl_coef, "wall_s": wall, "net": net.state_dict(), "optimizer": optimizer.state_dict(),
-                "config": cfg.to_dict(), "policy_hash": row["policy_hash"],
-            }, state_path)
-            last = row
-            bar.set_postfix(it=iteration, ret=f"{row['episode_return_mean']:.1f}",
-                            out=f"{row['outflow_veh_per_hour']:.0f}",
-                            vsys=f"{row['system_mean_speed']:.2f}", v=f"{row['mean_speed']:.2f}",
-                            kl=f"{row['kl']:.3f}", sps=f"{row['steps_per_s']:.0f}")
+            run.global_step += sum(t.steps for t in trajs)
+            run.episodes_done += len(trajs)
+            wall = run.wall_before + time.perf_counter() - run.t_start
+            row, ep_rows = iteration_rows(run, trajs, stats, kl_coef_used, explained_var, wall, t_collect, t_update)
+            save_iteration(run, row, ep_rows, wall)
+            run.last = row
+            run.bar.set_postfix(it=run.iteration, ret=f"{row['episode_return_mean']:.1f}",
+                                out=f"{row['outflow_veh_per_hour']:.0f}", vsys=f"{row['system_mean_speed']:.2f}",
+                                v=f"{row['mean_speed']:.2f}", kl=f"{row['kl']:.3f}", sps=f"{row['steps_per_s']:.0f}")
     finally:
-        bar.close()
-        writer.close()
-        pool.close()
-    if not last and global_step >= cfg.timesteps and not (out / "policy").exists():
-        policy.training = training_meta(iteration, global_step)
-        save_checkpoint(out / "policy", policy, overwrite=True)
-    from fleet_policy import read_metadata
-    from fleet_policy.serialise import HASH_CHARS
+        run.close()
+    return summary(run)
 
+
+def summary(run: Run) -> dict[str, Any]:
+    """What `avfleet train` reports: the run's counters, its final policy and its last row."""
+    out = run.out
+    if not run.last and run.global_step >= run.cfg.timesteps and not (out / "policy").exists():
+        run.policy.training = run.training_meta()
+        save_checkpoint(out / "policy", run.policy, overwrite=True)
     final_hash = read_metadata(out / "policy")["content_hash"][:HASH_CHARS]
-    return {"out": str(out), "iterations": iteration, "timesteps": global_step, "episodes": episodes_done,
-            "policy": str(out / "policy"), "policy_hash": final_hash, "last": last}
+    return {"out": str(out), "iterations": run.iteration, "timesteps": run.global_step,
+            "episodes": run.episodes_done, "policy": str(out / "policy"), "policy_hash": final_hash,
+            "last": run.last}

@@ -27,8 +27,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fleet_options.add_scenario(p)
     fleet_options.add_fleet(p)
     fleet_options.add_bridge(p)
-    p.add_argument("--ready-timeout", type=fleet_options.positive_float, default=60.0, metavar="S",
-                   help="longest wait for the controllers to be discovered (default 60 s)")
     p.add_argument("--no-wait", action="store_true", help="start stepping without waiting for controllers")
     p.add_argument("--out", default="runs/bridge", help="directory for bridge.json (default runs/bridge)")
     p.add_argument("--progress", action="store_true",

@@ -137,6 +137,8 @@ def add_bridge(p: argparse.ArgumentParser) -> None:
                    help="lockstep: longest wait for one step's commands (default 0.5 s)")
     p.add_argument("--real-time-factor", type=positive_float, default=1.0, metavar="X",
                    help="free-run: simulated seconds per wall-clock second (default 1)")
+    p.add_argument("--ready-timeout", type=positive_float, default=60.0, metavar="S",
+                   help="longest wait for the controllers to be discovered (default 60 s)")
 
 
 def add_comm(p: argparse.ArgumentParser) -> None:

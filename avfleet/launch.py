@@ -35,8 +35,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fleet_options.add_agent(p)
     p.add_argument("--mode", choices=["processes", "threads"], default="processes",
                    help="one OS process per controller node (default), or all nodes in one process")
-    p.add_argument("--ready-timeout", type=fleet_options.positive_float, default=60.0, metavar="S",
-                   help="longest wait for the controllers to be discovered (default 60 s)")
     p.add_argument("--out", help="directory for logs and results (default runs/run-<time>)")
     p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
     fleet_options.add_outputs(p)

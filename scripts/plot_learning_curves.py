@@ -36,13 +36,41 @@ def load(runs: Path, groups: list[str], metric: str) -> dict[str, list[list[tupl
     return curves
 
 
+def draw(ax, curves: dict, groups: list[str], panel: str, metric: str, baseline: float | None) -> None:
+    """One panel: each group's mean over its seeds with the 95% CI band, and the IDM line."""
+    for g in groups:
+        if not g.startswith(panel + "_") or g not in curves:
+            continue
+        by_step = defaultdict(list)
+        for run in curves[g]:
+            for step, v in run:
+                by_step[step].append(v)
+        steps = sorted(by_step)
+        stats = [mean_ci95(by_step[s]) for s in steps]
+        mean = [m for m, _ in stats]
+        ci = [0.0 if math.isnan(c) else c for _, c in stats]
+        line, = ax.plot(steps, mean, label=f"{g[len(panel) + 1:]} ({len(curves[g])} seed{'' if len(curves[g]) == 1 else 's'})")
+        ax.fill_between(steps, [m - c for m, c in zip(mean, ci)], [m + c for m, c in zip(mean, ci)],
+                        color=line.get_color(), alpha=0.2)
+    if baseline is not None:
+        ax.axhline(baseline, color="grey", ls="--", label="IDM baseline")
+    ax.set_title(panel)
+    ax.set_xlabel("training steps")
+    unit = {"mean_speed": " (m/s)", "system_mean_speed": " (m/s)", "outflow_veh_per_hour": " (veh/h)"}.get(metric, "")
+    ax.set_ylabel(f"{metric.replace('_', ' ')}{unit}, training episodes")
+    ax.grid(alpha=0.3)
+    ax.legend()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", default="checkpoints/training_logs")
     ap.add_argument("--groups", default="merge0_attention,merge0_mlp,merge2_attention,merge2_mlp")
-    ap.add_argument("--metric", default="mean_speed", help="a progress.csv column (default mean_speed)")
-    ap.add_argument("--baseline", action="append", default=[], metavar="SCENARIO=VALUE",
-                    help="draw a horizontal IDM baseline line, e.g. merge2=8.01")
+    ap.add_argument("--metric", default="mean_speed",
+                    help="progress.csv columns, comma-separated: one row of panels each (default mean_speed)")
+    ap.add_argument("--baseline", action="append", default=[], metavar="SCENARIO[:METRIC]=VALUE",
+                    help="draw a horizontal IDM baseline line, e.g. merge2=8.01 (the first metric) or "
+                         "merge2:system_mean_speed=5.21")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     import matplotlib
@@ -51,39 +79,24 @@ def main() -> int:
     import matplotlib.pyplot as plt
 
     groups = args.groups.split(",")
-    curves = load(Path(args.runs), groups, args.metric)
-    if not curves:
+    metrics = args.metric.split(",")
+    baselines = {}
+    for b in args.baseline:
+        where, value = b.split("=")
+        panel, _, metric = where.partition(":")
+        baselines[(panel, metric or metrics[0])] = float(value)
+    curves = {m: load(Path(args.runs), groups, m) for m in metrics}
+    if not curves[metrics[0]]:
         raise SystemExit(f"no runs of {groups} under {args.runs}")
-    panels = sorted({g.split("_")[0] for g in curves})
-    baselines = dict(b.split("=") for b in args.baseline)
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
-    for ax, panel in zip(axes[0], panels):
-        for g in groups:
-            if not g.startswith(panel + "_") or g not in curves:
-                continue
-            by_step = defaultdict(list)
-            for run in curves[g]:
-                for step, v in run:
-                    by_step[step].append(v)
-            steps = sorted(by_step)
-            stats = [mean_ci95(by_step[s]) for s in steps]
-            mean = [m for m, _ in stats]
-            ci = [0.0 if math.isnan(c) else c for _, c in stats]
-            line, = ax.plot(steps, mean, label=f"{g[len(panel) + 1:]} ({len(curves[g])} seeds)")
-            ax.fill_between(steps, [m - c for m, c in zip(mean, ci)], [m + c for m, c in zip(mean, ci)],
-                            color=line.get_color(), alpha=0.2)
-        if panel in baselines:
-            ax.axhline(float(baselines[panel]), color="grey", ls="--", label="IDM baseline")
-        ax.set_title(panel)
-        ax.set_xlabel("training steps")
-        unit = " (m/s)" if args.metric == "mean_speed" else ""
-        ax.set_ylabel(f"{args.metric.replace('_', ' ')}{unit}, training episodes")
-        ax.grid(alpha=0.3)
-        ax.legend()
+    panels = sorted({g.split("_")[0] for g in curves[metrics[0]]})
+    fig, axes = plt.subplots(len(metrics), len(panels), figsize=(6 * len(panels), 4 * len(metrics)), squeeze=False)
+    for row, metric in zip(axes, metrics):
+        for ax, panel in zip(row, panels):
+            draw(ax, curves[metric], groups, panel, metric, baselines.get((panel, metric)))
     fig.tight_layout()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=120)
-    print(f"wrote {args.out}: " + ", ".join(f"{g} x{len(curves[g])}" for g in curves))
+    print(f"wrote {args.out}: " + ", ".join(f"{g} x{len(runs)}" for g, runs in curves[metrics[0]].items()))
     return 0
 
 

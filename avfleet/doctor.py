@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import os
 import platform
 import statistics
 import subprocess
@@ -59,8 +60,9 @@ CHECKS = [
 ]
 
 
-def round_trip(pings: int, timeout_s: float) -> list[float]:
-    """Latencies (ms) of Observation messages echoed by a separate process."""
+def round_trip(pings: int, timeout_s: float) -> tuple[list[float], list[str]]:
+    """Latencies (ms) of Observation messages echoed by a separate process, and the addresses the
+    UDP sockets of both live processes are bound to."""
     import rclpy
     from av_msgs.msg import Observation
 
@@ -107,8 +109,9 @@ def round_trip(pings: int, timeout_s: float) -> list[float]:
                 executor.spin_once(timeout_sec=0.01)
             if step in received:
                 latencies.append((received[step] - sent) * 1e3)
+        bound = {rosenv.dotted(a) for pid in (os.getpid(), echo.pid) for a, _ in rosenv.udp_sockets(pid)}
         executor.shutdown()
-        return latencies[1:]
+        return latencies[1:], sorted(bound)
     finally:
         node.destroy_node()
         context.try_shutdown()
@@ -146,11 +149,22 @@ def run(args: argparse.Namespace) -> int:
 
     if not {"rclpy", "av_msgs", "discovery"} & set(failures):
         try:
-            lat = round_trip(args.pings, args.timeout)
+            lat, bound = round_trip(args.pings, args.timeout)
             p50 = statistics.median(lat)
             print(f"  {'round trip':<10} {len(lat)} av_msgs/Observation echoes via a second process: "
                   f"p50 {p50:.2f} ms, max {max(lat):.2f} ms")
             results["round_trip_ms"] = {"p50": p50, "max": max(lat), "n": len(lat)}
+            results["bound_addresses"] = bound
+            # avfleet's own settings and a LOCALHOST or OFF request promise loopback; a user's own
+            # profile with the system's range may be a network one (several hosts).
+            loopback_expected = (settings.profile in (None, str(rosenv.PROFILE_PATH))
+                                 or settings.discovery_range in ("LOCALHOST", "OFF"))
+            outside = [a for a in bound if a != "127.0.0.1"]
+            if outside and loopback_expected:
+                print(f"  {'sockets':<10} NOT LOOPBACK: bound to {', '.join(bound)}")
+                failures.append("sockets")
+            else:
+                print(f"  {'sockets':<10} UDP sockets of both processes bound to {', '.join(bound)}")
         except Exception as e:
             print(f"  {'round trip':<10} FAILED: {e}")
             failures.append("round_trip")

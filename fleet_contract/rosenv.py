@@ -1,12 +1,12 @@
 """The one place that prepares the ROS 2 environment for every avfleet entry point.
 
 Every process that starts rclpy (the CLI, the bridge, each controller, the tests) calls
-``prepare()`` before ``rclpy.init``. It guarantees loopback-only discovery: a user's explicit
-loopback setting (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``/``OFF``, or their own Fast DDS
-profile) is kept; anything that would fall back to the default range (multicast on the outside
-interface) is replaced by avfleet's shipped Fast DDS profile, which binds discovery and data to
-127.0.0.1 and shared memory and has room for 120 participants per domain (LOCALHOST mode stops
-at 32).
+``prepare()`` before ``rclpy.init``. It guarantees loopback-only traffic and sockets: a user's own
+Fast DDS profile and ``ROS_AUTOMATIC_DISCOVERY_RANGE=OFF`` are kept; everything else, including
+``LOCALHOST``, gets avfleet's shipped Fast DDS profile, which binds discovery and data to
+127.0.0.1 and shared memory and has room for 120 participants per domain. (rmw_fastrtps's own
+LOCALHOST mode limits discovery to this host but still binds its sockets on 0.0.0.0 and the
+machine's outside address, and stops at 32 participants.)
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 PROFILE_PATH = Path(__file__).with_name("fastdds_loopback.xml")
 RMW = "rmw_fastrtps_cpp"
 MAX_DOMAIN_ID = 232
-_LOOPBACK_RANGES = {"LOCALHOST", "OFF"}
+LOOPBACK_HEX = "0100007F"  # 127.0.0.1 as /proc/net/udp writes it
 
 
 class RosEnvError(ValueError):
@@ -72,7 +72,7 @@ def prepare(
         requested = "LOCALHOST"  # the pre-Jazzy spelling of the same request
     user_profile = env.get("FASTRTPS_DEFAULT_PROFILES_FILE")
 
-    if requested in _LOOPBACK_RANGES:
+    if requested == "OFF" or (requested == "LOCALHOST" and user_profile):
         env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = requested
         profile = user_profile
         discovery = f"ROS_AUTOMATIC_DISCOVERY_RANGE={requested} (user setting)"
@@ -82,7 +82,10 @@ def prepare(
         profile = user_profile
         discovery = f"user's Fast DDS profile {user_profile}"
     else:
-        if requested:
+        if requested == "LOCALHOST":
+            # Not a note: the profile gives what LOCALHOST asks for, with loopback-only sockets.
+            env.pop("ROS_LOCALHOST_ONLY", None)
+        elif requested:
             notes.append(
                 f"ROS_AUTOMATIC_DISCOVERY_RANGE={requested} would leave loopback; "
                 "replaced by avfleet's loopback-only Fast DDS profile"
@@ -116,6 +119,33 @@ def prepare(
         rmw=env["RMW_IMPLEMENTATION"],
         notes=tuple(notes),
     )
+
+
+def udp_sockets(pid: int) -> list[tuple[str, int]]:
+    """(local address as /proc/net/udp writes it, port) of every UDP socket process ``pid`` holds."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = []
+    for table in ("udp", "udp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            cols = line.split()
+            if cols[9] in inodes:
+                addr, port = cols[1].split(":")
+                found.append((addr, int(port, 16)))
+    return found
+
+
+def dotted(addr_hex: str) -> str:
+    """'0100007F' -> '127.0.0.1' (IPv4 as /proc/net/udp writes it; IPv6 stays hex)."""
+    if len(addr_hex) != 8:
+        return addr_hex
+    return ".".join(str(int(addr_hex[i:i + 2], 16)) for i in (6, 4, 2, 0))
 
 
 def child_env(**overrides: str) -> dict[str, str]:

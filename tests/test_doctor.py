@@ -26,6 +26,21 @@ def test_doctor_reports_versions_and_a_round_trip(ros_env, tmp_path):
     assert report["ok"] is True
     assert report["round_trip_ms"]["n"] == 5 and report["round_trip_ms"]["p50"] > 0
     assert report["discovery"]["domain_id"] == int(ros_env["ROS_DOMAIN_ID"])
+    assert report["bound_addresses"] == ["127.0.0.1"] and "bound to 127.0.0.1" in r.stdout
+
+
+def test_doctor_fails_when_sockets_leave_loopback_that_was_asked_for(ros_env, tmp_path):
+    """The user's own profile (one without an interface whitelist) with LOCALHOST: rmw_fastrtps
+    limits discovery to this host but binds every interface, and the doctor says so."""
+    profile = tmp_path / "mine.xml"
+    profile.write_text('<?xml version="1.0" encoding="UTF-8" ?>\n'
+                       '<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"><profiles>'
+                       '<participant profile_name="mine" is_default_profile="true"><rtps/></participant>'
+                       '</profiles></dds>\n')
+    env = {**ros_env, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "FASTRTPS_DEFAULT_PROFILES_FILE": str(profile)}
+    r = _doctor(env, "--pings", "3")
+    assert r.returncode == 1, r.stdout
+    assert "NOT LOOPBACK" in r.stdout and "0.0.0.0" in r.stdout and "failing: sockets" in r.stdout
 
 
 def test_doctor_fails_clearly_on_a_bad_domain(ros_env):

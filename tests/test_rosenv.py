@@ -21,18 +21,35 @@ def test_defaults_use_the_shipped_loopback_profile(tmp_path):
     assert s.notes == ()
 
 
-@pytest.mark.parametrize("value", ["LOCALHOST", "localhost", "OFF"])
-def test_user_loopback_range_is_kept(value, tmp_path):
-    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": value, "ROS_LOG_DIR": str(tmp_path)}
+def test_user_off_range_is_kept(tmp_path):
+    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "off", "ROS_LOG_DIR": str(tmp_path)}
     rosenv.prepare(env)
-    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == value.upper()
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "OFF"
     assert "FASTRTPS_DEFAULT_PROFILES_FILE" not in env
+
+
+@pytest.mark.parametrize("value", ["LOCALHOST", "localhost"])
+def test_localhost_gets_the_loopback_profile(value, tmp_path, capsys):
+    """rmw_fastrtps's LOCALHOST mode binds every interface; the profile binds 127.0.0.1 only."""
+    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": value, "ROS_LOG_DIR": str(tmp_path)}
+    s = rosenv.prepare(env)
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SYSTEM_DEFAULT"
+    assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(rosenv.PROFILE_PATH) == s.profile
+    assert s.notes == () and capsys.readouterr().err == ""
+
+
+def test_localhost_with_the_users_own_profile_is_kept(tmp_path):
+    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "FASTRTPS_DEFAULT_PROFILES_FILE": "/my/profile.xml",
+           "ROS_LOG_DIR": str(tmp_path)}
+    s = rosenv.prepare(env)
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST" and s.profile == "/my/profile.xml"
 
 
 def test_legacy_localhost_only_counts_as_localhost(tmp_path):
     env = {"ROS_LOCALHOST_ONLY": "1", "ROS_LOG_DIR": str(tmp_path)}
     rosenv.prepare(env)
-    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(rosenv.PROFILE_PATH)
+    assert "ROS_LOCALHOST_ONLY" not in env  # nothing left for rmw_fastrtps to widen the sockets with
 
 
 @pytest.mark.parametrize("value", ["SUBNET", "SYSTEM_DEFAULT", "bogus"])
@@ -69,38 +86,26 @@ def test_other_rmw_is_refused(tmp_path):
         rosenv.prepare({"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp", "ROS_LOG_DIR": str(tmp_path)})
 
 
-def _udp_sockets(pid: int) -> list[tuple[str, int]]:
-    """(local address hex, port) of every UDP socket the process holds."""
-    inodes = set()
-    for fd in os.listdir(f"/proc/{pid}/fd"):
-        try:
-            target = os.readlink(f"/proc/{pid}/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
-    found = []
-    for table in ("udp", "udp6"):
-        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
-            cols = line.split()
-            if cols[9] in inodes:
-                addr, port = cols[1].split(":")
-                found.append((addr, int(port, 16)))
-    return found
-
-
 @pytest.mark.ros
-def test_a_ros_process_binds_only_loopback(spawn):
-    echo = spawn("avfleet.ros_echo", "--prefix", "/sockets")
+@pytest.mark.parametrize("user_range", [None, "LOCALHOST"])
+def test_a_ros_process_binds_only_loopback(spawn, ros_env, user_range):
+    """With avfleet's defaults, and with the user's own LOCALHOST setting (which rmw_fastrtps alone
+    honours with sockets on every interface), a running node binds 127.0.0.1 only."""
+    env = dict(ros_env)
+    if user_range:
+        for var in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE"):
+            env.pop(var)
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = user_range
+    echo = spawn("avfleet.ros_echo", "--prefix", "/sockets", env=env)
     deadline = time.monotonic() + 20
     socks = []
     while time.monotonic() < deadline and not socks:
         time.sleep(0.3)
         assert echo.poll() is None, echo.log_path.read_text()
         if "echoing" in echo.log_path.read_text():
-            socks = _udp_sockets(echo.pid)
+            socks = rosenv.udp_sockets(echo.pid)
     assert socks, "the echo process opened no UDP socket"
-    assert {addr for addr, _ in socks} == {"0100007F"}, f"non-loopback sockets: {socks}"
+    assert {addr for addr, _ in socks} == {rosenv.LOOPBACK_HEX}, f"non-loopback sockets: {socks}"
 
 
 def test_clean_shm_removes_only_unlocked_unmapped_old_port_files(tmp_path):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 from avfleet import fleet_options, processes
 from fleet_contract import report, rosenv
@@ -48,8 +47,8 @@ def run(args: argparse.Namespace) -> int:
     from sumo_bridge_node.node import Bridge, BridgeOptions
 
     processes.batch_scheduling()  # before rclpy starts its threads, so they inherit it
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = fleet_options.output_dir(args.out, "--out")
+    fleet_options.json_path(args.json)
     fleet_options.apply_domain_id(args)
     cfg = fleet_options.scenario_config(args)
     try:

@@ -182,6 +182,7 @@ def add_outputs(p: argparse.ArgumentParser) -> None:
 def output_dir(path: str | None, flag: str) -> Path | None:
     """``path`` as a folder created now, so that an unwritable one fails before any run."""
     import os
+    import tempfile
 
     from avfleet.commandline import CommandError
 
@@ -190,11 +191,31 @@ def output_dir(path: str | None, flag: str) -> Path | None:
     out = Path(path).absolute()
     try:
         out.mkdir(parents=True, exist_ok=True)
+        # A file written and removed: permission bits alone do not tell (root, read-only mounts).
+        fd, probe = tempfile.mkstemp(dir=out, prefix=".avfleet-probe-")
+        os.close(fd)
+        os.unlink(probe)
     except OSError as e:
         raise CommandError(f"{flag} {path}: {e.strerror}") from None
-    if not os.access(out, os.W_OK):
-        raise CommandError(f"{flag} {path}: not writable")
     return out
+
+
+def json_path(path: str | None) -> Path | None:
+    """``--json PATH``, checked now: a file that could not be written after the run is refused
+    before it (its folder is created)."""
+    import os
+
+    from avfleet.commandline import CommandError
+
+    if path is None:
+        return None
+    target = Path(path).absolute()
+    if target.is_dir():
+        raise CommandError(f"--json {path}: is a folder")
+    output_dir(str(target.parent), "--json")
+    if target.exists() and not os.access(target, os.W_OK):
+        raise CommandError(f"--json {path}: not writable")
+    return target
 
 
 def compare_with_idm(result: dict, cfg, seeds: list[int], progress: bool) -> None:

@@ -176,8 +176,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = fleet_options.scenario_config(args)
     policy = agent_cmd.load_policy(args.policy)  # refuse a bad checkpoint before starting anything
     comm = fleet_options.comm_config(args)
-    out = Path(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}")
-    out.mkdir(parents=True, exist_ok=True)
+    out = fleet_options.output_dir(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}", "--out")
+    fleet_options.json_path(args.json)
     sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
     fleet_options.apply_domain_id(args)
     os.environ["ROS_LOG_DIR"] = str(out / "ros_log")

@@ -140,6 +140,7 @@ def cmd_baseline(args: argparse.Namespace) -> int:
     from merge_scenario import run_idm
 
     cfg = fleet_options.scenario_config(args)
+    fleet_options.json_path(args.json)
     seeds = [cfg.seed + i for i in range(args.episodes)]
     out_root = fleet_options.output_dir(args.sumo_output, "--sumo-output")
 

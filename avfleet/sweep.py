@@ -172,7 +172,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CommandError(str(e)) from None
     policy_hash = load_policy(args.policy).policy_hash  # refuse a bad checkpoint before any run
-    out = Path(args.out)
+    out = fleet_options.output_dir(args.out, "--out")
+    fleet_options.json_path(args.json)
     (out / "rates").mkdir(parents=True, exist_ok=True)
     settings = {"scenario": args.scenario, "policy_hash": policy_hash, "episodes": args.episodes,
                 "seed": args.seed, "horizon": args.horizon, "model": args.model, "burst": args.burst,

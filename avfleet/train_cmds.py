@@ -91,6 +91,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from training.evaluate import evaluate
 
     fleet_options.check_seeds(args)
+    fleet_options.json_path(args.json)
     spec = _env_spec(args)
     try:
         policy = load_checkpoint(args.policy, expected_spec=spec.feature_names(),

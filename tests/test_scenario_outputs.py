@@ -118,6 +118,28 @@ def test_export_runs_in_plain_sumo(env, tmp_path):
     assert plain < bench
 
 
+@pytest.mark.parametrize("args, named", [
+    (["baseline", "--json", "/proc/x.json"], "--json"),
+    (["baseline", "--json", "/tmp"], "--json /tmp: is a folder"),
+    (["baseline", "--sumo-output", "/proc/x"], "--sumo-output"),
+    (["baseline", "--horizon", "0"], "--horizon: must be >= 1"),
+    (["baseline", "--seed", "-1"], "--seed: must be in [0, 2147483647]"),
+    (["run", "--out", "/proc/x"], "--out /proc/x"),
+    (["run", "--domain-id", "300"], "--domain-id: must be in [0, 232]"),
+    (["run", "--deadline", "0"], "--deadline: must be a finite number > 0"),
+    (["run", "--real-time-factor", "-1"], "--real-time-factor"),
+    (["run", "--gather-timeout", "-1"], "--gather-timeout"),
+    (["run", "--ready-timeout", "-1"], "--ready-timeout"),
+    (["run", "--pool", "0"], "--pool: must be >= 1"),
+    (["eval", "--policy", "checkpoints/merge2_attention", "--json", "/proc/x.json"], "--json"),
+])
+def test_bad_options_are_refused_before_anything_runs(env, args, named):
+    """One line naming the option, exit 2, and no traceback, before any simulation or process starts."""
+    p = avfleet(env, *args, check=False)
+    assert p.returncode == 2, p.stdout + p.stderr
+    assert named in p.stderr and "Traceback" not in p.stderr
+
+
 def test_cli_user_errors_name_the_problem(env, tmp_path):
     p = avfleet(env, "baseline", "--scenario", "merge0", "--set", "horizon=0", check=False)
     assert p.returncode == 2 and "horizon" in p.stderr

@@ -100,3 +100,11 @@ def test_observation_features_are_float32():
 
     m = Observation(features=[1 / 3])
     assert m.features[0] != 1 / 3 and math.isclose(m.features[0], 1 / 3, rel_tol=1e-6)
+
+
+def test_a_plain_load_policy_request_means_the_next_step():
+    """`ros2 service call .../load_policy av_msgs/srv/LoadPolicy "{path: X}"` must not ask for step 0."""
+    from av_msgs.srv import LoadPolicy
+
+    assert LoadPolicy.Request().at_step == -1
+    assert LoadPolicy.Request(path="x").at_step == -1

@@ -65,4 +65,5 @@ def config_from_args(cls: type, args: argparse.Namespace, **values):
         return cls(**kwargs, **values)
     except ValueError as e:
         name = getattr(e, "field", None)
-        raise CommandError(f"{_option(name)}: {e.message}" if name else str(e)) from None
+        message = getattr(e, "message", str(e))
+        raise CommandError(f"{_option(name)}: {message}" if name else str(e)) from None

@@ -30,7 +30,7 @@ from avfleet.commandline import CommandError
 from fleet_contract import report
 
 # The measures of the table and of the tests: the ones that count the whole demand first.
-MEASURES = ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_speed", "return")
+MEASURES = report.COMPARED_KEYS
 HEADERS = {"outflow_veh_per_hour": "outflow (veh/h)", "system_mean_speed": "system speed (m/s)",
            "insertion_backlog": "backlog (veh)", "mean_speed": "mean speed (m/s)", "return": "return"}
 
@@ -172,15 +172,15 @@ def run(args: argparse.Namespace) -> int:
             bar.update(1)
         earlier = earlier_policies(args.earlier, results) if args.earlier else []
         for group, train_seed, policy_dir in folders:
+            spec = EnvSpec(scenarios[0])  # every merge scenario has the same features and bounds
+            try:
+                policy = load_checkpoint(policy_dir, expected_spec=spec.feature_names(),
+                                         expected_action=ActionSpec(*spec.accel_bounds()))
+            except CheckpointError as e:
+                raise CommandError(str(e)) from None
+            fleet = (20, CommConfig()) if policy.arch == "attention" else None
             for scen in scenarios:
-                spec = EnvSpec(scen)
-                try:
-                    policy = load_checkpoint(policy_dir, expected_spec=spec.feature_names(),
-                                             expected_action=ActionSpec(*spec.accel_bounds()))
-                except CheckpointError as e:
-                    raise CommandError(str(e)) from None
-                fleet = (20, CommConfig()) if policy.arch == "attention" else None
-                r = evaluate(policy, spec, args.episodes, args.seed, fleet=fleet)
+                r = evaluate(policy, EnvSpec(scen), args.episodes, args.seed, fleet=fleet)
                 results["policies"].append({"group": group, "train_seed": train_seed, "scenario": scen,
                                             "policy_hash": r["policy_hash"], "evaluation": r["evaluation"],
                                             **{k: r[k] for k in (*MEASURES, "collisions")}})

@@ -27,7 +27,7 @@ from avfleet import fleet_options, launch
 from fleet_contract import report
 
 # What each rate reports (mean and 95% CI over episodes), the metrics that count the whole demand first.
-METRICS = ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_speed", "return")
+METRICS = report.COMPARED_KEYS
 
 
 def register(sub: argparse._SubParsersAction) -> None:

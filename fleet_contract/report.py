@@ -65,6 +65,8 @@ LABELS = {
     "insertion_backlog": "backlog", "mean_waiting": "mean waiting", "mean_delay_s": "delay s",
     "total_time_spent_veh_h": "TTS veh-h", "mean_speed": "mean speed m/s", "return": "return",
 }
+# The measures that comparisons of settings (loss rates, trained policies) report and test.
+COMPARED_KEYS = ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_speed", "return")
 # The ratios a result states against IDM on the same seeds ("x IDM"), with their short names.
 RATIO_KEYS = {"outflow_veh_per_hour": "outflow", "system_mean_speed": "system speed",
               "insertion_backlog": "backlog", "mean_speed": "mean speed"}

@@ -7,13 +7,17 @@
 # SET is one of
 #   demand   the product's defaults, reward `demand`: attention and MLP on merge2 and merge0, seeds 0-2,
 #            in runs/train_demand/ (STEPS default 3000000); seed by seed, so pairs finish together
+#   finetune the product's defaults by warm start, reward `demand`: each architecture's flow-reward merge2
+#            run s7 (checkpoints/merge2_2700k/, which already serves the demand) fine-tuned on merge2
+#            and on merge0 (merge0's MLP from checkpoints/merge0_3600k/merge0_mlp_s0), seeds 0-2, in
+#            runs/train_finetune/ (STEPS default 1000000)
 #   flow     the paper's attention/MLP pairs with Flow's reward, in runs/train/ (STEPS default 300000;
 #            MERGE0_STEPS=N gives the merge0 pair a budget of its own)
 #   dropout  the paper's figure 1c: merge2, max_rel_pos 1, Flow's reward, edge dropout 0-0.8, seeds 0-2,
 #            in runs/train/ (STEPS default 300000)
 set -u
 cd "$(dirname "$0")/.."
-SET=${1:?usage: scripts/train_queue.sh demand|flow|dropout [STEPS]}
+SET=${1:?usage: scripts/train_queue.sh demand|finetune|flow|dropout [STEPS]}
 AVFLEET=.venv/bin/avfleet
 # Torch threads for the policy's half of the PPO update. Its value half runs at the same time in
 # rollout worker 0, so on a 2-core machine 1 keeps both cores busy and 2 is slower (docs/training.md);
@@ -47,6 +51,18 @@ case $SET in
         done
       done
     done ;;
+  finetune)
+    for seed in 0 1 2; do
+      for scenario in merge2 merge0; do
+        for arch in attention mlp; do
+          parent=checkpoints/merge2_2700k/merge2_${arch}_s7/policy
+          # the MLP's input size is fixed by its scenario's AV count: merge0's starts from merge0's flow run
+          [[ $arch == mlp && $scenario == merge0 ]] && parent=checkpoints/merge0_3600k/merge0_mlp_s0/policy
+          train "${2:-1000000}" "runs/train_finetune/${scenario}_${arch}_s$seed" --scenario "$scenario" --arch "$arch" \
+            --seed "$seed" --reward demand --init-from "$parent"
+        done
+      done
+    done ;;
   flow)
     declare -A PAIR_STEPS=([merge2]=${2:-300000} [merge0]=${MERGE0_STEPS:-${2:-300000}})
     for scenario in merge2 merge0; do
@@ -64,6 +80,6 @@ case $SET in
           --edge-dropout "$p" --seed "$seed" --reward flow
       done
     done ;;
-  *) echo "unknown SET $SET: demand, flow or dropout" >&2; exit 2 ;;
+  *) echo "unknown SET $SET: demand, finetune, flow or dropout" >&2; exit 2 ;;
 esac
 echo "$(date +%T) queue finished"

@@ -439,6 +439,30 @@ def test_resume_continues_exactly(tmp_path):
     assert [r["return"] for r in rows(part / "episodes.csv")] == [r["return"] for r in rows(tmp_path / "full" / "episodes.csv")]
 
 
+def test_warm_start_begins_from_the_parents_weights_and_records_it(tmp_path):
+    parent = ppo.train(toy_cfg(tmp_path / "parent", timesteps=480))
+    parent_pol = load_checkpoint(tmp_path / "parent" / "policy")
+    child = ppo.train(toy_cfg(tmp_path / "child", timesteps=240, seed=5, init_from=str(tmp_path / "parent" / "policy")))
+    fresh = ppo.train(toy_cfg(tmp_path / "fresh", timesteps=240, seed=5))
+    pol = load_checkpoint(tmp_path / "child" / "policy")
+    assert pol.training["init_from"] == {"path": str(tmp_path / "parent" / "policy"),
+                                         "policy_hash": parent["policy_hash"], "scenario": "toy", "steps": 480,
+                                         "reward": "demand"}
+    assert load_checkpoint(tmp_path / "fresh" / "policy").training["init_from"] is None
+    assert child["policy_hash"] != fresh["policy_hash"]
+    # one iteration moves the weights a little: the child stays far closer to its parent than a fresh run
+    def dist(a, b):
+        return sum(float((a[k] - b[k]).abs().sum()) for k in a)
+    p, c, f = (x.net.state_dict() for x in (parent_pol, pol, load_checkpoint(tmp_path / "fresh" / "policy")))
+    assert dist(p, c) < 0.2 * dist(p, f)
+    mlp = tmp_path / "mlp"
+    ppo.train(toy_cfg(mlp, arch="mlp", timesteps=240))
+    with pytest.raises(ppo.TrainingError, match="--init-from .*differs from this run's"):
+        ppo.train(toy_cfg(tmp_path / "bad", init_from=str(mlp / "policy")))
+    with pytest.raises(ppo.TrainingError, match="--init-from"):
+        ppo.train(toy_cfg(tmp_path / "bad2", init_from=str(tmp_path / "nowhere")))
+
+
 def test_resume_after_kill(tmp_path):
     """SIGKILL the CLI mid-run; --resume completes it with no iteration lost or repeated."""
     out = tmp_path / "killed"

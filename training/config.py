@@ -47,6 +47,8 @@ class PPOConfig:
     reward: str = setting("demand", "the step reward: 'demand' counts every vehicle of the demand, those waiting "
                           "to enter at 0 m/s; 'flow' is Flow's and the paper's (docs/training.md, 'Rewards')",
                           choices=REWARDS)
+    init_from: str | None = setting(None, "start from this policy checkpoint's weights, actor and critic (a warm "
+                                    "start; the run's checkpoints record its hash)", metavar="CHECKPOINT")
     episodes_per_iter: int = setting(20, "episodes per PPO iteration")
     gamma: float = setting(0.99, "discount")
     gae_lambda: float = setting(0.97, "GAE lambda")
@@ -74,7 +76,7 @@ class PPOConfig:
                                    "compiler, falls back to eager)")
 
     # fields that must match when resuming (the rest may change: timesteps, workers, logging)
-    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "episodes_per_iter",
+    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "init_from", "episodes_per_iter",
                    "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef", "kl_coef_init",
                    "kl_target", "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate",
                    "env_overrides")

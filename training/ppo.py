@@ -32,7 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from fleet_policy import ActionSpec, ObservationSpec, Policy, PolicyConfig, read_metadata, save_checkpoint
+from fleet_policy import (ActionSpec, CheckpointError, ObservationSpec, Policy, PolicyConfig, load_checkpoint,
+                          read_metadata, save_checkpoint)
 from fleet_policy import distributions as D
 from fleet_policy.serialise import HASH_CHARS
 
@@ -213,6 +214,7 @@ class Run:
     wall_before: float = 0.0
     t_start: float = 0.0
     last: dict = dataclass_field(default_factory=dict)
+    init_from: dict | None = None
 
     @property
     def net(self):
@@ -223,7 +225,7 @@ class Run:
         cfg = self.cfg
         return {"scenario": cfg.scenario, "steps": int(self.global_step), "seed": cfg.seed, "algorithm": "ppo",
                 "iteration": self.iteration, "reward": cfg.reward, "edge_dropout": cfg.edge_dropout,
-                "comm": cfg.comm, "scenario_config": self.env_spec.describe(),
+                "comm": cfg.comm, "scenario_config": self.env_spec.describe(), "init_from": self.init_from,
                 "hyperparameters": {k: cfg.to_dict()[k] for k in PPOConfig.RESUME_KEYS
                                     if k not in ("scenario", "arch", "seed")}}
 
@@ -254,6 +256,23 @@ def load_state(cfg: PPOConfig, state_path: Path) -> dict | None:
     return state
 
 
+def warm_start(policy: Policy, cfg: PPOConfig) -> dict[str, Any]:
+    """Load ``cfg.init_from``'s weights into ``policy`` (same architecture and observation, or a
+    TrainingError); returns the provenance the run's checkpoints record. The critic comes too: its
+    PopArt statistics re-fit the new reward's returns within a few iterations."""
+    try:
+        parent = load_checkpoint(cfg.init_from, expected_spec=policy.obs_spec, expected_action=policy.action_spec)
+    except CheckpointError as e:
+        raise TrainingError(f"--init-from: {e}") from None
+    if parent.config.to_dict() != policy.config.to_dict():
+        raise TrainingError(f"--init-from {cfg.init_from}: its network {parent.config.to_dict()} differs from this "
+                            f"run's {policy.config.to_dict()}")
+    policy.net.load_state_dict(parent.net.state_dict())
+    t = parent.training
+    return {"path": str(cfg.init_from), "policy_hash": parent.content_hash[:HASH_CHARS],
+            "scenario": t.get("scenario"), "steps": t.get("steps"), "reward": t.get("reward", "flow")}
+
+
 def open_run(cfg: PPOConfig) -> Run:
     """Start a run in ``cfg.out``, or resume it from its last finished iteration."""
     from torch.utils.tensorboard import SummaryWriter
@@ -272,6 +291,7 @@ def open_run(cfg: PPOConfig) -> Run:
     net = policy.net
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     counters = {"kl_coef": cfg.kl_coef_init}
+    init_from = warm_start(policy, cfg) if cfg.init_from else None
     if state is not None:
         net.load_state_dict(state["net"])
         optimizer.load_state_dict(state["optimizer"])
@@ -292,7 +312,7 @@ def open_run(cfg: PPOConfig) -> Run:
         writer=SummaryWriter(str(out / "tb"), purge_step=global_step + 1 if state is not None else None),
         bar=tqdm(total=cfg.timesteps, initial=min(global_step, cfg.timesteps), unit="step", dynamic_ncols=True,
                  disable=not cfg.progress, desc=f"{cfg.arch} {cfg.scenario} s{cfg.seed}"),
-        **counters)
+        init_from=init_from, **counters)
     policy.training = run.training_meta()
     if state is not None:
         run.bar.write(f"resuming {out} after iteration {run.iteration} ({run.global_step} steps, "

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleet_contract import topics
+from fleet_contract import auth, topics
 from fleet_control.comms import CommConfig, LinkStats
 from fleet_control.controller import Heard, VehicleController
 
@@ -39,13 +39,15 @@ REPOLL_S = 0.02
 MATCH_TIMEOUT_S = 2.0
 
 
-def listening_node(name: str, context):
+def listening_node(name: str, namespace: str, context):
     """A node for subscriptions only: without the parameter, rosout and type-description endpoints
-    that every node has, it adds nothing else for the fleet's discovery to exchange."""
+    that every node has, it adds nothing else for the fleet's discovery to exchange. Name it with a
+    leading underscore: ROS tools hide such nodes."""
     import rclpy
     from rclpy.parameter import Parameter
 
-    return rclpy.create_node(name, context=context, enable_rosout=False, start_parameter_services=False,
+    return rclpy.create_node(name, namespace=namespace, context=context, enable_rosout=False,
+                             start_parameter_services=False,
                              parameter_overrides=[Parameter("start_type_description_service", value=False)])
 
 
@@ -99,10 +101,11 @@ class _StepBuffer:
 class ControllerNode:
     """One slot's controller logic on an rclpy node (several may share a process and executor)."""
 
-    def __init__(self, node, executor, slot: int, pool: int, policy, comm: CommConfig,
+    def __init__(self, node, executor, slot: int, pool: int, policy, comm: CommConfig, keys: auth.FleetKeys,
                  gather_timeout_s: float = 0.2, policy_path: str = "", loader=None):
         import av_msgs.msg
         import av_msgs.srv
+        from rcl_interfaces.msg import ParameterDescriptor
 
         self.node, self.slot, self.pool = node, slot, pool
         self.policy = policy
@@ -114,7 +117,11 @@ class ControllerNode:
         self._binding: tuple[int, str] | None = None  # (episode, vehicle id)
         self._buffers: dict[tuple[int, int], _StepBuffer] = {}
         self._last_acted: tuple[int, int] = (-1, -1)
-        self.seq = 0
+        self.keys = keys
+        self._cmd_key = keys.slot(slot)
+        self.seq = auth.sequence_start()
+        self.requests = auth.RequestGate(keys)
+        self.rejections = auth.RejectionLog()  # forged or misslotted messages dropped, by kind
         # Live swaps: ``loader(path)`` validates and loads (raising CheckpointError with the reason);
         # the staged policy drives from step ``at_step`` (-1: the next step this node answers).
         self._loader = loader
@@ -124,16 +131,19 @@ class ControllerNode:
         self.cmd_pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(slot), qos)
         node.create_subscription(av_msgs.msg.Observation, topics.observation(slot),
                                  lambda m: self._on_observation(slot, m), qos)
-        self.listen = SwitchedNode(listening_node(f"{node.get_name()}_listen", node.context), executor)
+        self.listen = SwitchedNode(listening_node(f"_{node.get_name()}_listen", node.get_namespace(), node.context),
+                                   executor)
         self.listen.node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
         for s in range(pool):
             if s != slot:
                 self.listen.node.create_subscription(av_msgs.msg.Observation, topics.observation(s),
                                                      lambda m, s=s: self._on_observation(s, m), qos)
         self._own_step: tuple[int, int] = (-1, -1)  # newest step of an own observation
-        node.declare_parameter("policy_path", policy_path)
-        node.add_on_set_parameters_callback(self._on_set_parameters)
-        node.create_service(av_msgs.srv.LoadPolicy, topics.controller_load_policy(slot), self._on_load_policy)
+        # Read-only: a parameter set carries no MAC, so swaps go through the authenticated service.
+        node.declare_parameter("policy_path", policy_path, ParameterDescriptor(
+            read_only=True, description="the checkpoint this node started with (swap with avfleet swap)"))
+        self.service = node.create_service(av_msgs.srv.LoadPolicy, topics.controller_load_policy(slot),
+                                           self._on_load_policy)
 
     # -- live policy swaps ---------------------------------------------------------------------
     def stage(self, path: str, at_step: int = -1) -> tuple[bool, str]:
@@ -154,16 +164,12 @@ class ControllerNode:
         self.node.get_logger().info(msg)
         return True, msg
 
-    def _on_set_parameters(self, params):
-        from rcl_interfaces.msg import SetParametersResult
-
-        for p in params:
-            if p.name == "policy_path":
-                ok, msg = self.stage(str(p.value))
-                return SetParametersResult(successful=ok, reason=msg)
-        return SetParametersResult(successful=True)
-
     def _on_load_policy(self, request, response):
+        refused = self.requests.check(self.service.service_name, request)
+        if refused:
+            self._drop("load_policy", refused)
+            response.success, response.message = False, f"slot {self.slot}: request refused: {refused}"
+            return response
         if request.path == "":
             self._pending = None  # a fleet-wide swap that another node refused: stand down
             response.success, response.message = True, f"slot {self.slot}: pending swap cancelled"
@@ -192,7 +198,19 @@ class ControllerNode:
             buf = self._buffers[key] = _StepBuffer()
         return buf
 
+    def _drop(self, kind: str, reason: str) -> None:
+        line = self.rejections.note(kind, reason, time.monotonic())
+        if line:
+            self.node.get_logger().warning(f"slot {self.slot}: {line}")
+
+    def dropped(self) -> dict[str, int]:
+        """Messages dropped as not the bridge's (or not this fleet's), by kind and reason."""
+        return {f"{kind}_{reason}": n for (kind, reason), n in sorted(self.rejections.totals.items())}
+
     def _on_roster(self, msg) -> None:
+        if not auth.verify(self.keys.bridge, auth.ROSTER, auth.roster_fields(msg), msg.mac):
+            self._drop("roster", "forged")
+            return
         key = (msg.episode, msg.step)
         buf = self._buffer(key)
         if buf is None:
@@ -209,6 +227,12 @@ class ControllerNode:
         self._try_act(key, buf)
 
     def _on_observation(self, slot: int, msg) -> None:
+        if msg.slot != slot:  # the bridge's own observation of another slot, copied onto this topic
+            self._drop("observation", "misslotted")
+            return
+        if not auth.verify(self.keys.bridge, auth.OBSERVATION, auth.observation_fields(msg), msg.mac):
+            self._drop("observation", "forged")
+            return
         key = (msg.episode, msg.step)
         buf = self._buffer(key)
         if buf is None:
@@ -304,10 +328,11 @@ class ControllerNode:
         if self.cmd_pub.get_subscription_count() == 0:
             self._await_bridge(key)
         self.seq += 1
-        self.cmd_pub.publish(self._cmd_type(
-            episode=episode, step=step, vehicle_id=own.vehicle_id, slot=self.slot,
-            accel=float(decision.accel), policy_hash=self._policy_hash,
-            neighbours_used=decision.neighbours_used, seq=self.seq))
+        cmd = self._cmd_type(episode=episode, step=step, vehicle_id=own.vehicle_id, slot=self.slot,
+                             accel=float(decision.accel), policy_hash=self._policy_hash,
+                             neighbours_used=decision.neighbours_used, seq=self.seq)
+        cmd.mac = auth.mac(self._cmd_key, auth.COMMAND, auth.command_fields(cmd))
+        self.cmd_pub.publish(cmd)
 
     def _await_bridge(self, key: tuple[int, int]) -> None:
         """Wait (DDS matches in its own threads) until the bridge's command subscription is matched."""

@@ -78,14 +78,15 @@ def run(args: argparse.Namespace) -> int:
     if max(args.slot) >= args.pool:
         raise CommandError(f"slot {max(args.slot)} is outside a pool of {args.pool}")
     comm = fleet_options.comm_config(args)
+    keys = fleet_options.fleet_keys(args)
     policy = load_policy(args.policy)
 
     context = rosenv.init(log_dir=args.log_dir)
     executor = EventsExecutor(context=context)
     nodes, controllers = [], []
     for slot in args.slot:
-        node = rclpy.create_node(f"av_controller_{slot}", context=context)
-        controllers.append(ControllerNode(node, executor, slot, args.pool, policy, comm, args.gather_timeout,
+        node = rclpy.create_node(f"av_controller_{slot}", namespace=args.namespace or "/", context=context)
+        controllers.append(ControllerNode(node, executor, slot, args.pool, policy, comm, keys, args.gather_timeout,
                                           policy_path=args.policy, loader=load_for_node))
         executor.add_node(node)
         nodes.append(node)
@@ -102,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
             from fleet_contract.report import write_json
 
             write_json(args.stats, {str(c.slot): {"offered": c.link_totals.offered,
-                                                      "delivered": c.link_totals.delivered}
+                                                      "delivered": c.link_totals.delivered,
+                                                      "dropped": c.dropped()}
                                     for c in controllers})
         executor.shutdown()
         for node in nodes + [c.listen.node for c in controllers]:

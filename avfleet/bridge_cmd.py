@@ -58,13 +58,14 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CommandError(str(e)) from None
     sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
+    keys = fleet_options.fleet_keys(args)
 
     context = rosenv.init(log_dir=out / "ros_log")
-    node = rclpy.create_node("sumo_bridge", context=context)
+    node = rclpy.create_node("sumo_bridge", namespace=args.namespace or "/", context=context)
     executor = EventsExecutor(context=context)
     executor.add_node(node)
     sim = MergeSimulation(cfg, sumo_output=sumo_output)
-    bridge = Bridge(node, executor, sim, options)
+    bridge = Bridge(node, executor, sim, options, keys)
     episodes = []
     results = {}
     try:
@@ -79,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
             episodes.append(bridge.run_episode(e, args.seed + e, on_step=progress(e)))
         results = {
             "scenario": cfg.name,
+            "namespace": node.get_namespace(),
             "sync": options.sync,
             "pool": options.pool,
             "fleet_ready_s": ready_s,

@@ -97,6 +97,44 @@ def add_fleet(p: argparse.ArgumentParser) -> None:
                    help="controller slots; AVs beyond them are driven by IDM and counted (default 20)")
     p.add_argument("--domain-id", type=bounded_int(0, DOMAIN_ID_MAX),
                    help="ROS_DOMAIN_ID (default: the environment's, else 0)")
+    add_identity(p)
+
+
+def add_identity(p: argparse.ArgumentParser, namespace_default: str = "the root namespace") -> None:
+    """--namespace and --key-file: which fleet a part belongs to, and the secret that proves it."""
+    p.add_argument("--namespace", type=ros_namespace, metavar="NAME",
+                   help=f"the fleet's ROS namespace: its nodes, topics and services (default {namespace_default})")
+    p.add_argument("--key-file", metavar="PATH",
+                   help="the fleet's key (made by `avfleet keygen`, mode 0600); every message is authenticated "
+                        "with keys derived from it (docs/SECURITY.md)")
+
+
+NAMESPACE_RE = r"^(/[A-Za-z][A-Za-z0-9_]*)+$"
+
+
+def ros_namespace(text: str) -> str:
+    """An argparse type: a ROS namespace, absolute ('fleet_a' is taken as '/fleet_a')."""
+    import re
+
+    ns = "/" + text.strip("/") if text.strip("/") else "/"
+    if ns != "/" and (not re.match(NAMESPACE_RE, ns) or "__" in ns):
+        raise argparse.ArgumentTypeError(
+            f"not a ROS namespace: {text!r} (letters, digits and single underscores, e.g. fleet_a or lab/fleet_a)")
+    return ns
+
+
+def fleet_keys(args: argparse.Namespace):
+    """The FleetKeys of --key-file; a missing or unusable key file is a CommandError."""
+    from avfleet.commandline import CommandError
+    from fleet_contract import auth
+
+    if not args.key_file:
+        raise CommandError("--key-file is required: the fleet authenticates every message "
+                           "(`avfleet keygen KEY` writes one; `avfleet run` makes its own)")
+    try:
+        return auth.FleetKeys.from_file(args.key_file)
+    except auth.AuthError as e:
+        raise CommandError(str(e)) from None
 
 
 def apply_domain_id(args: argparse.Namespace) -> None:

@@ -12,14 +12,17 @@ from __future__ import annotations
 
 import argparse
 import os
+import secrets
 import select
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 from avfleet import agent_cmd, bridge_cmd, fleet_options, processes
-from fleet_contract import report, rosenv
+from fleet_contract import auth, report, rosenv
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -49,6 +52,7 @@ def _summary(args, cfg, policy_hash: str, bridge: dict) -> dict:
         commands_applied=sum(e["commands_applied"] for e in eps),
         commands_missing=sum(e["commands_missing"] for e in eps),
         commands_rejected=bridge["commands_rejected"],
+        load_policy_refused=bridge["load_policy_refused"],
         control_latency_ms=bridge["control_latency_ms"],
         avs_uncontrolled=sum(e["avs_uncontrolled"] for e in eps),
         clock_slips=sum(e["clock_slips"] for e in eps),
@@ -56,16 +60,20 @@ def _summary(args, cfg, policy_hash: str, bridge: dict) -> dict:
     )
 
 
-def _delivered_ratio(out: Path) -> float | None:
-    """Fraction of neighbour messages the controllers' communication models let through."""
+def _controller_stats(out: Path) -> tuple[float | None, dict[str, int]]:
+    """What the controllers wrote on exit: the fraction of neighbour messages their communication
+    models let through, and the messages they dropped as not the bridge's, by kind and reason."""
     import json
 
     offered = delivered = 0
+    dropped: dict[str, int] = {}
     for f in out.glob("agent_*_links.json"):
         for slot in json.loads(f.read_text()).values():
             offered += slot["offered"]
             delivered += slot["delivered"]
-    return delivered / offered if offered else None
+            for k, n in slot.get("dropped", {}).items():
+                dropped[k] = dropped.get(k, 0) + n
+    return (delivered / offered if offered else None), {"total": sum(dropped.values()), **dropped}
 
 
 def _print_summary(res: dict, out: Path) -> None:
@@ -85,6 +93,10 @@ def _print_summary(res: dict, out: Path) -> None:
           f"backlog {res['insertion_backlog']:.1f}, mean speed {res['mean_speed']:.2f} m/s, "
           f"return {res['return']:.1f}; control latency p50 {fmt(lat['p50'])} ms, p99 {fmt(lat['p99'])} ms; "
           f"commands rejected {res['commands_rejected']['total']}; fleet ready in {res['fleet_ready_s']:.1f} s")
+    if res["commands_rejected"]["total"] or res["messages_dropped"]["total"] or res["load_policy_refused"]["total"]:
+        print("refused: " + ", ".join(f"{what} {k} {n}" for what in ("commands_rejected", "messages_dropped",
+                                                                          "load_policy_refused")
+                                       for k, n in res[what].items() if k != "total" and n))
     if "x_idm" in res:
         print(report.ratio_line(res, res["idm"]))
     print(f"results and logs in {out}")
@@ -98,12 +110,21 @@ class Fleet:
         self.bridge: subprocess.Popen | None = None
         self.agents: dict[str, processes.ForkedChild] = {}
         self.logs: list = []
+        self._private: str | None = None
+
+    def private_dir(self) -> str:
+        """A folder (mode 0700) for the run's secrets, removed by ``stop``."""
+        if self._private is None:
+            self._private = tempfile.mkdtemp(prefix="avfleet-")
+        return self._private
 
     def stop(self) -> None:
         for proc in ([self.bridge] if self.bridge else []) + list(self.agents.values()):
             processes.stop(proc)
         for log in self.logs:
             log.close()
+        if self._private:
+            shutil.rmtree(self._private, ignore_errors=True)
         rosenv.clean_shm()
 
 
@@ -128,7 +149,7 @@ def start_fleet(args: argparse.Namespace, out: Path, sumo_output: Path | None, f
                                             "--stats", str(out / f"agent_{slots}_links.json")],
                                            out / f"agent_{slots}.log")
     report.write_json(out / "pids.json", {"agents": {k: p.pid for k, p in fleet.agents.items()},
-                                          "bridge": fleet.bridge.pid})
+                                          "bridge": fleet.bridge.pid, "namespace": args.namespace})
 
 
 def follow(fleet: Fleet, total_steps: int, horizon: int, episodes: int, out: Path, t_launch: float):
@@ -182,10 +203,16 @@ def run(args: argparse.Namespace) -> int:
     fleet_options.apply_domain_id(args)
     os.environ["ROS_LOG_DIR"] = str(out / "ros_log")
     rosenv.prepare()
+    args.namespace = args.namespace or f"/fleet_{secrets.token_hex(4)}"
+    if args.key_file:
+        fleet_options.fleet_keys(args)  # refuse an unusable key file before starting anything
+    print(f"avfleet run: fleet namespace {args.namespace}", file=sys.stderr)
 
     fleet = Fleet()
     t_launch = time.perf_counter()
     try:
+        if not args.key_file:  # a key of this run's own, in a folder only this user can enter
+            args.key_file = str(auth.write_key_file(Path(fleet.private_dir()) / "fleet.key"))
         start_fleet(args, out, sumo_output, fleet)
         first_step_s, dead = follow(fleet, cfg.horizon * args.episodes, cfg.horizon, args.episodes, out, t_launch)
         code = fleet.bridge.wait()
@@ -201,7 +228,8 @@ def run(args: argparse.Namespace) -> int:
     res = _summary(args, cfg, policy.policy_hash, json.loads((out / "bridge" / "bridge.json").read_text()))
     res["controllers_failed"] = sorted(dead)
     res["comm"] = comm.describe()
-    res["delivered_ratio"] = _delivered_ratio(out)
+    res["delivered_ratio"], res["messages_dropped"] = _controller_stats(out)
+    res["namespace"] = args.namespace
     res["fleet_ready_s"] = first_step_s  # from launch to the first step, as a user waits
     if args.vs_idm:
         fleet_options.compare_with_idm(res, cfg, [e["seed"] for e in res["episodes"]], progress=True)

@@ -1,8 +1,9 @@
 """`avfleet swap`: load a checkpoint into every controller of a running fleet at one step.
 
-    avfleet swap --policy checkpoints/merge2_attention [--at-step K] [--domain-id D]
+    avfleet swap --policy checkpoints/merge2_attention --namespace NS --key-file KEY [--at-step K]
 
-Calls the bridge's ``/fleet/load_policy`` service. Every controller validates and loads the
+Calls the bridge's ``fleet/load_policy`` service in the fleet's namespace (``avfleet run`` prints
+it), with a request authenticated by the fleet's key. Every controller validates and loads the
 checkpoint; if all accept, all of them drive with it from the same step (the next one, or K),
 so no step mixes two policies; if any refuses, none swaps. Prints each controller's answer.
 """
@@ -15,7 +16,7 @@ import time
 from pathlib import Path
 
 from avfleet import fleet_options
-from fleet_contract import report, rosenv, topics
+from fleet_contract import auth, report, rosenv, topics
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,6 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="first step driven by the new policy (default: the next step)")
     p.add_argument("--domain-id", type=fleet_options.bounded_int(0, fleet_options.DOMAIN_ID_MAX),
                    help="ROS_DOMAIN_ID of the fleet")
+    fleet_options.add_identity(p)
     p.add_argument("--timeout", type=fleet_options.positive_float, default=60.0,
                    help="seconds to wait for the fleet (default 60)")
     p.add_argument("--json", metavar="PATH", help="also write the answer as JSON")
@@ -38,10 +40,11 @@ def run(args: argparse.Namespace) -> int:
     from avfleet.commandline import CommandError
 
     fleet_options.apply_domain_id(args)
+    keys = fleet_options.fleet_keys(args)
     # Controllers resolve the path themselves; give them an absolute one.
     path = str(Path(args.policy).resolve())
     context = rosenv.init()
-    node = rclpy.create_node("avfleet_swap", context=context)
+    node = rclpy.create_node("avfleet_swap", namespace=args.namespace or "/", context=context)
     executor = rclpy.executors.SingleThreadedExecutor(context=context)
     executor.add_node(node)
     try:
@@ -49,11 +52,12 @@ def run(args: argparse.Namespace) -> int:
         deadline = time.monotonic() + args.timeout
         while not client.service_is_ready():
             if time.monotonic() > deadline:
-                raise CommandError(f"no fleet answers on {topics.LOAD_POLICY} (domain "
+                raise CommandError(f"no fleet answers on {client.service_name} (domain "
                                    f"{os.environ.get('ROS_DOMAIN_ID')}) within {args.timeout:.0f} s")
             executor.spin_once(timeout_sec=0.1)
         t0 = time.perf_counter()
-        future = client.call_async(LoadPolicy.Request(path=path, at_step=args.at_step))
+        request = LoadPolicy.Request(path=path, at_step=args.at_step)
+        future = client.call_async(auth.sign_request(keys, client.service_name, request))
         while not future.done():
             if time.monotonic() > deadline:
                 raise CommandError(f"the fleet did not answer within {args.timeout:.0f} s")

@@ -1,9 +1,10 @@
 """The bridge's inbox for one control step: which commands count, and why the others don't.
 
-Pure bookkeeping (no ROS), so every rejection rule is testable on its own. A command is applied
-only if it answers the current episode and step, comes from a slot bound to the vehicle it names,
-and carries a finite acceleration within the action bounds; the first valid command per slot
-wins. Everything else is counted by reason.
+Pure bookkeeping (no ROS), so every rejection rule is testable on its own. A command counts only
+if it is authentic (``CommandGate``: a MAC under its slot's key, on its own slot's topic, with a
+sequence number above the slot's last), answers the current episode and step, comes from a slot
+bound to the vehicle it names, and carries a finite acceleration within the action bounds; the
+first valid command per slot wins. Everything else is counted by reason.
 """
 
 from __future__ import annotations
@@ -11,8 +12,33 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Any
 
-REJECT_REASONS = ("stale", "future", "misaddressed", "nonfinite", "out_of_range", "duplicate")
+from fleet_contract import auth
+
+AUTH_REASONS = ("unauthenticated", "misslotted", "forged", "replayed")
+REJECT_REASONS = (*AUTH_REASONS, "stale", "future", "misaddressed", "nonfinite", "out_of_range", "duplicate")
+
+
+class CommandGate:
+    """Which commands are the real controllers': checked before any other rule."""
+
+    def __init__(self, keys: auth.FleetKeys):
+        self.keys = keys
+        self.last_seq: dict[int, int] = {}  # slot -> newest authentic sequence number
+
+    def check(self, slot: int, msg: Any) -> str | None:
+        """None for an authentic, fresh command on slot ``slot``'s topic, else the reason."""
+        if not len(msg.mac):
+            return "unauthenticated"
+        if msg.slot != slot:
+            return "misslotted"
+        if not auth.verify(self.keys.slot(slot), auth.COMMAND, auth.command_fields(msg), msg.mac):
+            return "forged"
+        if msg.seq <= self.last_seq.get(slot, -1):
+            return "replayed"
+        self.last_seq[slot] = msg.seq
+        return None
 
 
 @dataclass

@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleet_contract import topics
+from fleet_contract import auth, topics
 from fleet_control.slots import SlotPool
-from sumo_bridge_node.inbox import REJECT_REASONS, CommandInbox
+from sumo_bridge_node.inbox import REJECT_REASONS, CommandGate, CommandInbox
 
 
 @dataclass(frozen=True)
@@ -98,7 +98,7 @@ def latency_summary(latencies_ms: list[float]) -> dict[str, float | None]:
 class Bridge:
     """The bridge's logic on one rclpy node. ``run_episode`` drives one episode to its end."""
 
-    def __init__(self, node, executor, sim, options: BridgeOptions):
+    def __init__(self, node, executor, sim, options: BridgeOptions, keys: auth.FleetKeys):
         import av_msgs.msg
         import rosgraph_msgs.msg
 
@@ -110,6 +110,10 @@ class Bridge:
         self.feature_names = list(FEATURE_NAMES)
         self.pool = SlotPool(options.pool)
         self.inbox = CommandInbox(ACCEL_BOUNDS)
+        self.keys = keys
+        self.gate = CommandGate(keys)
+        self.requests = auth.RequestGate(keys)
+        self.rejections = auth.RejectionLog()
         qos = topics.reliable()
         self.clock_pub = node.create_publisher(self._clock_type, topics.CLOCK, topics.clock())
         self.roster_pub = node.create_publisher(av_msgs.msg.FleetRoster, topics.ROSTER, qos)
@@ -121,7 +125,7 @@ class Bridge:
         import av_msgs.srv
 
         self._load_type = av_msgs.srv.LoadPolicy
-        node.create_service(av_msgs.srv.LoadPolicy, topics.LOAD_POLICY, self._on_load_policy)
+        self.service = node.create_service(av_msgs.srv.LoadPolicy, topics.LOAD_POLICY, self._on_load_policy)
         self._deadline = 0.0
         self._swap_node = None  # created on the first fleet-wide swap
         # For benchmarks: (episode, step, wall-clock time the step opened, ms spent collecting).
@@ -136,7 +140,9 @@ class Bridge:
 
         if self._swap_node is None:
             # A second node on its own executor: the bridge's executor is busy running this callback.
-            self._swap_node = rclpy.create_node("sumo_bridge_swap", context=self.node.context)
+            # Hidden (a leading underscore): a helper a user need not see in `ros2 node list`.
+            self._swap_node = rclpy.create_node("_sumo_bridge_swap", namespace=self.node.get_namespace(),
+                                                context=self.node.context)
             self._swap_executor = SingleThreadedExecutor(context=self.node.context)
             self._swap_executor.add_node(self._swap_node)
             self._swap_clients = {s: self._swap_node.create_client(self._load_type, topics.controller_load_policy(s))
@@ -146,8 +152,9 @@ class Bridge:
             if time.monotonic() > deadline:
                 break
             self._swap_executor.spin_once(timeout_sec=0.05)
-        futures = {s: self._swap_clients[s].call_async(r) for s, r in requests.items()
-                   if self._swap_clients[s].service_is_ready()}
+        clients = self._swap_clients
+        futures = {s: clients[s].call_async(auth.sign_request(self.keys, clients[s].service_name, r))
+                   for s, r in requests.items() if clients[s].service_is_ready()}
         while not all(f.done() for f in futures.values()) and time.monotonic() < deadline:
             self._swap_executor.spin_once(timeout_sec=0.05)
         return {s: (futures[s].result() if s in futures and futures[s].done() else None) for s in requests}
@@ -155,6 +162,12 @@ class Bridge:
     def _on_load_policy(self, request, response):
         """Swap every controller at one step boundary, or none (two phases: stage, then keep or cancel)."""
         t0 = time.perf_counter()
+        refused = self.requests.check(self.service.service_name, request)
+        if refused:
+            response.success = False
+            response.message = f"request refused: {refused} (a swap needs the fleet's key: avfleet swap --key-file)"
+            self._log_rejection("load_policy", refused)
+            return response
         current = self.inbox.step  # the step being collected now; its commands are already on their way
         at = current + 1 if request.at_step < 0 else request.at_step
         if at <= current:
@@ -186,12 +199,19 @@ class Bridge:
 
     # -- ROS callbacks -------------------------------------------------------------------------
     def _on_command(self, slot: int, msg) -> None:
-        reason = self.inbox.offer(slot, msg.episode, msg.step, msg.vehicle_id, msg.accel,
-                                  msg.policy_hash, msg.neighbours_used, time.perf_counter())
-        if reason and reason != "stale":
-            self.node.get_logger().warning(
-                f"rejected command from slot {slot} for {msg.vehicle_id!r} "
-                f"(episode {msg.episode} step {msg.step}, accel {msg.accel}): {reason}")
+        reason = self.gate.check(slot, msg)
+        if reason:
+            self.inbox.rejected[reason] += 1
+        else:
+            reason = self.inbox.offer(slot, msg.episode, msg.step, msg.vehicle_id, msg.accel,
+                                      msg.policy_hash, msg.neighbours_used, time.perf_counter())
+        if reason and reason != "stale":  # late commands are normal in free-run: only counted
+            self._log_rejection(f"slot {slot}", reason)
+
+    def _log_rejection(self, sender: str, reason: str) -> None:
+        line = self.rejections.note(sender, reason, time.monotonic())
+        if line:
+            self.node.get_logger().warning(line)
 
     # -- fleet readiness -----------------------------------------------------------------------
     def wait_for_fleet(self) -> float:
@@ -220,18 +240,22 @@ class Bridge:
         t = self.sim.time
         stamp = self._stamp(t)
         self.clock_pub.publish(self._clock_type(clock=stamp))
-        self.roster_pub.publish(m.FleetRoster(
+        self.roster_pub.publish(self._signed(auth.ROSTER, auth.roster_fields, m.FleetRoster(
             episode=episode, step=step, stamp=stamp,
             entries=[m.RosterEntry(slot=s, vehicle_id=v) for s, v in self.pool.bound.items()],
-            unbound_vehicle_ids=list(self.pool.unbound)))
+            unbound_vehicle_ids=list(self.pool.unbound))))
         obs = self.sim.observations()
         for slot, vid in self.pool.bound.items():
             o = obs[vid]
-            self.obs_pubs[slot].publish(m.Observation(
+            self.obs_pubs[slot].publish(self._signed(auth.OBSERVATION, auth.observation_fields, m.Observation(
                 episode=episode, step=step, stamp=stamp, vehicle_id=vid, slot=slot,
                 position=float(o.position), speed=float(o.speed), edge_id=o.edge,
                 lane_index=int(o.lane), features=np.asarray(o.features, np.float32).tolist(),
-                feature_names=self.feature_names))
+                feature_names=self.feature_names)))
+
+    def _signed(self, kind: str, fields, msg):
+        msg.mac = auth.mac(self.keys.bridge, kind, fields(msg))
+        return msg
 
     @staticmethod
     def _stamp(t: float):
@@ -325,7 +349,9 @@ class Bridge:
     def fleet_counters(self) -> dict:
         """Whole-run counters: rejections by reason and the control-loop latency."""
         rejected = {r: self.inbox.rejected.get(r, 0) for r in REJECT_REASONS}
+        swaps_refused = {r: n for (sender, r), n in self.rejections.totals.items() if sender == "load_policy"}
         return {
             "commands_rejected": {"total": sum(rejected.values()), **rejected},
+            "load_policy_refused": {"total": sum(swaps_refused.values()), **swaps_refused},
             "control_latency_ms": latency_summary(self.inbox.latencies_ms),
         }

@@ -107,3 +107,14 @@ def spawn(ros_env, tmp_path):
     yield spawner
     left = spawner.stop_all()
     assert not left, f"processes left running after the test: {left}"
+
+
+@pytest.fixture
+def fleet_key(tmp_path):
+    """A fleet key file (mode 0600) for hand-started fleet parts, and its derived keys."""
+    from types import SimpleNamespace
+
+    from fleet_contract import auth
+
+    path = auth.write_key_file(tmp_path / "fleet.key")
+    return SimpleNamespace(path=str(path), keys=auth.FleetKeys.from_file(path))

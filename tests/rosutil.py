@@ -26,6 +26,22 @@ def ros_node(name: str):
         context.try_shutdown()
 
 
+def signed(keys, msg):
+    """``msg`` with the MAC its real sender would give it (a command: its slot's key)."""
+    from fleet_contract import auth
+
+    kind = type(msg).__name__
+    if kind == "AccelCmd":
+        msg.mac = auth.mac(keys.slot(msg.slot), auth.COMMAND, auth.command_fields(msg))
+    elif kind == "Observation":
+        msg.mac = auth.mac(keys.bridge, auth.OBSERVATION, auth.observation_fields(msg))
+    elif kind == "FleetRoster":
+        msg.mac = auth.mac(keys.bridge, auth.ROSTER, auth.roster_fields(msg))
+    else:
+        raise TypeError(kind)
+    return msg
+
+
 def spin_until(executor, predicate, timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():

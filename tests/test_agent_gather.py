@@ -7,14 +7,14 @@ import time
 
 import pytest
 from fleet_util import make_policy
-from rosutil import ros_node, spin_until
+from rosutil import ros_node, signed, spin_until
 
 pytestmark = pytest.mark.ros
 
 GATHER_S = 0.4
 
 
-def test_agent_acts_after_the_gather_timeout_without_a_lost_neighbour(spawn, tmp_path):
+def test_agent_acts_after_the_gather_timeout_without_a_lost_neighbour(spawn, tmp_path, fleet_key):
     import av_msgs.msg
 
     from fleet_contract import topics
@@ -22,7 +22,7 @@ def test_agent_acts_after_the_gather_timeout_without_a_lost_neighbour(spawn, tmp
 
     policy = make_policy(tmp_path / "policy")
     agent = spawn("avfleet.cli", "agent", "--slot", "0", "--pool", "2", "--policy", str(policy),
-                  "--gather-timeout", str(GATHER_S), name="agent")
+                  "--gather-timeout", str(GATHER_S), "--key-file", fleet_key.path, name="agent")
     m = av_msgs.msg
     with ros_node("fake_bridge") as (node, executor):
         qos = topics.reliable()
@@ -34,13 +34,14 @@ def test_agent_acts_after_the_gather_timeout_without_a_lost_neighbour(spawn, tmp
                    and node.count_publishers(topics.accel_cmd(0)) >= 1, 60, f"the agent ({agent.log_path})")
 
         def observation(slot, step, position):
-            return m.Observation(episode=0, step=step, vehicle_id=f"rl_{slot}", slot=slot, position=position,
-                                 speed=10.0, edge_id="inflow_highway", lane_index=0,
-                                 features=[0.5] * len(FEATURE_NAMES), feature_names=list(FEATURE_NAMES))
+            return signed(fleet_key.keys, m.Observation(
+                episode=0, step=step, vehicle_id=f"rl_{slot}", slot=slot, position=position, speed=10.0,
+                edge_id="inflow_highway", lane_index=0, features=[0.5] * len(FEATURE_NAMES),
+                feature_names=list(FEATURE_NAMES)))
 
         def publish_step(step, slots):
-            roster.publish(m.FleetRoster(episode=0, step=step, entries=[
-                m.RosterEntry(slot=s, vehicle_id=f"rl_{s}") for s in (0, 1)]))
+            roster.publish(signed(fleet_key.keys, m.FleetRoster(episode=0, step=step, entries=[
+                m.RosterEntry(slot=s, vehicle_id=f"rl_{s}") for s in (0, 1)])))
             for s in slots:
                 obs[s].publish(observation(s, step, 300.0 - 20 * s))
             sent = time.monotonic()

@@ -6,7 +6,7 @@ import json
 import math
 
 import pytest
-from rosutil import ros_node, spin_until
+from rosutil import ros_node, signed, spin_until
 
 from sumo_bridge_node.inbox import CommandInbox
 
@@ -48,14 +48,17 @@ def test_inbox_accepts_the_first_valid_command_per_slot():
 
 
 @pytest.mark.ros
-def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path):
+def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path, fleet_key):
     import av_msgs.msg
 
-    from fleet_contract import topics
+    from fleet_contract import auth, topics
 
     bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", "25", "--pool", "1",
-                   "--deadline", "0.2", "--out", str(tmp_path / "bridge"), name="bridge")
-    sent = {"stale": 0, "future": 0, "misaddressed": 0, "nonfinite": 0, "out_of_range": 0, "valid": 0}
+                   "--deadline", "0.2", "--out", str(tmp_path / "bridge"), "--key-file", fleet_key.path, name="bridge")
+    sent = {"stale": 0, "future": 0, "misaddressed": 0, "nonfinite": 0, "out_of_range": 0, "valid": 0,
+            "unauthenticated": 0, "forged": 0, "misslotted": 0, "replayed": 0}
+    seq = iter(range(1, 10**6))
+    other = auth.FleetKeys(auth.new_key())  # another fleet's key
     with ros_node("fake_controller") as (node, executor):
         pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(0), topics.reliable())
 
@@ -66,8 +69,10 @@ def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path):
                         accel=0.5, policy_hash="fake", neighbours_used=0)
 
             def send(kind, **bad):
-                pub.publish(av_msgs.msg.AccelCmd(**(good | bad)))
+                cmd = signed(fleet_key.keys, av_msgs.msg.AccelCmd(**(good | bad), seq=next(seq)))
+                pub.publish(cmd)
                 sent[kind] += 1
+                return cmd
 
             send("nonfinite", accel=math.nan)
             send("nonfinite", accel=math.inf)
@@ -76,7 +81,15 @@ def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path):
             send("future", step=m.step + 1)
             if m.step > 0:
                 send("stale", step=m.step - 1)
-            send("valid")
+            valid = send("valid")
+            pub.publish(av_msgs.msg.AccelCmd(**good, seq=next(seq)))  # no MAC
+            sent["unauthenticated"] += 1
+            pub.publish(signed(other, av_msgs.msg.AccelCmd(**good, seq=next(seq))))
+            sent["forged"] += 1
+            pub.publish(signed(fleet_key.keys, av_msgs.msg.AccelCmd(**(good | {"slot": 1}), seq=next(seq))))
+            sent["misslotted"] += 1
+            pub.publish(valid)  # a copy of an authentic command: its sequence number is not above the last
+            sent["replayed"] += 1
 
         node.create_subscription(av_msgs.msg.Observation, topics.observation(0), on_obs, topics.reliable())
         node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, lambda m: None, topics.reliable())
@@ -84,10 +97,14 @@ def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path):
     assert bridge.returncode == 0, bridge.log_path.read_text()[-2000:]
     res = json.loads((tmp_path / "bridge" / "bridge.json").read_text())
     rejected = res["commands_rejected"]
-    for kind in ("stale", "future", "misaddressed", "nonfinite", "out_of_range"):
+    for kind in sent.keys() - {"valid"}:
         assert rejected[kind] == sent[kind], kind
     assert rejected["total"] == sum(v for k, v in sent.items() if k != "valid")
     (ep,) = res["episodes"]
     assert ep["commands_applied"] == sent["valid"] == 6
     assert ep["commands_missing"] > 0  # the steps after the fake controller went quiet
-    assert "rejected command from slot 0 for 'nobody'" in bridge.log_path.read_text()
+    log = bridge.log_path.read_text()
+    # each kind logged once at first, then at most every few seconds with its running total
+    assert "slot 0: rejected a message (misaddressed)" in log
+    assert log.count("rejected a message") == 8  # every kind but stale (normal in free-run)
+    assert log.count("[WARN]") < 20

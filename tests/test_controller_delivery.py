@@ -16,6 +16,7 @@ from types import SimpleNamespace
 
 import pytest
 from fleet_util import make_policy
+from rosutil import signed
 
 from fleet_contract import rosenv, topics
 
@@ -25,7 +26,7 @@ GATHER_S = 1.0
 
 
 @pytest.fixture
-def fleet(ros_env, tmp_path):
+def fleet(ros_env, tmp_path, fleet_key):
     import av_msgs.msg as m
     import rclpy
     from rclpy.experimental.events_executor import EventsExecutor
@@ -39,7 +40,7 @@ def fleet(ros_env, tmp_path):
     context = rosenv.init()
     executor = EventsExecutor(context=context)
     ctrl_node = rclpy.create_node("av_controller_0", context=context)
-    ctrl = ControllerNode(ctrl_node, executor, 0, 2, policy, CommConfig(), GATHER_S)
+    ctrl = ControllerNode(ctrl_node, executor, 0, 2, policy, CommConfig(), fleet_key.keys, GATHER_S)
     executor.add_node(ctrl_node)
     bridge = rclpy.create_node("fake_bridge", context=context)
     executor.add_node(bridge)
@@ -59,13 +60,13 @@ def fleet(ros_env, tmp_path):
             executor.spin_once(timeout_sec=0.005)
 
     def publish_step(step):
-        roster.publish(m.FleetRoster(episode=0, step=step, entries=[
-            m.RosterEntry(slot=s, vehicle_id=f"rl_{s}") for s in (0, 1)]))
+        roster.publish(signed(fleet_key.keys, m.FleetRoster(episode=0, step=step, entries=[
+            m.RosterEntry(slot=s, vehicle_id=f"rl_{s}") for s in (0, 1)])))
         for s in (1, 0):  # the neighbour first: the own observation is what switches listening on
-            obs[s].publish(m.Observation(episode=0, step=step, vehicle_id=f"rl_{s}", slot=s,
-                                         position=300.0 - 20 * s, speed=10.0, edge_id="inflow_highway",
-                                         lane_index=0, features=[0.5] * len(FEATURE_NAMES),
-                                         feature_names=list(FEATURE_NAMES)))
+            obs[s].publish(signed(fleet_key.keys, m.Observation(
+                episode=0, step=step, vehicle_id=f"rl_{s}", slot=s, position=300.0 - 20 * s, speed=10.0,
+                edge_id="inflow_highway", lane_index=0, features=[0.5] * len(FEATURE_NAMES),
+                feature_names=list(FEATURE_NAMES))))
         return time.perf_counter()
 
     spin_until(lambda: all(p.get_subscription_count() >= 1 for p in [roster, *obs]), 10, "discovery")

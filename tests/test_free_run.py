@@ -22,7 +22,7 @@ def _bridge_with_stall(stall_at: int | None):
     import rclpy
     from rclpy.experimental.events_executor import EventsExecutor
 
-    from fleet_contract import rosenv, topics
+    from fleet_contract import auth, rosenv, topics
     from merge_scenario import MergeSimulation, get_scenario
     from sumo_bridge_node.node import Bridge, BridgeOptions
 
@@ -43,11 +43,17 @@ def _bridge_with_stall(stall_at: int | None):
     try:
         options = BridgeOptions(pool=1, sync="free-run", real_time_factor=cfg.control_dt / PERIOD_S,
                                 wait_for_agents=False)
-        bridge = StallingBridge(node, executor, sim, options)
+        keys = auth.FleetKeys(auth.new_key())
+        bridge = StallingBridge(node, executor, sim, options, keys)
         cmd_pub = controller.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(0), topics.reliable())
-        controller.create_subscription(av_msgs.msg.Observation, topics.observation(0), lambda m: cmd_pub.publish(
-            av_msgs.msg.AccelCmd(episode=m.episode, step=m.step, vehicle_id=m.vehicle_id, slot=0, accel=0.5,
-                                 policy_hash="test", neighbours_used=0)), topics.reliable())
+
+        def answer(m):
+            cmd = av_msgs.msg.AccelCmd(episode=m.episode, step=m.step, vehicle_id=m.vehicle_id, slot=0, accel=0.5,
+                                       policy_hash="test", neighbours_used=0, seq=m.step + 1)
+            cmd.mac = auth.mac(keys.slot(0), auth.COMMAND, auth.command_fields(cmd))
+            cmd_pub.publish(cmd)
+
+        controller.create_subscription(av_msgs.msg.Observation, topics.observation(0), answer, topics.reliable())
         deadline = time.monotonic() + 30
         while not (bridge.obs_pubs[0].get_subscription_count() and cmd_pub.get_subscription_count()):
             assert time.monotonic() < deadline, "the two nodes did not match"

@@ -19,7 +19,12 @@ def policies(tmp_path_factory):
     return make_policy(d / "old", seed=1), make_policy(d / "new", seed=2)
 
 
-def _fleet(spawn, tmp_path, policy, horizon=150):
+@pytest.fixture
+def key(fleet_key):
+    return fleet_key
+
+
+def _fleet(spawn, tmp_path, policy, key, horizon=150):
     """A small fleet paced at 5x real time, so that it is still running while the test swaps.
 
     Free-run counts a command that misses its 200 ms tick as missing: at 10x (100 ms ticks) a
@@ -27,10 +32,10 @@ def _fleet(spawn, tmp_path, policy, horizon=150):
     do with the swap."""
     for k in range(POOL):
         spawn("avfleet.cli", "agent", "--slot", str(k), "--pool", str(POOL), "--policy", str(policy),
-              name=f"agent{k}")
+              "--key-file", key.path, name=f"agent{k}")
     bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", str(horizon),
                    "--pool", str(POOL), "--sync", "free-run", "--real-time-factor", "5",
-                   "--out", str(tmp_path / "bridge"), "--progress", name="bridge")
+                   "--out", str(tmp_path / "bridge"), "--progress", "--key-file", key.path, name="bridge")
     _wait_for(bridge.log_path, "progress 0 20\n", 90, bridge)
     return bridge
 
@@ -45,10 +50,11 @@ def _hash(policy_dir):
     return json.loads((policy_dir / "policy.json").read_text())["content_hash"][:16]
 
 
-def test_fleet_wide_swap_at_step_k(spawn, ros_env, tmp_path, policies):
+def test_fleet_wide_swap_at_step_k(spawn, ros_env, tmp_path, policies, key):
     old, new = policies
-    bridge = _fleet(spawn, tmp_path, old)
-    r = avfleet(ros_env, "swap", "--policy", str(new), "--at-step", "120", "--json", str(tmp_path / "swap.json"))
+    bridge = _fleet(spawn, tmp_path, old, key)
+    r = avfleet(ros_env, "swap", "--policy", str(new), "--at-step", "120", "--json", str(tmp_path / "swap.json"),
+                "--key-file", key.path)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "every controller swaps to" in r.stdout and r.stdout.count("drives from step 120") == POOL
     ep = _finish(bridge, tmp_path)
@@ -59,7 +65,7 @@ def test_fleet_wide_swap_at_step_k(spawn, ros_env, tmp_path, policies):
 
 
 @pytest.mark.parametrize("kind", ["corrupt", "wrong_spec"])
-def test_bad_checkpoint_is_refused_and_driving_continues(spawn, ros_env, tmp_path, policies, kind):
+def test_bad_checkpoint_is_refused_and_driving_continues(spawn, ros_env, tmp_path, policies, kind, key):
     old, _ = policies
     bad = tmp_path / kind
     if kind == "corrupt":
@@ -72,8 +78,8 @@ def test_bad_checkpoint_is_refused_and_driving_continues(spawn, ros_env, tmp_pat
 
         save_checkpoint(bad, Policy.create(PolicyConfig(), ["a", "b", "c", "d", "e"], seed=4))
         reason = "observation"
-    bridge = _fleet(spawn, tmp_path, old)
-    r = avfleet(ros_env, "swap", "--policy", str(bad))
+    bridge = _fleet(spawn, tmp_path, old, key)
+    r = avfleet(ros_env, "swap", "--policy", str(bad), "--key-file", key.path)
     assert r.returncode == 1
     assert "no controller swapped" in r.stdout and reason in r.stdout.lower()
     ep = _finish(bridge, tmp_path)
@@ -81,27 +87,34 @@ def test_bad_checkpoint_is_refused_and_driving_continues(spawn, ros_env, tmp_pat
     assert ep["commands_missing"] == 0  # not a step was missed
 
 
-def test_policy_path_parameter_swaps_only_that_node(spawn, tmp_path, policies):
+def test_one_controller_swaps_alone_through_its_service_and_its_parameter_is_read_only(spawn, tmp_path, policies, key):
+    from av_msgs.srv import LoadPolicy
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
     from rosutil import ros_node, spin_until
 
+    from fleet_contract import auth
+
     old, new = policies
-    bridge = _fleet(spawn, tmp_path, old)
-    with ros_node("param_client") as (node, executor):
-        client = node.create_client(SetParameters, "/av_controller_1/set_parameters")
-        spin_until(executor, client.service_is_ready, 30, "the controller's parameter service")
+    bridge = _fleet(spawn, tmp_path, old, key)
+    with ros_node("swap_client") as (node, executor):
+        params = node.create_client(SetParameters, "/av_controller_1/set_parameters")
+        load = node.create_client(LoadPolicy, "/av/slot_1/load_policy")
+        spin_until(executor, lambda: params.service_is_ready() and load.service_is_ready(), 30,
+                   "the controller's services")
 
-        def set_path(path):
-            value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(path))
-            future = client.call_async(SetParameters.Request(parameters=[Parameter(name="policy_path", value=value)]))
-            spin_until(executor, future.done, 30, "the parameter result")
-            return future.result().results[0]
+        def call(client, request):
+            future = client.call_async(request)
+            spin_until(executor, future.done, 30, "the answer")
+            return future.result()
 
-        refused = set_path(tmp_path / "missing")
-        assert not refused.successful and "slot 1: refused" in refused.reason
-        accepted = set_path(new)
-        assert accepted.successful  # rclpy passes a reason on only for refusals
+        value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(new))
+        refused = call(params, SetParameters.Request(parameters=[Parameter(name="policy_path", value=value)]))
+        assert not refused.results[0].successful and "read-only" in refused.results[0].reason
+        missing = call(load, auth.sign_request(key.keys, load.service_name, LoadPolicy.Request(path=str(tmp_path / "no"))))
+        assert not missing.success and "slot 1: refused" in missing.message
+        accepted = call(load, auth.sign_request(key.keys, load.service_name, LoadPolicy.Request(path=str(new))))
+        assert accepted.success and accepted.policy_hash == _hash(new)
     ep = _finish(bridge, tmp_path)
     new_spans = [p for p in ep["policies"] if p["policy_hash"] == _hash(new)]
     assert new_spans and all(p["slots"] == [1] for p in new_spans)

@@ -76,10 +76,10 @@ class PPOConfig:
                                    "compiler, falls back to eager)")
 
     # fields that must match when resuming (the rest may change: timesteps, workers, logging)
-    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "init_from", "episodes_per_iter",
-                   "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef", "kl_coef_init",
-                   "kl_target", "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate",
-                   "env_overrides")
+    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "init_from",
+                   "episodes_per_iter", "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef",
+                   "kl_coef_init", "kl_target", "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv",
+                   "value_stats_rate", "env_overrides")
 
     def __post_init__(self) -> None:
         def need(name: str, ok: bool, what: str) -> None:

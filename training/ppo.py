@@ -32,8 +32,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from fleet_policy import (ActionSpec, CheckpointError, ObservationSpec, Policy, PolicyConfig, load_checkpoint,
-                          read_metadata, save_checkpoint)
+from fleet_policy import (
+    ActionSpec,
+    CheckpointError,
+    ObservationSpec,
+    Policy,
+    PolicyConfig,
+    load_checkpoint,
+    read_metadata,
+    save_checkpoint,
+)
 from fleet_policy import distributions as D
 from fleet_policy.serialise import HASH_CHARS
 

@@ -15,5 +15,9 @@ float64 accel
 string policy_hash
 # Number of neighbour observations (excluding the vehicle's own) that entered the attention.
 uint32 neighbours_used
-# Per-node sequence number, incremented for every command the node publishes.
+# Sequence number of the sending node: starts at microseconds since the epoch and grows with every
+# command, so the bridge refuses a replayed (not greater) one, even after the node restarts.
 uint64 seq
+# HMAC-SHA256 of every other field, under the sender's key (fleet_contract/auth.py, docs/SECURITY.md);
+# empty: unauthenticated, refused.
+uint8[] mac

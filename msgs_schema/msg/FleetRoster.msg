@@ -10,3 +10,6 @@ builtin_interfaces/Time stamp
 RosterEntry[] entries
 # AVs on the road that found no free slot and are driven by SUMO's IDM.
 string[] unbound_vehicle_ids
+# HMAC-SHA256 of every other field, under the sender's key (fleet_contract/auth.py, docs/SECURITY.md);
+# empty: unauthenticated, refused.
+uint8[] mac

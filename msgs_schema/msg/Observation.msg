@@ -22,3 +22,6 @@ int32 lane_index
 float32[] features
 # Names of the features, same length as features.
 string[] feature_names
+# HMAC-SHA256 of every other field, under the sender's key (fleet_contract/auth.py, docs/SECURITY.md);
+# empty: unauthenticated, refused.
+uint8[] mac

@@ -221,10 +221,24 @@ class Bridge:
         if not self.options.wait_for_agents or n == 0:
             return 0.0
 
+        ns = self.node.get_namespace()
+        roster = self.node.resolve_topic_name(topics.ROSTER)
+        own_obs = [self.node.resolve_topic_name(topics.observation(s)) for s in range(n)]
+        cmds = [self.node.resolve_topic_name(topics.accel_cmd(s)) for s in range(n)]
+
+        def nodes(infos) -> set[str]:
+            return {i.node_name for i in infos if i.node_namespace == ns}
+
         def ready() -> bool:
-            return (self.roster_pub.get_subscription_count() >= n
-                    and all(p.get_subscription_count() >= n for p in self.obs_pubs)
-                    and all(self.node.count_publishers(topics.accel_cmd(s)) >= 1 for s in range(n)))
+            # Matched readers, so that nothing published now is lost; and the controllers by name,
+            # so that a stranger's subscriptions on the domain do not count as the fleet's.
+            if not (self.roster_pub.get_subscription_count() >= n
+                    and all(p.get_subscription_count() >= n for p in self.obs_pubs)):
+                return False
+            listening = nodes(self.node.get_subscriptions_info_by_topic(roster))
+            return all(f"av_controller_{s}" in nodes(self.node.get_publishers_info_by_topic(cmds[s]))
+                       and f"av_controller_{s}" in nodes(self.node.get_subscriptions_info_by_topic(own_obs[s]))
+                       and f"_av_controller_{s}_listen" in listening for s in range(n))
 
         while not ready():
             if time.monotonic() - t0 > self.options.ready_timeout_s:

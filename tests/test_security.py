@@ -1,0 +1,286 @@
+"""No one else drives: the fleet's messages are authenticated, and fleets on one domain are isolated.
+
+The MAC and key-file rules by hand; then real fleets: an attacker on the same domain and in the
+same namespace, and two fleets side by side, each against a clean run of the same seed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import os
+import subprocess
+import threading
+from types import SimpleNamespace
+
+import pytest
+from fleet_util import AVFLEET, avfleet, make_policy, run_fleet
+
+from fleet_contract import auth
+from merge_scenario.metrics import METRIC_KEYS
+from sumo_bridge_node.inbox import CommandGate
+
+
+# -- keys, key files, MACs -------------------------------------------------------------------------
+def test_keys_derive_by_label_as_documented():
+    master = bytes(range(32))
+    keys = auth.FleetKeys(master)
+    assert keys.slot(3) == hmac.new(master, b"avfleet-v1/slot/3", hashlib.sha256).digest()
+    assert keys.bridge == hmac.new(master, b"avfleet-v1/bridge", hashlib.sha256).digest()
+    assert keys.swap == hmac.new(master, b"avfleet-v1/swap", hashlib.sha256).digest()
+    assert len({keys.slot(0), keys.slot(1), keys.bridge, keys.swap}) == 4
+    with pytest.raises(auth.AuthError, match="32 bytes"):
+        auth.FleetKeys(b"short")
+
+
+def test_the_encoding_tells_every_field_list_apart():
+    # concatenation, type and nesting ambiguities all encode differently
+    variants = [("ab", "c"), ("a", "bc"), (1, "2"), ("1", 2), (1.0,), (1,), ([1, 2],), ([1], 2), ((), ()), ([],),
+                ("a\x00",), ("a", ""), (2**63,), (-1,)]
+    encodings = [auth.encode("K", v) for v in variants]
+    assert len(set(encodings)) == len(variants)
+    assert auth.encode("K", [1]) != auth.encode("L", [1])
+    # float32 features travel exactly: the same value as float32 or float64 encodes alike
+    import numpy as np
+
+    x = np.float32(0.1)
+    assert auth.encode("K", [x]) == auth.encode("K", [float(x)])
+
+
+def test_key_files_are_private_and_never_overwritten(tmp_path):
+    path = auth.write_key_file(tmp_path / "k")
+    assert os.stat(path).st_mode & 0o777 == 0o600
+    key = auth.read_key_file(path)
+    assert len(key) == 32 and path.read_text().strip() == key.hex()
+    with pytest.raises(auth.AuthError, match="never overwritten"):
+        auth.write_key_file(path)
+    os.chmod(path, 0o644)
+    with pytest.raises(auth.AuthError, match="readable or writable by others .*chmod 600"):
+        auth.read_key_file(path)
+    bad = tmp_path / "bad"
+    bad.write_text("xyz\n")
+    os.chmod(bad, 0o600)
+    with pytest.raises(auth.AuthError, match="64 hex digits"):
+        auth.read_key_file(bad)
+    with pytest.raises(auth.AuthError, match="No such file"):
+        auth.read_key_file(tmp_path / "none")
+
+
+def test_keygen_cli(tmp_path):
+    r = avfleet({}, "keygen", str(tmp_path / "fleet.key"), "--json", str(tmp_path / "k.json"))
+    assert r.returncode == 0 and "mode 0600" in r.stdout
+    assert json.loads((tmp_path / "k.json").read_text())["mode"] == "0600"
+    assert auth.read_key_file(tmp_path / "fleet.key")
+    again = avfleet({}, "keygen", str(tmp_path / "fleet.key"))
+    assert again.returncode == 2 and "never overwritten" in again.stderr and "Traceback" not in again.stderr
+
+
+def _cmd(**kw):
+    base = dict(episode=0, step=4, vehicle_id="rl_0", slot=2, accel=0.5, policy_hash="h", neighbours_used=1,
+                seq=10, mac=b"")
+    return SimpleNamespace(**(base | kw))
+
+
+def test_command_gate_checks_mac_slot_and_sequence():
+    keys = auth.FleetKeys(auth.new_key())
+    gate = CommandGate(keys)
+
+    def sign(c, key=None):
+        c.mac = auth.mac(key or keys.slot(c.slot), auth.COMMAND, auth.command_fields(c))
+        return c
+
+    assert gate.check(2, _cmd()) == "unauthenticated"
+    assert gate.check(2, sign(_cmd(), keys.slot(3))) == "forged"         # another slot's key
+    assert gate.check(2, sign(_cmd(), keys.bridge)) == "forged"
+    assert gate.check(2, sign(_cmd(slot=3))) == "misslotted"             # slot 3's command on slot 2's topic
+    tampered = sign(_cmd())
+    tampered.accel = -1.5
+    assert gate.check(2, tampered) == "forged"                           # every field is covered
+    good = sign(_cmd())
+    assert gate.check(2, good) is None
+    assert gate.check(2, good) == "replayed"
+    assert gate.check(2, sign(_cmd(seq=9))) == "replayed"
+    assert gate.check(2, sign(_cmd(seq=11))) is None
+    assert gate.check(1, sign(_cmd(slot=1, seq=1))) is None              # sequences are per slot
+
+
+def test_request_gate_binds_service_and_refuses_replays():
+    keys = auth.FleetKeys(auth.new_key())
+    gate = auth.RequestGate(keys)
+    req = auth.sign_request(keys, "/f/fleet/load_policy", SimpleNamespace(path="/ckpt", at_step=-1, nonce=0, mac=b""))
+    assert gate.check("/other/fleet/load_policy", req) == "forged"
+    assert gate.check("/f/fleet/load_policy", req) is None
+    assert gate.check("/f/fleet/load_policy", req) == "replayed"
+    assert gate.check("/f/fleet/load_policy", SimpleNamespace(path="/x", at_step=-1, nonce=2**60, mac=b"")) \
+        == "unauthenticated"
+    newer = auth.sign_request(keys, "/f/fleet/load_policy", SimpleNamespace(path="/c", at_step=5, nonce=0, mac=b""))
+    assert newer.nonce > req.nonce and gate.check("/f/fleet/load_policy", newer) is None
+
+
+def test_rejection_log_throttles_per_sender_and_kind():
+    log = auth.RejectionLog(every_s=5.0)
+    lines = [log.note("slot 1", "forged", t) for t in (0.0, 1.0, 2.0, 6.0, 7.0)]
+    assert lines[0].startswith("slot 1: rejected a message (forged)")
+    assert lines[1] is None and lines[2] is None and lines[4] is None
+    assert lines[3] == "slot 1: 3 more rejected (forged) in 6 s, 4 in all"
+    assert log.note("slot 2", "forged", 1.0) is not None and log.note("slot 1", "replayed", 1.0) is not None
+    assert log.by_reason() == {"forged": 6, "replayed": 1}
+
+
+# -- real fleets -----------------------------------------------------------------------------------
+FLEET = ("--scenario", "merge2", "--horizon", "60", "--pool", "6", "--mode", "threads", "--seed", "11")
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory):
+    return make_policy(tmp_path_factory.mktemp("policy") / "strong_random")
+
+
+class Attacker:
+    """A stranger on the fleet's domain and namespace who knows the contract but not the key: for
+    every observation it sees it sends each slot forged commands (none, or its own MAC), replays the
+    real commands it hears, forges observations and rosters, and calls every load_policy service."""
+
+    def __init__(self, namespace: str, pool: int, policy: str):
+        import av_msgs.msg as m
+        import av_msgs.srv
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        from fleet_contract import rosenv, topics
+
+        self.m, self.policy = m, policy
+        self.context = rosenv.init()
+        self.node = rclpy.create_node("intruder", namespace=namespace, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.key = auth.FleetKeys(auth.new_key())
+        self.sent = {"commands": 0, "replays": 0, "observations": 0, "rosters": 0, "calls": 0}
+        self.answers = []
+        qos = topics.reliable()
+        self.cmd_pubs = [self.node.create_publisher(m.AccelCmd, topics.accel_cmd(s), qos) for s in range(pool)]
+        self.obs_pubs = [self.node.create_publisher(m.Observation, topics.observation(s), qos) for s in range(pool)]
+        self.roster_pub = self.node.create_publisher(m.FleetRoster, topics.ROSTER, qos)
+        for s in range(pool):
+            self.node.create_subscription(m.Observation, topics.observation(s), lambda o, s=s: self.on_obs(s, o), qos)
+            self.node.create_subscription(m.AccelCmd, topics.accel_cmd(s), lambda c, s=s: self.on_cmd(s, c), qos)
+        self.clients = [self.node.create_client(av_msgs.srv.LoadPolicy, topics.LOAD_POLICY),
+                        self.node.create_client(av_msgs.srv.LoadPolicy, topics.controller_load_policy(0))]
+        self.replayed: set[tuple[int, int]] = set()
+        self.stop = threading.Event()
+
+    def matched(self) -> bool:
+        """Whether the fleet's readers have matched every one of its writers (what is sent before is lost)."""
+        return all(p.get_subscription_count() > 0 for p in (*self.cmd_pubs, *self.obs_pubs, self.roster_pub))
+
+    def on_obs(self, slot, o):
+        if (o.mac and bytes(o.mac) == b"forged!") or not self.matched():
+            return  # its own, or too early to count on delivery
+        m = self.m
+        for mac in (b"", auth.mac(self.key.slot(slot), auth.COMMAND, [])):
+            c = m.AccelCmd(episode=o.episode, step=o.step, vehicle_id=o.vehicle_id, slot=slot, accel=-1.5,
+                           policy_hash="intruder", neighbours_used=0, seq=2**62, mac=mac)
+            self.cmd_pubs[slot].publish(c)
+            self.sent["commands"] += 1
+        fake = m.Observation(episode=o.episode, step=o.step, stamp=o.stamp, vehicle_id=o.vehicle_id, slot=slot,
+                             position=o.position, speed=0.0, edge_id=o.edge_id, lane_index=o.lane_index,
+                             features=[0.0] * len(o.features), feature_names=list(o.feature_names), mac=b"forged!")
+        self.obs_pubs[slot].publish(fake)
+        self.sent["observations"] += 1
+        self.roster_pub.publish(m.FleetRoster(episode=o.episode, step=o.step, stamp=o.stamp, entries=[],
+                                              mac=auth.mac(self.key.bridge, auth.ROSTER, [])))
+        self.sent["rosters"] += 1
+
+    def on_cmd(self, slot, c):
+        if c.policy_hash == "intruder" or (slot, c.seq) in self.replayed or not self.matched():
+            return
+        self.replayed.add((slot, c.seq))
+        self.cmd_pubs[slot].publish(c)  # a copy of the real command, MAC and all
+        self.sent["replays"] += 1
+
+    def call_services(self):
+        from av_msgs.srv import LoadPolicy
+
+        for client in self.clients:
+            if client.service_is_ready():
+                for req in (LoadPolicy.Request(path=self.policy),
+                            auth.sign_request(self.key, client.service_name, LoadPolicy.Request(path=self.policy))):
+                    self.answers.append(client.call_async(req))
+                    self.sent["calls"] += 1
+
+    def run(self, until):
+        called_at = 0
+        while not until():
+            self.executor.spin_once(timeout_sec=0.02)
+            if self.sent["observations"] >= 20 + called_at * 40 and called_at < 3:
+                self.call_services()
+                called_at += 1
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+@pytest.mark.ros
+def test_an_attacker_on_the_domain_changes_nothing_and_every_forgery_is_counted(ros_env, tmp_path, policy_dir):
+    clean = run_fleet(ros_env, tmp_path / "clean", *FLEET, "--policy", str(policy_dir))
+    ns = "/fleet_under_attack"
+    proc = subprocess.Popen([str(AVFLEET), "run", "--out", str(tmp_path / "attacked"), *FLEET,
+                             "--policy", str(policy_dir), "--namespace", ns], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    attacker = Attacker(ns, 6, str(policy_dir))
+    try:
+        attacker.run(until=lambda: proc.poll() is not None)
+        out = proc.communicate(timeout=60)[0].decode()
+        answers = [f.result() for f in attacker.answers if f.done()]
+    finally:
+        attacker.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, out[-3000:]
+    res = json.loads((tmp_path / "attacked" / "results.json").read_text())
+    (ep,), (ref,) = res["episodes"], clean["episodes"]
+    for key in METRIC_KEYS:
+        assert ep[key] == ref[key], key
+    assert ep["commands_applied"] == ref["commands_applied"] and ep["commands_missing"] == 0
+    assert res["namespace"] == ns and clean["namespace"].startswith("/fleet_")
+    assert all(p["policy_hash"] == clean["policy_hash"] for p in ep["policies"])
+    sent = attacker.sent
+    assert min(sent.values()) > 0, sent
+    # every forgery is counted, but for those still in flight when the fleet stopped (its last step)
+    rejected = res["commands_rejected"]
+    assert sent["commands"] - 24 <= rejected["unauthenticated"] + rejected["forged"] <= sent["commands"]
+    assert rejected["unauthenticated"] > 0 and rejected["forged"] > 0
+    assert sent["replays"] - 12 <= rejected["replayed"] <= sent["replays"]
+    dropped = res["messages_dropped"]
+    # each forged observation reaches its slot's controller, and the listening neighbours
+    assert dropped["observation_forged"] >= sent["observations"] - 12
+    assert dropped["roster_forged"] >= sent["rosters"] - 12
+    assert answers and not any(a.success for a in answers)
+    assert all("refused" in a.message for a in answers)
+    assert res["load_policy_refused"]["total"] + dropped.get("load_policy_unauthenticated", 0) \
+        + dropped.get("load_policy_forged", 0) == len(answers)
+    bridge_log = (tmp_path / "attacked" / "bridge.log").read_text()
+    assert bridge_log.count("[WARN]") < 60  # thousands of forgeries, a few lines
+
+
+@pytest.mark.ros
+def test_two_fleets_on_one_domain_each_give_their_solo_metrics(ros_env, tmp_path, policy_dir):
+    solo = run_fleet(ros_env, tmp_path / "solo", *FLEET, "--policy", str(policy_dir))
+    procs = [subprocess.Popen([str(AVFLEET), "run", "--out", str(tmp_path / f"side{k}"), *FLEET,
+                               "--policy", str(policy_dir)], env=ros_env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, stdin=subprocess.DEVNULL) for k in (0, 1)]
+    for p in procs:
+        err = p.communicate(timeout=300)[1].decode()
+        assert p.returncode == 0, err[-3000:]
+    results = [json.loads((tmp_path / f"side{k}" / "results.json").read_text()) for k in (0, 1)]
+    assert results[0]["namespace"] != results[1]["namespace"]
+    for res in results:
+        (ep,), (ref,) = res["episodes"], solo["episodes"]
+        for key in METRIC_KEYS:
+            assert ep[key] == ref[key], key
+        assert res["commands_rejected"]["total"] == 0 and res["messages_dropped"]["total"] == 0
+        assert ep["commands_applied"] == ref["commands_applied"]

@@ -11,7 +11,9 @@ each and their ratio (after / before). The jobs:
 - eval: `avfleet eval` of the bundled policy, 2 merge2 episodes, each AV deciding alone;
 - train: `avfleet train`, merge2 attention, 4 iterations of 10 episodes of 150 steps, 2 workers, eager
   (torch.compile's on-disk cache would favour whichever revision compiled the same graphs last);
-- fleet: `avfleet run`, a 150-step merge2 episode through the ROS fleet (20 controller processes).
+- fleet: `avfleet run`, a 150-step merge2 episode through the ROS fleet (20 controller processes);
+  its control latency (p50/p99 of the time from a step's observations to each accepted command,
+  as the bridge measures it) is reported too, as the median over the repeats.
 
 The eval job's metrics are compared too: the two revisions must drive the same traffic.
 """
@@ -34,7 +36,7 @@ JOBS = {
              "--seed", "5000", "--no-progress", "--json", "{out}/eval.json"],
     "train": ["train", "--scenario", "merge2", "--timesteps", "6000", "--horizon", "150", "--episodes-per-iter", "10",
               "--workers", "2", "--threads", "1", "--no-compile", "--no-progress", "--out", "{out}/train"],
-    "fleet": ["run", "--scenario", "merge2", "--horizon", "150", "--out", "{out}/fleet"],
+    "fleet": ["run", "--scenario", "merge2", "--horizon", "150", "--out", "{out}/fleet", "--json", "{out}/fleet.json"],
 }
 
 
@@ -46,7 +48,7 @@ def timed(tree: Path, job: str) -> tuple[float, dict | None]:
         subprocess.run([sys.executable, "-m", "avfleet.cli", *argv], cwd=tree, env=env, check=True,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         wall = time.perf_counter() - t
-        result = json.loads(Path(out, "eval.json").read_text()) if job == "eval" else None
+        result = json.loads(Path(out, f"{job}.json").read_text()) if job in ("eval", "fleet") else None
     return wall, result
 
 
@@ -64,12 +66,15 @@ def main() -> int:
         try:
             times = {(j, rev): [] for j in jobs for rev in ("before", "after")}
             metrics = {}
+            latency = {rev: [] for rev in ("before", "after")}
             for r in range(args.repeats):
                 for job in jobs:
                     for rev, tree in (("before", before), ("after", REPO)):
                         wall, res = timed(tree, job)
                         times[(job, rev)].append(wall)
-                        if res is not None:
+                        if job == "fleet":
+                            latency[rev].append(res["control_latency_ms"])
+                        elif res is not None:
                             metrics[rev] = [(e["mean_speed"], e["outflow_veh_per_hour"], e["return"])
                                             for e in res["episodes"]]
                         print(f"  repeat {r + 1}: {job} {rev} {wall:.2f} s", file=sys.stderr)
@@ -80,6 +85,11 @@ def main() -> int:
     for job in jobs:
         b, a = statistics.median(times[(job, "before")]), statistics.median(times[(job, "after")])
         print(f"{job:<8}{b:>10.2f}{a:>10.2f}{a / b:>8.3f}")
+    if "fleet" in jobs:
+        for q in ("p50", "p99"):
+            b = statistics.median(x[q] for x in latency["before"])
+            a = statistics.median(x[q] for x in latency["after"])
+            print(f"{'latency ' + q:<16}{b:>7.2f} ms{a:>7.2f} ms{a / b:>8.3f}")
     if "eval" in jobs:
         same = metrics["before"] == metrics["after"]
         print(f"eval metrics (mean speed, outflow, return of each episode) identical: {same}")

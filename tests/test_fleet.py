@@ -95,12 +95,13 @@ def _wait_for(path, text, timeout_s, proc=None):
     raise AssertionError(f"{text!r} not in {path} after {timeout_s} s")
 
 
-def test_killed_agent_falls_back_to_idm_and_the_episode_completes(spawn, tmp_path, policy_dir):
+def test_killed_agent_falls_back_to_idm_and_the_episode_completes(spawn, tmp_path, policy_dir, fleet_key):
     pool = "3"
     agents = [spawn("avfleet.cli", "agent", "--slot", str(k), "--pool", pool, "--policy", str(policy_dir),
-                    name=f"agent{k}") for k in range(3)]
+                    "--key-file", fleet_key.path, name=f"agent{k}") for k in range(3)]
     bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", "120", "--pool", pool,
-                   "--out", str(tmp_path / "bridge"), "--progress", "--deadline", "0.3", name="bridge")
+                   "--out", str(tmp_path / "bridge"), "--progress", "--deadline", "0.3",
+                   "--key-file", fleet_key.path, name="bridge")
     _wait_for(bridge.log_path, "progress 0 30\n", 90, bridge)
     agents[0].send_signal(signal.SIGKILL)
     assert bridge.wait(timeout=120) == 0, bridge.log_path.read_text()[-2000:]

@@ -14,12 +14,12 @@ from pathlib import Path
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "merge2_attention"
 
 
-def test_a_controller_imports_nothing_beyond_the_preload(spawn, ros_env, tmp_path):
+def test_a_controller_imports_nothing_beyond_the_preload(spawn, ros_env, tmp_path, fleet_key):
     report = tmp_path / "imported.json"
     path = [str(Path(__file__).parent)] + [p for p in [ros_env.get("PYTHONPATH")] if p]
     env = ros_env | {"PYTHONPATH": os.pathsep.join(path)}
     proc = spawn("preload_probe", str(report), "agent", "--slot", "1", "--pool", "3", "--policy", str(CHECKPOINT),
-                 env=env)
+                 "--key-file", fleet_key.path, env=env)
     deadline = time.monotonic() + 60
     while not report.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)

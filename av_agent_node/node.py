@@ -208,7 +208,7 @@ class ControllerNode:
         return {f"{kind}_{reason}": n for (kind, reason), n in sorted(self.rejections.totals.items())}
 
     def _on_roster(self, msg) -> None:
-        if not auth.verify(self.keys.bridge, auth.ROSTER, auth.roster_fields(msg), msg.mac):
+        if not auth.verify(self.keys.bridge, auth.roster_bytes(msg), msg.mac):
             self._drop("roster", "forged")
             return
         key = (msg.episode, msg.step)
@@ -230,7 +230,7 @@ class ControllerNode:
         if msg.slot != slot:  # the bridge's own observation of another slot, copied onto this topic
             self._drop("observation", "misslotted")
             return
-        if not auth.verify(self.keys.bridge, auth.OBSERVATION, auth.observation_fields(msg), msg.mac):
+        if not auth.verify(self.keys.bridge, auth.observation_bytes(msg), msg.mac):
             self._drop("observation", "forged")
             return
         key = (msg.episode, msg.step)
@@ -331,7 +331,7 @@ class ControllerNode:
         cmd = self._cmd_type(episode=episode, step=step, vehicle_id=own.vehicle_id, slot=self.slot,
                              accel=float(decision.accel), policy_hash=self._policy_hash,
                              neighbours_used=decision.neighbours_used, seq=self.seq)
-        cmd.mac = auth.mac(self._cmd_key, auth.COMMAND, auth.command_fields(cmd))
+        cmd.mac = auth.mac(self._cmd_key, auth.command_bytes(cmd))
         self.cmd_pub.publish(cmd)
 
     def _await_bridge(self, key: tuple[int, int]) -> None:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import numbers
 import os
 import secrets
 import stat
@@ -107,67 +106,57 @@ class FleetKeys:
         return cls(read_key_file(path))
 
 
-# -- canonical encoding and MACs -------------------------------------------------------------------
-def _encode(value: Any, out: bytearray) -> None:
-    """Type-tagged and length-prefixed, so that no two different field lists encode alike; floats
-    by their exact bits (float32 features are exact as float64)."""
-    if isinstance(value, bool):
-        raise TypeError("booleans are not message fields here")
-    if isinstance(value, numbers.Integral):
-        value = int(value)
-        out += b"i" + struct.pack(">q", value) if -2**63 <= value < 2**63 else b"I" + str(value).encode()
-    elif isinstance(value, numbers.Real):
-        out += b"f" + struct.pack(">d", float(value))
-    elif isinstance(value, str):
-        raw = value.encode()
-        out += b"s" + struct.pack(">I", len(raw)) + raw
-    elif isinstance(value, (bytes, bytearray)):
-        out += b"b" + struct.pack(">I", len(value)) + bytes(value)
-    else:  # a sequence (list, tuple, array.array, numpy array)
-        items = list(value)
-        out += b"l" + struct.pack(">I", len(items))
-        for v in items:
-            _encode(v, out)
+# -- canonical encodings and MACs ------------------------------------------------------------------
+# Each kind has one fixed layout: its tag, then its fields in order, integers and floats at fixed
+# width (big-endian; floats by their exact bits, so float32 features are exact), strings and
+# arrays prefixed by their length. Two different messages never encode alike.
+def _str(text: str) -> bytes:
+    raw = text.encode()
+    return struct.pack(">I", len(raw)) + raw
 
 
-def encode(kind: str, fields: Iterable[Any]) -> bytes:
-    out = bytearray()
-    _encode(kind, out)
-    for f in fields:
-        _encode(f, out)
-    return bytes(out)
+def _strs(texts: Iterable[str]) -> bytes:
+    items = list(texts)
+    return struct.pack(">I", len(items)) + b"".join(_str(t) for t in items)
 
 
-def mac(key: bytes, kind: str, fields: Iterable[Any]) -> bytes:
-    return hmac.new(key, encode(kind, fields), hashlib.sha256).digest()
+def _floats(values: Iterable[float]) -> bytes:
+    items = [float(v) for v in values]
+    return struct.pack(f">I{len(items)}d", len(items), *items)
 
 
-def verify(key: bytes, kind: str, fields: Iterable[Any], tag: Any) -> bool:
-    """Whether ``tag`` (bytes or a uint8 sequence) is the MAC of these fields; constant time."""
-    return hmac.compare_digest(mac(key, kind, fields), bytes(tag))
+def command_bytes(m: Any) -> bytes:
+    return b"".join((b"AccelCmd\0", struct.pack(">IQI", m.episode, m.step, m.slot), _str(m.vehicle_id),
+                     struct.pack(">dIQ", m.accel, m.neighbours_used, m.seq), _str(m.policy_hash)))
 
 
-# -- the fields of each message --------------------------------------------------------------------
-def command_fields(m: Any) -> tuple:
-    return (m.episode, m.step, m.vehicle_id, m.slot, float(m.accel), m.policy_hash, m.neighbours_used, m.seq)
+def observation_bytes(m: Any) -> bytes:
+    return b"".join((b"Observation\0", struct.pack(">IQiIIddi", m.episode, m.step, m.stamp.sec, m.stamp.nanosec,
+                                                     m.slot, m.position, m.speed, m.lane_index),
+                     _str(m.vehicle_id), _str(m.edge_id), _floats(m.features), _strs(m.feature_names)))
 
 
-def observation_fields(m: Any) -> tuple:
-    return (m.episode, m.step, m.stamp.sec, m.stamp.nanosec, m.vehicle_id, m.slot, float(m.position),
-            float(m.speed), m.edge_id, m.lane_index, [float(x) for x in m.features], list(m.feature_names))
+def roster_bytes(m: Any) -> bytes:
+    entries = list(m.entries)
+    return b"".join((b"FleetRoster\0", struct.pack(">IQiII", m.episode, m.step, m.stamp.sec, m.stamp.nanosec,
+                                                     len(entries)),
+                     b"".join(struct.pack(">I", e.slot) + _str(e.vehicle_id) for e in entries),
+                     _strs(m.unbound_vehicle_ids)))
 
 
-def roster_fields(m: Any) -> tuple:
-    return (m.episode, m.step, m.stamp.sec, m.stamp.nanosec, [(e.slot, e.vehicle_id) for e in m.entries],
-            list(m.unbound_vehicle_ids))
-
-
-def request_fields(service: str, r: Any) -> tuple:
+def request_bytes(service: str, r: Any) -> bytes:
     """A load-policy request, bound to the fully qualified service it is sent to."""
-    return (service, r.path, r.at_step, r.nonce)
+    return b"".join((b"LoadPolicy\0", _str(service), _str(r.path), struct.pack(">qQ", r.at_step, r.nonce)))
 
 
-COMMAND, OBSERVATION, ROSTER, LOAD_POLICY = "AccelCmd", "Observation", "FleetRoster", "LoadPolicy"
+def mac(key: bytes, data: bytes) -> bytes:
+    return hmac.new(key, data, hashlib.sha256).digest()
+
+
+def verify(key: bytes, data: bytes, tag: Any) -> bool:
+    """Whether ``tag`` (bytes or a uint8 sequence) is the MAC of ``data``; constant time."""
+    return hmac.compare_digest(mac(key, data), bytes(tag))
+
 
 
 class RequestGate:
@@ -182,7 +171,7 @@ class RequestGate:
         """None when the request is authentic and fresh, else the reason it is refused."""
         if not len(request.mac):
             return "unauthenticated"
-        if not verify(self.keys.swap, LOAD_POLICY, request_fields(service, request), request.mac):
+        if not verify(self.keys.swap, request_bytes(service, request), request.mac):
             return "forged"
         if request.nonce <= self.last_nonce:
             return "replayed"
@@ -197,7 +186,7 @@ def sign_request(keys: FleetKeys, service: str, request: Any) -> Any:
     """Give ``request`` a fresh nonce (above this process's last) and its MAC for ``service``."""
     global _last_nonce
     _last_nonce = request.nonce = max(sequence_start(), _last_nonce + 1)
-    request.mac = mac(keys.swap, LOAD_POLICY, request_fields(service, request))
+    request.mac = mac(keys.swap, request_bytes(service, request))
     return request
 
 

@@ -33,7 +33,7 @@ class CommandGate:
             return "unauthenticated"
         if msg.slot != slot:
             return "misslotted"
-        if not auth.verify(self.keys.slot(slot), auth.COMMAND, auth.command_fields(msg), msg.mac):
+        if not auth.verify(self.keys.slot(slot), auth.command_bytes(msg), msg.mac):
             return "forged"
         if msg.seq <= self.last_seq.get(slot, -1):
             return "replayed"

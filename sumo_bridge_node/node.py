@@ -254,21 +254,21 @@ class Bridge:
         t = self.sim.time
         stamp = self._stamp(t)
         self.clock_pub.publish(self._clock_type(clock=stamp))
-        self.roster_pub.publish(self._signed(auth.ROSTER, auth.roster_fields, m.FleetRoster(
+        self.roster_pub.publish(self._signed(auth.roster_bytes, m.FleetRoster(
             episode=episode, step=step, stamp=stamp,
             entries=[m.RosterEntry(slot=s, vehicle_id=v) for s, v in self.pool.bound.items()],
             unbound_vehicle_ids=list(self.pool.unbound))))
         obs = self.sim.observations()
         for slot, vid in self.pool.bound.items():
             o = obs[vid]
-            self.obs_pubs[slot].publish(self._signed(auth.OBSERVATION, auth.observation_fields, m.Observation(
+            self.obs_pubs[slot].publish(self._signed(auth.observation_bytes, m.Observation(
                 episode=episode, step=step, stamp=stamp, vehicle_id=vid, slot=slot,
                 position=float(o.position), speed=float(o.speed), edge_id=o.edge,
                 lane_index=int(o.lane), features=np.asarray(o.features, np.float32).tolist(),
                 feature_names=self.feature_names)))
 
-    def _signed(self, kind: str, fields, msg):
-        msg.mac = auth.mac(self.keys.bridge, kind, fields(msg))
+    def _signed(self, encode, msg):
+        msg.mac = auth.mac(self.keys.bridge, encode(msg))
         return msg
 
     @staticmethod

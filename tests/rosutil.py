@@ -32,11 +32,11 @@ def signed(keys, msg):
 
     kind = type(msg).__name__
     if kind == "AccelCmd":
-        msg.mac = auth.mac(keys.slot(msg.slot), auth.COMMAND, auth.command_fields(msg))
+        msg.mac = auth.mac(keys.slot(msg.slot), auth.command_bytes(msg))
     elif kind == "Observation":
-        msg.mac = auth.mac(keys.bridge, auth.OBSERVATION, auth.observation_fields(msg))
+        msg.mac = auth.mac(keys.bridge, auth.observation_bytes(msg))
     elif kind == "FleetRoster":
-        msg.mac = auth.mac(keys.bridge, auth.ROSTER, auth.roster_fields(msg))
+        msg.mac = auth.mac(keys.bridge, auth.roster_bytes(msg))
     else:
         raise TypeError(kind)
     return msg

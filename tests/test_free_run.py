@@ -50,7 +50,7 @@ def _bridge_with_stall(stall_at: int | None):
         def answer(m):
             cmd = av_msgs.msg.AccelCmd(episode=m.episode, step=m.step, vehicle_id=m.vehicle_id, slot=0, accel=0.5,
                                        policy_hash="test", neighbours_used=0, seq=m.step + 1)
-            cmd.mac = auth.mac(keys.slot(0), auth.COMMAND, auth.command_fields(cmd))
+            cmd.mac = auth.mac(keys.slot(0), auth.command_bytes(cmd))
             cmd_pub.publish(cmd)
 
         controller.create_subscription(av_msgs.msg.Observation, topics.observation(0), answer, topics.reliable())

@@ -16,6 +16,8 @@ from types import SimpleNamespace
 
 import pytest
 from fleet_util import AVFLEET, avfleet, make_policy, run_fleet
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fleet_contract import auth
 from merge_scenario.metrics import METRIC_KEYS
@@ -34,18 +36,57 @@ def test_keys_derive_by_label_as_documented():
         auth.FleetKeys(b"short")
 
 
-def test_the_encoding_tells_every_field_list_apart():
-    # concatenation, type and nesting ambiguities all encode differently
-    variants = [("ab", "c"), ("a", "bc"), (1, "2"), ("1", 2), (1.0,), (1,), ([1, 2],), ([1], 2), ((), ()), ([],),
-                ("a\x00",), ("a", ""), (2**63,), (-1,)]
-    encodings = [auth.encode("K", v) for v in variants]
-    assert len(set(encodings)) == len(variants)
-    assert auth.encode("K", [1]) != auth.encode("L", [1])
-    # float32 features travel exactly: the same value as float32 or float64 encodes alike
+def _observation(**kw):
+    base = dict(episode=1, step=7, stamp=SimpleNamespace(sec=3, nanosec=500_000_000), vehicle_id="rl_0", slot=2,
+                position=400.0, speed=12.5, edge_id="inflow_highway", lane_index=0, features=[0.1, 0.2],
+                feature_names=["a", "b"])
+    return SimpleNamespace(**(base | kw))
+
+
+names = st.text(max_size=6)
+u32 = st.integers(0, 2**32 - 1)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_every_field_of_an_observation_is_covered(data):
+    """Changing any one field, or moving text from one string field to the next, changes the bytes."""
+    a = _observation(vehicle_id=data.draw(names), edge_id=data.draw(names),
+                     features=data.draw(st.lists(st.floats(width=32, allow_nan=False), max_size=4)),
+                     feature_names=data.draw(st.lists(names, max_size=3)))
+    field = data.draw(st.sampled_from(["episode", "step", "slot", "position", "speed", "lane_index", "vehicle_id",
+                                       "edge_id", "features", "feature_names", "stamp", "shift"]))
+    if field == "shift":  # the same characters, split between two fields differently
+        joined = a.vehicle_id + a.edge_id
+        cut = data.draw(st.integers(0, len(joined)))
+        b = _observation(**(vars(a) | {"vehicle_id": joined[:cut], "edge_id": joined[cut:]}))
+        if (b.vehicle_id, b.edge_id) == (a.vehicle_id, a.edge_id):
+            return
+    else:
+        new = {"episode": u32, "step": st.integers(0, 2**64 - 1), "slot": u32, "lane_index": st.integers(-2**31, 2**31 - 1),
+               "position": st.floats(allow_nan=False), "speed": st.floats(allow_nan=False), "vehicle_id": names,
+               "edge_id": names, "features": st.lists(st.floats(width=32, allow_nan=False), max_size=4),
+               "feature_names": st.lists(names, max_size=3),
+               "stamp": st.builds(SimpleNamespace, sec=st.integers(0, 2**31 - 1), nanosec=u32)}[field]
+        value = data.draw(new.filter(lambda v: v != getattr(a, field)))
+        b = _observation(**(vars(a) | {field: value}))
+    assert auth.observation_bytes(a) != auth.observation_bytes(b)
+
+
+def test_kinds_never_share_an_encoding_and_float32_is_exact():
     import numpy as np
 
+    cmd = SimpleNamespace(episode=0, step=4, vehicle_id="rl_0", slot=2, accel=0.5, policy_hash="h",
+                          neighbours_used=1, seq=10)
+    roster = SimpleNamespace(episode=0, step=4, stamp=SimpleNamespace(sec=0, nanosec=0), entries=[],
+                             unbound_vehicle_ids=[])
+    tags = {auth.command_bytes(cmd)[:12], auth.observation_bytes(_observation())[:12], auth.roster_bytes(roster)[:12]}
+    assert len(tags) == 3
     x = np.float32(0.1)
-    assert auth.encode("K", [x]) == auth.encode("K", [float(x)])
+    assert auth.observation_bytes(_observation(features=np.array([x]))) == \
+        auth.observation_bytes(_observation(features=[float(x)]))
+    with_entry = SimpleNamespace(**(vars(roster) | {"entries": [SimpleNamespace(slot=1, vehicle_id="rl_1")]}))
+    assert auth.roster_bytes(with_entry) != auth.roster_bytes(roster)
 
 
 def test_key_files_are_private_and_never_overwritten(tmp_path):
@@ -87,7 +128,7 @@ def test_command_gate_checks_mac_slot_and_sequence():
     gate = CommandGate(keys)
 
     def sign(c, key=None):
-        c.mac = auth.mac(key or keys.slot(c.slot), auth.COMMAND, auth.command_fields(c))
+        c.mac = auth.mac(key or keys.slot(c.slot), auth.command_bytes(c))
         return c
 
     assert gate.check(2, _cmd()) == "unauthenticated"
@@ -178,9 +219,11 @@ class Attacker:
         if (o.mac and bytes(o.mac) == b"forged!") or not self.matched():
             return  # its own, or too early to count on delivery
         m = self.m
-        for mac in (b"", auth.mac(self.key.slot(slot), auth.COMMAND, [])):
+        for own_mac in (False, True):
             c = m.AccelCmd(episode=o.episode, step=o.step, vehicle_id=o.vehicle_id, slot=slot, accel=-1.5,
-                           policy_hash="intruder", neighbours_used=0, seq=2**62, mac=mac)
+                           policy_hash="intruder", neighbours_used=0, seq=2**62)
+            if own_mac:  # well formed, MAC'd under a key of its own
+                c.mac = auth.mac(self.key.slot(slot), auth.command_bytes(c))
             self.cmd_pubs[slot].publish(c)
             self.sent["commands"] += 1
         fake = m.Observation(episode=o.episode, step=o.step, stamp=o.stamp, vehicle_id=o.vehicle_id, slot=slot,
@@ -188,8 +231,9 @@ class Attacker:
                              features=[0.0] * len(o.features), feature_names=list(o.feature_names), mac=b"forged!")
         self.obs_pubs[slot].publish(fake)
         self.sent["observations"] += 1
-        self.roster_pub.publish(m.FleetRoster(episode=o.episode, step=o.step, stamp=o.stamp, entries=[],
-                                              mac=auth.mac(self.key.bridge, auth.ROSTER, [])))
+        roster = m.FleetRoster(episode=o.episode, step=o.step, stamp=o.stamp, entries=[])
+        roster.mac = auth.mac(self.key.bridge, auth.roster_bytes(roster))
+        self.roster_pub.publish(roster)
         self.sent["rosters"] += 1
 
     def on_cmd(self, slot, c):

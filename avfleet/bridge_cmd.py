@@ -30,6 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/bridge", help="directory for bridge.json (default runs/bridge)")
     p.add_argument("--progress", action="store_true",
                    help="print machine-readable 'progress EPISODE STEP' lines on stdout (for the launcher)")
+    p.add_argument("--supervised", action="store_true",
+                   help="read the launcher's news of dead and restarted controllers on stdin (for avfleet run)")
     p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
     p.add_argument("--sumo-output", metavar="DIR",
                    help="write SUMO's summary, tripinfo and fcd outputs of each episode under DIR")
@@ -45,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from avfleet.commandline import CommandError
     from merge_scenario import MergeSimulation
     from sumo_bridge_node.node import Bridge, BridgeOptions
+    from sumo_bridge_node.supervision import LauncherGone, Supervision
 
     processes.batch_scheduling()  # before rclpy starts its threads, so they inherit it
     out = fleet_options.output_dir(args.out, "--out")
@@ -65,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     executor = EventsExecutor(context=context)
     executor.add_node(node)
     sim = MergeSimulation(cfg, sumo_output=sumo_output)
-    bridge = Bridge(node, executor, sim, options, keys)
+    bridge = Bridge(node, executor, sim, options, keys, Supervision(sys.stdin.fileno()) if args.supervised else None)
     episodes = []
     results = {}
     try:
@@ -93,6 +96,9 @@ def run(args: argparse.Namespace) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         print("bridge: interrupted", file=sys.stderr)
         return 130
+    except LauncherGone:
+        print("bridge: the launcher is gone; stopping", file=sys.stderr)
+        return 1
     finally:
         sim.close()
         bridge.close()

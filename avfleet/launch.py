@@ -15,6 +15,7 @@ import os
 import secrets
 import select
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -102,14 +103,25 @@ def _print_summary(res: dict, out: Path) -> None:
     print(f"results and logs in {out}")
 
 
+# A dead controller is restarted after 0.5, 1, 2, 4, then 8 s; after that many deaths its slots stay out.
+RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
+
+
 class Fleet:
     """The children of one `avfleet run`: the bridge process and the controller processes, and
-    their log files; ``stop`` ends every one of them by its PID."""
+    their log files. It restarts a controller that dies (telling the bridge, which takes its slots
+    out of the pool until the new node is discovered); ``stop`` ends every child by its PID."""
 
     def __init__(self):
         self.bridge: subprocess.Popen | None = None
         self.agents: dict[str, processes.ForkedChild] = {}
         self.logs: list = []
+        self.restarts: list[dict] = []   # every death and restart, for the results
+        self._argv: dict[str, list[str]] = {}
+        self._log_path: dict[str, Path] = {}
+        self._due: dict[str, float] = {}  # slots -> monotonic time of its restart
+        self._death: dict[str, dict] = {}  # slots -> its last entry in restarts
+        self._server: processes.CliForkServer | None = None
         self._private: str | None = None
 
     def private_dir(self) -> str:
@@ -118,14 +130,65 @@ class Fleet:
             self._private = tempfile.mkdtemp(prefix="avfleet-")
         return self._private
 
+    def start_agent(self, slots: str, argv: list[str], log_path: Path) -> None:
+        if self._server is None:
+            self._server = processes.CliForkServer()
+        self._argv[slots], self._log_path[slots] = argv, log_path
+        self.agents[slots] = self._server.start(argv, log_path)
+
+    def sentinels(self) -> list[int]:
+        return [p.sentinel for p in self.agents.values() if p.poll() is None]
+
+    def tend(self, say) -> None:
+        """Notice dead controllers (tell the bridge at once, schedule a restart) and restart those due."""
+        now = time.monotonic()
+        for slots, proc in self.agents.items():
+            if proc.poll() is None or slots in self._due:
+                continue
+            deaths = sum(1 for r in self.restarts if r["slots"] == slots)
+            self._tell_bridge(f"down {_slot_list(slots)}")
+            self._death[slots] = {"slots": slots, "exit_code": proc.returncode, "died_wall": time.time(),
+                                  "restarted_wall": None}
+            self.restarts.append(self._death[slots])
+            if deaths < len(RESTART_BACKOFF_S):
+                self._due[slots] = now + RESTART_BACKOFF_S[deaths]
+                say(f"avfleet run: controller {slots} exited with code {proc.returncode}; its vehicles are rebound "
+                    f"or driven by IDM; restarting it in {RESTART_BACKOFF_S[deaths]:g} s")
+            else:
+                self._due[slots] = float("inf")
+                say(f"avfleet run: controller {slots} exited with code {proc.returncode} for the "
+                    f"{deaths + 1}th time; its slots stay out of the pool")
+        for slots, due in list(self._due.items()):
+            if due <= now:
+                del self._due[slots]
+                n = sum(1 for r in self.restarts if r["slots"] == slots)
+                log = self._log_path[slots].with_suffix(f".restart{n}.log")
+                self.agents[slots] = self._server.start(self._argv[slots], log)
+                self._death[slots]["restarted_wall"] = time.time()
+                self._tell_bridge(f"up {_slot_list(slots)}")
+                say(f"avfleet run: controller {slots} restarted (log: {log})")
+
+    def _tell_bridge(self, line: str) -> None:
+        try:
+            self.bridge.stdin.write(line.encode() + b"\n")
+            self.bridge.stdin.flush()
+        except (BrokenPipeError, ValueError):
+            pass  # the bridge is gone; follow() says so
+
     def stop(self) -> None:
-        for proc in ([self.bridge] if self.bridge else []) + list(self.agents.values()):
-            processes.stop(proc)
+        """Every child at once: SIGINT, then SIGTERM, then SIGKILL, a bounded wait after each."""
+        children = ([self.bridge] if self.bridge else []) + list(self.agents.values())
+        processes.stop_all(children)
         for log in self.logs:
             log.close()
         if self._private:
             shutil.rmtree(self._private, ignore_errors=True)
-        rosenv.clean_shm()
+        rosenv.clean_shm(settle=True)
+
+
+def _slot_list(slots: str) -> str:
+    """'3' -> '3'; '0-3' -> '0,1,2,3' (the supervision pipe's form)."""
+    return ",".join(str(s) for s in agent_cmd.parse_slots(slots))
 
 
 def start_fleet(args: argparse.Namespace, out: Path, sumo_output: Path | None, fleet: Fleet) -> None:
@@ -141,23 +204,21 @@ def start_fleet(args: argparse.Namespace, out: Path, sumo_output: Path | None, f
     fleet.bridge = processes.start_python(
         "avfleet.cli",
         ["bridge", *fleet_options.forward(args, bridge_cmd.add_arguments, exclude=mine),
-         "--out", str(out / "bridge"), "--progress", *(["--sumo-output", str(sumo_output)] if sumo_output else [])],
-        env=env, stdout=subprocess.PIPE, stderr=bridge_log)
-    server = processes.CliForkServer()
+         "--out", str(out / "bridge"), "--progress", "--supervised",
+         *(["--sumo-output", str(sumo_output)] if sumo_output else [])],
+        env=env, stdout=subprocess.PIPE, stderr=bridge_log, stdin=subprocess.PIPE)
     for slots in groups:
-        fleet.agents[slots] = server.start(["agent", "--slot", slots, *agent_args,
-                                            "--stats", str(out / f"agent_{slots}_links.json")],
-                                           out / f"agent_{slots}.log")
+        argv = ["agent", "--slot", slots, *agent_args, "--stats", str(out / f"agent_{slots}_links.json")]
+        fleet.start_agent(slots, argv, out / f"agent_{slots}.log")
     report.write_json(out / "pids.json", {"agents": {k: p.pid for k, p in fleet.agents.items()},
                                           "bridge": fleet.bridge.pid, "namespace": args.namespace})
 
 
-def follow(fleet: Fleet, total_steps: int, horizon: int, episodes: int, out: Path, t_launch: float):
-    """Show the bridge's progress until it closes its output, and say at once when a controller
-    dies. Returns (seconds from launch to the first step, the slots whose controller died)."""
+def follow(fleet: Fleet, total_steps: int, horizon: int, episodes: int, t_launch: float) -> float | None:
+    """Show the bridge's progress until it closes its output, tending the controllers meanwhile
+    (a death wakes this loop at once). Returns the seconds from launch to the first step."""
     from tqdm import tqdm
 
-    dead: set[str] = set()
     first_step_s = None
     shown_episode = None
     bridge = fleet.bridge
@@ -165,8 +226,9 @@ def follow(fleet: Fleet, total_steps: int, horizon: int, episodes: int, out: Pat
               mininterval=0.5) as bar:
         buf = b""
         while True:
-            ready, _, _ = select.select([bridge.stdout], [], [], 0.5)
-            if ready:
+            ready, _, _ = select.select([bridge.stdout, *fleet.sentinels()], [], [], 0.2)
+            fleet.tend(lambda text: tqdm.write(text, file=sys.stderr))
+            if bridge.stdout in ready:
                 chunk = os.read(bridge.stdout.fileno(), 65536)
                 if not chunk:
                     break
@@ -183,12 +245,28 @@ def follow(fleet: Fleet, total_steps: int, horizon: int, episodes: int, out: Pat
                             shown_episode = episode
                             bar.set_description(f"episode {episode + 1}/{episodes}", refresh=False)
                         bar.update(episode * horizon + step + 1 - bar.n)
-            for slots, proc in fleet.agents.items():
-                if proc.poll() is not None and slots not in dead:
-                    dead.add(slots)
-                    tqdm.write(f"avfleet run: controller {slots} exited with code {proc.returncode}; "
-                               f"its vehicles fall back to IDM (log: {out / f'agent_{slots}.log'})", file=sys.stderr)
-    return first_step_s, dead
+    return first_step_s
+
+
+class Stopped(Exception):
+    """SIGTERM or SIGHUP reached the launcher."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _stop_on_signal(signum, frame):
+    raise Stopped(signum)
+
+
+def _last_error(log: Path) -> str:
+    """The last line of a child's log that says what went wrong."""
+    lines = [line for line in log.read_text(errors="replace").splitlines() if line.strip()] if log.exists() else []
+    for line in reversed(lines):
+        if "rror" in line or "ERROR" in line or line.startswith("bridge:"):
+            return line.strip()
+    return lines[-1].strip() if lines else "no output"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -210,23 +288,35 @@ def run(args: argparse.Namespace) -> int:
 
     fleet = Fleet()
     t_launch = time.perf_counter()
+    for sig in (signal.SIGTERM, signal.SIGHUP):  # what timeout, systemd and a closed terminal send
+        signal.signal(sig, _stop_on_signal)
     try:
         if not args.key_file:  # a key of this run's own, in a folder only this user can enter
             args.key_file = str(auth.write_key_file(Path(fleet.private_dir()) / "fleet.key"))
         start_fleet(args, out, sumo_output, fleet)
-        first_step_s, dead = follow(fleet, cfg.horizon * args.episodes, cfg.horizon, args.episodes, out, t_launch)
+        first_step_s = follow(fleet, cfg.horizon * args.episodes, cfg.horizon, args.episodes, t_launch)
         code = fleet.bridge.wait()
         if code != 0:
-            print(f"avfleet run: the bridge failed with exit code {code}; see {out / 'bridge.log'}", file=sys.stderr)
+            print(f"avfleet run: the bridge failed with exit code {code}: {_last_error(out / 'bridge.log')} "
+                  f"(see {out / 'bridge.log'})", file=sys.stderr)
             return 1
     except KeyboardInterrupt:
         print("avfleet run: interrupted; stopping the fleet", file=sys.stderr)
         return 130
+    except Stopped as e:
+        print(f"avfleet run: got {signal.Signals(e.signum).name}; stopping the fleet", file=sys.stderr)
+        return 128 + e.signum
     finally:
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, signal.SIG_IGN)  # the stop is bounded; a second signal must not cut it short
         fleet.stop()
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
     res = _summary(args, cfg, policy.policy_hash, json.loads((out / "bridge" / "bridge.json").read_text()))
-    res["controllers_failed"] = sorted(dead)
+    res["controller_restarts"] = fleet.restarts
+    res["controllers_failed"] = sorted({r["slots"] for r in fleet.restarts})
     res["comm"] = comm.describe()
     res["delivered_ratio"], res["messages_dropped"] = _controller_stats(out)
     res["namespace"] = args.namespace

@@ -32,14 +32,14 @@ def batch_scheduling() -> None:
 
 
 def start_python(module: str, args: Sequence[str] = (), *, env: dict | None = None,
-                 stdout=None, stderr=None) -> subprocess.Popen:
+                 stdout=None, stderr=None, stdin=subprocess.DEVNULL) -> subprocess.Popen:
     """Run ``python -m module args`` from this venv in its own process group."""
     return subprocess.Popen(
         [sys.executable, "-m", module, *args],
         env=env,
         stdout=stdout,
         stderr=stderr,
-        stdin=subprocess.DEVNULL,
+        stdin=stdin,
         start_new_session=True,  # Ctrl-C in the terminal reaches only us; we stop children ourselves
     )
 
@@ -65,6 +65,28 @@ def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> int:
     return proc.returncode
 
 
+def stop_all(procs: Sequence, grace_s: float = 3.0) -> None:
+    """``stop`` for many children at once: SIGINT to all, then SIGTERM to those left after
+    ``grace_s``, then SIGKILL, so that the whole takes at most about 2 * ``grace_s``."""
+    import time
+
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        alive = [p for p in procs if p.poll() is None]
+        for p in alive:
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + grace_s
+        while alive and time.monotonic() < deadline:
+            time.sleep(0.02)
+            alive = [p for p in alive if p.poll() is None]
+        if not alive:
+            break
+    for p in procs:
+        p.wait()
+
+
 class ForkedChild:
     """A ``multiprocessing`` child with the slice of the Popen interface that ``stop`` uses."""
 
@@ -74,6 +96,11 @@ class ForkedChild:
     @property
     def pid(self) -> int:
         return self._p.pid
+
+    @property
+    def sentinel(self) -> int:
+        """A file descriptor that becomes readable when the child ends (for select)."""
+        return self._p.sentinel
 
     @property
     def returncode(self) -> int | None:

@@ -156,12 +156,18 @@ def child_env(**overrides: str) -> dict[str, str]:
     return env
 
 
-def clean_shm(shm_dir: str = "/dev/shm") -> None:
+# A port file younger than this may belong to a participant that is starting and has not mapped it yet.
+SHM_SETTLE_S = 2.0
+
+
+def clean_shm(shm_dir: str = "/dev/shm", settle: bool = False) -> None:
     """Remove Fast DDS shared-memory files whose owners are gone (live ones are untouched).
 
     A participant killed with SIGKILL leaves its /dev/shm/fastrtps_* files behind. `fastdds shm
     clean` removes the segments and ports that still have their lock file; port files it leaves
-    without one are removed here when no process has them mapped."""
+    without one are removed here when no process has them mapped and they are older than
+    ``SHM_SETTLE_S``. ``settle``: also wait for the younger unmapped ones to age and remove them
+    (for a launcher whose children have all exited)."""
     import subprocess
     import time
 
@@ -169,11 +175,29 @@ def clean_shm(shm_dir: str = "/dev/shm") -> None:
     subprocess.run([str(fastdds), "shm", "clean"], stdout=subprocess.DEVNULL,
                    stderr=subprocess.DEVNULL, check=False, timeout=30)
     root = Path(shm_dir)
-    orphans = [f for f in root.glob("fastrtps_port*")
-               if not f.name.endswith("_el") and not (root / f"{f.name}_el").exists()
-               and time.time() - f.stat().st_mtime > 2]
-    if not orphans:
-        return
+    while True:
+        orphans = [f for f in root.glob("fastrtps_port*")
+                   if not f.name.endswith("_el") and not (root / f"{f.name}_el").exists()]
+        mapped = _mapped_shm() if orphans else set()
+        unmapped = [f for f in orphans if str(f) not in mapped]
+        young = 0.0
+        for f in unmapped:
+            try:
+                age = time.time() - f.stat().st_mtime
+            except FileNotFoundError:
+                continue
+            if age > SHM_SETTLE_S:
+                for path in (f, root / f"sem.{f.name}_mutex"):
+                    path.unlink(missing_ok=True)
+            else:
+                young = max(young, SHM_SETTLE_S - age)
+        if not (settle and young):
+            return
+        time.sleep(young + 0.05)
+
+
+def _mapped_shm() -> set[str]:
+    """The /dev/shm files some live process has mapped."""
     mapped = set()
     for maps in Path("/proc").glob("[0-9]*/maps"):
         try:
@@ -181,10 +205,7 @@ def clean_shm(shm_dir: str = "/dev/shm") -> None:
                           if "fastrtps" in line)
         except OSError:
             continue
-    for f in orphans:
-        if str(f) not in mapped:
-            for path in (f, root / f"sem.{f.name}_mutex"):
-                path.unlink(missing_ok=True)
+    return mapped
 
 
 def init(args: list[str] | None = None, **prepare_kwargs) -> Context:

@@ -26,6 +26,7 @@ import numpy as np
 from fleet_contract import auth, topics
 from fleet_control.slots import SlotPool
 from sumo_bridge_node.inbox import REJECT_REASONS, CommandGate, CommandInbox
+from sumo_bridge_node.supervision import Supervision
 
 
 @dataclass(frozen=True)
@@ -98,7 +99,8 @@ def latency_summary(latencies_ms: list[float]) -> dict[str, float | None]:
 class Bridge:
     """The bridge's logic on one rclpy node. ``run_episode`` drives one episode to its end."""
 
-    def __init__(self, node, executor, sim, options: BridgeOptions, keys: auth.FleetKeys):
+    def __init__(self, node, executor, sim, options: BridgeOptions, keys: auth.FleetKeys,
+                 supervision: Supervision | None = None):
         import av_msgs.msg
         import rosgraph_msgs.msg
 
@@ -114,6 +116,10 @@ class Bridge:
         self.gate = CommandGate(keys)
         self.requests = auth.RequestGate(keys)
         self.rejections = auth.RejectionLog()
+        self.supervision = supervision
+        self.restarting: set[int] = set()  # slots whose controller was restarted, until discovered
+        self._dead_endpoints: dict[int, dict[str, set[bytes]]] = {}
+        self.slot_events: list[dict] = []  # every slot taken out of or put back into the pool
         qos = topics.reliable()
         self.clock_pub = node.create_publisher(self._clock_type, topics.CLOCK, topics.clock())
         self.roster_pub = node.create_publisher(av_msgs.msg.FleetRoster, topics.ROSTER, qos)
@@ -213,7 +219,55 @@ class Bridge:
         if line:
             self.node.get_logger().warning(line)
 
-    # -- fleet readiness -----------------------------------------------------------------------
+    # -- fleet readiness and supervision --------------------------------------------------------
+    def _controller_endpoints(self, slot: int) -> dict[str, set[bytes]]:
+        """The DDS endpoints, by GID, through which slot's controller (named ``av_controller_<k>`` in
+        this namespace, with its helper ``_av_controller_<k>_listen``) publishes its commands and
+        listens to its observations and the roster."""
+        node, ns = self.node, self.node.get_namespace()
+        name = f"av_controller_{slot}"
+
+        def gids(infos, owner: str) -> set[bytes]:
+            return {bytes(i.endpoint_gid) for i in infos if i.node_namespace == ns and i.node_name == owner}
+
+        resolve = node.resolve_topic_name
+        return {"cmd": gids(node.get_publishers_info_by_topic(resolve(topics.accel_cmd(slot))), name),
+                "obs": gids(node.get_subscriptions_info_by_topic(resolve(topics.observation(slot))), name),
+                "roster": gids(node.get_subscriptions_info_by_topic(resolve(topics.ROSTER)), f"_{name}_listen")}
+
+    def _controller_discovered(self, slot: int) -> bool:
+        """Whether slot's controller is on the graph with every endpoint, other than those of a dead
+        predecessor (DDS keeps a killed participant's endpoints until its lease, 20 s, runs out)."""
+        dead = self._dead_endpoints.get(slot, {})
+        return all(gids - dead.get(kind, set()) for kind, gids in self._controller_endpoints(slot).items())
+
+    def _supervise(self, episode: int, step: int) -> None:
+        """Apply the launcher's news: a dead controller's slot leaves the pool at once (its AV is
+        rebound or goes to IDM this very step); a restarted one returns once it is discovered."""
+        if self.supervision is not None:
+            for verb, slots in self.supervision.poll():
+                for slot in slots:
+                    if verb == "down":
+                        self._dead_endpoints[slot] = self._controller_endpoints(slot)
+                        vehicle = self.pool.take_out(slot)
+                        self.restarting.discard(slot)
+                        self.inbox.bindings.pop(slot, None)  # the step in progress stops waiting for it
+                        self._slot_event(episode, step, slot, "out", vehicle)
+                    else:
+                        self.restarting.add(slot)
+        for slot in sorted(self.restarting):
+            if self._controller_discovered(slot):
+                self.restarting.discard(slot)
+                self.pool.put_back(slot)
+                self._slot_event(episode, step, slot, "back", None)
+
+    def _slot_event(self, episode: int, step: int, slot: int, event: str, vehicle: str | None) -> None:
+        self.slot_events.append({"episode": episode, "step": step, "slot": slot, "event": event, "vehicle": vehicle,
+                                 "wall": time.time()})
+        what = (f"out of the pool (its controller died; {vehicle or 'no AV'} is rebound or driven by IDM)"
+                if event == "out" else "back in the pool (its controller was restarted)")
+        self.node.get_logger().warning(f"episode {episode} step {step}: slot {slot} {what}")
+
     def wait_for_fleet(self) -> float:
         """Seconds until every slot's controller is matched on every topic it needs (or timeout)."""
         t0 = time.monotonic()
@@ -221,24 +275,12 @@ class Bridge:
         if not self.options.wait_for_agents or n == 0:
             return 0.0
 
-        ns = self.node.get_namespace()
-        roster = self.node.resolve_topic_name(topics.ROSTER)
-        own_obs = [self.node.resolve_topic_name(topics.observation(s)) for s in range(n)]
-        cmds = [self.node.resolve_topic_name(topics.accel_cmd(s)) for s in range(n)]
-
-        def nodes(infos) -> set[str]:
-            return {i.node_name for i in infos if i.node_namespace == ns}
-
         def ready() -> bool:
             # Matched readers, so that nothing published now is lost; and the controllers by name,
             # so that a stranger's subscriptions on the domain do not count as the fleet's.
-            if not (self.roster_pub.get_subscription_count() >= n
-                    and all(p.get_subscription_count() >= n for p in self.obs_pubs)):
-                return False
-            listening = nodes(self.node.get_subscriptions_info_by_topic(roster))
-            return all(f"av_controller_{s}" in nodes(self.node.get_publishers_info_by_topic(cmds[s]))
-                       and f"av_controller_{s}" in nodes(self.node.get_subscriptions_info_by_topic(own_obs[s]))
-                       and f"_av_controller_{s}_listen" in listening for s in range(n))
+            return (self.roster_pub.get_subscription_count() >= n
+                    and all(p.get_subscription_count() >= n for p in self.obs_pubs)
+                    and all(self._controller_discovered(s) for s in range(n)))
 
         while not ready():
             if time.monotonic() - t0 > self.options.ready_timeout_s:
@@ -287,6 +329,8 @@ class Bridge:
             if left <= 0:
                 break
             self.executor.spin_once(timeout_sec=min(left, 0.05))
+            if self.supervision is not None and not self.inbox.complete:
+                self._supervise(self.inbox.episode, self.inbox.step)
 
     def _warn_missing(self, episode: int, step: int, slots: set[int]) -> None:
         """Once per outage: a slot that keeps missing (a dead controller) is counted, not logged, every step."""
@@ -308,6 +352,7 @@ class Bridge:
         done = False
         while not done:
             step = sim.step_index
+            self._supervise(episode, step)
             self.pool.update(list(sim.av_ids))
             opened, opened_wall = time.perf_counter(), time.time()
             self.inbox.open(episode, step, self.pool.bound, opened)
@@ -367,5 +412,6 @@ class Bridge:
         return {
             "commands_rejected": {"total": sum(rejected.values()), **rejected},
             "load_policy_refused": {"total": sum(swaps_refused.values()), **swaps_refused},
+            "slot_events": self.slot_events,
             "control_latency_ms": latency_summary(self.inbox.latencies_ms),
         }

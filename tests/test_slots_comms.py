@@ -23,6 +23,21 @@ def test_slots_bind_for_life_and_free_on_exit():
     assert pool.bound == {} and pool.ever_unbound == set()
 
 
+def test_a_slot_out_of_service_gives_its_av_to_a_free_slot_and_returns():
+    pool = SlotPool(3)
+    pool.update(["a", "b"])
+    assert pool.take_out(0) == "a" and 0 not in pool.bound
+    pool.update(["a", "b"])
+    assert pool.bound == {1: "b", 2: "a"}  # a rebinds to the free slot, not to the dead one
+    assert pool.take_out(2) == "a"
+    pool.update(["a", "b", "c"])
+    assert pool.bound == {1: "b"} and pool.unbound == ["a", "c"]  # no slot left in service: IDM
+    pool.put_back(0)
+    pool.update(["a", "b", "c"])
+    assert pool.bound == {0: "a", 1: "b"} and pool.unbound == ["c"]
+    assert pool.take_out(2) is None  # nothing bound there
+
+
 def test_empty_pool_leaves_everyone_to_idm():
     pool = SlotPool(0)
     pool.update(["a"])

@@ -1,0 +1,156 @@
+"""Faults injected into a running fleet (real processes): it heals, stops cleanly on any signal, and
+says why when it cannot go on. docs/RELIABILITY.md lists each case with its outcome."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from fleet_util import AVFLEET, make_policy
+from test_fleet import _wait_for
+
+from avfleet import processes
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory):
+    return make_policy(tmp_path_factory.mktemp("policy") / "strong_random")
+
+
+def _shm_files() -> set[str]:
+    return {p.name for p in Path("/dev/shm").glob("fastrtps_*")} | {p.name for p in Path("/dev/shm").glob("sem.fastrtps_*")}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+class Launch:
+    """`avfleet run` in its own session; ``close`` makes sure nothing it started outlives the test."""
+
+    def __init__(self, env, out: Path, *args: str):
+        self.out = out
+        self.proc = subprocess.Popen([str(AVFLEET), "run", "--out", str(out), *args], env=env,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+
+    def ready(self) -> dict:
+        _wait_for(self.out / "bridge.log", "fleet ready", 120, self.proc)
+        _wait_for(self.out / "pids.json", '"bridge"', 30, self.proc)
+        return json.loads((self.out / "pids.json").read_text())
+
+    def wait(self, timeout: float) -> tuple[int, str]:
+        _, err = self.proc.communicate(timeout=timeout)
+        return self.proc.returncode, err.decode()
+
+    def close(self):
+        if self.proc.poll() is None:
+            processes.stop(self.proc, grace_s=20)
+
+
+def _no_leftovers(pids: dict, shm_before: set[str]) -> None:
+    children = [pids["bridge"], *pids["agents"].values()]
+    assert not [p for p in children if _alive(p)], "children left running"
+    left = _shm_files() - shm_before
+    assert not left, f"shared-memory files left: {sorted(left)[:5]}"
+
+
+def test_a_killed_controller_is_replaced_and_its_slot_returns(ros_env, tmp_path, policy_dir):
+    shm_before = _shm_files()
+    run = Launch(ros_env, tmp_path / "run", "--scenario", "merge2", "--horizon", "750", "--pool", "6",
+                 "--policy", str(policy_dir))
+    try:
+        pids = run.ready()
+        time.sleep(1.0)
+        os.kill(pids["agents"]["0"], signal.SIGKILL)
+        code, err = run.wait(timeout=240)
+    finally:
+        run.close()
+    assert code == 0, err[-3000:]
+    assert "controller 0 exited with code -9" in err and "controller 0 restarted" in err
+    res = json.loads((tmp_path / "run" / "results.json").read_text())
+    (restart,) = res["controller_restarts"]
+    assert restart["slots"] == "0" and restart["exit_code"] == -9 and restart["restarted_wall"] > restart["died_wall"]
+    events = json.loads((tmp_path / "run" / "bridge" / "bridge.json").read_text())["slot_events"]
+    assert [(e["slot"], e["event"]) for e in events] == [(0, "out"), (0, "back")]
+    out, back = events
+    assert back["step"] > out["step"] and back["wall"] - restart["died_wall"] < 30
+    (ep,) = res["episodes"]
+    # the slot left the pool at once: no deadline was waited out for it, step after step
+    assert res["commands_missing"] <= 2, res["commands_missing"]
+    assert (tmp_path / "run" / "agent_0.restart1.log").exists()
+    # the new controller drove again: slot 0 sent commands after it came back
+    spans = [p for p in ep["policies"] if 0 in p["slots"]]
+    assert spans and spans[-1]["last_step"] > back["step"]
+    pids = json.loads((tmp_path / "run" / "pids.json").read_text())
+    _no_leftovers(pids, shm_before)
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129), (signal.SIGINT, 130)])
+def test_any_stop_signal_stops_everything_within_10_s(ros_env, tmp_path, policy_dir, sig, code):
+    shm_before = _shm_files()
+    run = Launch(ros_env, tmp_path / "run", "--scenario", "merge2", "--pool", "8", "--policy", str(policy_dir))
+    try:
+        pids = run.ready()
+        t0 = time.monotonic()
+        run.proc.send_signal(sig)
+        got, err = run.wait(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        run.close()
+    assert got == code, err[-2000:]
+    assert took < 10, took
+    assert "Traceback" not in err
+    name = signal.Signals(sig).name
+    assert (f"got {name}" in err) if sig != signal.SIGINT else ("interrupted" in err)
+    _no_leftovers(pids, shm_before)
+    assert "Traceback" not in (tmp_path / "run" / "bridge.log").read_text()
+
+
+def test_a_stalled_controller_costs_only_its_deadlines(ros_env, tmp_path, policy_dir):
+    run = Launch(ros_env, tmp_path / "run", "--scenario", "merge2", "--horizon", "400", "--pool", "4",
+                 "--deadline", "0.2", "--policy", str(policy_dir))
+    try:
+        pids = run.ready()
+        time.sleep(0.5)
+        agent = pids["agents"]["1"]
+        os.kill(agent, signal.SIGSTOP)
+        time.sleep(2.0)
+        os.kill(agent, signal.SIGCONT)
+        code, err = run.wait(timeout=240)
+    finally:
+        run.close()
+    assert code == 0, err[-3000:]
+    res = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert res["controller_restarts"] == []  # stalled, not dead
+    # about 2 s of 0.2 s deadlines: a handful of steps; then its late answers are refused as stale
+    assert 1 <= res["commands_missing"] <= 15, res["commands_missing"]
+    assert res["commands_rejected"]["stale"] >= 1
+    (ep,) = res["episodes"]
+    assert ep["commands_applied"] > 100
+
+
+def test_a_dead_bridge_stops_the_run_with_the_cause(ros_env, tmp_path, policy_dir):
+    shm_before = _shm_files()
+    run = Launch(ros_env, tmp_path / "run", "--scenario", "merge2", "--pool", "4", "--policy", str(policy_dir))
+    try:
+        pids = run.ready()
+        os.kill(pids["bridge"], signal.SIGKILL)
+        t0 = time.monotonic()
+        code, err = run.wait(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        run.close()
+    assert code == 1 and "the bridge failed with exit code -9" in err, err[-2000:]
+    assert took < 10
+    _no_leftovers(pids, shm_before)

@@ -122,6 +122,7 @@ class ControllerNode:
         self.seq = auth.sequence_start()
         self.requests = auth.RequestGate(keys)
         self.rejections = auth.RejectionLog()  # forged or misslotted messages dropped, by kind
+        self.heard_bridge: float | None = None  # monotonic time of the newest authentic bridge message
         # Live swaps: ``loader(path)`` validates and loads (raising CheckpointError with the reason);
         # the staged policy drives from step ``at_step`` (-1: the next step this node answers).
         self._loader = loader
@@ -211,6 +212,7 @@ class ControllerNode:
         if not auth.verify(self.keys.bridge, auth.roster_bytes(msg), msg.mac):
             self._drop("roster", "forged")
             return
+        self.heard_bridge = time.monotonic()
         key = (msg.episode, msg.step)
         buf = self._buffer(key)
         if buf is None:
@@ -233,6 +235,7 @@ class ControllerNode:
         if not auth.verify(self.keys.bridge, auth.observation_bytes(msg), msg.mac):
             self._drop("observation", "forged")
             return
+        self.heard_bridge = time.monotonic()
         key = (msg.episode, msg.step)
         buf = self._buffer(key)
         if buf is None:
@@ -348,10 +351,55 @@ class ControllerNode:
                                     f"for the bridge to match {self.cmd_pub.topic_name}")
 
 
-def spin(executor, controllers: list[ControllerNode], context) -> None:
-    """Run controllers until shutdown, waking for messages and for gather timeouts."""
+class BridgeWatch:
+    """Whether this fleet's bridge (``sumo_bridge`` in the node's namespace) is on the ROS graph: says
+    what a controller waits for until it appears, and when it has been gone for ``gone_after_s``
+    (0: wait for a new one forever). A bridge that exits leaves the graph at once; one that was
+    killed stays on it until its DDS lease runs out (20 s)."""
+
+    CHECK_EVERY_S = 1.0
+    SAY_EVERY_S = 10.0
+
+    def __init__(self, node, gone_after_s: float, heard=lambda: None):
+        # heard(): monotonic time of the newest authentic message from the bridge, or None
+        self.node, self.gone_after_s, self.heard = node, gone_after_s, heard
+        self.seen_at: float | None = None
+        self._checked = time.monotonic()
+        self._said = -float("inf")  # the first check without a bridge says so
+
+    def bridge_gone(self) -> bool:
+        """Check now and then; True once the bridge has been gone too long."""
+        now = time.monotonic()
+        if now - self._checked < self.CHECK_EVERY_S:
+            return False
+        self._checked = now
+        ns = self.node.get_namespace()
+        heard = self.heard()
+        if heard is not None and now - heard < self.gone_after_s:
+            self.seen_at = max(self.seen_at or heard, heard)
+            return False
+        if ("sumo_bridge", ns) in self.node.get_node_names_and_namespaces():
+            self.seen_at = now
+            return False
+        if heard is not None:
+            self.seen_at = max(self.seen_at or heard, heard)
+        if self.seen_at is None:
+            if now - self._said >= self.SAY_EVERY_S:
+                self._said = now
+                self.node.get_logger().info(f"waiting for the bridge: no sumo_bridge node in namespace {ns} yet")
+            return False
+        return bool(self.gone_after_s) and now - self.seen_at > self.gone_after_s
+
+
+def spin(executor, controllers: list[ControllerNode], context, watch: BridgeWatch | None = None) -> bool:
+    """Run controllers until shutdown, waking for messages and for gather timeouts; returns False
+    when it stopped because the bridge was gone."""
     while context.ok():
+        if watch is not None and watch.bridge_gone():
+            watch.node.get_logger().error(f"the bridge has been gone for over {watch.gone_after_s:g} s; exiting")
+            return False
         now = time.perf_counter()
         deadlines = [d for c in controllers if (d := c.check_deadlines(now)) is not None]
         timeout = 0.1 if not deadlines else max(0.0, min(deadlines) - time.perf_counter())
-        executor.spin_once(timeout_sec=timeout)
+        executor.spin_once(timeout_sec=min(timeout, BridgeWatch.CHECK_EVERY_S))
+    return True

@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="slot, range or list of slots to control (e.g. 3, 0-19)")
     fleet_options.add_fleet(p)
     fleet_options.add_agent(p)
+    p.add_argument("--bridge-gone-timeout", type=fleet_options.non_negative_float, default=10.0, metavar="S",
+                   help="exit (code 3) when the bridge has been gone this long; 0 waits for a new bridge "
+                        "(default 10 s; a killed bridge stays visible for its 20 s DDS lease first)")
     p.add_argument("--log-dir", help="ROS_LOG_DIR for this process")
     p.add_argument("--stats", metavar="PATH", help="on exit, write the delivered-message counts as JSON")
 
@@ -68,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental.events_executor import EventsExecutor
 
-    from av_agent_node.node import ControllerNode, spin
+    from av_agent_node.node import BridgeWatch, ControllerNode, spin
     from avfleet.commandline import CommandError
 
     processes.batch_scheduling()  # before rclpy starts its threads, so they inherit it
@@ -92,8 +95,13 @@ def run(args: argparse.Namespace) -> int:
         nodes.append(node)
     nodes[0].get_logger().info(
         f"controlling slot(s) {args.slot} with policy {policy.policy_hash}; comms: {comm.describe()}")
+    code = 0
     try:
-        spin(executor, controllers, context)
+        def heard():
+            return max((c.heard_bridge for c in controllers if c.heard_bridge is not None), default=None)
+
+        if not spin(executor, controllers, context, BridgeWatch(nodes[0], args.bridge_gone_timeout, heard)):
+            code = 3
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -110,4 +118,4 @@ def run(args: argparse.Namespace) -> int:
         for node in nodes + [c.listen.node for c in controllers]:
             node.destroy_node()
         context.try_shutdown()
-    return 0
+    return code

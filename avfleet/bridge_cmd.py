@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
 
     from avfleet.commandline import CommandError
     from merge_scenario import MergeSimulation
-    from sumo_bridge_node.node import Bridge, BridgeOptions
+    from sumo_bridge_node.node import Bridge, BridgeOptions, FleetNotReady
     from sumo_bridge_node.supervision import LauncherGone, Supervision
 
     processes.batch_scheduling()  # before rclpy starts its threads, so they inherit it
@@ -57,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         options = BridgeOptions(pool=args.pool, sync=args.sync, deadline_s=args.deadline,
                                 real_time_factor=args.real_time_factor,
-                                ready_timeout_s=args.ready_timeout, wait_for_agents=not args.no_wait)
+                                ready_timeout_s=args.ready_timeout, wait_for_agents=not args.no_wait,
+                                allow_partial=args.allow_partial)
     except ValueError as e:
         raise CommandError(str(e)) from None
     sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
@@ -96,6 +97,9 @@ def run(args: argparse.Namespace) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         print("bridge: interrupted", file=sys.stderr)
         return 130
+    except FleetNotReady as e:
+        print(f"bridge: error: {e}", file=sys.stderr)
+        return 2
     except LauncherGone:
         print("bridge: the launcher is gone; stopping", file=sys.stderr)
         return 1

@@ -45,6 +45,17 @@ def positive_float(text: str) -> float:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    """An argparse type: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
 def add_scenario(p: argparse.ArgumentParser, *, episodes: int | None = 1,
                  seed_help: str = "traffic seed of the first episode; episode e uses seed+e") -> None:
     """The scenario and its episodes: --scenario, --horizon, --set, --seed and (unless ``episodes``
@@ -92,9 +103,16 @@ def scenario_config(args: argparse.Namespace):
         raise CommandError(str(e)) from None
 
 
+# The fleet's DDS participants on one domain: one per controller process (threads mode: one for all),
+# the bridge, and room for a few tools (avfleet swap, ros2cli); the loopback profile has 120.
+POOL_MAX = 110
+
+
 def add_fleet(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--pool", type=bounded_int(1), default=20,
-                   help="controller slots; AVs beyond them are driven by IDM and counted (default 20)")
+    p.add_argument("--pool", type=bounded_int(1, POOL_MAX), default=20,
+                   help=f"controller slots, at most {POOL_MAX} (the DDS participants the loopback profile "
+                        "has room for, less the bridge's and a few tools'); AVs beyond them are driven by IDM "
+                        "and counted (default 20)")
     p.add_argument("--domain-id", type=bounded_int(0, DOMAIN_ID_MAX),
                    help="ROS_DOMAIN_ID (default: the environment's, else 0)")
     add_identity(p)
@@ -176,7 +194,11 @@ def add_bridge(p: argparse.ArgumentParser) -> None:
     p.add_argument("--real-time-factor", type=positive_float, default=1.0, metavar="X",
                    help="free-run: simulated seconds per wall-clock second (default 1)")
     p.add_argument("--ready-timeout", type=positive_float, default=60.0, metavar="S",
-                   help="longest wait for the controllers to be discovered (default 60 s)")
+                   help="longest wait for the controllers to be discovered (default 60 s); past it the run "
+                        "fails unless --allow-partial")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="after the ready timeout, start without the controllers that are missing (IDM drives "
+                        "their vehicles)")
 
 
 def add_comm(p: argparse.ArgumentParser) -> None:

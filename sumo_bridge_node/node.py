@@ -37,6 +37,7 @@ class BridgeOptions:
     real_time_factor: float = 1.0   # free-run: simulated seconds per wall-clock second
     ready_timeout_s: float = 60.0   # how long to wait for the controllers to be discovered
     wait_for_agents: bool = True
+    allow_partial: bool = False     # start after the ready timeout without every controller
 
     def __post_init__(self):
         if self.sync not in ("lockstep", "free-run"):
@@ -47,6 +48,10 @@ class BridgeOptions:
             raise ValueError(f"deadline must be > 0 s, got {self.deadline_s}")
         if not self.real_time_factor > 0:
             raise ValueError(f"real-time factor must be > 0, got {self.real_time_factor}")
+
+
+class FleetNotReady(RuntimeError):
+    """The ready timeout passed without every slot's controller (and partial fleets were not allowed)."""
 
 
 @dataclass
@@ -87,6 +92,18 @@ class EpisodeLog:
                     span.commands += 1
                     if slot not in span.slots:
                         span.slots.append(slot)
+
+
+def _ranges(slots: list[int]) -> str:
+    """[0, 1, 2, 5] -> '0-2, 5'."""
+    out, start = [], None
+    for i, s in enumerate(slots):
+        if start is None:
+            start = s
+        if i + 1 == len(slots) or slots[i + 1] != s + 1:
+            out.append(f"{start}" if start == s else f"{start}-{s}")
+            start = None
+    return ", ".join(out)
 
 
 def latency_summary(latencies_ms: list[float]) -> dict[str, float | None]:
@@ -284,8 +301,14 @@ class Bridge:
 
         while not ready():
             if time.monotonic() - t0 > self.options.ready_timeout_s:
-                self.node.get_logger().warning(
-                    f"fleet not fully discovered after {self.options.ready_timeout_s:.0f} s; starting anyway")
+                missing = [s for s in range(n) if not self._controller_discovered(s)]
+                what = (f"no controller for slots {_ranges(missing)}" if missing
+                        else "the controllers are discovered but not yet matched on every topic")
+                if not self.options.allow_partial:
+                    raise FleetNotReady(f"fleet not ready after {self.options.ready_timeout_s:g} s: {what} in "
+                                        f"namespace {self.node.get_namespace()} (--allow-partial starts anyway)")
+                self.node.get_logger().warning(f"fleet not ready after {self.options.ready_timeout_s:g} s: {what}; "
+                                               "starting anyway (--allow-partial)")
                 break
             self.executor.spin_once(timeout_sec=0.05)
         return time.monotonic() - t0

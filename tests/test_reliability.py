@@ -154,3 +154,39 @@ def test_a_dead_bridge_stops_the_run_with_the_cause(ros_env, tmp_path, policy_di
     assert code == 1 and "the bridge failed with exit code -9" in err, err[-2000:]
     assert took < 10
     _no_leftovers(pids, shm_before)
+
+
+def test_a_bridge_without_controllers_fails_unless_partial_is_allowed(spawn, tmp_path, fleet_key):
+    common = ["avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", "10", "--pool", "4",
+              "--ready-timeout", "2", "--key-file", fleet_key.path]
+    alone = spawn(*common, "--out", str(tmp_path / "alone"), name="alone")
+    assert alone.wait(timeout=120) == 2
+    log = alone.log_path.read_text()
+    assert "bridge: error: fleet not ready after 2 s: no controller for slots 0-3 in namespace /" in log
+    assert "Traceback" not in log and not (tmp_path / "alone" / "bridge.json").exists()
+    partial = spawn(*common, "--out", str(tmp_path / "partial"), "--allow-partial", name="partial")
+    assert partial.wait(timeout=120) == 0, partial.log_path.read_text()[-2000:]
+    (ep,) = json.loads((tmp_path / "partial" / "bridge.json").read_text())["episodes"]
+    assert ep["commands_applied"] == 0 and ep["commands_missing"] > 0  # IDM drove every AV
+
+
+def test_a_controller_says_what_it_waits_for_and_exits_when_the_bridge_is_gone(spawn, tmp_path, fleet_key,
+                                                                                policy_dir):
+    agent = spawn("avfleet.cli", "agent", "--slot", "0", "--pool", "1", "--policy", str(policy_dir),
+                  "--key-file", fleet_key.path, "--bridge-gone-timeout", "2", name="agent")
+    _wait_for(agent.log_path, "waiting for the bridge: no sumo_bridge node in namespace / yet", 60, agent)
+    bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", "20", "--pool", "1",
+                   "--key-file", fleet_key.path, "--out", str(tmp_path / "bridge"), name="bridge")
+    assert bridge.wait(timeout=120) == 0, bridge.log_path.read_text()[-2000:]
+    t0 = time.monotonic()
+    assert agent.wait(timeout=30) == 3
+    assert time.monotonic() - t0 < 10
+    assert "the bridge has been gone for over 2 s; exiting" in agent.log_path.read_text()
+
+
+def test_a_pool_beyond_the_machine_is_refused_up_front(ros_env, tmp_path):
+    r = subprocess.run([str(AVFLEET), "run", "--pool", "500", "--out", str(tmp_path / "run")], env=ros_env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "--pool: must be in [1, 110], got 500" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "run").exists()

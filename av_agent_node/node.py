@@ -27,11 +27,9 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from fleet_contract import auth, topics
 from fleet_control.comms import CommConfig, LinkStats
-from fleet_control.controller import Heard, VehicleController
+from fleet_control.controller import BadObservation, VehicleController, heard_from
 
 # How long a bound step may wait for its roster or neighbours before the subscriptions are polled.
 REPOLL_S = 0.02
@@ -93,6 +91,7 @@ class SwitchedNode:
 class _StepBuffer:
     own: object | None = None              # this slot's Observation
     others: dict[int, object] = field(default_factory=dict)  # slot -> Observation
+    heard: dict[int, object] = field(default_factory=dict)   # slot -> its Observation as a Heard
     expected: set[int] | None = None       # bound slots from the roster, without this one
     deadline: float | None = None          # perf_counter time to act regardless
     next_poll: float | None = None         # perf_counter time to poll the subscriptions
@@ -218,6 +217,9 @@ class ControllerNode:
         if buf is None:
             return
         bound = {e.slot for e in msg.entries}
+        if any(s >= self.pool for s in bound):  # no controller listens for them: nothing to wait for
+            self._drop("roster", "unknown_slot")
+            bound = {s for s in bound if s < self.pool}
         if self.slot not in bound:
             # No vehicle for this slot at this step: nothing to answer, nothing to keep.
             self._last_acted = key
@@ -236,10 +238,17 @@ class ControllerNode:
             self._drop("observation", "forged")
             return
         self.heard_bridge = time.monotonic()
+        try:
+            heard = heard_from(msg.vehicle_id, msg.features, msg.feature_names, msg.position,
+                               self.policy.obs_spec.feature_names)
+        except BadObservation as e:
+            self._drop("observation", e.reason)
+            return
         key = (msg.episode, msg.step)
         buf = self._buffer(key)
         if buf is None:
             return
+        buf.heard[slot] = heard
         if slot == self.slot:
             buf.own = msg
             now = time.perf_counter()
@@ -314,16 +323,12 @@ class ControllerNode:
         self._vehicle = None
         self._binding = None
 
-    @staticmethod
-    def _heard(msg) -> Heard:
-        return Heard(msg.vehicle_id, np.asarray(msg.features, np.float32), float(msg.position))
-
     def _act(self, key: tuple[int, int], buf: _StepBuffer) -> None:
         episode, step = key
         self._swap_if_due(step)
         own = buf.own
         vehicle = self._controller_for(episode, own.vehicle_id)
-        decision = vehicle.decide(step, self._heard(own), [self._heard(m) for m in buf.others.values()])
+        decision = vehicle.decide(step, buf.heard[self.slot], [buf.heard[s] for s in buf.others])
         self._last_acted = key
         self._buffers = {k: b for k, b in self._buffers.items() if k > key}
         if decision.accel is None:

@@ -8,7 +8,8 @@ lockstep with no loss reproduces the evaluator's trajectory bit for bit.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -27,6 +28,29 @@ class Heard:
     vehicle_id: str
     features: np.ndarray  # float32, the policy's feature order
     position: float       # m to the network exit
+
+
+class BadObservation(ValueError):
+    """An observation a controller cannot use; ``reason`` names the rule it breaks."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+def heard_from(vehicle_id: str, features: Sequence[float], feature_names: Sequence[str], position: float,
+               expected_names: Sequence[str]) -> Heard:
+    """An observation's fields as a ``Heard``, or BadObservation: features named and ordered as the
+    policy expects, one value each, every value and the position finite."""
+    names = list(feature_names)
+    if names != list(expected_names):
+        raise BadObservation("wrong_features", f"features {names}, the policy takes {list(expected_names)}")
+    values = np.asarray(features, np.float32)
+    if values.shape != (len(names),):
+        raise BadObservation("wrong_features", f"{values.size} values for {len(names)} features")
+    if not (np.isfinite(values).all() and math.isfinite(position)):
+        raise BadObservation("nonfinite", "a feature or the position is not finite")
+    return Heard(vehicle_id, values, float(position))
 
 
 class Decision(NamedTuple):

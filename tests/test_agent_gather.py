@@ -3,6 +3,7 @@ lists, but only up to its gather timeout, then acts on what it heard and says wh
 
 from __future__ import annotations
 
+import signal
 import time
 
 import pytest
@@ -59,3 +60,49 @@ def test_agent_acts_after_the_gather_timeout_without_a_lost_neighbour(spawn, tmp
     log = agent.log_path.read_text()
     assert "episode 0 step 0: acting after the 0.4 s gather timeout without slots [1]" in log
     assert "step 1: acting after" not in log
+
+
+def test_agent_skips_and_counts_malformed_observations_and_unknown_slots(spawn, tmp_path, fleet_key):
+    import json
+    import math
+
+    import av_msgs.msg
+
+    from fleet_contract import topics
+    from merge_scenario import FEATURE_NAMES
+
+    policy = make_policy(tmp_path / "policy")
+    stats = tmp_path / "stats.json"
+    agent = spawn("avfleet.cli", "agent", "--slot", "0", "--pool", "2", "--policy", str(policy),
+                  "--gather-timeout", str(GATHER_S), "--key-file", fleet_key.path, "--stats", str(stats), name="agent")
+    m = av_msgs.msg
+    names = list(FEATURE_NAMES)
+    with ros_node("fake_bridge") as (node, executor):
+        qos = topics.reliable()
+        roster = node.create_publisher(m.FleetRoster, topics.ROSTER, qos)
+        obs = [node.create_publisher(m.Observation, topics.observation(s), qos) for s in range(2)]
+        cmds = []
+        node.create_subscription(m.AccelCmd, topics.accel_cmd(0), cmds.append, qos)
+        spin_until(executor, lambda: all(p.get_subscription_count() >= 1 for p in [roster, *obs])
+                   and node.count_publishers(topics.accel_cmd(0)) >= 1, 60, f"the agent ({agent.log_path})")
+
+        def observation(slot, step, **bad):
+            fields = dict(episode=0, step=step, vehicle_id=f"rl_{slot}", slot=slot, position=300.0 - 20 * slot,
+                          speed=10.0, edge_id="inflow_highway", lane_index=0, features=[0.5] * len(names),
+                          feature_names=names) | bad
+            return signed(fleet_key.keys, m.Observation(**fields))
+
+        # step 0: the neighbour's observation is malformed three ways, the roster names slot 7 too
+        roster.publish(signed(fleet_key.keys, m.FleetRoster(episode=0, step=0, entries=[
+            m.RosterEntry(slot=s, vehicle_id=f"rl_{s}") for s in (0, 1, 7)])))
+        obs[1].publish(observation(1, 0, features=[0.5] * 3))
+        obs[1].publish(observation(1, 0, features=[math.nan] + [0.5] * (len(names) - 1)))
+        obs[1].publish(observation(1, 0, feature_names=names[::-1]))
+        obs[0].publish(observation(0, 0, position=math.inf))  # its own, unusable
+        obs[0].publish(observation(0, 0))
+        spin_until(executor, lambda: len(cmds) >= 1, 10, "the command for step 0")
+        assert cmds[0].step == 0 and cmds[0].neighbours_used == 0 and math.isfinite(cmds[0].accel)
+    agent.send_signal(signal.SIGINT)
+    assert agent.wait(timeout=30) == 0
+    dropped = json.loads(stats.read_text())["0"]["dropped"]
+    assert dropped == {"observation_nonfinite": 2, "observation_wrong_features": 2, "roster_unknown_slot": 1}

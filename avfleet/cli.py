@@ -11,6 +11,7 @@ import sys
 
 from avfleet import agent_cmd, bridge_cmd, compare, doctor, keygen, launch, scenario_cmds, swap, sweep, train_cmds
 from avfleet.commandline import CommandError
+from fleet_contract.rosenv import RosEnvError
 
 # Modules that contribute subcommands, in the order `avfleet --help` lists them.
 COMMAND_MODULES = [doctor, launch, bridge_cmd, scenario_cmds, agent_cmd, swap, keygen, sweep, train_cmds, compare]
@@ -31,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except CommandError as e:
+    except (CommandError, RosEnvError) as e:
         print(f"avfleet {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

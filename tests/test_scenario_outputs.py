@@ -130,7 +130,13 @@ def test_export_runs_in_plain_sumo(env, tmp_path):
     (["run", "--real-time-factor", "-1"], "--real-time-factor"),
     (["run", "--gather-timeout", "-1"], "--gather-timeout"),
     (["run", "--ready-timeout", "-1"], "--ready-timeout"),
-    (["run", "--pool", "0"], "--pool: must be >= 1"),
+    (["run", "--pool", "0"], "--pool: must be in [1, 110], got 0"),
+    (["run", "--namespace", "a b"], "--namespace: not a ROS namespace"),
+    (["run", "--key-file", "/nowhere/key"], "key file /nowhere/key: No such file"),
+    (["agent", "--slot", "0"], "--key-file is required"),
+    (["bridge"], "--key-file is required"),
+    (["swap", "--policy", "checkpoints/merge2_attention"], "--key-file is required"),
+    (["agent", "--slot", "0", "--key-file", "/nowhere", "--bridge-gone-timeout", "-1"], "--bridge-gone-timeout"),
     (["eval", "--policy", "checkpoints/merge2_attention", "--json", "/proc/x.json"], "--json"),
 ])
 def test_bad_options_are_refused_before_anything_runs(env, args, named):
@@ -138,6 +144,25 @@ def test_bad_options_are_refused_before_anything_runs(env, args, named):
     p = avfleet(env, *args, check=False)
     assert p.returncode == 2, p.stdout + p.stderr
     assert named in p.stderr and "Traceback" not in p.stderr
+
+
+@pytest.mark.parametrize("var, value, named", [
+    ("ROS_DOMAIN_ID", "abc", "ROS_DOMAIN_ID='abc' is not an integer"),
+    ("ROS_DOMAIN_ID", "999", "ROS_DOMAIN_ID=999 is outside 0..232"),
+    ("RMW_IMPLEMENTATION", "rmw_cyclonedds_cpp", "only rmw_fastrtps_cpp is installed"),
+])
+def test_bad_ros_settings_are_refused_before_anything_runs(env, tmp_path, var, value, named):
+    p = avfleet(env | {var: value}, "run", "--out", str(tmp_path / "run"), check=False)
+    assert p.returncode == 2 and named in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "run" / "bridge.log").exists()
+
+
+def test_a_key_file_others_can_read_is_refused(env, tmp_path):
+    key = tmp_path / "k"
+    key.write_text("00" * 32 + "\n")
+    key.chmod(0o644)
+    p = avfleet(env, "run", "--key-file", str(key), "--out", str(tmp_path / "run"), check=False)
+    assert p.returncode == 2 and f"chmod 600 {key}" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_cli_user_errors_name_the_problem(env, tmp_path):

@@ -39,6 +39,8 @@ def run(args: argparse.Namespace) -> int:
 
     from avfleet.commandline import CommandError
 
+    if not args.policy.strip():
+        raise CommandError("--policy: empty; name the checkpoint to load")
     fleet_options.apply_domain_id(args)
     keys = fleet_options.fleet_keys(args)
     # Controllers resolve the path themselves; give them an absolute one.

@@ -137,6 +137,7 @@ class Bridge:
         self.restarting: set[int] = set()  # slots whose controller was restarted, until discovered
         self._dead_endpoints: dict[int, dict[str, set[bytes]]] = {}
         self.slot_events: list[dict] = []  # every slot taken out of or put back into the pool
+        self.started = False  # the first step has begun
         qos = topics.reliable()
         self.clock_pub = node.create_publisher(self._clock_type, topics.CLOCK, topics.clock())
         self.roster_pub = node.create_publisher(av_msgs.msg.FleetRoster, topics.ROSTER, qos)
@@ -193,13 +194,18 @@ class Bridge:
             return response
         current = self.inbox.step  # the step being collected now; its commands are already on their way
         at = current + 1 if request.at_step < 0 else request.at_step
+        if not request.path:
+            response.success, response.message = False, "refused: no checkpoint path"
+            return response
         if at <= current:
             response.success = False
             response.message = f"step {at} has already started (now at step {current})"
             return response
         slots = range(self.options.pool)
         requests = {s: self._load_type.Request(path=request.path, at_step=at) for s in slots}
-        answers = self._controllers_call(requests, 30.0)
+        # While the fleet is still starting, wait for its controllers as long as the fleet itself would.
+        wait_s = 30.0 if self.started else max(30.0, self.options.ready_timeout_s)
+        answers = self._controllers_call(requests, wait_s)
         lines = [a.message if a is not None else f"slot {s}: no answer" for s, a in answers.items()]
         ok = all(a is not None and a.success for a in answers.values())
         hashes = {a.policy_hash for a in answers.values() if a is not None and a.success}
@@ -367,6 +373,7 @@ class Bridge:
                     on_step: Callable[[int], None] | None = None) -> dict:
         sim, opts = self.sim, self.options
         sim.reset(seed)
+        self.started = True
         self.pool.reset()
         log = EpisodeLog()
         missing: set[int] = set()  # slots whose command for the last step did not come in time

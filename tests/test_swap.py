@@ -120,3 +120,32 @@ def test_one_controller_swaps_alone_through_its_service_and_its_parameter_is_rea
     assert new_spans and all(p["slots"] == [1] for p in new_spans)
     old_slots = {s for p in ep["policies"] if p["policy_hash"] == _hash(old) for s in p["slots"]}
     assert {0, 2} <= old_slots
+
+
+def test_a_swap_asked_while_the_fleet_starts_waits_for_it_and_lands_at_step_k(ros_env, tmp_path, policies, key):
+    import subprocess
+
+    from fleet_util import AVFLEET
+
+    old, new = policies
+    ns = "/swap_at_start"
+    run = subprocess.Popen([str(AVFLEET), "run", "--scenario", "merge2", "--horizon", "120", "--pool", "4",
+                            "--policy", str(old), "--key-file", key.path, "--namespace", ns,
+                            "--out", str(tmp_path / "run")], env=ros_env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE)
+    try:
+        swap = avfleet(ros_env, "swap", "--policy", str(new), "--at-step", "60", "--key-file", key.path,
+                       "--namespace", ns)
+        empty = avfleet(ros_env, "swap", "--policy", " ", "--key-file", key.path, "--namespace", ns)
+        _, err = run.communicate(timeout=240)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    assert run.returncode == 0, err.decode()[-2000:]
+    assert swap.returncode == 0, swap.stdout + swap.stderr
+    assert swap.stdout.count("drives from step 60") == 4
+    assert empty.returncode == 2 and "--policy: empty" in empty.stderr
+    (ep,) = json.loads((tmp_path / "run" / "results.json").read_text())["episodes"]
+    spans = [(p["policy_hash"], p["first_step"], p["last_step"]) for p in ep["policies"]]
+    assert [h for h, _, _ in spans] == [_hash(old), _hash(new)] and spans[1][1] == 60

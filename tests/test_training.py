@@ -439,6 +439,28 @@ def test_resume_continues_exactly(tmp_path):
     assert [r["return"] for r in rows(part / "episodes.csv")] == [r["return"] for r in rows(tmp_path / "full" / "episodes.csv")]
 
 
+def test_resume_after_a_kill_mid_write_loses_nothing(tmp_path):
+    """What a SIGKILL in the middle of each write leaves: a cut last CSV line, a half-written
+    checkpoint folder and trainer state under their temporary names. Resuming ignores them all."""
+    full = ppo.train(toy_cfg(tmp_path / "full"))
+    part = tmp_path / "part"
+    ppo.train(toy_cfg(part, timesteps=480))
+    for name in ("progress.csv", "episodes.csv"):
+        with open(part / name, "a") as f:
+            f.write("1")  # a row cut inside its iteration number (of iteration 1x, say)
+    (part / "checkpoints" / ".iter_00004.tmp-abc").mkdir()
+    (part / "checkpoints" / ".iter_00004.tmp-abc" / "weights.safetensors").write_bytes(b"half")
+    (part / f".{ppo.STATE_FILE}.tmp-999").write_bytes(b"half a state")
+    res = ppo.train(toy_cfg(part, resume=True))
+    assert res["policy_hash"] == full["policy_hash"]
+    same = ("iteration", "timesteps", "episode_return_mean", "policy_loss", "policy_hash")
+    assert [[r[k] for k in same] for r in rows(part / "progress.csv")] == \
+        [[r[k] for k in same] for r in rows(tmp_path / "full" / "progress.csv")]
+    assert [int(r["iteration"]) for r in rows(part / "progress.csv")] == [1, 2, 3, 4]
+    assert [r["return"] for r in rows(part / "episodes.csv")] == [r["return"] for r in rows(tmp_path / "full" / "episodes.csv")]
+    assert not list(part.glob(".*.tmp-*")) and not list((part / "checkpoints").glob(".*"))
+
+
 def test_warm_start_begins_from_the_parents_weights_and_records_it(tmp_path):
     parent = ppo.train(toy_cfg(tmp_path / "parent", timesteps=480))
     parent_pol = load_checkpoint(tmp_path / "parent" / "policy")

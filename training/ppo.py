@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -154,6 +155,18 @@ def _atomic_torch_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def _whole(row: dict, fields: Sequence[str]) -> bool:
+    """Whether a CSV row has every field (a kill mid-append leaves a cut last line)."""
+    return None not in row and all(row.get(f) is not None for f in fields) and row["iteration"].isdigit()
+
+
+def remove_partial_writes(out: Path) -> None:
+    """What a kill mid-write leaves of the atomic writes: their temporary files and folders."""
+    for d in (out, out / "checkpoints"):
+        for tmp in d.glob(".*.tmp-*"):
+            shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
+
+
 class CsvLog:
     """Append-only CSV whose rows carry an ``iteration``; truncated to a resumed iteration."""
 
@@ -161,7 +174,7 @@ class CsvLog:
         self.path, self.fields = path, list(fields)
         if keep_upto is not None and path.exists():
             with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= keep_upto]
+                rows = [r for r in csv.DictReader(f) if _whole(r, self.fields) and int(r["iteration"]) <= keep_upto]
             self._rewrite(rows)
         elif not path.exists() or keep_upto is None:
             self._rewrite([])
@@ -289,6 +302,8 @@ def open_run(cfg: PPOConfig) -> Run:
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     state = load_state(cfg, out / STATE_FILE)
+    if state is not None:
+        remove_partial_writes(out)
     reward = {} if cfg.scenario == "toy" else {"reward": cfg.reward}
     env_spec = EnvSpec(cfg.scenario, dict(cfg.env_overrides) | reward)
     obs_spec = ObservationSpec(env_spec.feature_names())

@@ -59,7 +59,12 @@ def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path, fleet_
             "unauthenticated": 0, "forged": 0, "misslotted": 0, "replayed": 0}
     seq = iter(range(1, 10**6))
     other = auth.FleetKeys(auth.new_key())  # another fleet's key
-    with ros_node("fake_controller") as (node, executor):
+    # named as a controller and its helper are, since the bridge waits for its controllers by name
+    with ros_node("av_controller_0") as (node, executor):
+        import rclpy
+
+        helper = rclpy.create_node("_av_controller_0_listen", context=node.context)
+        executor.add_node(helper)
         pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(0), topics.reliable())
 
         def on_obs(m):
@@ -92,8 +97,9 @@ def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path, fleet_
             sent["replayed"] += 1
 
         node.create_subscription(av_msgs.msg.Observation, topics.observation(0), on_obs, topics.reliable())
-        node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, lambda m: None, topics.reliable())
+        helper.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, lambda m: None, topics.reliable())
         spin_until(executor, lambda: bridge.poll() is not None, 120, f"the bridge to finish ({bridge.log_path})")
+        helper.destroy_node()
     assert bridge.returncode == 0, bridge.log_path.read_text()[-2000:]
     res = json.loads((tmp_path / "bridge" / "bridge.json").read_text())
     rejected = res["commands_rejected"]

@@ -170,7 +170,8 @@ def test_rejection_log_throttles_per_sender_and_kind():
 
 
 # -- real fleets -----------------------------------------------------------------------------------
-FLEET = ("--scenario", "merge2", "--horizon", "60", "--pool", "6", "--mode", "threads", "--seed", "11")
+HORIZON = 80
+FLEET = ("--scenario", "merge2", "--horizon", str(HORIZON), "--pool", "6", "--mode", "threads", "--seed", "11")
 
 
 @pytest.fixture(scope="module")
@@ -183,7 +184,7 @@ class Attacker:
     every observation it sees it sends each slot forged commands (none, or its own MAC), replays the
     real commands it hears, forges observations and rosters, and calls every load_policy service."""
 
-    def __init__(self, namespace: str, pool: int, policy: str):
+    def __init__(self, namespace: str, pool: int, policy: str, last_step: int):
         import av_msgs.msg as m
         import av_msgs.srv
         import rclpy
@@ -191,7 +192,7 @@ class Attacker:
 
         from fleet_contract import rosenv, topics
 
-        self.m, self.policy = m, policy
+        self.m, self.policy, self.last_step = m, policy, last_step
         self.context = rosenv.init()
         self.node = rclpy.create_node("intruder", namespace=namespace, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
@@ -212,12 +213,14 @@ class Attacker:
         self.stop = threading.Event()
 
     def matched(self) -> bool:
-        """Whether the fleet's readers have matched every one of its writers (what is sent before is lost)."""
-        return all(p.get_subscription_count() > 0 for p in (*self.cmd_pubs, *self.obs_pubs, self.roster_pub))
+        """Whether the fleet's readers have matched every one of its writers (what is sent before is lost);
+        its own readers of the command and observation topics count too, so those need two."""
+        return (all(p.get_subscription_count() >= 2 for p in (*self.cmd_pubs, *self.obs_pubs))
+                and self.roster_pub.get_subscription_count() >= 1)
 
     def on_obs(self, slot, o):
-        if (o.mac and bytes(o.mac) == b"forged!") or not self.matched():
-            return  # its own, or too early to count on delivery
+        if (o.mac and bytes(o.mac) == b"forged!") or not self.matched() or o.step >= self.last_step:
+            return  # its own; too early to count on delivery; too late to be counted before the fleet stops
         m = self.m
         for own_mac in (False, True):
             c = m.AccelCmd(episode=o.episode, step=o.step, vehicle_id=o.vehicle_id, slot=slot, accel=-1.5,
@@ -237,7 +240,8 @@ class Attacker:
         self.sent["rosters"] += 1
 
     def on_cmd(self, slot, c):
-        if c.policy_hash == "intruder" or (slot, c.seq) in self.replayed or not self.matched():
+        if (c.policy_hash == "intruder" or (slot, c.seq) in self.replayed or not self.matched()
+                or c.step >= self.last_step):
             return
         self.replayed.add((slot, c.seq))
         self.cmd_pubs[slot].publish(c)  # a copy of the real command, MAC and all
@@ -274,7 +278,7 @@ def test_an_attacker_on_the_domain_changes_nothing_and_every_forgery_is_counted(
     proc = subprocess.Popen([str(AVFLEET), "run", "--out", str(tmp_path / "attacked"), *FLEET,
                              "--policy", str(policy_dir), "--namespace", ns], env=ros_env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-    attacker = Attacker(ns, 6, str(policy_dir))
+    attacker = Attacker(ns, 6, str(policy_dir), last_step=HORIZON - 20)
     try:
         attacker.run(until=lambda: proc.poll() is not None)
         out = proc.communicate(timeout=60)[0].decode()
@@ -287,22 +291,22 @@ def test_an_attacker_on_the_domain_changes_nothing_and_every_forgery_is_counted(
     assert proc.returncode == 0, out[-3000:]
     res = json.loads((tmp_path / "attacked" / "results.json").read_text())
     (ep,), (ref,) = res["episodes"], clean["episodes"]
+    assert ep["commands_missing"] == 0 and ep["commands_applied"] == ref["commands_applied"], res["commands_rejected"]
     for key in METRIC_KEYS:
         assert ep[key] == ref[key], key
-    assert ep["commands_applied"] == ref["commands_applied"] and ep["commands_missing"] == 0
     assert res["namespace"] == ns and clean["namespace"].startswith("/fleet_")
     assert all(p["policy_hash"] == clean["policy_hash"] for p in ep["policies"])
     sent = attacker.sent
     assert min(sent.values()) > 0, sent
-    # every forgery is counted, but for those still in flight when the fleet stopped (its last step)
+    # every forgery is counted (the attacker stops 20 steps before the end, so none is still in flight)
     rejected = res["commands_rejected"]
-    assert sent["commands"] - 24 <= rejected["unauthenticated"] + rejected["forged"] <= sent["commands"]
+    assert rejected["unauthenticated"] + rejected["forged"] == sent["commands"]
     assert rejected["unauthenticated"] > 0 and rejected["forged"] > 0
-    assert sent["replays"] - 12 <= rejected["replayed"] <= sent["replays"]
+    assert rejected["replayed"] == sent["replays"]
     dropped = res["messages_dropped"]
     # each forged observation reaches its slot's controller, and the listening neighbours
-    assert dropped["observation_forged"] >= sent["observations"] - 12
-    assert dropped["roster_forged"] >= sent["rosters"] - 12
+    assert dropped["observation_forged"] >= sent["observations"]
+    assert dropped["roster_forged"] >= sent["rosters"]
     assert answers and not any(a.success for a in answers)
     assert all("refused" in a.message for a in answers)
     assert res["load_policy_refused"]["total"] + dropped.get("load_policy_unauthenticated", 0) \

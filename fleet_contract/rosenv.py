@@ -12,6 +12,7 @@ machine's outside address, and stops at 32 participants.)
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -219,4 +220,6 @@ def init(args: list[str] | None = None, **prepare_kwargs) -> Context:
     # rclpy installs its SIGINT/SIGTERM handlers only for the default context unless asked;
     # they turn a signal into a clean shutdown (ExternalShutdownException in spin).
     rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.ALL)
+    # A closed terminal (SIGHUP) stops a node as cleanly as Ctrl-C does.
+    signal.signal(signal.SIGHUP, lambda *_: os.kill(os.getpid(), signal.SIGINT))
     return context

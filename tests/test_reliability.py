@@ -190,3 +190,13 @@ def test_a_pool_beyond_the_machine_is_refused_up_front(ros_env, tmp_path):
     assert r.returncode == 2
     assert "--pool: must be in [1, 110], got 500" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGTERM])
+def test_a_hand_started_controller_stops_cleanly_on_hangup_and_terminate(spawn, fleet_key, policy_dir, sig):
+    agent = spawn("avfleet.cli", "agent", "--slot", "0-1", "--pool", "2", "--policy", str(policy_dir),
+                  "--key-file", fleet_key.path, name="agent")
+    _wait_for(agent.log_path, "waiting for the bridge", 60, agent)
+    agent.send_signal(sig)
+    assert agent.wait(timeout=10) == 0
+    assert "Traceback" not in agent.log_path.read_text()

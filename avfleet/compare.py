@@ -1,6 +1,6 @@
 """`avfleet compare`: trained checkpoints against the IDM baseline and each other, on held-out seeds.
 
-    avfleet compare --runs checkpoints/merge2_2700k --groups merge2_attention,merge2_mlp \\
+    avfleet compare --runs checkpoints/flow/merge2_2700k --groups merge2_attention,merge2_mlp \\
         --scenarios merge0,merge1,merge2 --seed 1000 --episodes 5 --out docs/figures/eval_table
 
 Every ``<group>_s<seed>/policy`` under --runs whose group is named in --groups is evaluated

@@ -1,6 +1,6 @@
 """What the leading AV's action becomes as its context grows: how a policy can fail cross-context.
 
-    .venv/bin/python scripts/context_probe.py --policy checkpoints/merge0_2400k/merge0_attention_s2/policy \\
+    .venv/bin/python scripts/context_probe.py --policy checkpoints/flow/merge0_2400k/merge0_attention_s2/policy \\
         --scenario merge2 --seed 1000 --step 300 [--json PATH]
 
 Drives traffic seed --seed with the policy, deterministically (every AV applies its Gaussian mean,

@@ -1,7 +1,7 @@
 """Learning curves (the paper's figure 1a/1c): mean and 95% CI over seeds, one line per setting.
 
     .venv/bin/python scripts/plot_learning_curves.py --out docs/figures/learning_curves.png \\
-        [--runs checkpoints/training_logs | runs/train] [--groups merge0_attention,...] [--metric mean_speed]
+        [--runs checkpoints/flow/training_logs | runs/train] [--groups merge0_attention,...] [--metric mean_speed]
 
 Reads the trainer's ``progress.csv`` of every run ``<group>_s<seed>``: a run folder holding one
 (``runs/train/<run>/progress.csv``) or a copy named ``<run>.progress.csv`` (the committed logs of
@@ -64,7 +64,7 @@ def draw(ax, curves: dict, groups: list[str], panel: str, metric: str, baseline:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", default="checkpoints/training_logs")
+    ap.add_argument("--runs", default="checkpoints/flow/training_logs")
     ap.add_argument("--groups", default="merge0_attention,merge0_mlp,merge2_attention,merge2_mlp")
     ap.add_argument("--metric", default="mean_speed",
                     help="progress.csv columns, comma-separated: one row of panels each (default mean_speed)")

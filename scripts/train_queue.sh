@@ -8,8 +8,8 @@
 #   demand   the product's defaults, reward `demand`: attention and MLP on merge2 and merge0, seeds 0-2,
 #            in runs/train_demand/ (STEPS default 3000000); seed by seed, so pairs finish together
 #   finetune the product's defaults by warm start, reward `demand`: each architecture's flow-reward merge2
-#            run s7 (checkpoints/merge2_2700k/, which already serves the demand) fine-tuned on merge2
-#            and on merge0 (merge0's MLP from checkpoints/merge0_3600k/merge0_mlp_s0), seeds 0-2, in
+#            run s7 (checkpoints/flow/merge2_2700k/, which already serves the demand) fine-tuned on merge2
+#            and on merge0 (merge0's MLP from checkpoints/flow/merge0_3600k/merge0_mlp_s0), seeds 0-2, in
 #            runs/train_finetune/ (STEPS default 1000000)
 #   flow     the paper's attention/MLP pairs with Flow's reward, in runs/train/ (STEPS default 300000;
 #            MERGE0_STEPS=N gives the merge0 pair a budget of its own)
@@ -55,9 +55,9 @@ case $SET in
     for seed in 0 1 2; do
       for scenario in merge2 merge0; do
         for arch in attention mlp; do
-          parent=checkpoints/merge2_2700k/merge2_${arch}_s7/policy
+          parent=checkpoints/flow/merge2_2700k/merge2_${arch}_s7/policy
           # the MLP's input size is fixed by its scenario's AV count: merge0's starts from merge0's flow run
-          [[ $arch == mlp && $scenario == merge0 ]] && parent=checkpoints/merge0_3600k/merge0_mlp_s0/policy
+          [[ $arch == mlp && $scenario == merge0 ]] && parent=checkpoints/flow/merge0_3600k/merge0_mlp_s0/policy
           train "${2:-1000000}" "runs/train_finetune/${scenario}_${arch}_s$seed" --scenario "$scenario" --arch "$arch" \
             --seed "$seed" --reward demand --init-from "$parent"
         done

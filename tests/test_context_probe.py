@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-STALLING = REPO / "checkpoints" / "merge0_2400k" / "merge0_attention_s2" / "policy"
+STALLING = REPO / "checkpoints" / "flow" / "merge0_2400k" / "merge0_attention_s2" / "policy"
 
 
 def probe(*args: str) -> subprocess.CompletedProcess:
@@ -34,7 +34,7 @@ def test_the_stalled_leader_would_pull_away_with_a_merge0_sized_context(tmp_path
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--policy", str(REPO / "checkpoints" / "merge0_mlp_s0")], "only attention decides from a context"),
+    (["--policy", str(REPO / "checkpoints" / "flow" / "merge0_mlp_s0")], "only attention decides from a context"),
     (["--policy", str(STALLING), "--step", "750"], "--step must be in [0, 750)"),
     (["--policy", str(REPO / "checkpoints")], "context_probe: "),
 ])

@@ -75,11 +75,12 @@ class PPOConfig:
     compile: bool | None = setting(None, "torch.compile the PPO loss (default: on for SUMO scenarios; needs a C++ "
                                    "compiler, falls back to eager)")
 
-    # fields that must match when resuming (the rest may change: timesteps, workers, logging)
-    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "init_from",
-                   "episodes_per_iter", "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef",
-                   "kl_coef_init", "kl_target", "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv",
-                   "value_stats_rate", "env_overrides")
+    # fields that must match when resuming (the rest may change: timesteps, workers, logging, and
+    # init_from, whose weights only start a run)
+    RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "episodes_per_iter",
+                   "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef", "kl_coef_init",
+                   "kl_target", "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate",
+                   "env_overrides")
 
     def __post_init__(self) -> None:
         def need(name: str, ok: bool, what: str) -> None:

@@ -8,7 +8,7 @@ The earlier revision is checked out into a temporary git worktree and run with t
 the two revisions take turns, ``--repeats`` times each, and the table gives the median wall time of
 each and their ratio (after / before). The jobs:
 
-- eval: `avfleet eval` of the bundled policy, 2 merge2 episodes, each AV deciding alone;
+- eval: `avfleet eval` of the Flow-reward policy `flow/merge2_attention_s0`, 2 merge2 episodes, each AV deciding alone;
 - train: `avfleet train`, merge2 attention, 4 iterations of 10 episodes of 150 steps, 2 workers, eager
   (torch.compile's on-disk cache would favour whichever revision compiled the same graphs last);
 - fleet: `avfleet run`, a 150-step merge2 episode through the ROS fleet (20 controller processes);
@@ -32,7 +32,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 JOBS = {
-    "eval": ["eval", "--scenario", "merge2", "--policy", "checkpoints/merge2_attention", "--episodes", "2",
+    "eval": ["eval", "--scenario", "merge2", "--policy", str(REPO / "checkpoints/flow/merge2_attention_s0"), "--episodes", "2",
              "--seed", "5000", "--no-progress", "--json", "{out}/eval.json"],
     "train": ["train", "--scenario", "merge2", "--timesteps", "6000", "--horizon", "150", "--episodes-per-iter", "10",
               "--workers", "2", "--threads", "1", "--no-compile", "--no-progress", "--out", "{out}/train"],

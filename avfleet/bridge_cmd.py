@@ -35,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
     p.add_argument("--sumo-output", metavar="DIR",
                    help="write SUMO's summary, tripinfo and fcd outputs of each episode under DIR")
+    fleet_options.add_record(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CommandError(str(e)) from None
     sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
+    record = fleet_options.record_dir(args.record)
     keys = fleet_options.fleet_keys(args)
 
     context = rosenv.init(log_dir=out / "ros_log")
@@ -70,6 +72,12 @@ def run(args: argparse.Namespace) -> int:
     executor.add_node(node)
     sim = MergeSimulation(cfg, sumo_output=sumo_output)
     bridge = Bridge(node, executor, sim, options, keys, Supervision(sys.stdin.fileno()) if args.supervised else None)
+    recorder = None
+    if record is not None:
+        from sumo_bridge_node.recorder import Recorder
+
+        recorder = Recorder(context, node.get_namespace(), options.pool, record)
+        executor.add_node(recorder.node)
     episodes = []
     results = {}
     try:
@@ -104,6 +112,13 @@ def run(args: argparse.Namespace) -> int:
         print("bridge: the launcher is gone; stopping", file=sys.stderr)
         return 1
     finally:
+        if recorder is not None:
+            counts = recorder.close({"scenario": cfg.to_dict(), "namespace": node.get_namespace(), "pool": options.pool,
+                                     "sync": options.sync, "episodes": [{"episode": e["episode"], "seed": e["seed"]}
+                                                                        for e in episodes],
+                                     "swaps": bridge.swaps})
+            if results:
+                results["record"] = {"path": str(record), "messages": sum(counts.values())}
         sim.close()
         bridge.close()
         executor.shutdown()

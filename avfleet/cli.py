@@ -9,12 +9,25 @@ from __future__ import annotations
 import argparse
 import sys
 
-from avfleet import agent_cmd, bridge_cmd, compare, doctor, keygen, launch, scenario_cmds, swap, sweep, train_cmds
+from avfleet import (
+    agent_cmd,
+    bag_cmd,
+    bridge_cmd,
+    compare,
+    doctor,
+    keygen,
+    launch,
+    scenario_cmds,
+    swap,
+    sweep,
+    train_cmds,
+)
 from avfleet.commandline import CommandError
 from fleet_contract.rosenv import RosEnvError
 
 # Modules that contribute subcommands, in the order `avfleet --help` lists them.
-COMMAND_MODULES = [doctor, launch, bridge_cmd, scenario_cmds, agent_cmd, swap, keygen, sweep, train_cmds, compare]
+COMMAND_MODULES = [doctor, launch, bridge_cmd, scenario_cmds, agent_cmd, swap, keygen, bag_cmd, sweep, train_cmds,
+                   compare]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -260,6 +260,25 @@ def output_dir(path: str | None, flag: str) -> Path | None:
     return out
 
 
+def add_record(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--record", metavar="DIR",
+                   help="record the fleet's topics into a rosbag2 bag (MCAP) in DIR, a new folder "
+                        "(avfleet bag info / metrics DIR; docs/ros.md)")
+
+
+def record_dir(path: str | None) -> Path | None:
+    """``--record DIR``, checked now: a new folder whose parent can be written."""
+    from avfleet.commandline import CommandError
+
+    if path is None:
+        return None
+    target = Path(path).absolute()
+    if target.exists():
+        raise CommandError(f"--record {path}: exists; a bag is never overwritten")
+    output_dir(str(target.parent), "--record")
+    return target
+
+
 def json_path(path: str | None) -> Path | None:
     """``--json PATH``, checked now: a file that could not be written after the run is refused
     before it (its folder is created)."""

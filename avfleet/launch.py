@@ -42,6 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", help="directory for logs and results (default runs/run-<time>)")
     p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
     fleet_options.add_outputs(p)
+    fleet_options.add_record(p)
 
 
 def _summary(args, cfg, policy_hash: str, bridge: dict) -> dict:
@@ -54,6 +55,7 @@ def _summary(args, cfg, policy_hash: str, bridge: dict) -> dict:
         commands_missing=sum(e["commands_missing"] for e in eps),
         commands_rejected=bridge["commands_rejected"],
         load_policy_refused=bridge["load_policy_refused"],
+        record=bridge.get("record"),
         control_latency_ms=bridge["control_latency_ms"],
         avs_uncontrolled=sum(e["avs_uncontrolled"] for e in eps),
         clock_slips=sum(e["clock_slips"] for e in eps),
@@ -278,6 +280,8 @@ def run(args: argparse.Namespace) -> int:
     out = fleet_options.output_dir(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}", "--out")
     fleet_options.json_path(args.json)
     sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
+    if args.record:
+        args.record = str(fleet_options.record_dir(args.record))
     fleet_options.apply_domain_id(args)
     os.environ["ROS_LOG_DIR"] = str(out / "ros_log")
     rosenv.prepare()

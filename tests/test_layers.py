@@ -4,7 +4,7 @@ imports itself back through others (no cycles, lazy imports inside functions cou
     avfleet (the CLI and its commands)
       training, sumo_bridge_node, av_agent_node (the trainer; the two thin ROS adapters)
         fleet_control (decentralised control without ROS)
-          merge_scenario, fleet_policy (the pure simulation core; the pure policy)
+          merge_scenario, fleet_policy, fleet_bags (the pure simulation core; the pure policy; bags)
             fleet_contract (topics, the ROS environment, reporting)
 
 docs/architecture.md draws the same picture.
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-LAYERS = {"fleet_contract": 0, "merge_scenario": 1, "fleet_policy": 1, "fleet_control": 2,
+LAYERS = {"fleet_contract": 0, "merge_scenario": 1, "fleet_policy": 1, "fleet_bags": 1, "fleet_control": 2,
           "training": 3, "sumo_bridge_node": 3, "av_agent_node": 3, "avfleet": 4}
 
 

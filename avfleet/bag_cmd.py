@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     metrics.set_defaults(func=run_metrics)
 
 
-def _open(path: str) -> dict:
+def open_bag(path: str) -> dict:
     from avfleet.commandline import CommandError
     from fleet_bags import BagError, bag_info
 
@@ -47,7 +47,7 @@ def _open(path: str) -> dict:
 
 def run_info(args: argparse.Namespace) -> int:
     fleet_options.json_path(args.json)
-    info = _open(args.path)
+    info = open_bag(args.path)
     run = info["run"]
     print(f"{info['path']}: {info['messages']} messages over {info['duration_s']:.1f} s; scenario "
           f"{run['scenario']['name']}, namespace {run['namespace']}, episodes {info['episodes']} "
@@ -98,7 +98,7 @@ def run_metrics(args: argparse.Namespace) -> int:
     from merge_scenario.metrics import METRIC_KEYS
 
     fleet_options.json_path(args.json)
-    info = _open(args.path)
+    info = open_bag(args.path)
     run = info["run"]
     keys = fleet_options.fleet_keys(args) if args.key_file else None
     messages = {"rosters": {}, "commands": defaultdict(list)}

@@ -17,6 +17,7 @@ from avfleet import (
     doctor,
     keygen,
     launch,
+    replay,
     scenario_cmds,
     swap,
     sweep,
@@ -26,8 +27,8 @@ from avfleet.commandline import CommandError
 from fleet_contract.rosenv import RosEnvError
 
 # Modules that contribute subcommands, in the order `avfleet --help` lists them.
-COMMAND_MODULES = [doctor, launch, bridge_cmd, scenario_cmds, agent_cmd, swap, keygen, bag_cmd, sweep, train_cmds,
-                   compare]
+COMMAND_MODULES = [doctor, launch, bridge_cmd, scenario_cmds, agent_cmd, swap, keygen, bag_cmd, replay, sweep,
+                   train_cmds, compare]
 
 
 def build_parser() -> argparse.ArgumentParser:

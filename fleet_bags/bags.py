@@ -84,13 +84,21 @@ def read_run(path: str | Path) -> dict:
     return json.loads(custom[RUN_KEY])
 
 
+def raw_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
+    """(topic, receive time in ns, the message's serialized bytes) in recorded order."""
+    with _reader(path) as reader:
+        conns = [c for c in reader.connections if topics is None or c.topic in topics]
+        for conn, stamp, raw in reader.messages(connections=conns):
+            yield conn.topic, stamp, bytes(raw)
+
+
 def read_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[tuple[str, int, Any]]:
     """(topic, receive time in ns, deserialized message) in recorded order."""
     store = typestore()
     with _reader(path) as reader:
-        conns = [c for c in reader.connections if topics is None or c.topic in topics]
-        for conn, stamp, raw in reader.messages(connections=conns):
-            yield conn.topic, stamp, store.deserialize_cdr(raw, conn.msgtype)
+        types = {c.topic: c.msgtype for c in reader.connections}
+    for topic, stamp, raw in raw_messages(path, topics):
+        yield topic, stamp, store.deserialize_cdr(raw, types[topic])
 
 
 def bag_info(path: str | Path) -> dict:

@@ -75,3 +75,35 @@ def test_bad_bags_and_record_paths_are_refused(recorded, tmp_path):
     assert r.returncode == 2 and "not a rosbag2 bag" in r.stderr
     r = avfleet({}, "run", "--record", str(d / "bag"), "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "exists; a bag is never overwritten" in r.stderr
+
+
+def test_a_controller_fed_by_a_replayed_bag_sends_the_commands_it_recorded(spawn, ros_env, tmp_path, fleet_key):
+    from rosutil import ros_node, spin_until
+
+    from fleet_bags import read_messages
+
+    policy = make_policy(tmp_path / "policy")
+    ns = "/replayed"
+    res = run_fleet(ros_env, tmp_path / "run", "--scenario", "merge2", "--horizon", "40", "--pool", "4",
+                    "--mode", "threads", "--seed", "8", "--policy", str(policy), "--key-file", fleet_key.path,
+                    "--namespace", ns, "--record", str(tmp_path / "bag"))
+    slot = 1
+    recorded = [(m.episode, m.step, m.vehicle_id, m.accel)
+                for _, _, m in read_messages(tmp_path / "bag", {f"{ns}/av/slot_{slot}/accel_cmd"})]
+    assert len(recorded) > 5 and res["commands_missing"] == 0
+    agent = spawn("avfleet.cli", "agent", "--slot", str(slot), "--pool", "4", "--policy", str(policy),
+                  "--key-file", fleet_key.path, "--namespace", ns, name="agent")
+    import av_msgs.msg
+
+    from fleet_contract import topics
+
+    got = []
+    with ros_node("listener") as (node, executor):
+        node.create_subscription(av_msgs.msg.AccelCmd, f"{ns}/{topics.accel_cmd(slot)}",
+                                 lambda m: got.append((m.episode, m.step, m.vehicle_id, m.accel)), topics.reliable())
+        spin_until(executor, lambda: node.count_publishers(f"{ns}/{topics.accel_cmd(slot)}") >= 1, 60, "the agent")
+        replay = spawn("avfleet.cli", "replay", str(tmp_path / "bag"), "--rate", "2", name="replay")
+        spin_until(executor, lambda: replay.poll() is not None, 120, f"the replay ({replay.log_path})")
+        spin_until(executor, lambda: len(got) >= len(recorded), 10, "the last commands")
+    assert replay.returncode == 0, replay.log_path.read_text()[-2000:]
+    assert got == recorded

@@ -136,3 +136,33 @@ def test_ctrl_c_stops_the_whole_fleet(ros_env, tmp_path, policy_dir):
     assert children and len(children) == 4
     for pid in children:
         assert not os.path.exists(f"/proc/{pid}") or "Z" in open(f"/proc/{pid}/stat").read().split()[2], pid
+
+
+def test_every_controller_and_its_parameter_services_are_on_the_graph_at_fleet_ready(ros_env, tmp_path, policy_dir):
+    """What `ros2 node list` and `ros2 param` see: a tool already on the domain finds every
+    controller, in the fleet's namespace, with its parameter services, when the bridge says ready."""
+    from rosutil import ros_node
+
+    ns, pool = "/graph_check", 6
+    out = tmp_path / "run"
+    with ros_node("graph_tool") as (node, executor):
+        launcher = subprocess.Popen([str(AVFLEET), "run", "--scenario", "merge2", "--pool", str(pool), "--policy",
+                                     str(policy_dir), "--namespace", ns, "--out", str(out)], env=ros_env,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+        try:
+            _wait_for(out / "bridge.log", "fleet ready", 120, launcher)
+            deadline = time.monotonic() + 2.0  # the tool's own discovery may lag the bridge's a little
+            while True:
+                executor.spin_once(timeout_sec=0.05)
+                nodes = {n for n, s in node.get_node_names_and_namespaces() if s == ns}
+                services = {name: {s for s, _ in node.get_service_names_and_types_by_node(name, ns)}
+                            for name in nodes if name.startswith("av_controller_")}
+                ok = all(f"av_controller_{k}" in nodes and f"{ns}/av_controller_{k}/get_parameters"
+                         in services.get(f"av_controller_{k}", set()) for k in range(pool))
+                if ok or time.monotonic() > deadline:
+                    break
+        finally:
+            processes.stop(launcher, grace_s=20)
+    assert ok, (sorted(nodes), services)
+    assert "sumo_bridge" in nodes
+    assert {f"_av_controller_{k}_listen" for k in range(pool)} <= nodes  # hidden helpers, named for their job

@@ -109,10 +109,10 @@ def _print_summary(res: dict, out: Path) -> None:
 RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
 
 
-class Fleet:
-    """The children of one `avfleet run`: the bridge process and the controller processes, and
-    their log files. It restarts a controller that dies (telling the bridge, which takes its slots
-    out of the pool until the new node is discovered); ``stop`` ends every child by its PID."""
+class Children:
+    """The processes of one fleet: the bridge and the controllers, and their log files. It restarts
+    a controller that dies (telling the bridge, which takes its slots out of the pool until the new
+    node is discovered); ``stop`` ends every child by its PID."""
 
     def __init__(self):
         self.bridge: subprocess.Popen | None = None
@@ -125,6 +125,7 @@ class Fleet:
         self._death: dict[str, dict] = {}  # slots -> its last entry in restarts
         self._server: processes.CliForkServer | None = None
         self._private: str | None = None
+        self._stopped = False
 
     def private_dir(self) -> str:
         """A folder (mode 0700) for the run's secrets, removed by ``stop``."""
@@ -178,7 +179,10 @@ class Fleet:
             pass  # the bridge is gone; follow() says so
 
     def stop(self) -> None:
-        """Every child at once: SIGINT, then SIGTERM, then SIGKILL, a bounded wait after each."""
+        """Every child at once: SIGINT, then SIGTERM, then SIGKILL, a bounded wait after each. Once."""
+        if self._stopped:
+            return
+        self._stopped = True
         children = ([self.bridge] if self.bridge else []) + list(self.agents.values())
         processes.stop_all(children)
         for log in self.logs:
@@ -193,7 +197,7 @@ def _slot_list(slots: str) -> str:
     return ",".join(str(s) for s in agent_cmd.parse_slots(slots))
 
 
-def start_fleet(args: argparse.Namespace, out: Path, sumo_output: Path | None, fleet: Fleet) -> None:
+def start_fleet(args: argparse.Namespace, out: Path, sumo_output: Path | None, fleet: Children) -> None:
     """Start the bridge, then one controller process per slot (or one for all, in threads mode),
     each given the launcher's options that its own command declares; their PIDs go to pids.json."""
     env = dict(os.environ)
@@ -216,38 +220,202 @@ def start_fleet(args: argparse.Namespace, out: Path, sumo_output: Path | None, f
                                           "bridge": fleet.bridge.pid, "namespace": args.namespace})
 
 
-def follow(fleet: Fleet, total_steps: int, horizon: int, episodes: int, t_launch: float) -> float | None:
-    """Show the bridge's progress until it closes its output, tending the controllers meanwhile
-    (a death wakes this loop at once). Returns the seconds from launch to the first step."""
-    from tqdm import tqdm
+def follow(run: Fleet, bar) -> None:
+    """Read the bridge's progress until it closes its output, tending the controllers meanwhile
+    (a death wakes this loop at once); ``run.progress`` and ``run.first_step_s`` follow it."""
+    children, bridge = run.children, run.children.bridge
+    buf = b""
+    while True:
+        ready, _, _ = select.select([bridge.stdout, *children.sentinels()], [], [], 0.2)
+        children.tend(lambda text: bar.write(text, file=sys.stderr))
+        if bridge.stdout not in ready:
+            continue
+        chunk = os.read(bridge.stdout.fileno(), 65536)
+        if not chunk:
+            return
+        buf += chunk
+        *lines, buf = buf.split(b"\n")
+        for line in lines:
+            parts = line.split()
+            if parts[:1] != [b"progress"]:
+                continue
+            episode, step = int(parts[1]), int(parts[2])
+            if run.first_step_s is None:
+                run.first_step_s = time.perf_counter() - run.t_launch
+                bar.reset(total=run.total_steps)  # rate from the first step
+            if run.progress is None or episode != run.progress[0]:
+                bar.set_description(f"episode {episode + 1}/{run.args.episodes}", refresh=False)
+            run.progress = (episode, step)
+            bar.update(episode * run.cfg.horizon + step + 1 - bar.n)
 
-    first_step_s = None
-    shown_episode = None
-    bridge = fleet.bridge
-    with tqdm(total=total_steps, unit="step", desc="starting fleet", file=sys.stderr, dynamic_ncols=True,
-              mininterval=0.5) as bar:
-        buf = b""
-        while True:
-            ready, _, _ = select.select([bridge.stdout, *fleet.sentinels()], [], [], 0.2)
-            fleet.tend(lambda text: tqdm.write(text, file=sys.stderr))
-            if bridge.stdout in ready:
-                chunk = os.read(bridge.stdout.fileno(), 65536)
-                if not chunk:
-                    break
-                buf += chunk
-                *lines, buf = buf.split(b"\n")
-                for line in lines:
-                    parts = line.split()
-                    if parts[:1] == [b"progress"]:
-                        episode, step = int(parts[1]), int(parts[2])
-                        if first_step_s is None:
-                            first_step_s = time.perf_counter() - t_launch
-                            bar.reset(total=total_steps)  # rate from the first step
-                        if episode != shown_episode:
-                            shown_episode = episode
-                            bar.set_description(f"episode {episode + 1}/{episodes}", refresh=False)
-                        bar.update(episode * horizon + step + 1 - bar.n)
-    return first_step_s
+
+class FleetError(RuntimeError):
+    """The fleet could not run to its end (the bridge failed); the message says why."""
+
+
+class Fleet:
+    """One fleet run, from a script or from `avfleet run` (which is this class with a progress bar
+    and signal handling): the same options as `avfleet run`, as keyword arguments.
+
+        from avfleet.launch import Fleet
+        with Fleet(scenario="merge2", pool=8, horizon=200, loss=0.2, out="runs/x") as fleet:
+            fleet.wait_ready()
+            fleet.swap("checkpoints/other", at_step=100)
+            results = fleet.results()          # what results.json holds
+
+    ``start`` checks every option and starts the processes; ``results`` waits for the end;
+    leaving the ``with`` block (or ``stop``) stops every process. Bad options raise CommandError.
+    """
+
+    def __init__(self, args: argparse.Namespace | None = None, *, progress: bool = False, **options):
+        self.args = args if args is not None else parse_options(options)
+        self.show_progress = progress
+        self.children = Children()
+        self.progress: tuple[int, int] | None = None  # (episode, step) the bridge last reported
+        self.first_step_s: float | None = None
+        self._thread = None
+        self._results: dict | None = None
+
+    # -- life cycle ------------------------------------------------------------------------------
+    def start(self) -> Fleet:
+        import threading
+
+        from tqdm import tqdm
+
+        args = self.args
+        self.cfg = fleet_options.scenario_config(args)
+        self.policy = agent_cmd.load_policy(args.policy)  # refuse a bad checkpoint before starting anything
+        self.comm = fleet_options.comm_config(args)
+        self.out = fleet_options.output_dir(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}", "--out")
+        fleet_options.json_path(args.json)
+        self.sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
+        if args.record:
+            args.record = str(fleet_options.record_dir(args.record))
+        fleet_options.apply_domain_id(args)
+        os.environ["ROS_LOG_DIR"] = str(self.out / "ros_log")
+        rosenv.prepare()
+        args.namespace = args.namespace or f"/fleet_{secrets.token_hex(4)}"
+        if args.key_file:
+            fleet_options.fleet_keys(args)  # refuse an unusable key file before starting anything
+        else:  # a key of this run's own, in a folder only this user can enter
+            args.key_file = str(auth.write_key_file(Path(self.children.private_dir()) / "fleet.key"))
+        self.total_steps = self.cfg.horizon * args.episodes
+        self.t_launch = time.perf_counter()
+        start_fleet(args, self.out, self.sumo_output, self.children)
+        bar = tqdm(total=self.total_steps, unit="step", desc="starting fleet", file=sys.stderr, dynamic_ncols=True,
+                   mininterval=0.5, disable=not self.show_progress)
+        self._thread = threading.Thread(target=self._follow, args=(bar,), daemon=True)
+        self._thread.start()
+        return self
+
+    def _follow(self, bar) -> None:
+        with bar:
+            follow(self, bar)
+
+    def wait_ready(self, timeout: float = 120.0) -> float:
+        """Wait for the first step (every controller ready); returns the seconds since launch."""
+        deadline = time.monotonic() + timeout
+        while self.first_step_s is None:
+            if not self._thread.is_alive():
+                raise FleetError(f"the fleet ended before its first step: {self._bridge_failure()}")
+            if time.monotonic() > deadline:
+                raise FleetError(f"the fleet was not ready within {timeout:g} s")
+            time.sleep(0.05)
+        return self.first_step_s
+
+    def swap(self, policy: str, at_step: int = -1, timeout: float = 60.0) -> dict:
+        """Swap every controller to ``policy`` from ``at_step`` (-1: the next step), as `avfleet swap`;
+        returns its answer (success, policy_hash, message)."""
+        import json
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as d:
+            argv = ["swap", "--policy", str(policy), "--at-step", str(at_step), "--key-file", self.args.key_file,
+                    "--namespace", self.args.namespace, "--timeout", str(timeout), "--json", f"{d}/swap.json"]
+            proc = subprocess.run([sys.executable, "-m", "avfleet.cli", *argv], capture_output=True, text=True,
+                                  stdin=subprocess.DEVNULL)
+            if not Path(d, "swap.json").exists():
+                raise FleetError(f"avfleet swap failed: {proc.stderr.strip()}")
+            return json.loads(Path(d, "swap.json").read_text())
+
+    def counters(self) -> dict:
+        """Live: the step reached, the controllers that died and were restarted, the namespace."""
+        return {"progress": self.progress, "fleet_ready_s": self.first_step_s, "namespace": self.args.namespace,
+                "controller_restarts": list(self.children.restarts)}
+
+    def results(self) -> dict:
+        """Wait for the run's end; the results (also in ``out``/results.json), or FleetError."""
+        if self._results is not None:
+            return self._results
+        while self._thread.is_alive():
+            self._thread.join(timeout=0.2)  # a short wait, so that a signal reaches the caller at once
+        if self.children.bridge.wait() != 0:
+            raise FleetError(self._bridge_failure())
+        self.children.stop()  # the episodes are over; the controllers write their counts as they exit
+        self._results = self._collect()
+        return self._results
+
+    def stop(self) -> None:
+        """Stop every process (again, harmlessly, after ``results``)."""
+        self.children.stop()
+
+    def __enter__(self) -> Fleet:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # -- results ---------------------------------------------------------------------------------
+    def _bridge_failure(self) -> str:
+        code = self.children.bridge.poll()
+        log = self.out / "bridge.log"
+        return f"the bridge failed with exit code {code}: {_last_error(log)} (see {log})"
+
+    def _collect(self) -> dict:
+        import json
+
+        args, out = self.args, self.out
+        bridge = json.loads((out / "bridge" / "bridge.json").read_text())
+        res = _summary(args, self.cfg, self.policy.policy_hash, bridge)
+        res["controller_restarts"] = self.children.restarts
+        res["controllers_failed"] = sorted({r["slots"] for r in self.children.restarts})
+        res["comm"] = self.comm.describe()
+        res["delivered_ratio"], res["messages_dropped"] = _controller_stats(out)
+        res["namespace"] = args.namespace
+        res["fleet_ready_s"] = self.first_step_s  # from launch to the first step, as a user waits
+        if args.vs_idm:
+            fleet_options.compare_with_idm(res, self.cfg, [e["seed"] for e in res["episodes"]],
+                                           progress=self.show_progress)
+        report.write_json(out / "results.json", res)
+        if args.json:
+            report.write_json(args.json, res)
+        return res
+
+
+def parse_options(options: dict) -> argparse.Namespace:
+    """`avfleet run`'s options from keyword arguments (``vs_idm=True``, ``loss=0.2``, ``set=[...]``)."""
+    from avfleet.commandline import CommandError
+
+    parser = argparse.ArgumentParser(prog="Fleet", add_help=False, exit_on_error=False)
+    add_arguments(parser)
+    known = {a.dest: a for a in parser._actions if a.option_strings}
+    argv: list[str] = []
+    for key, value in options.items():
+        action = known.get(key)
+        if action is None:
+            raise CommandError(f"unknown option {key!r}; `avfleet run --help` lists them")
+        flag = action.option_strings[0]
+        if isinstance(action, argparse._StoreTrueAction):
+            argv += [flag] if value else []
+        elif isinstance(action, argparse._AppendAction):
+            for v in value:
+                argv += [flag, str(v)]
+        elif value is not None:
+            argv += [flag, str(value)]
+    try:
+        return parser.parse_args(argv)
+    except (argparse.ArgumentError, SystemExit) as e:
+        raise CommandError(str(e)) from None
 
 
 class Stopped(Exception):
@@ -272,38 +440,16 @@ def _last_error(log: Path) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
-    cfg = fleet_options.scenario_config(args)
-    policy = agent_cmd.load_policy(args.policy)  # refuse a bad checkpoint before starting anything
-    comm = fleet_options.comm_config(args)
-    out = fleet_options.output_dir(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}", "--out")
-    fleet_options.json_path(args.json)
-    sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
-    if args.record:
-        args.record = str(fleet_options.record_dir(args.record))
-    fleet_options.apply_domain_id(args)
-    os.environ["ROS_LOG_DIR"] = str(out / "ros_log")
-    rosenv.prepare()
-    args.namespace = args.namespace or f"/fleet_{secrets.token_hex(4)}"
-    if args.key_file:
-        fleet_options.fleet_keys(args)  # refuse an unusable key file before starting anything
-    print(f"avfleet run: fleet namespace {args.namespace}", file=sys.stderr)
-
-    fleet = Fleet()
-    t_launch = time.perf_counter()
+    fleet = Fleet(args, progress=True)
     for sig in (signal.SIGTERM, signal.SIGHUP):  # what timeout, systemd and a closed terminal send
         signal.signal(sig, _stop_on_signal)
     try:
-        if not args.key_file:  # a key of this run's own, in a folder only this user can enter
-            args.key_file = str(auth.write_key_file(Path(fleet.private_dir()) / "fleet.key"))
-        start_fleet(args, out, sumo_output, fleet)
-        first_step_s = follow(fleet, cfg.horizon * args.episodes, cfg.horizon, args.episodes, t_launch)
-        code = fleet.bridge.wait()
-        if code != 0:
-            print(f"avfleet run: the bridge failed with exit code {code}: {_last_error(out / 'bridge.log')} "
-                  f"(see {out / 'bridge.log'})", file=sys.stderr)
-            return 1
+        fleet.start()
+        print(f"avfleet run: fleet namespace {args.namespace}", file=sys.stderr)
+        res = fleet.results()
+    except FleetError as e:
+        print(f"avfleet run: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("avfleet run: interrupted; stopping the fleet", file=sys.stderr)
         return 130
@@ -317,18 +463,5 @@ def run(args: argparse.Namespace) -> int:
         for sig in (signal.SIGTERM, signal.SIGHUP):
             signal.signal(sig, signal.SIG_DFL)
         signal.signal(signal.SIGINT, signal.default_int_handler)
-
-    res = _summary(args, cfg, policy.policy_hash, json.loads((out / "bridge" / "bridge.json").read_text()))
-    res["controller_restarts"] = fleet.restarts
-    res["controllers_failed"] = sorted({r["slots"] for r in fleet.restarts})
-    res["comm"] = comm.describe()
-    res["delivered_ratio"], res["messages_dropped"] = _controller_stats(out)
-    res["namespace"] = args.namespace
-    res["fleet_ready_s"] = first_step_s  # from launch to the first step, as a user waits
-    if args.vs_idm:
-        fleet_options.compare_with_idm(res, cfg, [e["seed"] for e in res["episodes"]], progress=True)
-    report.write_json(out / "results.json", res)
-    if args.json:
-        report.write_json(args.json, res)
-    _print_summary(res, out)
+    _print_summary(res, fleet.out)
     return 0

@@ -91,7 +91,7 @@ def test_a_controller_fed_by_a_replayed_bag_sends_the_commands_it_recorded(spawn
     recorded = [(m.episode, m.step, m.vehicle_id, m.accel)
                 for _, _, m in read_messages(tmp_path / "bag", {f"{ns}/av/slot_{slot}/accel_cmd"})]
     assert len(recorded) > 5 and res["commands_missing"] == 0
-    agent = spawn("avfleet.cli", "agent", "--slot", str(slot), "--pool", "4", "--policy", str(policy),
+    spawn("avfleet.cli", "agent", "--slot", str(slot), "--pool", "4", "--policy", str(policy),
                   "--key-file", fleet_key.path, "--namespace", ns, name="agent")
     import av_msgs.msg
 

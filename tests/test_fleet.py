@@ -32,8 +32,10 @@ def _inprocess(policy_dir, scenario, horizon, seed, pool, loss=0.0):
     """`avfleet eval` of the same episode: the same decisions, in one process, without ROS."""
     import tempfile
 
+    # The fleet's environment, not an empty one: OpenBLAS picks its kernels by OPENBLAS_CORETYPE, and
+    # another kernel changes the policy's actions in their last bits.
     with tempfile.TemporaryDirectory() as d:
-        r = avfleet({}, "eval", "--scenario", scenario, "--policy", str(policy_dir), "--horizon", str(horizon),
+        r = avfleet(dict(os.environ), "eval", "--scenario", scenario, "--policy", str(policy_dir), "--horizon", str(horizon),
                     "--seed", str(seed), "--pool", str(pool), "--loss", str(loss), "--episodes", "1",
                     "--no-progress", "--json", f"{d}/eval.json")
         assert r.returncode == 0, r.stderr

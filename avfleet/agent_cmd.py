@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 
 from avfleet import fleet_options, processes
-from fleet_contract import rosenv
+from fleet_contract import rosenv, topics
 
 
 def parse_slots(text: str) -> list[int]:
@@ -88,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
     executor = EventsExecutor(context=context)
     nodes, controllers = [], []
     for slot in args.slot:
-        node = rclpy.create_node(f"av_controller_{slot}", namespace=args.namespace or "/", context=context)
+        node = rclpy.create_node(f"av_controller_{slot}", namespace=args.namespace or "/", context=context,
+                                 parameter_overrides=topics.sim_time())
         controllers.append(ControllerNode(node, executor, slot, args.pool, policy, comm, keys, args.gather_timeout,
                                           policy_path=args.policy, loader=load_for_node))
         executor.add_node(node)

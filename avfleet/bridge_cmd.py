@@ -13,7 +13,7 @@ import sys
 import time
 
 from avfleet import fleet_options, processes
-from fleet_contract import report, rosenv
+from fleet_contract import report, rosenv, topics
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -67,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
     keys = fleet_options.fleet_keys(args)
 
     context = rosenv.init(log_dir=out / "ros_log")
-    node = rclpy.create_node("sumo_bridge", namespace=args.namespace or "/", context=context)
+    node = rclpy.create_node("sumo_bridge", namespace=args.namespace or "/", context=context,
+                             parameter_overrides=topics.sim_time())
     executor = EventsExecutor(context=context)
     executor.add_node(node)
     sim = MergeSimulation(cfg, sumo_output=sumo_output)

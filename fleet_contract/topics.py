@@ -44,6 +44,15 @@ def reliable() -> QoSProfile:
                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
+def sim_time() -> list:
+    """Parameter overrides for a fleet node: ``use_sim_time`` on, so its ROS clock (``get_clock()``,
+    and what a user's code or tool reads from it) is the simulation's, ticked by the bridge's /clock.
+    The fleet's own deadlines (lockstep, gather timeout) are on the wall clock, by design."""
+    from rclpy.parameter import Parameter
+
+    return [Parameter("use_sim_time", value=True)]
+
+
 def clock() -> QoSProfile:
     """What rclpy's TimeSource subscribes with (use_sim_time): best effort, depth 1."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy

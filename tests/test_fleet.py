@@ -140,10 +140,24 @@ def test_ctrl_c_stops_the_whole_fleet(ros_env, tmp_path, policy_dir):
         assert not os.path.exists(f"/proc/{pid}") or "Z" in open(f"/proc/{pid}/stat").read().split()[2], pid
 
 
+def _use_sim_time(node, executor, full_name: str):
+    from rclpy.parameter_client import AsyncParameterClient
+
+    client = AsyncParameterClient(node, full_name)
+    assert client.wait_for_services(timeout_sec=10.0), full_name
+    future = client.get_parameters(["use_sim_time"])
+    executor.spin_until_future_complete(future, timeout_sec=10.0)
+    (value,) = future.result().values
+    return value.bool_value
+
+
 def test_every_controller_and_its_parameter_services_are_on_the_graph_at_fleet_ready(ros_env, tmp_path, policy_dir):
     """What `ros2 node list` and `ros2 param` see: a tool already on the domain finds every
     controller, in the fleet's namespace, with its parameter services, when the bridge says ready."""
+    import rclpy
     from rosutil import ros_node
+
+    from fleet_contract import topics
 
     ns, pool = "/graph_check", 6
     out = tmp_path / "run"
@@ -163,8 +177,21 @@ def test_every_controller_and_its_parameter_services_are_on_the_graph_at_fleet_r
                          in services.get(f"av_controller_{k}", set()) for k in range(pool))
                 if ok or time.monotonic() > deadline:
                     break
+            sim_time = {name: _use_sim_time(node, executor, f"{ns}/{name}")
+                        for name in ["sumo_bridge", *(f"av_controller_{k}" for k in range(pool))]}
+            # A node of the user's on sim time follows the fleet's /clock: the simulation's 0.5 s steps.
+            clock_user = rclpy.create_node("clock_user", context=node.context, parameter_overrides=topics.sim_time())
+            executor.add_node(clock_user)
+            ticks = set()
+            deadline = time.monotonic() + 10.0
+            while len(ticks) < 3 and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+                ticks.add(clock_user.get_clock().now().nanoseconds)
         finally:
             processes.stop(launcher, grace_s=20)
     assert ok, (sorted(nodes), services)
     assert "sumo_bridge" in nodes
+    assert sim_time == dict.fromkeys(sim_time, True)
+    ticks.discard(0)  # before the first /clock message
+    assert len(ticks) >= 2 and all(t % 500_000_000 == 0 for t in ticks), ticks
     assert {f"_av_controller_{k}_listen" for k in range(pool)} <= nodes  # hidden helpers, named for their job

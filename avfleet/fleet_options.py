@@ -105,14 +105,17 @@ def scenario_config(args: argparse.Namespace):
 
 # The fleet's DDS participants on one domain: one per controller process (threads mode: one for all),
 # the bridge, and room for a few tools (avfleet swap, ros2cli); the loopback profile has 120.
-POOL_MAX = 110
+PROCESS_MAX = 110
+# Slots: a process may hold many controller nodes (--nodes-per-process), so the pool is bounded by
+# what the bridge's per-slot topics and the controllers' subscriptions to every slot can match.
+POOL_MAX = 500
 
 
 def add_fleet(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pool", type=bounded_int(1, POOL_MAX), default=20,
-                   help=f"controller slots, at most {POOL_MAX} (the DDS participants the loopback profile "
-                        "has room for, less the bridge's and a few tools'); AVs beyond them are driven by IDM "
-                        "and counted (default 20)")
+                   help=f"controller slots, at most {POOL_MAX}, in at most {PROCESS_MAX} controller processes (the "
+                        "DDS participants the loopback profile has room for, less the bridge's and a few tools'); "
+                        "AVs beyond them are driven by IDM and counted (default 20)")
     p.add_argument("--domain-id", type=bounded_int(0, DOMAIN_ID_MAX),
                    help="ROS_DOMAIN_ID (default: the environment's, else 0)")
     add_identity(p)

@@ -38,7 +38,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fleet_options.add_bridge(p)
     fleet_options.add_agent(p)
     p.add_argument("--mode", choices=["processes", "threads"], default="processes",
-                   help="one OS process per controller node (default), or all nodes in one process")
+                   help="controller nodes in OS processes of their own (default), or all nodes in one process")
+    p.add_argument("--nodes-per-process", type=fleet_options.bounded_int(1), metavar="K",
+                   help="processes mode: K controller nodes in each of ceil(pool/K) processes, so a large "
+                        f"fleet uses every core within the {fleet_options.PROCESS_MAX} processes a domain has "
+                        "room for (default 1)")
     p.add_argument("--out", help="directory for logs and results (default runs/run-<time>)")
     p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
     fleet_options.add_outputs(p)
@@ -50,7 +54,8 @@ def _summary(args, cfg, policy_hash: str, bridge: dict) -> dict:
     eps = bridge["episodes"]
     return report.episodes_result(
         bridge["scenario"], "fleet", cfg.to_dict(), eps,
-        policy_hash=policy_hash, mode=args.mode, sync=args.sync, pool=args.pool, loss=args.loss or 0.0,
+        policy_hash=policy_hash, mode=args.mode, nodes_per_process=nodes_per_process(args), sync=args.sync,
+        pool=args.pool, loss=args.loss or 0.0,
         commands_applied=sum(e["commands_applied"] for e in eps),
         commands_missing=sum(e["commands_missing"] for e in eps),
         commands_rejected=bridge["commands_rejected"],
@@ -90,7 +95,9 @@ def _print_summary(res: dict, out: Path) -> None:
     fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
     ratio = res["delivered_ratio"]
     slips = f" (clock slipped {res['clock_slips']} times)" if res["clock_slips"] else ""
-    print(f"mode {res['mode']}, {res['sync']}{slips}, pool {res['pool']}, policy {res['policy_hash']}; "
+    hybrid = res["mode"] == "processes" and res["nodes_per_process"] > 1
+    per = f" ({res['nodes_per_process']} nodes per process)" if hybrid else ""
+    print(f"mode {res['mode']}{per}, {res['sync']}{slips}, pool {res['pool']}, policy {res['policy_hash']}; "
           f"comms: {res['comm']}, delivered {'n/a' if ratio is None else f'{ratio:.3f}'}")
     print(f"outflow {res['outflow_veh_per_hour']:.0f} veh/h, system speed {res['system_mean_speed']:.2f} m/s, "
           f"backlog {res['insertion_backlog']:.1f}, mean speed {res['mean_speed']:.2f} m/s, "
@@ -197,13 +204,37 @@ def _slot_list(slots: str) -> str:
     return ",".join(str(s) for s in agent_cmd.parse_slots(slots))
 
 
+def nodes_per_process(args: argparse.Namespace) -> int:
+    return args.pool if args.mode == "threads" else (args.nodes_per_process or 1)
+
+
+def check_processes(args: argparse.Namespace) -> None:
+    """Refuse, before anything starts, a fleet that needs more DDS participants than a domain has."""
+    from avfleet.commandline import CommandError
+
+    if args.mode == "threads" and args.nodes_per_process:
+        raise CommandError("--nodes-per-process is for processes mode (threads mode runs every node in one process)")
+    k = nodes_per_process(args)
+    n = -(-args.pool // k)
+    if n > fleet_options.PROCESS_MAX:
+        least = -(-args.pool // fleet_options.PROCESS_MAX)
+        raise CommandError(f"--pool {args.pool} with {k} node(s) per process needs {n} controller processes; a "
+                           f"domain has room for {fleet_options.PROCESS_MAX}: give --nodes-per-process {least} "
+                           "or more (or --mode threads)")
+
+
+def slot_groups(pool: int, k: int) -> list[str]:
+    """The slots of each controller process: pool 5, k 2 -> ['0-1', '2-3', '4']."""
+    return [str(lo) if min(lo + k, pool) - 1 == lo else f"{lo}-{min(lo + k, pool) - 1}" for lo in range(0, pool, k)]
+
+
 def start_fleet(args: argparse.Namespace, out: Path, sumo_output: Path | None, fleet: Children) -> None:
-    """Start the bridge, then one controller process per slot (or one for all, in threads mode),
+    """Start the bridge, then the controller processes (one per slot group: `slot_groups`),
     each given the launcher's options that its own command declares; their PIDs go to pids.json."""
     env = dict(os.environ)
     mine = ("out", "json", "sumo_output")  # the launcher's own outputs stay the launcher's
     agent_args = fleet_options.forward(args, agent_cmd.add_arguments, exclude=mine + ("slot", "stats"))
-    groups = ([str(s) for s in range(args.pool)] if args.mode == "processes" else [f"0-{args.pool - 1}"])
+    groups = slot_groups(args.pool, nodes_per_process(args))
     # The bridge first: its start-up (SUMO) overlaps the fork server's imports (torch).
     bridge_log = open(out / "bridge.log", "w")
     fleet.logs.append(bridge_log)
@@ -283,6 +314,7 @@ class Fleet:
         from tqdm import tqdm
 
         args = self.args
+        check_processes(args)
         self.cfg = fleet_options.scenario_config(args)
         self.policy = agent_cmd.load_policy(args.policy)  # refuse a bad checkpoint before starting anything
         self.comm = fleet_options.comm_config(args)

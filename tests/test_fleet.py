@@ -45,11 +45,16 @@ def _inprocess(policy_dir, scenario, horizon, seed, pool, loss=0.0):
     return ep
 
 
-def test_lockstep_fleet_reproduces_the_inprocess_fleet(ros_env, tmp_path, policy_dir):
+@pytest.mark.parametrize("mode", [("--mode", "threads"), ("--mode", "processes", "--nodes-per-process", "4")],
+                         ids=["threads", "hybrid"])
+def test_lockstep_fleet_reproduces_the_inprocess_fleet(ros_env, tmp_path, policy_dir, mode):
     res = run_fleet(ros_env, tmp_path / "run", "--scenario", "merge2", "--horizon", "80",
-                    "--pool", "10", "--mode", "threads", "--seed", "5", "--policy", str(policy_dir),
+                    "--pool", "10", *mode, "--seed", "5", "--policy", str(policy_dir),
                     "--sumo-output", str(tmp_path / "sumo"))
     assert EVAL_KEYS | FLEET_KEYS <= res.keys()
+    assert res["nodes_per_process"] == (10 if "threads" in mode else 4)
+    if "processes" in mode:  # slots 0-3, 4-7, 8-9: three processes
+        assert sorted(json.loads((tmp_path / "run" / "pids.json").read_text())["agents"]) == ["0-3", "4-7", "8-9"]
     ref = _inprocess(policy_dir, "merge2", 80, 5, 10)
     (ep,) = res["episodes"]
     for key in METRIC_KEYS:

@@ -188,8 +188,12 @@ def test_a_pool_beyond_the_machine_is_refused_up_front(ros_env, tmp_path):
     r = subprocess.run([str(AVFLEET), "run", "--pool", "500", "--out", str(tmp_path / "run")], env=ros_env,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
-    assert "--pool: must be in [1, 110], got 500" in r.stderr and "Traceback" not in r.stderr
+    assert ("--pool 500 with 1 node(s) per process needs 500 controller processes; a domain has room for 110: "
+            "give --nodes-per-process 5 or more") in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "run").exists()
+    r = subprocess.run([str(AVFLEET), "run", "--pool", "501", "--nodes-per-process", "5"], env=ros_env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--pool: must be in [1, 500], got 501" in r.stderr
 
 
 @pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGTERM])

@@ -43,6 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="exit (code 3) when the bridge has been gone this long; 0 waits for a new bridge "
                         "(default 10 s; a killed bridge stays visible for its 20 s DDS lease first)")
     p.add_argument("--log-dir", help="ROS_LOG_DIR for this process")
+    fleet_options.add_network(p)
     p.add_argument("--stats", metavar="PATH", help="on exit, write the delivered-message counts as JSON")
 
 
@@ -84,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     keys = fleet_options.fleet_keys(args)
     policy = load_policy(args.policy)
 
-    context = rosenv.init(log_dir=args.log_dir)
+    context = rosenv.init(log_dir=args.log_dir, peers=args.peers)
     executor = EventsExecutor(context=context)
     nodes, controllers = [], []
     for slot in args.slot:

@@ -36,6 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sumo-output", metavar="DIR",
                    help="write SUMO's summary, tripinfo and fcd outputs of each episode under DIR")
     fleet_options.add_record(p)
+    fleet_options.add_network(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     record = fleet_options.record_dir(args.record)
     keys = fleet_options.fleet_keys(args)
 
-    context = rosenv.init(log_dir=out / "ros_log")
+    context = rosenv.init(log_dir=out / "ros_log", peers=args.peers)
     node = rclpy.create_node("sumo_bridge", namespace=args.namespace or "/", context=context,
                              parameter_overrides=topics.sim_time())
     executor = EventsExecutor(context=context)

@@ -144,6 +144,25 @@ def ros_namespace(text: str) -> str:
     return ns
 
 
+def peer_addresses(text: str) -> tuple[str, ...]:
+    """An argparse type: every host's address of a fleet across hosts (``rosenv.parse_peers``)."""
+    from fleet_contract import rosenv
+
+    try:
+        return rosenv.parse_peers(text)
+    except rosenv.RosEnvError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def add_network(p: argparse.ArgumentParser) -> None:
+    """--peers: the parts of one fleet on several hosts of a private network."""
+    p.add_argument("--peers", type=peer_addresses, metavar="ADDR,ADDR,...",
+                   help="run across hosts: every host's address on their private network, the same list on each "
+                        "host (this host's own among them); DDS then talks UDP on this host's address, discovers "
+                        "the others by unicast, no multicast, no shared memory (default: this host only, "
+                        "loopback; docs/fleet.md, 'Across hosts')")
+
+
 def fleet_keys(args: argparse.Namespace):
     """The FleetKeys of --key-file; a missing or unusable key file is a CommandError."""
     from avfleet.commandline import CommandError

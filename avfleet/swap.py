@@ -27,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--domain-id", type=fleet_options.bounded_int(0, fleet_options.DOMAIN_ID_MAX),
                    help="ROS_DOMAIN_ID of the fleet")
     fleet_options.add_identity(p)
+    fleet_options.add_network(p)
     p.add_argument("--timeout", type=fleet_options.positive_float, default=60.0,
                    help="seconds to wait for the fleet (default 60)")
     p.add_argument("--json", metavar="PATH", help="also write the answer as JSON")
@@ -45,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     keys = fleet_options.fleet_keys(args)
     # Controllers resolve the path themselves; give them an absolute one.
     path = str(Path(args.policy).resolve())
-    context = rosenv.init()
+    context = rosenv.init(peers=args.peers)
     node = rclpy.create_node("avfleet_swap", namespace=args.namespace or "/", context=context)
     executor = rclpy.executors.SingleThreadedExecutor(context=context)
     executor.add_node(node)

@@ -7,13 +7,22 @@ Fast DDS profile and ``ROS_AUTOMATIC_DISCOVERY_RANGE=OFF`` are kept; everything 
 127.0.0.1 and shared memory and has room for 120 participants per domain. (rmw_fastrtps's own
 LOCALHOST mode limits discovery to this host but still binds its sockets on 0.0.0.0 and the
 machine's outside address, and stops at 32 participants.)
+
+A fleet across hosts names every host's address on its private network (``peers``, the
+``--peers`` option): the shipped profile is then rewritten for that network (``private_profile``):
+UDP on this host's own address among them, discovery by unicast to the listed peers, no
+multicast and no shared memory.
 """
 
 from __future__ import annotations
 
+import hashlib
+import ipaddress
 import os
 import signal
+import socket
 import sys
+import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,19 +57,110 @@ def default_log_dir(environ: Mapping[str, str] = os.environ) -> Path:
     return Path(state) / "avfleet" / "ros_log"
 
 
+def local_address(peers: tuple[str, ...]) -> str:
+    """The one address of ``peers`` that belongs to this host (network namespace): the one a UDP
+    socket can bind to."""
+    mine = []
+    for addr in peers:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind((addr, 0))
+            except OSError:
+                continue
+        mine.append(addr)
+    if len(mine) != 1:
+        found = "none" if not mine else ", ".join(mine)
+        raise RosEnvError(f"--peers must hold exactly one address of this host; it holds {found} "
+                          f"(of {', '.join(peers)})")
+    return mine[0]
+
+
+def private_profile(peers: tuple[str, ...], directory: str | os.PathLike | None = None) -> tuple[Path, str]:
+    """The shipped profile rewritten for a private network of ``peers`` (every host's address):
+    UDPv4 only, bound to this host's address, discovery sent by unicast to every peer. Written to
+    ``directory`` (default the temp dir) under a name its content decides; returns (path, own address)."""
+    import xml.etree.ElementTree as ET
+
+    own = local_address(peers)
+    ns = "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"
+    q = lambda tag: f"{{{ns}}}{tag}"  # noqa: E731
+    ET.register_namespace("", ns)
+    tree = ET.parse(PROFILE_PATH)
+    root = tree.getroot()
+    descriptors = root.find(f"{q('profiles')}/{q('transport_descriptors')}")
+    for d in list(descriptors):
+        if d.find(q("type")).text != "UDPv4":
+            descriptors.remove(d)  # shared memory stays on one host
+    (udp,) = descriptors
+    udp.find(q("transport_id")).text = "udp_private"
+    udp.find(f"{q('interfaceWhiteList')}/{q('address')}").text = own
+    participant = root.find(f"{q('profiles')}/{q('participant')}")
+    participant.set("profile_name", "private_network")
+    rtps = participant.find(q("rtps"))
+    transports = rtps.find(q("userTransports"))
+    for t in list(transports):
+        transports.remove(t)
+    ET.SubElement(transports, q("transport_id")).text = "udp_private"
+    builtin = rtps.find(q("builtin"))
+    builtin.find(f"{q('metatrafficUnicastLocatorList')}/{q('locator')}/{q('udpv4')}/{q('address')}").text = own
+    initial = builtin.find(q("initialPeersList"))
+    for loc in list(initial):
+        initial.remove(loc)
+    for addr in peers:
+        loc = ET.SubElement(initial, q("locator"))
+        ET.SubElement(ET.SubElement(loc, q("udpv4")), q("address")).text = addr
+    text = ET.tostring(root, encoding="unicode")
+    name = f"avfleet-dds-private-{hashlib.sha256(text.encode()).hexdigest()[:16]}.xml"
+    path = Path(directory or tempfile.gettempdir()) / name
+    if not path.exists():
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text('<?xml version="1.0" encoding="UTF-8" ?>\n'
+                       f"<!-- avfleet, peers {','.join(peers)}: written by fleet_contract.rosenv.private_profile "
+                       f"from {PROFILE_PATH.name}; UDPv4 on {own} only, unicast discovery to the peers -->\n"
+                       + text + "\n")
+        tmp.replace(path)
+    return path, own
+
+
+def parse_peers(text: str) -> tuple[str, ...]:
+    """'10.0.0.1,10.0.0.2' -> ('10.0.0.1', '10.0.0.2'): unicast IPv4 addresses, not loopback, no repeats."""
+    peers = tuple(a.strip() for a in text.split(",") if a.strip())
+    for a in peers:
+        try:
+            ip = ipaddress.IPv4Address(a)
+        except ValueError:
+            raise RosEnvError(f"{a!r} is not an IPv4 address") from None
+        if ip.is_loopback or ip.is_multicast or ip.is_unspecified:
+            raise RosEnvError(f"{a} is not a host's unicast address on a network "
+                              "(a fleet on one host needs no --peers)")
+    if len(peers) < 2 or len(set(peers)) != len(peers):
+        raise RosEnvError(f"give every host's address once, at least two; got {text!r}")
+    return peers
+
+
 def prepare(
     environ: dict | None = None,
     *,
     domain_id: int | None = None,
     log_dir: str | os.PathLike | None = None,
+    peers: tuple[str, ...] | None = None,
 ) -> RosSettings:
     """Make ``environ`` (default ``os.environ``) safe and complete for rclpy, in place.
 
     ``domain_id`` and ``log_dir`` are the product's choice (e.g. a command-line option); a value
-    the user already set in the environment wins over them.
+    the user already set in the environment wins over them. ``peers``: the fleet runs across the
+    hosts of a private network with these addresses (``private_profile``); it wins over any
+    profile or discovery range in the environment.
     """
     env = os.environ if environ is None else environ
     notes: list[str] = []
+    if peers:
+        path, own = private_profile(peers)
+        if env.get("FASTRTPS_DEFAULT_PROFILES_FILE") not in (None, str(PROFILE_PATH), str(path)):
+            notes.append(f"--peers replaces the Fast DDS profile {env['FASTRTPS_DEFAULT_PROFILES_FILE']}")
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(path)
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT"
+        env.pop("ROS_LOCALHOST_ONLY", None)
 
     env.setdefault("RMW_IMPLEMENTATION", RMW)
     if env["RMW_IMPLEMENTATION"] != RMW:
@@ -73,7 +173,11 @@ def prepare(
         requested = "LOCALHOST"  # the pre-Jazzy spelling of the same request
     user_profile = env.get("FASTRTPS_DEFAULT_PROFILES_FILE")
 
-    if requested == "OFF" or (requested == "LOCALHOST" and user_profile):
+    if peers:
+        profile = env["FASTRTPS_DEFAULT_PROFILES_FILE"]
+        discovery = (f"private network: UDP on {own}, unicast discovery to {', '.join(peers)}; "
+                     "no multicast, no shared memory")
+    elif requested == "OFF" or (requested == "LOCALHOST" and user_profile):
         env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = requested
         profile = user_profile
         discovery = f"ROS_AUTOMATIC_DISCOVERY_RANGE={requested} (user setting)"

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 AVFLEET = Path(sys.executable).with_name("avfleet")
@@ -33,3 +35,18 @@ def run_fleet(env: dict, out: Path, *args: str, timeout: float = 240) -> dict:
     r = avfleet(env, "run", "--out", str(out), *args, timeout=timeout)
     assert r.returncode == 0, f"avfleet run failed ({r.returncode}):\n{r.stdout}\n{r.stderr[-3000:]}"
     return json.loads((out / "results.json").read_text())
+
+
+def inprocess_episode(policy_dir, scenario, horizon, seed, pool, loss=0.0):
+    """`avfleet eval` of the same episode: the same decisions, in one process, without ROS."""
+    # The fleet's environment, not an empty one: OpenBLAS picks its kernels by OPENBLAS_CORETYPE, and
+    # another kernel changes the policy's actions in their last bits.
+    with tempfile.TemporaryDirectory() as d:
+        r = avfleet(dict(os.environ), "eval", "--scenario", scenario, "--policy", str(policy_dir), "--horizon", str(horizon),
+                    "--seed", str(seed), "--pool", str(pool), "--loss", str(loss), "--episodes", "1",
+                    "--no-progress", "--json", f"{d}/eval.json")
+        assert r.returncode == 0, r.stderr
+        res = json.loads(open(f"{d}/eval.json").read())
+    assert res["evaluation"] == "decentralised"
+    (ep,) = res["episodes"]
+    return ep

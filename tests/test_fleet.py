@@ -9,7 +9,7 @@ import subprocess
 import time
 
 import pytest
-from fleet_util import AVFLEET, avfleet, make_policy, run_fleet
+from fleet_util import AVFLEET, inprocess_episode, make_policy, run_fleet
 
 from avfleet import processes
 from merge_scenario import outputs
@@ -28,23 +28,6 @@ def policy_dir(tmp_path_factory):
     return make_policy(tmp_path_factory.mktemp("policy") / "strong_random")
 
 
-def _inprocess(policy_dir, scenario, horizon, seed, pool, loss=0.0):
-    """`avfleet eval` of the same episode: the same decisions, in one process, without ROS."""
-    import tempfile
-
-    # The fleet's environment, not an empty one: OpenBLAS picks its kernels by OPENBLAS_CORETYPE, and
-    # another kernel changes the policy's actions in their last bits.
-    with tempfile.TemporaryDirectory() as d:
-        r = avfleet(dict(os.environ), "eval", "--scenario", scenario, "--policy", str(policy_dir), "--horizon", str(horizon),
-                    "--seed", str(seed), "--pool", str(pool), "--loss", str(loss), "--episodes", "1",
-                    "--no-progress", "--json", f"{d}/eval.json")
-        assert r.returncode == 0, r.stderr
-        res = json.loads(open(f"{d}/eval.json").read())
-    assert res["evaluation"] == "decentralised"
-    (ep,) = res["episodes"]
-    return ep
-
-
 @pytest.mark.parametrize("mode", [("--mode", "threads"), ("--mode", "processes", "--nodes-per-process", "4")],
                          ids=["threads", "hybrid"])
 def test_lockstep_fleet_reproduces_the_inprocess_fleet(ros_env, tmp_path, policy_dir, mode):
@@ -55,7 +38,7 @@ def test_lockstep_fleet_reproduces_the_inprocess_fleet(ros_env, tmp_path, policy
     assert res["nodes_per_process"] == (10 if "threads" in mode else 4)
     if "processes" in mode:  # slots 0-3, 4-7, 8-9: three processes
         assert sorted(json.loads((tmp_path / "run" / "pids.json").read_text())["agents"]) == ["0-3", "4-7", "8-9"]
-    ref = _inprocess(policy_dir, "merge2", 80, 5, 10)
+    ref = inprocess_episode(policy_dir, "merge2", 80, 5, 10)
     (ep,) = res["episodes"]
     for key in METRIC_KEYS:
         assert ep[key] == ref[key], key
@@ -67,7 +50,7 @@ def test_lockstep_fleet_reproduces_the_inprocess_fleet(ros_env, tmp_path, policy
     assert res["commands_missing"] == 0 and res["commands_rejected"]["total"] == 0
     assert ep["neighbours_used_max"] > 0
     # A policy that moves cars differently from IDM: the comparison is not vacuous.
-    assert ref["mean_speed"] != _inprocess(policy_dir, "merge2", 80, 5, 0)["mean_speed"]
+    assert ref["mean_speed"] != inprocess_episode(policy_dir, "merge2", 80, 5, 0)["mean_speed"]
 
 
 def test_processes_mode_short_episode_reports_everything(ros_env, tmp_path, policy_dir):
@@ -87,7 +70,7 @@ def test_loss_one_makes_every_node_act_alone(ros_env, tmp_path, policy_dir):
                     "--pool", "6", "--mode", "threads", "--loss", "1.0", "--policy", str(policy_dir))
     (ep,) = res["episodes"]
     assert ep["commands_applied"] > 0 and ep["neighbours_used_max"] == 0
-    ref = _inprocess(policy_dir, "merge2", 50, 0, 6, loss=1.0)
+    ref = inprocess_episode(policy_dir, "merge2", 50, 0, 6, loss=1.0)
     assert ep["mean_speed"] == ref["mean_speed"]
 
 

@@ -118,3 +118,43 @@ def test_clean_shm_removes_only_unlocked_unmapped_old_port_files(tmp_path):
             os.utime(f, (old, old))
     rosenv.clean_shm(str(tmp_path))
     assert {f.name for f in tmp_path.iterdir()} == {"fastrtps_port998", "fastrtps_port998_el", "fastrtps_port997"}
+
+
+def test_peers_are_checked_addresses():
+    assert rosenv.parse_peers(" 10.0.0.1, 10.0.0.2 ") == ("10.0.0.1", "10.0.0.2")
+    for text, message in [("10.0.0.1", "at least two"), ("10.0.0.1,10.0.0.1", "once"),
+                          ("10.0.0.1,host-b", "'host-b' is not an IPv4 address"),
+                          ("10.0.0.1,127.0.0.1", "not a host's unicast address"),
+                          ("10.0.0.1,239.255.0.1", "not a host's unicast address"),
+                          ("10.0.0.1,0.0.0.0", "not a host's unicast address")]:
+        with pytest.raises(rosenv.RosEnvError, match=message):
+            rosenv.parse_peers(text)
+
+
+def test_the_private_profile_binds_this_hosts_address_and_lists_every_peer(tmp_path):
+    import xml.etree.ElementTree as ET
+
+    # 127.0.0.1 stands for this host's private address: the only one of the two a socket can bind
+    path, own = rosenv.private_profile(("10.255.255.1", "127.0.0.1"), tmp_path)
+    assert own == "127.0.0.1"
+    ns = {"d": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    root = ET.parse(path).getroot()
+    assert [t.text for t in root.findall(".//d:transport_descriptor/d:type", ns)] == ["UDPv4"]  # no SHM
+    assert [a.text for a in root.findall(".//d:interfaceWhiteList/d:address", ns)] == ["127.0.0.1"]
+    assert [a.text for a in root.findall(".//d:initialPeersList//d:address", ns)] == ["10.255.255.1", "127.0.0.1"]
+    assert [a.text for a in root.findall(".//d:metatrafficUnicastLocatorList//d:address", ns)] == ["127.0.0.1"]
+    assert root.find(".//d:metatrafficMulticastLocatorList", ns) is None
+    assert [t.text for t in root.findall(".//d:userTransports/d:transport_id", ns)] == ["udp_private"]
+    # the same peers give the same file; prepare points rmw_fastrtps at it and keeps its settings
+    env = {"ROS_LOG_DIR": str(tmp_path), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    settings = rosenv.prepare(env, peers=("10.255.255.1", "127.0.0.1"))
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SYSTEM_DEFAULT"
+    assert Path(env["FASTRTPS_DEFAULT_PROFILES_FILE"]).read_text() == path.read_text()
+    assert settings.discovery.startswith("private network: UDP on 127.0.0.1")
+    Path(env["FASTRTPS_DEFAULT_PROFILES_FILE"]).unlink()
+
+
+def test_peers_without_an_address_of_this_host_are_refused(tmp_path):
+    with pytest.raises(rosenv.RosEnvError, match="exactly one address of this host; it holds none"):
+        rosenv.private_profile(("10.255.255.1", "10.255.255.2"), tmp_path)
+    assert not list(tmp_path.iterdir())

@@ -12,6 +12,7 @@ import sys
 from avfleet import (
     agent_cmd,
     bag_cmd,
+    bench,
     bridge_cmd,
     compare,
     doctor,
@@ -28,7 +29,7 @@ from fleet_contract.rosenv import RosEnvError
 
 # Modules that contribute subcommands, in the order `avfleet --help` lists them.
 COMMAND_MODULES = [doctor, launch, bridge_cmd, scenario_cmds, agent_cmd, swap, keygen, bag_cmd, replay, sweep,
-                   train_cmds, compare]
+                   train_cmds, compare, bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

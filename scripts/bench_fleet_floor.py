@@ -12,10 +12,10 @@ with an AccelCmd as soon as it holds its own observation, the roster and its nei
 bridge waits for every answer, then publishes the next step. Nothing else runs: no simulation, no
 decision, no validation. Same QoS, message types, `SCHED_BATCH` and EventsExecutor as the fleet.
 
-Beside it, in the same run, the in-process episode of `scripts/bench_fleet.py` (seed 0, bundled
-policy, the median of `--repeat`) is the baseline: the script prints the skeleton's time for
-`--steps` steps against it. If the skeleton alone is near or above 3x the in-process episode,
-the processes-mode target of scripts/bench_fleet.py cannot be met on this machine with one topic per vehicle.
+Beside it, in the same run, the per-vehicle in-process episode of `avfleet bench` (merge2 seed 0,
+bundled policy, the median of `--repeat`) is the baseline: the script prints the skeleton's time
+for `--steps` steps against it. If the skeleton alone is near or above 3x the in-process episode,
+a fleet 3x the in-process time cannot be had on this machine with one topic per vehicle.
 """
 
 from __future__ import annotations
@@ -188,21 +188,22 @@ def main() -> int:
         bridge(int(args.pool), args.bound, args.steps, warmup=50)
         return 0
 
+    from avfleet.bench import Plan, section_eval
     from avfleet.fleet_options import DEFAULT_POLICY
-    from scripts.bench_fleet import INPROCESS
+    from merge_scenario import get_scenario
 
     print(f"fleet traffic alone: {args.bound} bound slots, {args.steps} steps, lockstep; baseline: in-process merge2 "
           f"episode (seed 0, {DEFAULT_POLICY.name})")
     for pool in (int(p) for p in args.pool.split(",")):
-        r = subprocess.run([sys.executable, "-c", INPROCESS, str(DEFAULT_POLICY), "0", str(pool), str(args.repeat)],
-                           capture_output=True, text=True, check=True, cwd=REPO)
-        ref = json.loads(r.stdout.strip().splitlines()[-1])
+        ref = section_eval(Plan(args.repeat, 1, 1, None), get_scenario("merge2", seed=0), str(DEFAULT_POLICY),
+                           pool)["per_vehicle"]
         res = skeleton(pool, args.bound, args.steps, args.domain_id)
         per_step = res["wall_s"] / res["steps"] * 1e3
+        walls = ", ".join(f"{r['wall_s']:.2f}" for r in ref["runs"])
         print(f"pool {pool:>2}: traffic alone {res['wall_s']:.2f} s ({per_step:.2f} ms per step; bridge CPU "
               f"{res['cpu_s'] / res['steps'] * 1e3:.2f} ms/step, controllers' CPU "
               f"{res['controllers_cpu_s'] / res['steps'] * 1e3:.2f} ms/step); in-process episode {ref['wall_s']:.2f} s "
-              f"({', '.join(f'{w:.2f}' for w in ref['walls_s'])}); traffic alone = {res['wall_s'] / ref['wall_s']:.2f}x "
+              f"({walls}); traffic alone = {res['wall_s'] / ref['wall_s']:.2f}x "
               f"the in-process episode")
     return 0
 

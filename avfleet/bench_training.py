@@ -1,0 +1,100 @@
+"""Training throughput for `avfleet bench`: raw SUMO on every core, and PPO iterations of a copy of a
+training run (its weights, optimiser state and settings, resumed in a temporary folder; the run itself
+is not touched). An untrained policy keeps about twice the AVs of a trained one on merge2's road, and
+the update's cost grows with them, so the figure that matters is a trained run's."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+
+def _raw(scenario: str, episodes: int, seed0: int, overrides: dict, q=None) -> dict:
+    from merge_scenario import MergeSimulation, get_scenario
+
+    sim = MergeSimulation(get_scenario(scenario, **overrides))
+    steps = 0
+    t = time.perf_counter()
+    for i in range(episodes):
+        steps += sim.run_episode(None, seed0 + i).steps
+    dt = time.perf_counter() - t
+    sim.close()
+    res = {"steps": steps, "wall_s": dt, "steps_per_s": steps / dt}
+    if q is not None:
+        q.put(res)
+    return res
+
+
+def raw_parallel(scenario: str, episodes: int, overrides: dict, procs: int) -> dict:
+    """``procs`` processes stepping the scenario with every AV on IDM at once: the ceiling for as many
+    rollout workers. Each times its own episodes, so process start-up is not counted."""
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    ps = [ctx.Process(target=_raw, args=(scenario, episodes, 1000 + 100 * k, overrides, q)) for k in range(procs)]
+    for p in ps:
+        p.start()
+    res = [q.get() for _ in ps]
+    for p in ps:
+        p.join()
+    return {"processes": res, "steps": sum(r["steps"] for r in res),
+            "steps_per_s": sum(r["steps_per_s"] for r in res)}
+
+
+class Run(NamedTuple):
+    """A training run folder, read once: its settings, policy architecture and trainer state."""
+    path: Path
+    config: Any    # training.ppo.PPOConfig
+    policy: Any    # fleet_policy.PolicyConfig
+    state: dict
+
+
+def read_run(path: Path) -> Run:
+    import dataclasses
+    import json
+
+    import torch
+
+    from fleet_policy import PolicyConfig
+    from training.ppo import STATE_FILE, PPOConfig
+
+    saved = json.loads((path / "config.json").read_text())
+    names = {f.name for f in dataclasses.fields(PPOConfig)}
+    config = PPOConfig(**{k: v for k, v in saved.items() if k in names})
+    return Run(path, config, PolicyConfig.from_dict(saved["policy"]), torch.load(path / STATE_FILE, weights_only=True))
+
+
+def train_copy(run: Run, iterations: int, threads: int = 1) -> dict:
+    """``iterations`` more PPO iterations of a copy of ``run``; the first (compiling any new width) is
+    reported apart, the rest averaged."""
+    import csv
+    import dataclasses
+    import shutil
+
+    from training.envs import EnvSpec
+    from training.ppo import PROGRESS_CSV, STATE_FILE, train
+
+    horizon = EnvSpec(run.config.scenario, run.config.env_overrides).horizon()
+    with tempfile.TemporaryDirectory(prefix="avfleet-bench-train-") as d:
+        for name in ("config.json", STATE_FILE, PROGRESS_CSV):
+            shutil.copy2(run.path / name, Path(d) / name)
+        reached = run.state["global_step"]
+        cfg = dataclasses.replace(run.config, out=d, resume=True, progress=False, threads=threads,
+                                  checkpoint_every=10**6,
+                                  timesteps=reached + iterations * run.config.episodes_per_iter * horizon)
+        t = time.perf_counter()
+        train(cfg)
+        total = time.perf_counter() - t
+        with open(Path(d) / PROGRESS_CSV, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["timesteps"]) > reached]
+    it = [{k: float(r[k]) for k in ("collect_s", "update_s")}
+          | {"steps": int(r["timesteps"]) - (int(rows[i - 1]["timesteps"]) if i else reached)}
+          for i, r in enumerate(rows)]
+    steady = it[1:] or it
+    steps = sum(r["steps"] for r in steady)
+    wall = sum(r["collect_s"] + r["update_s"] for r in steady)
+    return {"iterations": len(it), "first_iteration": it[0], "steady_iterations": len(steady),
+            "steps_per_s": steps / wall, "collect_s_per_iter": sum(r["collect_s"] for r in steady) / len(steady),
+            "update_s_per_iter": sum(r["update_s"] for r in steady) / len(steady), "total_wall_s": total}

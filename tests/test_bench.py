@@ -1,0 +1,77 @@
+"""`avfleet bench`: the report it writes, the figures it derives, the targets it checks, bad input.
+(Speeds themselves are never asserted: they are the benchmark's output, not a test's.)"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+
+import pytest
+from fleet_util import AVFLEET
+
+from avfleet import bench
+
+
+def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
+    md, js = tmp_path / "B.md", tmp_path / "b.json"
+    r = subprocess.run([str(AVFLEET), "bench", "--quick", "--sections", "sim", "--out", str(md), "--json", str(js)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(js.read_text())
+    raw, idm = res["sim"]["raw"], res["sim"]["idm"]
+    assert len(raw["runs"]) == len(idm["runs"]) == bench.Plan.of(True).repeats
+    # the same traffic both ways, and the rate is the episode's steps over its median wall time
+    assert {r["arrivals"] for r in raw["runs"]} == {r["arrivals"] for r in idm["runs"]}
+    assert raw["steps_per_s"] == pytest.approx(750 / raw["wall_s"])
+    text = md.read_text()
+    assert f"Written by `avfleet bench --quick --sections sim --out {md} --json {js}`" in text
+    assert f"{raw['steps_per_s']:.0f}" in text and "SUMO 1.28.0" in text
+    assert res["targets"] == []  # no section with a target ran
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--sections", "sim,warp"], "--sections: unknown warp"),
+    (["--out", "/nowhere/B.md"], "--out: directory /nowhere does not exist"),
+    (["--policy", "/nowhere/ckpt"], "/nowhere/ckpt"),
+])
+def test_bad_options_are_refused_before_anything_runs(args, message, tmp_path):
+    r = subprocess.run([str(AVFLEET), "bench", *args], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_targets_are_judged_from_the_figures():
+    res = {"fleet": {"scenario": "merge2", "pool": 20, "modes": {"processes": {"latency_p99_ms": 19.9}}},
+           "scaling": {"merge2": {"cpu_per_av_step_ms": 2.0, "latency_ms": {"p99": 10}, "real_time_factor": 60},
+                       "merge2-x4": {"cpu_per_av_step_ms": 2.2, "latency_ms": {"p99": 50.0}, "real_time_factor": 20},
+                       "merge2-x8": {"cpu_per_av_step_ms": 3.0, "latency_ms": {"p99": 90}, "real_time_factor": 10.0}},
+           "train": {"ratio": 0.49, "cores": 2}}
+    met = {t: ok for t, _, ok in bench.targets(res)}
+    assert list(met.values()) == [True, False, True, False, False]  # p99 50.0 is not < 50; 2.2 > 2.0; 49% < 50%
+
+
+def test_pool_and_nodes_per_process_of_the_scaling_runs():
+    from merge_scenario import get_scenario
+
+    assert bench.scaling_pool("merge2") == (20, 5)
+    pool, k = bench.scaling_pool("merge2-x8")
+    assert pool == get_scenario("merge2-x8").num_rl and -(-pool // k) == bench.SCALING_PROCESSES
+    assert bench._slots("agents 4-7") == 4 and bench._slots("agents 3") == 1
+
+
+def test_memory_of_a_process_counts_shared_pages_once():
+    rss, pss = bench.memory_kib(os.getpid())
+    assert 0 < pss <= rss
+    assert bench.memory_kib(2**22 + 7) is None  # no such process
+
+
+@pytest.mark.ros
+def test_a_fleet_run_is_watched_from_ready_to_end(ros_env, tmp_path):
+    r = bench.fleet_run(tmp_path / "run", "merge2", 4, str(bench.fleet_options.DEFAULT_POLICY),
+                        mode=("--mode", "processes", "--nodes-per-process", "2"), horizon=40)
+    assert r["steps"] == 40 and r["av_steps"] > 0
+    assert set(r["cpu_s"]) == {"bridge", "agents 0-1", "agents 2-3"} and all(v > 0 for v in r["cpu_s"].values())
+    assert r["cpu_per_av_step_ms"] == pytest.approx(1e3 * r["cpu_total_s"] / r["av_steps"])
+    assert r["real_time_factor"] == pytest.approx(40 * 1.0 / r["wall_s"])
+    mem = r["memory_kib_per_controller"]
+    assert 0 < mem["pss"] <= mem["rss"]

@@ -5,7 +5,9 @@ publishes the roster), listens to the other slots' observations, and for every s
 neighbours the roster says are on the road, up to a gather timeout, then computes its own AV's
 acceleration through ``VehicleController`` and publishes it, stamped with the episode, the step,
 the policy hash and how many neighbours it used. Rebinding to another vehicle (or a new episode)
-starts a fresh ``VehicleController``: no state leaks from one vehicle to the next.
+starts a fresh ``VehicleController``: no state leaks from one vehicle to the next. What drives is a
+policy or a rule-based controller (``fleet_control.classical``), and a swap may replace either
+with either.
 
 A slot with no vehicle bound listens only to its own observation topic: the roster and the
 neighbours' topics are subscribed on a second node (``SwitchedNode``) that is on the executor only
@@ -122,7 +124,8 @@ class ControllerNode:
         self.requests = auth.RequestGate(keys)
         self.rejections = auth.RejectionLog()  # forged or misslotted messages dropped, by kind
         self.heard_bridge: float | None = None  # monotonic time of the newest authentic bridge message
-        # Live swaps: ``loader(path)`` validates and loads (raising CheckpointError with the reason);
+        # Live swaps: ``loader(path)`` validates and loads a checkpoint or a rule-based controller spec
+        # (raising CheckpointError or ControllerSpecError with the reason);
         # the staged policy drives from step ``at_step`` (-1: the next step this node answers).
         self._loader = loader
         self._pending: tuple[object, int] | None = None
@@ -141,20 +144,22 @@ class ControllerNode:
         self._own_step: tuple[int, int] = (-1, -1)  # newest step of an own observation
         # Read-only: a parameter set carries no MAC, so swaps go through the authenticated service.
         node.declare_parameter("policy_path", policy_path, ParameterDescriptor(
-            read_only=True, description="the checkpoint this node started with (swap with avfleet swap)"))
+            read_only=True,
+            description="the checkpoint or controller spec this node started with (swap with avfleet swap)"))
         self.service = node.create_service(av_msgs.srv.LoadPolicy, topics.controller_load_policy(slot),
                                            self._on_load_policy)
 
     # -- live policy swaps ---------------------------------------------------------------------
     def stage(self, path: str, at_step: int = -1) -> tuple[bool, str]:
         """Validate and load ``path`` now; it drives from ``at_step``. Returns (ok, message)."""
+        from fleet_control.classical import ControllerSpecError
         from fleet_policy import CheckpointError
 
         if self._loader is None:
             return False, f"slot {self.slot}: this node cannot load policies"
         try:
             policy = self._loader(path)
-        except (CheckpointError, OSError) as e:
+        except (CheckpointError, ControllerSpecError, OSError) as e:
             msg = f"slot {self.slot}: refused {path}: {e}"
             self.node.get_logger().warning(msg)
             return False, msg

@@ -2,6 +2,7 @@
 
     avfleet agent --slot 3 --pool 20            # one node (what `avfleet run` starts per slot)
     avfleet agent --slot 0-19 --pool 20         # twenty nodes on one executor (threads mode)
+    avfleet agent --slot 3 --controller follower-stopper:v_des=12 --scenario merge2   # a rule-based controller
 
 Runs until interrupted (Ctrl-C / SIGINT / SIGTERM), then shuts down cleanly.
 """
@@ -34,11 +35,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def add_controller(p: argparse._ActionsContainer) -> None:
+    """--controller, wherever a policy can drive (run, agent, eval, swap, sweep-loss, compare's entries)."""
+    p.add_argument("--controller", metavar="SPEC",
+                   help="drive with a rule-based controller instead of a policy: follower-stopper[:v_des=12,...], "
+                        "pi-saturation[:...] or a .toml/.json spec file, e.g. "
+                        "checkpoints/classical/merge2_follower_stopper.toml (docs/controllers.md)")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--slot", type=parse_slots, required=True, metavar="SLOTS",
                    help="slot, range or list of slots to control (e.g. 3, 0-19)")
     fleet_options.add_fleet(p)
     fleet_options.add_agent(p)
+    add_controller(p)
+    # A rule-based controller reads gaps in metres and acts per control step: it needs the
+    # bridge's scenario (network length, step length). A policy ignores these.
+    fleet_options.add_scenario(p, episodes=None, seed_help="the bridge's; a controller does not use it")
     p.add_argument("--bridge-gone-timeout", type=fleet_options.non_negative_float, default=10.0, metavar="S",
                    help="exit (code 3) when the bridge has been gone this long; 0 waits for a new bridge "
                         "(default 10 s; a killed bridge stays visible for its 20 s DDS lease first)")
@@ -66,6 +79,68 @@ def load_policy(path: str):
         raise CommandError(f"cannot use policy {path}: {e}") from None
 
 
+def driver_source(args: argparse.Namespace) -> str:
+    """What drives: ``--controller`` when given, else ``--policy`` (not both)."""
+    from avfleet.commandline import CommandError
+
+    if args.controller is None:
+        return args.policy
+    if args.policy != str(fleet_options.DEFAULT_POLICY):
+        raise CommandError("give --policy or --controller, not both")
+    if not args.controller.strip():
+        raise CommandError("--controller: empty; e.g. follower-stopper:v_des=12 or pi-saturation")
+    return args.controller
+
+
+def parse_controller(text: str):
+    """A validated ControllerSpec; a refusal becomes a one-line CommandError."""
+    from avfleet.commandline import CommandError
+    from fleet_control.classical import ControllerSpecError, parse_spec
+
+    try:
+        return parse_spec(text)
+    except ControllerSpecError as e:
+        raise CommandError(f"cannot use controller {text}: {e}") from None
+
+
+def check_driver(args: argparse.Namespace):
+    """Refuse a bad --policy or --controller before anything starts; returns the Policy or the
+    ControllerSpec (both have ``policy_hash``)."""
+    text = driver_source(args)
+    return parse_controller(text) if args.controller is not None else load_policy(text)
+
+
+class DriverLoader:
+    """What a controller node loads, at start-up and for every swap: a checkpoint, or a rule-based
+    controller spec on the scenario's road (computed on first use). Raises CheckpointError,
+    ControllerSpecError or OSError with the reason."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self._road = None
+
+    def __call__(self, text: str):
+        from fleet_control.classical import RuleController, is_spec, parse_spec, road_for
+
+        if not is_spec(text):
+            return load_for_node(text)
+        spec = parse_spec(text)
+        if self._road is None:
+            self._road = road_for(self.cfg)
+        return RuleController(spec, self._road)
+
+    def load(self, text: str):
+        """The same, with a refusal as a one-line CommandError."""
+        from avfleet.commandline import CommandError
+        from fleet_control.classical import ControllerSpecError
+        from fleet_policy import CheckpointError
+
+        try:
+            return self(text)
+        except (CheckpointError, ControllerSpecError, OSError) as e:
+            raise CommandError(f"cannot use {text}: {e}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     import rclpy
     import torch
@@ -83,7 +158,9 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"slot {max(args.slot)} is outside a pool of {args.pool}")
     comm = fleet_options.comm_config(args)
     keys = fleet_options.fleet_keys(args)
-    policy = load_policy(args.policy)
+    source = driver_source(args)
+    loader = DriverLoader(fleet_options.scenario_config(args))
+    policy = loader.load(source)
 
     context = rosenv.init(log_dir=args.log_dir, peers=args.peers)
     executor = EventsExecutor(context=context)
@@ -92,11 +169,11 @@ def run(args: argparse.Namespace) -> int:
         node = rclpy.create_node(f"av_controller_{slot}", namespace=args.namespace or "/", context=context,
                                  parameter_overrides=topics.sim_time())
         controllers.append(ControllerNode(node, executor, slot, args.pool, policy, comm, keys, args.gather_timeout,
-                                          policy_path=args.policy, loader=load_for_node))
+                                          policy_path=source, loader=loader))
         executor.add_node(node)
         nodes.append(node)
     nodes[0].get_logger().info(
-        f"controlling slot(s) {args.slot} with policy {policy.policy_hash}; comms: {comm.describe()}")
+        f"controlling slot(s) {args.slot} with {source} ({policy.arch} {policy.policy_hash}); comms: {comm.describe()}")
     code = 0
     try:
         def heard():

@@ -37,6 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fleet_options.add_fleet(p)
     fleet_options.add_bridge(p)
     fleet_options.add_agent(p)
+    agent_cmd.add_controller(p)
     p.add_argument("--mode", choices=["processes", "threads"], default="processes",
                    help="controller nodes in OS processes of their own (default), or all nodes in one process")
     p.add_argument("--nodes-per-process", type=fleet_options.bounded_int(1), metavar="K",
@@ -316,7 +317,7 @@ class Fleet:
         args = self.args
         check_processes(args)
         self.cfg = fleet_options.scenario_config(args)
-        self.policy = agent_cmd.load_policy(args.policy)  # refuse a bad checkpoint before starting anything
+        self.policy = agent_cmd.check_driver(args)  # refuse a bad checkpoint or controller before starting anything
         self.comm = fleet_options.comm_config(args)
         self.out = fleet_options.output_dir(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}", "--out")
         fleet_options.json_path(args.json)

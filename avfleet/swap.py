@@ -1,6 +1,8 @@
-"""`avfleet swap`: load a checkpoint into every controller of a running fleet at one step.
+"""`avfleet swap`: load a checkpoint or a rule-based controller into every controller of a running
+fleet at one step.
 
     avfleet swap --policy checkpoints/merge2_attention --namespace NS --key-file KEY [--at-step K]
+    avfleet swap --controller checkpoints/classical/merge2_follower_stopper.toml --namespace NS --key-file KEY
 
 Calls the bridge's ``fleet/load_policy`` service in the fleet's namespace (``avfleet run`` prints
 it), with a request authenticated by the fleet's key. Every controller validates and loads the
@@ -15,13 +17,15 @@ import os
 import time
 from pathlib import Path
 
-from avfleet import fleet_options
+from avfleet import agent_cmd, fleet_options
 from fleet_contract import auth, report, rosenv, topics
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("swap", help="swap the policy of every controller of a running fleet")
-    p.add_argument("--policy", required=True, metavar="CKPT", help="checkpoint directory to load")
+    p = sub.add_parser("swap", help="swap the policy (or rule-based controller) of every controller of a running fleet")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--policy", metavar="CKPT", help="checkpoint directory to load")
+    agent_cmd.add_controller(what)
     p.add_argument("--at-step", type=int, default=-1, metavar="K",
                    help="first step driven by the new policy (default: the next step)")
     p.add_argument("--domain-id", type=fleet_options.bounded_int(0, fleet_options.DOMAIN_ID_MAX),
@@ -40,12 +44,21 @@ def run(args: argparse.Namespace) -> int:
 
     from avfleet.commandline import CommandError
 
-    if not args.policy.strip():
+    if args.controller is not None:
+        from avfleet.agent_cmd import parse_controller
+        from fleet_control.classical import SPEC_SUFFIXES
+
+        spec = parse_controller(args.controller)  # refused here, before the fleet is asked
+        # A spec file is read by each controller (its [tuned] table with it): give them an absolute path.
+        text = args.controller.strip()
+        path = str(Path(text).resolve()) if text.endswith(SPEC_SUFFIXES) else spec.describe()
+    elif not args.policy.strip():
         raise CommandError("--policy: empty; name the checkpoint to load")
+    else:
+        # Controllers resolve the path themselves; give them an absolute one.
+        path = str(Path(args.policy).resolve())
     fleet_options.apply_domain_id(args)
     keys = fleet_options.fleet_keys(args)
-    # Controllers resolve the path themselves; give them an absolute one.
-    path = str(Path(args.policy).resolve())
     context = rosenv.init(peers=args.peers)
     node = rclpy.create_node("avfleet_swap", namespace=args.namespace or "/", context=context)
     executor = rclpy.executors.SingleThreadedExecutor(context=context)

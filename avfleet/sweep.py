@@ -2,6 +2,7 @@
 
     avfleet sweep-loss --scenario merge2 --policy CKPT --rates 0,0.2,0.5,0.8 --episodes 3 --seed 0 \\
         [--model bernoulli|gilbert-elliott] [--burst 4] [--via ros|inprocess] --out DIR
+    avfleet sweep-loss --controller checkpoints/classical/merge2_follower_stopper.toml ...  # a rule-based controller
 
 Every rate runs the same traffic seeds (seed .. seed+episodes-1) and the same communication
 seed, so the rates differ only in what is lost. Through the real ROS fleet by default
@@ -23,7 +24,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from avfleet import fleet_options, launch
+from avfleet import agent_cmd, fleet_options, launch
 from fleet_contract import report
 
 # What each rate reports (mean and 95% CI over episodes), the metrics that count the whole demand first.
@@ -34,6 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sweep-loss", help="sweep the communication loss rate through the fleet")
     fleet_options.add_scenario(p, episodes=3)
     p.add_argument("--policy", default=str(fleet_options.DEFAULT_POLICY), metavar="CKPT")
+    agent_cmd.add_controller(p)
     p.add_argument("--rates", default="0,0.2,0.5,0.8", help="comma-separated loss rates in [0, 1]")
     p.add_argument("--model", choices=["bernoulli", "gilbert-elliott"], default="bernoulli")
     p.add_argument("--burst", type=float, default=4.0,
@@ -91,11 +93,13 @@ class _InProcess:
     """One simulation for the whole sweep (libsumo allows one per process)."""
 
     def __init__(self, args):
-        from avfleet.agent_cmd import load_policy
+        from avfleet.agent_cmd import check_driver
+        from fleet_control.classical import ControllerSpec, RuleController, road_of
         from merge_scenario import MergeSimulation
 
         self.sim = MergeSimulation(fleet_options.scenario_config(args))
-        self.policy = load_policy(args.policy)
+        driver = check_driver(args)
+        self.policy = RuleController(driver, road_of(self.sim)) if isinstance(driver, ControllerSpec) else driver
 
     def run_rate(self, args, spec: str, on_episode) -> dict:
         from fleet_control.comms import parse_comm
@@ -163,7 +167,7 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from avfleet.agent_cmd import load_policy
+    from avfleet.agent_cmd import check_driver
     from avfleet.commandline import CommandError
 
     rates = parse_rates(args.rates)
@@ -171,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
         specs = {r: comm_spec(args.model, r, args.burst) for r in rates}
     except ValueError as e:
         raise CommandError(str(e)) from None
-    policy_hash = load_policy(args.policy).policy_hash  # refuse a bad checkpoint before any run
+    policy_hash = check_driver(args).policy_hash  # refuse a bad checkpoint or controller before any run
     out = fleet_options.output_dir(args.out, "--out")
     fleet_options.json_path(args.json)
     (out / "rates").mkdir(parents=True, exist_ok=True)

@@ -3,13 +3,14 @@
     avfleet train --scenario merge0 --arch attention --timesteps 5000000 --seed 0 --out runs/m0_att_s0
     avfleet train ... --resume                      # continue after a kill, from the last finished iteration
     avfleet eval --scenario merge2 --policy runs/m0_att_s0/policy --episodes 10 --seed 0 --json eval.json
+    avfleet eval --scenario merge2 --controller follower-stopper:v_des=12 --episodes 10 --seed 0
 """
 
 from __future__ import annotations
 
 import argparse
 
-from avfleet import fleet_options
+from avfleet import agent_cmd, fleet_options
 from avfleet.commandline import add_config_options, config_from_args, parse_sets
 
 
@@ -22,9 +23,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a scenario field")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("eval", help="evaluate a policy checkpoint on a scenario (deterministic, in-process)")
+    p = sub.add_parser("eval", help="evaluate a policy checkpoint or a rule-based controller on a scenario "
+                                    "(deterministic, in-process)")
     fleet_options.add_scenario(p)
-    p.add_argument("--policy", required=True, metavar="CKPT", help="checkpoint directory")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--policy", metavar="CKPT", help="checkpoint directory")
+    agent_cmd.add_controller(what)
     p.add_argument("--json", metavar="PATH", help="also write the results as JSON (keys of `avfleet baseline`)")
     p.add_argument("--stochastic", action="store_true",
                    help="sample actions instead of the Gaussian mean (batched evaluation)")
@@ -93,16 +97,25 @@ def cmd_eval(args: argparse.Namespace) -> int:
     fleet_options.check_seeds(args)
     fleet_options.json_path(args.json)
     spec = _env_spec(args)
-    try:
-        policy = load_checkpoint(args.policy, expected_spec=spec.feature_names(),
-                                 expected_action=ActionSpec(*spec.accel_bounds()))
-    except CheckpointError as e:
-        raise CommandError(str(e)) from None
+    if args.controller is not None:
+        from avfleet.agent_cmd import parse_controller
+
+        if spec.is_toy or args.batched or args.stochastic:
+            raise CommandError("a rule-based controller runs on a SUMO scenario, each AV deciding alone "
+                               "(no --batched, --stochastic)")
+        policy = parse_controller(args.controller)
+    else:
+        try:
+            policy = load_checkpoint(args.policy, expected_spec=spec.feature_names(),
+                                     expected_action=ActionSpec(*spec.accel_bounds()))
+        except CheckpointError as e:
+            raise CommandError(str(e)) from None
     comm = fleet_options.comm_config(args)
-    decentralised = policy.arch == "attention" and not (spec.is_toy or args.batched or args.stochastic)
+    decentralised = (args.controller is not None
+                     or policy.arch == "attention" and not (spec.is_toy or args.batched or args.stochastic))
     if not decentralised and (comm != CommConfig() or args.pool != 20):
         raise CommandError("--pool and the communication options need the decentralised evaluation "
-                           "(an attention policy, without --batched/--stochastic)")
+                           "(an attention policy or a controller, without --batched/--stochastic)")
     if spec.is_toy and (args.sumo_output or args.vs_idm):
         raise CommandError("--sumo-output and --vs-idm need a SUMO scenario")
     sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
@@ -112,9 +125,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.vs_idm:
         fleet_options.compare_with_idm(res, spec.config(), [e["seed"] for e in res["episodes"]], not args.no_progress)
     eps = res["episodes"]
-    trained = policy.training.get("scenario")
-    print(f"{policy.arch} policy {policy.policy_hash} (trained on {trained}, {policy.training.get('steps')} steps) "
-          f"on {args.scenario}, {args.episodes} episode(s), {'stochastic' if args.stochastic else 'deterministic'}, "
+    if args.controller is not None:
+        tuned = policy.tuned.get("scenario")
+        what = (f"{policy.kind} controller {policy.policy_hash} ({policy.describe()}"
+                + (f", tuned on {tuned}" if tuned else "") + ")")
+    else:
+        what = (f"{policy.arch} policy {policy.policy_hash} (trained on {policy.training.get('scenario')}, "
+                f"{policy.training.get('steps')} steps)")
+    print(f"{what} on {args.scenario}, {args.episodes} episode(s), "
+          f"{'stochastic' if args.stochastic else 'deterministic'}, "
           f"{res['evaluation']}" + (f" (pool {args.pool}; comms: {comm.describe()})" if decentralised else ""))
     print(report.episode_table(eps))
     print(report.ci_line(res))

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
+from fleet_control.classical import RuleController
 from fleet_control.comms import CommConfig, Receiver
 
 if TYPE_CHECKING:
@@ -59,18 +60,34 @@ class Decision(NamedTuple):
 
 
 class VehicleController:
-    """The controller state of one vehicle for one episode: its links and its policy."""
+    """The controller state of one vehicle for one episode: its links and its policy (or a
+    rule-based controller, ``fleet_control.classical``)."""
 
-    def __init__(self, policy: Policy, comm: CommConfig, vehicle_id: str, episode: int):
-        self.policy = policy
+    def __init__(self, policy: Policy | RuleController, comm: CommConfig, vehicle_id: str, episode: int):
         self.vehicle_id = vehicle_id
         self.receiver = Receiver(comm, vehicle_id, episode)
+        self.policy = policy
+
+    @property
+    def policy(self) -> Policy | RuleController:
+        return self._policy
+
+    @policy.setter
+    def policy(self, policy: Policy | RuleController) -> None:
+        # A rule-based controller keeps state per vehicle (the PI controller's speed history): a new
+        # vehicle, or a swap, starts from a fresh one.
+        self._policy = policy
+        self._rule = policy.vehicle() if isinstance(policy, RuleController) else None
 
     def decide(self, step: int, own: Heard, others: Iterable[Heard]) -> Decision:
         """``others``: this step's observations of the other vehicles that reached the radio."""
         for o in others:
             if o.vehicle_id != self.vehicle_id:
                 self.receiver.offer(o.vehicle_id, step, o, o.position - own.position)
+        if self._rule is not None:
+            # It drives on its own observation alone; the receiver still counts what reached it.
+            self.receiver.heard(step)
+            return Decision(self._rule.act(own.features), 0)
         # Sorted by (position, id) so float sums inside the attention run in one fixed order.
         heard = sorted(self.receiver.heard(step).values(), key=lambda o: (o.position, o.vehicle_id))
         if heard:

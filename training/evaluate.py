@@ -5,6 +5,8 @@ Deterministic by default (each AV applies its Gaussian mean); episode ``i`` uses
 JSON files can be compared side by side. Any scenario works with any checkpoint whose features
 and action bounds match: the attention policy is set-based, so a policy trained on merge0 runs
 on merge2 (the paper's cross-context test); the MLP controls its first ``num_rl`` AVs wherever it is.
+A rule-based controller (``fleet_control.classical.ControllerSpec``) evaluates the same way, always
+decentralised, on the road of the scenario it drives.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import time
 from typing import Any
 
 from fleet_control import decentralised
+from fleet_control.classical import ControllerSpec, RuleController, road_of
 
 from .envs import EnvSpec
 from .rollout import Job, run_episode, torch_actor
@@ -24,17 +27,25 @@ def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, determinist
     """``fleet=(pool, comm)``: decentralised, as the ROS fleet runs it (``fleet_control.decentralised``):
     each AV with a slot decides alone from what its receiver hears; otherwise one batched forward
     over all AVs (the trainer's rollout path). ``sumo_output``: a folder for SUMO's outputs of
-    each episode (``episode_<i>_seed_<seed>/``)."""
-    import torch
+    each episode (``episode_<i>_seed_<seed>/``). ``policy``: a Policy, or a ControllerSpec (which
+    needs ``fleet``)."""
     from tqdm import tqdm
 
     from fleet_contract import report
 
-    torch.set_num_threads(1)  # per-step inference on one small set: threads only add overhead
-    policy.net.eval()
-    env = env_spec.make(sumo_output)
-    actor = torch_actor(policy.net)
-    bounds = (policy.action_spec.low, policy.action_spec.high)
+    if isinstance(policy, ControllerSpec):
+        if fleet is None:
+            raise ValueError("a rule-based controller decides per vehicle: give fleet=(pool, comm)")
+        env = env_spec.make(sumo_output)
+        policy = RuleController(policy, road_of(env))
+    else:
+        import torch
+
+        torch.set_num_threads(1)  # per-step inference on one small set: threads only add overhead
+        policy.net.eval()
+        env = env_spec.make(sumo_output)
+        actor = torch_actor(policy.net)
+        bounds = (policy.action_spec.low, policy.action_spec.high)
     rows = []
     t0 = time.perf_counter()
     bar = tqdm(total=episodes, unit="episode", desc=f"eval {env_spec.scenario}", disable=not progress, leave=False)

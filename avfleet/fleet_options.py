@@ -60,10 +60,10 @@ def add_scenario(p: argparse.ArgumentParser, *, episodes: int | None = 1,
                  seed_help: str = "traffic seed of the first episode; episode e uses seed+e") -> None:
     """The scenario and its episodes: --scenario, --horizon, --set, --seed and (unless ``episodes``
     is None) --episodes. ``scenario_config`` reads them back."""
-    from merge_scenario.config import DEFAULT_SCENARIO
+    from merge_scenario.config import DEFAULT_SCENARIO, NAMED_SCENARIOS
 
     p.add_argument("--scenario", default=DEFAULT_SCENARIO,
-                   help=f"merge0, merge1 or merge2 (default {DEFAULT_SCENARIO})")
+                   help=f"{', '.join(NAMED_SCENARIOS)} (default {DEFAULT_SCENARIO})")
     p.add_argument("--horizon", type=bounded_int(1), help="control steps per episode (default: the scenario's)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override any scenario field, e.g. --set av_share=0.2 --set pre_merge_length=300")

@@ -86,14 +86,18 @@ def _network_facts(cfg) -> dict:
     from merge_scenario import network
 
     info = network.network_info(str(network.scenario_files(cfg).net))
-    ramp_int, hw_int = info.internal_lane("ramp"), info.internal_lane("highway")
+    internal = {}  # every merge's two internal lanes, ramp first
+    for k in range(1, info.ramps + 1):
+        for route in ("ramp", "highway"):
+            lane = info.internal_lane(route, k)
+            internal[f"{route} {lane}"] = info.lane_speed[lane]
     return {
         "sumo": network.sumo_version(),
         "network_length_m": info.total_length,
+        "observation_length_m": info.feature_length,
         "merge_priority": info.merge_priority,
         "link_state": info.link_state,
-        "internal_lane_speed_m_s": {"ramp " + ramp_int: info.lane_speed[ramp_int],
-                                    "highway " + hw_int: info.lane_speed[hw_int]},
+        "internal_lane_speed_m_s": internal,
         "lane_length_m": info.lane_length,
         "highway_route_length_m": info.highway_route_length,
         "ramp_route_length_m": info.ramp_route_length,
@@ -111,7 +115,11 @@ def cmd_show(args: argparse.Namespace) -> int:
     print(report.format_table(["field", "value"], [(k, v) for k, v in cfg.to_dict().items()]
                               + [(k, v) for k, v in derived.items()]))
     print()
-    print(f"SUMO {facts['sumo']} built: L = {facts['network_length_m']:.2f} m, right of way at the "
+    length = f"L = {facts['network_length_m']:.2f} m"
+    if facts["observation_length_m"] != facts["network_length_m"]:  # several merges
+        length = (f"{facts['network_length_m']:.2f} m of lanes (the observations' L: "
+                  f"{facts['observation_length_m']:.2f} m, Flow's single merge)")
+    print(f"SUMO {facts['sumo']} built: {length}, right of way at the "
           f"merge: {facts['merge_priority']} (links {facts['link_state']})")
     for lane, v in facts["internal_lane_speed_m_s"].items():
         print(f"  internal lane {lane}: speed {v:.2f} m/s")

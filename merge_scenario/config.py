@@ -1,4 +1,4 @@
-"""Scenario parameters: Flow's merge0/merge1/merge2 as data, plus validated user variants.
+"""Scenario parameters: Flow's merge0/merge1/merge2 as data, the dense presets, validated variants.
 
 A ``ScenarioConfig`` is a frozen dataclass so that it can be hashed (it keys the file cache),
 shipped to rollout subprocesses and written to JSON without surprises. Every field is checked in
@@ -15,6 +15,9 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from .reward import REWARDS
+
+# Most on-ramps of a highway: 20 merges are about 12 km of road.
+MAX_RAMPS = 20
 
 # Acceleration bounds of an AV action (m/s^2), Flow's max_accel = max_decel = 1.5.
 ACCEL_BOUNDS = (-1.5, 1.5)
@@ -66,6 +69,9 @@ class ScenarioConfig:
     merge_length: float = 100.0       # edge `bottom`
     inflow_edge_length: float = 100.0  # edges `inflow_highway` and `inflow_merge`
     speed_limit: float = 30.0
+    # On-ramps along the highway, each a copy of Flow's merge (docs/scenario.md, "Highways with
+    # several merges"); 1 is Flow's network.
+    ramps: int = 1
 
     # --- time ---
     horizon: int = 750        # control steps per episode
@@ -110,6 +116,7 @@ class ScenarioConfig:
         for name in ("pre_merge_length", "post_merge_length", "merge_length", "inflow_edge_length"):
             need(name, 20 <= getattr(self, name) <= 100000, "must be in [20, 100000] m")
         need("speed_limit", 1 <= self.speed_limit <= 100, "must be in [1, 100] m/s")
+        need("ramps", 1 <= self.ramps <= MAX_RAMPS, f"must be in [1, {MAX_RAMPS}]")
         need("depart_speed_highway", 0 <= self.depart_speed_highway <= self.speed_limit,
              "must be in [0, speed_limit]")
         need("depart_speed_ramp", 0 <= self.depart_speed_ramp <= self.speed_limit,
@@ -149,15 +156,21 @@ class ScenarioConfig:
 
     @property
     def total_edge_length(self) -> float:
-        """Sum of the five normal edges (internal lanes excluded)."""
-        return (2 * self.inflow_edge_length + self.pre_merge_length + self.merge_length
-                + self.post_merge_length)
+        """Sum of the normal edges (internal lanes excluded): the highway's entrance edge, then
+        per merge the pre-merge, post-merge, ramp and ramp entrance edges."""
+        return (self.inflow_edge_length + self.ramps * (self.inflow_edge_length + self.pre_merge_length
+                                                        + self.merge_length + self.post_merge_length))
 
     def network_params(self) -> dict[str, float]:
         """The fields the net file depends on (they key the netconvert cache)."""
-        return {k: getattr(self, k) for k in
-                ("pre_merge_length", "post_merge_length", "merge_length", "inflow_edge_length",
-                 "speed_limit")}
+        params = {k: getattr(self, k) for k in
+                  ("pre_merge_length", "post_merge_length", "merge_length", "inflow_edge_length",
+                   "speed_limit")}
+        # Only a multi-ramp network names its ramps: Flow's single merge keeps the cache keys it
+        # had before the field existed.
+        if self.ramps != 1:
+            params["ramps"] = self.ramps
+        return params
 
     def traffic_params(self) -> dict[str, Any]:
         """The fields the route/additional files depend on (with the network, the file cache key)."""
@@ -197,17 +210,32 @@ SCENARIOS: dict[str, ScenarioConfig] = {
 }
 
 
+# Flow's merge repeated along one highway with merge2's inflows: every ramp copies merge2's
+# (100 veh/h of humans), the AV share of the highway inflow rises, and the AVs on the road at once
+# come to about 2x, 4x and 8x merge2's (measured in docs/scenario.md, "Highways with several
+# merges"; scripts/dense_table.py). num_rl, the padded MLP baseline's slots, is the most AVs seen
+# at once under IDM (seeds 0-9), as Flow's NUM_RL is for merge0-2.
+DENSE_SCENARIOS: dict[str, ScenarioConfig] = {
+    "merge2-x2": SCENARIOS["merge2"].replace(name="merge2-x2", ramps=2, av_share=0.435, num_rl=36),
+    "merge2-x4": SCENARIOS["merge2"].replace(name="merge2-x4", ramps=4, av_share=0.56, num_rl=79),
+    "merge2-x8": SCENARIOS["merge2"].replace(name="merge2-x8", ramps=8, av_share=0.75, num_rl=166),
+}
+
+
+# Every scenario known by name: what get_scenario and the commands' --scenario take.
+NAMED_SCENARIOS: dict[str, ScenarioConfig] = SCENARIOS | DENSE_SCENARIOS
+
 # The scenario every command runs unless told otherwise (the bundled default policy's).
 DEFAULT_SCENARIO = "merge2"
 
 
 def get_scenario(scenario: str | ScenarioConfig, /, **overrides: Any) -> ScenarioConfig:
-    """One of SCENARIOS (or a given config) with validated overrides, e.g. horizon=100, seed=3.
-    (``scenario`` is positional-only so that ``name=...`` can rename a variant.)"""
+    """One of NAMED_SCENARIOS (or a given config) with validated overrides, e.g.
+    horizon=100, seed=3. (``scenario`` is positional-only so that ``name=...`` can rename a variant.)"""
     if isinstance(scenario, ScenarioConfig):
         base = scenario
     else:
-        if scenario not in SCENARIOS:
-            raise ScenarioError("scenario", f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
-        base = SCENARIOS[scenario]
+        if scenario not in NAMED_SCENARIOS:
+            raise ScenarioError("scenario", f"unknown scenario {scenario!r}; known: {', '.join(NAMED_SCENARIOS)}")
+        base = NAMED_SCENARIOS[scenario]
     return base.replace(**overrides)

@@ -116,8 +116,7 @@ def readme_text(cfg: ScenarioConfig, info: network.NetworkInfo, effect: SpeedMod
     lines += [
         "## What SUMO built",
         "",
-        f"- Network length L (all lanes, internal lanes included): {info.total_length:.2f} m; "
-        "the observations normalise gaps by it.",
+        _length_line(info),
         f"- Right of way at the merge node `center`: the **{info.merge_priority}** "
         f"(link states: ramp `{info.link_state['bottom']}`, highway `{info.link_state['left']}`).",
         f"- Internal lane speeds through the merge: ramp `{info.internal_lane('ramp')}` "
@@ -126,6 +125,7 @@ def readme_text(cfg: ScenarioConfig, info: network.NetworkInfo, effect: SpeedMod
         f"(speed limit {cfg.speed_limit:g} m/s; netconvert caps the curved ramp connection).",
         f"- Route lengths to the exit: highway {info.highway_route_length:.2f} m, "
         f"ramp {info.ramp_route_length:.2f} m.",
+        *_more_merges(info),
         "",
         "Scenario parameters:",
         "",
@@ -135,6 +135,32 @@ def readme_text(cfg: ScenarioConfig, info: network.NetworkInfo, effect: SpeedMod
         "",
     ]
     return "\n".join(lines)
+
+
+def _length_line(info: network.NetworkInfo) -> str:
+    """The README line on the network length and the observations' L."""
+    if info.ramps == 1:
+        return (f"- Network length L (all lanes, internal lanes included): {info.total_length:.2f} m; "
+                "the observations normalise gaps by it.")
+    return (f"- Network length (all lanes, internal lanes included): {info.total_length:.2f} m. The observations "
+            f"normalise gaps by L = {info.feature_length:.2f} m, the length of Flow's single-merge network (the "
+            "highway's entrance and the first merge), as on merge0-2.")
+
+
+def _more_merges(info: network.NetworkInfo) -> list[str]:
+    """The README lines on the merges after Flow's first (none for Flow's network)."""
+    if info.ramps == 1:
+        return []
+    curves = [info.internal_lane("ramp", k) for k in range(1, info.ramps + 1)]
+    return [f"- {info.ramps} merges, one every {info.merge_position(2) - info.merge_position(1):.2f} m along the "
+            f"highway (nodes {', '.join(f'`{m.node}`' for m in info.merges)}; each ramp a copy of the first); "
+            f"right of way at the merges: the **{info.merge_priority}**. The lines above describe the first.",
+            "- Ramp routes to the exit, ramp 1 first: "
+            + ", ".join(f"{info.exit_distance[chain[0]]:.2f}" for chain in info.ramp_chains) + " m; the ramps' "
+            f"connections into the highway are {min(info.lane_length[c] for c in curves):.2f}-"
+            f"{max(info.lane_length[c] for c in curves):.2f} m long at "
+            f"{min(info.lane_speed[c] for c in curves):.2f}-{max(info.lane_speed[c] for c in curves):.2f} m/s "
+            "(netconvert does not build every copy of the curve alike)."]
 
 
 def export_scenario(cfg: ScenarioConfig, out_dir: str | Path, *, measure: bool = True) -> network.ScenarioFiles:

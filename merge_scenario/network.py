@@ -1,4 +1,4 @@
-"""Network and traffic files for the merge, generated from a ScenarioConfig and cached.
+"""Network and traffic files for the merge (or several along one highway), from a ScenarioConfig, cached.
 
 The net file comes from SUMO's own netconvert (the eclipse-sumo wheel's binary, so the geometry
 is exactly what SUMO 1.28 builds), with internal links on and turnarounds off as in Flow. Files
@@ -7,7 +7,7 @@ of every parameter they depend on plus the SUMO version, and are written to a te
 renamed into place, so concurrent rollout workers never see half a file.
 
 ``NetworkInfo`` reads the generated net back (lane lengths, the lane chain of each route, link
-priorities) so that positions along the road and the network length L come from what SUMO built,
+priorities at every merge) so that positions along the road and the network length L come from what SUMO built,
 not from what we asked for.
 """
 
@@ -25,20 +25,23 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import NamedTuple
 
-from .config import MIN_GAP, VEHICLE_LENGTH, ScenarioConfig
+from .config import MAX_RAMPS, MIN_GAP, VEHICLE_LENGTH, ScenarioConfig
 
-# Edge ids are Flow's, so Flow users recognise the network.
-HIGHWAY_ROUTE = ("inflow_highway", "left", "center")
-RAMP_ROUTE = ("inflow_merge", "bottom", "center")
-EXIT_EDGE = "center"
-MERGE_NODE = "center"
+# The first merge's ids are Flow's, so Flow users recognise the network. Merge k >= 2 repeats them
+# with k appended: edges left2, center2, inflow_merge2, bottom2, node right2 at the end of center2.
+# No separator, because SUMO names internal lanes ":<node>_<index>_<lane>": ":center_" then
+# picks out the first merge's node and no other.
+HIGHWAY_ENTRANCE = "inflow_highway"
+HIGHWAY_ROUTE_ID = "highway"
 JUNCTION_RADIUS = 10.0
 # Vehicle types: one set of car-following parameters, two ids so AVs are known by their type.
 HUMAN_TYPE = "human"
 AV_TYPE = "rl"
-# Flow ids, so that a vehicle id tells where it came from: "rl_highway.12", "human_ramp.3".
-FLOW_IDS = {"human_highway": HUMAN_TYPE, "rl_highway": AV_TYPE, "human_ramp": HUMAN_TYPE}
+# Flow ids, so that a vehicle id tells where it came from: "rl_highway.12", "human_ramp.3"
+# (and "human_ramp2.3" from the second ramp).
+HUMAN_HIGHWAY_FLOW_ID = "human_highway"
 AV_FLOW_ID = "rl_highway"
 FLOW_BEGIN = 1.0      # Flow's inflows start at t = 1 s
 FLOW_END = 86400.0    # and run all day; the episode end stops the simulation
@@ -81,6 +84,55 @@ def cache_root() -> Path:
 
 
 # ---------------------------------------------------------------------------------------------
+# The ids of the merges
+
+
+class Merge(NamedTuple):
+    """The ids of one merge (Flow's for the first): highway edge `pre` from node `start` into the
+    merge node, edge `post` out of it to node `end`; the ramp's entrance edge and the ramp edge
+    into the merge node (each starting at a node of its own id); the ramp's route and flow."""
+
+    pre: str
+    start: str
+    node: str
+    post: str
+    end: str
+    ramp_entrance: str
+    ramp: str
+    route: str
+    flow: str
+
+
+def merges(ramps: int) -> tuple[Merge, ...]:
+    """The merges of a highway with ``ramps`` on-ramps, upstream first; each begins where the last ends."""
+    out: list[Merge] = []
+    start = "left"
+    for k in range(1, ramps + 1):
+        s = "" if k == 1 else str(k)
+        out.append(Merge(pre=f"left{s}", start=start, node=f"center{s}", post=f"center{s}", end=f"right{s}",
+                         ramp_entrance=f"inflow_merge{s}", ramp=f"bottom{s}", route=f"ramp{s}",
+                         flow=f"human_ramp{s}"))
+        start = out[-1].end
+    return tuple(out)
+
+
+def highway_route(ms: tuple[Merge, ...]) -> tuple[str, ...]:
+    """Entrance to exit: inflow_highway, left, center, left2, center2, ..."""
+    return (HIGHWAY_ENTRANCE,) + tuple(e for m in ms for e in (m.pre, m.post))
+
+
+def ramp_route(ms: tuple[Merge, ...], k: int) -> tuple[str, ...]:
+    """Ramp k's (1-based) entrance to the exit: onto the highway at merge k, then down the highway."""
+    m = ms[k - 1]
+    return (m.ramp_entrance, m.ramp, m.post) + tuple(e for later in ms[k:] for e in (later.pre, later.post))
+
+
+def routes(ms: tuple[Merge, ...]) -> list[tuple[str, tuple[str, ...]]]:
+    """(route id, edges) of every entrance, the highway's first."""
+    return [(HIGHWAY_ROUTE_ID, highway_route(ms))] + [(m.route, ramp_route(ms, k)) for k, m in enumerate(ms, 1)]
+
+
+# ---------------------------------------------------------------------------------------------
 # XML generation
 
 
@@ -90,18 +142,20 @@ def _fmt(x: float) -> str:
 
 
 def nodes_xml(cfg: ScenarioConfig) -> str:
-    # Flow's MergeNetwork.specify_nodes: the ramp joins at 45 degrees.
+    # Flow's MergeNetwork.specify_nodes, shifted one merge (pre + post) along for each next merge:
+    # the ramps join at 45 degrees.
     a = math.pi / 4
     pre, post, merge, inflow = (cfg.pre_merge_length, cfg.post_merge_length, cfg.merge_length,
                                 cfg.inflow_edge_length)
-    nodes = [
-        ("inflow_highway", -inflow, 0.0, None),
-        ("left", 0.0, 0.0, None),
-        ("center", pre, 0.0, JUNCTION_RADIUS),
-        ("right", pre + post, 0.0, None),
-        ("inflow_merge", pre - (merge + inflow) * math.cos(a), -(merge + inflow) * math.sin(a), None),
-        ("bottom", pre - merge * math.cos(a), -merge * math.sin(a), None),
-    ]
+    nodes = [(HIGHWAY_ENTRANCE, -inflow, 0.0, None), ("left", 0.0, 0.0, None)]
+    for k, m in enumerate(merges(cfg.ramps)):
+        x = k * (pre + post) + pre
+        nodes += [
+            (m.node, x, 0.0, JUNCTION_RADIUS),
+            (m.end, x + post, 0.0, None),
+            (m.ramp_entrance, x - (merge + inflow) * math.cos(a), -(merge + inflow) * math.sin(a), None),
+            (m.ramp, x - merge * math.cos(a), -merge * math.sin(a), None),
+        ]
     lines = ["<nodes>"]
     for nid, x, y, r in nodes:
         radius = f' radius="{_fmt(r)}"' if r is not None else ""
@@ -112,13 +166,14 @@ def nodes_xml(cfg: ScenarioConfig) -> str:
 
 def edges_xml(cfg: ScenarioConfig) -> str:
     # Lengths are given explicitly (as Flow does), so lanes keep them whatever the geometry.
-    edges = [
-        ("inflow_highway", "highwayType", "inflow_highway", "left", cfg.inflow_edge_length),
-        ("left", "highwayType", "left", "center", cfg.pre_merge_length),
-        ("inflow_merge", "mergeType", "inflow_merge", "bottom", cfg.inflow_edge_length),
-        ("bottom", "mergeType", "bottom", "center", cfg.merge_length),
-        ("center", "highwayType", "center", "right", cfg.post_merge_length),
-    ]
+    edges = [(HIGHWAY_ENTRANCE, "highwayType", HIGHWAY_ENTRANCE, "left", cfg.inflow_edge_length)]
+    for m in merges(cfg.ramps):
+        edges += [
+            (m.pre, "highwayType", m.start, m.node, cfg.pre_merge_length),
+            (m.ramp_entrance, "mergeType", m.ramp_entrance, m.ramp, cfg.inflow_edge_length),
+            (m.ramp, "mergeType", m.ramp, m.node, cfg.merge_length),
+            (m.post, "highwayType", m.node, m.end, cfg.post_merge_length),
+        ]
     lines = ["<edges>"]
     for eid, typ, frm, to, length in edges:
         lines.append(f'    <edge id="{eid}" type="{typ}" from="{frm}" to="{to}" length="{_fmt(length)}"/>')
@@ -150,25 +205,26 @@ def vtypes_xml(cfg: ScenarioConfig) -> str:
 
 
 def routes_xml(cfg: ScenarioConfig, info: NetworkInfo) -> str:
-    lines = ["<routes>",
-             f'    <route id="highway" edges="{" ".join(HIGHWAY_ROUTE)}"/>',
-             f'    <route id="ramp" edges="{" ".join(RAMP_ROUTE)}"/>']
+    ms = merges(cfg.ramps)
+    entrance_routes = routes(ms)
+    lines = ["<routes>"] + [f'    <route id="{rid}" edges="{" ".join(edges)}"/>' for rid, edges in entrance_routes]
     # Routes for the initial vehicles, named by their first edge (as Flow's specify_routes).
     starts = initial_positions(cfg, info)
-    for edge in sorted({e for e, _ in starts} - {"inflow_highway", "inflow_merge"}):
-        rest = HIGHWAY_ROUTE if edge in HIGHWAY_ROUTE else RAMP_ROUTE
+    from_entrance = {edges[0]: rid for rid, edges in entrance_routes}
+    for edge in sorted({e for e, _ in starts} - set(from_entrance)):
+        rest = next(edges for _, edges in entrance_routes if edge in edges)  # the highway's first
         lines.append(f'    <route id="from_{edge}" edges="{" ".join(rest[rest.index(edge):])}"/>')
     for i, (edge, pos) in enumerate(starts):
-        route = {"inflow_highway": "highway", "inflow_merge": "ramp"}.get(edge, f"from_{edge}")
+        route = from_entrance.get(edge, f"from_{edge}")
         lines.append(f'    <vehicle id="init_{i}" type="{HUMAN_TYPE}" route="{route}" depart="0" '
                      f'departLane="0" departPos="{_fmt(pos)}" departSpeed="0"/>')
-    flows = [("human_highway", "highway", cfg.human_highway_inflow, cfg.depart_speed_highway),
-             ("rl_highway", "highway", cfg.av_inflow, cfg.depart_speed_highway),
-             ("human_ramp", "ramp", cfg.ramp_inflow, cfg.depart_speed_ramp)]
-    for fid, route, vph, speed in flows:
+    flows = [(HUMAN_HIGHWAY_FLOW_ID, HUMAN_TYPE, HIGHWAY_ROUTE_ID, cfg.human_highway_inflow, cfg.depart_speed_highway),
+             (AV_FLOW_ID, AV_TYPE, HIGHWAY_ROUTE_ID, cfg.av_inflow, cfg.depart_speed_highway)]
+    flows += [(m.flow, HUMAN_TYPE, m.route, cfg.ramp_inflow, cfg.depart_speed_ramp) for m in ms]
+    for fid, vtype, route, vph, speed in flows:
         if vph <= 0:
             continue  # SUMO rejects a flow of 0 veh/h
-        lines.append(f'    <flow id="{fid}" type="{FLOW_IDS[fid]}" route="{route}" '
+        lines.append(f'    <flow id="{fid}" type="{vtype}" route="{route}" '
                      f'begin="{_fmt(FLOW_BEGIN)}" end="{_fmt(FLOW_END)}" vehsPerHour="{_fmt(vph)}" '
                      f'departLane="free" departSpeed="{_fmt(speed)}"/>')
     lines.append("</routes>")
@@ -228,26 +284,60 @@ def run_netconvert(cfg: ScenarioConfig, out_dir: Path, name: str) -> Path:
 
 @dataclass(frozen=True)
 class NetworkInfo:
-    """What SUMO built: lane lengths and the lane chains of the two routes."""
+    """What SUMO built: lane lengths and the lane chains of the routes, at every merge."""
 
     lane_length: dict[str, float]
     lane_speed: dict[str, float]
-    # Distance from the START of each lane to the network exit (end of `center`) along the route.
+    # Distance from the START of each lane to the network exit (end of the last `center`) along the route.
     exit_distance: dict[str, float]
     highway_lanes: tuple[str, ...]   # inflow_highway_0 ... center_0, internal lanes included
-    ramp_lanes: tuple[str, ...]      # inflow_merge_0 ... center_0
-    link_state: dict[str, str]       # "left"/"bottom" -> state of its link into `center`
-    total_length: float              # L: all lanes, internal ones included
+    ramp_chains: tuple[tuple[str, ...], ...]  # per ramp, upstream first: inflow_merge_0 ... the exit lane
+    link_state: dict[str, str]       # edge into a merge node ("left", "bottom", "left2", ...) -> its link's state
+    total_length: float              # all lanes, internal ones included
+    merges: tuple[Merge, ...]
 
     @property
-    def merge_priority(self) -> str:
-        """Which approach has the right of way at the merge node ('ramp' or 'highway')."""
-        ramp, highway = self.link_state["bottom"], self.link_state["left"]
+    def ramps(self) -> int:
+        return len(self.merges)
+
+    @property
+    def ramp_lanes(self) -> tuple[str, ...]:
+        """The first (Flow's) ramp's chain: inflow_merge_0 ... the exit lane."""
+        return self.ramp_chains[0]
+
+    @property
+    def feature_length(self) -> float:
+        """L of the observations: the length of Flow's network, i.e. the highway's entrance and the
+        first merge, internal lanes included. For one merge that is the whole network; on a longer
+        highway it is the same 947.68 m (with Flow's lengths), so a gap reads the same to a policy
+        on one merge or on many. (Summed in the order of total_length, so for one merge the two
+        are the same float.)"""
+        first = self.merges[0]
+        edges = {HIGHWAY_ENTRANCE, first.pre, first.post, first.ramp_entrance, first.ramp}
+        nodes = {first.start, first.node, first.ramp}  # the internal lanes of Flow's junctions
+
+        def in_flows_network(lane: str) -> bool:  # ":<node>_<link>_<lane>" or "<edge>_<lane>"
+            return lane[1:].rsplit("_", 2)[0] in nodes if lane.startswith(":") else lane.rsplit("_", 1)[0] in edges
+
+        return sum(v for lane, v in self.lane_length.items() if in_flows_network(lane))
+
+    def priority(self, k: int = 1) -> str:
+        """Which approach has the right of way at merge k ('ramp' or 'highway')."""
+        m = self.merges[k - 1]
+        ramp, highway = self.link_state[m.ramp], self.link_state[m.pre]
         if ramp == "M" and highway != "M":
             return "ramp"
         if highway == "M" and ramp != "M":
             return "highway"
         return f"neither (ramp {ramp}, highway {highway})"
+
+    @property
+    def merge_priority(self) -> str:
+        """The right of way at the merges ('ramp' or 'highway'), or each merge's if they differ."""
+        each = [self.priority(k) for k in range(1, self.ramps + 1)]
+        if len(set(each)) == 1:
+            return each[0]
+        return "differs by merge: " + ", ".join(f"{m.node} {p}" for m, p in zip(self.merges, each))
 
     @property
     def highway_route_length(self) -> float:
@@ -257,10 +347,17 @@ class NetworkInfo:
     def ramp_route_length(self) -> float:
         return self.exit_distance[self.ramp_lanes[0]]
 
-    def internal_lane(self, route: str) -> str:
-        """The internal lane a route takes through the merge node."""
-        lanes = self.highway_lanes if route == "highway" else self.ramp_lanes
-        return next(lane for lane in lanes if lane.startswith(f":{MERGE_NODE}_"))
+    def internal_lane(self, route: str, k: int = 1) -> str:
+        """The internal lane a route ('highway' or 'ramp') takes through merge k's node (of ramp k
+        for 'ramp')."""
+        lanes = self.highway_lanes if route == "highway" else self.ramp_chains[k - 1]
+        return next(lane for lane in lanes if lane.startswith(f":{self.merges[k - 1].node}_"))
+
+    def merge_position(self, k: int = 1) -> float:
+        """Metres along the highway route from its start to where it enters merge k's node."""
+        m = self.merges[k - 1]
+        return (self.highway_route_length - self.exit_distance[f"{m.post}_0"]
+                - self.lane_length[self.internal_lane("highway", k)])
 
     @classmethod
     def from_net(cls, net_file: str | os.PathLike) -> NetworkInfo:
@@ -270,46 +367,51 @@ class NetworkInfo:
             for lane in edge.iter("lane"):
                 length[lane.get("id")] = float(lane.get("length"))
                 speed[lane.get("id")] = float(lane.get("speed"))
+        # The ramps are those whose entrance lane SUMO built.
+        ms = tuple(m for m in merges(MAX_RAMPS) if f"{m.ramp_entrance}_0" in length)
+        post_edges = {m.post for m in ms}
         succ: dict[str, str] = {}
         link_state: dict[str, str] = {}
         for c in root.iter("connection"):
             src = f"{c.get('from')}_{c.get('fromLane')}"
             succ[src] = c.get("via") or f"{c.get('to')}_{c.get('toLane')}"
-            if c.get("to") == EXIT_EDGE and not c.get("from").startswith(":"):
+            if c.get("to") in post_edges and not c.get("from").startswith(":"):
                 link_state[c.get("from")] = c.get("state")
 
         def chain(first: str) -> tuple[str, ...]:
             lanes = [first]
             while lanes[-1] in succ:
                 lanes.append(succ[lanes[-1]])
-                if len(lanes) > 100:
+                if len(lanes) > len(length):  # single lanes: a chain visits each lane once at most
                     raise NetworkBuildError(f"lane chain from {first} does not end")
             return tuple(lanes)
 
-        highway = chain(f"{HIGHWAY_ROUTE[0]}_0")
-        ramp = chain(f"{RAMP_ROUTE[0]}_0")
+        highway = chain(f"{HIGHWAY_ENTRANCE}_0")
+        ramps = tuple(chain(f"{m.ramp_entrance}_0") for m in ms)
         exit_distance: dict[str, float] = {}
-        for lanes in (highway, ramp):
+        for lanes in (highway, *ramps):
             acc = 0.0
             for lane in reversed(lanes):
                 acc += length[lane]
                 exit_distance[lane] = acc
         return cls(lane_length=length, lane_speed=speed, exit_distance=exit_distance,
-                   highway_lanes=highway, ramp_lanes=ramp, link_state=link_state,
-                   total_length=sum(length.values()))
+                   highway_lanes=highway, ramp_chains=ramps, link_state=link_state,
+                   total_length=sum(length.values()), merges=ms)
 
 
 def initial_positions(cfg: ScenarioConfig, info: NetworkInfo) -> list[tuple[str, float]]:
     """Flow's even start positions (base_network.gen_even_start_pos) for the initial humans.
 
     Flow spreads n vehicles at increments of L/n from x = 0 along its edge order (highway, then
-    ramp), moving a vehicle that lands on an internal lane to the start of the next edge."""
+    ramp), moving a vehicle that lands on an internal lane to the start of the next edge. With
+    several ramps the order is the highway, then each ramp in turn; L is the whole network."""
     n = cfg.initial_vehicles
     if n == 0:
         return []
-    # Highway lanes, then the ramp up to (not into) the merge node, as Flow's total_edgestarts.
-    order = list(info.highway_lanes) + [lane for lane in info.ramp_lanes
-                                        if lane not in info.highway_lanes and not lane.startswith(f":{MERGE_NODE}_")]
+    # Highway lanes, then each ramp up to (not into) its merge node, as Flow's total_edgestarts.
+    order = list(info.highway_lanes)
+    for m, lanes in zip(info.merges, info.ramp_chains):
+        order += [lane for lane in lanes if lane not in info.highway_lanes and not lane.startswith(f":{m.node}_")]
     starts, acc = [], 0.0
     for lane in order:
         starts.append((lane, acc))

@@ -6,8 +6,9 @@ can be compared side by side.
 The time-space diagram:
 Position along the road is the distance from the start of the highway (`inflow_highway`) to
 the vehicle's front bumper, measured along the highway route, so the merge point and the exit
-are fixed heights. Ramp vehicles get their own lower panel until they reach the merge node,
-after which they are on the highway axis like everyone else. Points are coloured by speed;
+are fixed heights. Ramp vehicles get their own lower panel until they reach their merge node,
+after which they are on the highway axis like everyone else (with several ramps, every ramp is
+drawn in the lower panel, on one axis: the ramps are copies of each other). Points are coloured by speed;
 AV trajectories are drawn over them as thin black lines, so one sees how the AVs ride the
 stop-and-go waves that the merge sends upstream.
 """
@@ -33,8 +34,10 @@ def trajectories(fcd: str | os.PathLike,
                  info: network.NetworkInfo) -> tuple[dict[str, Trajectory], dict[str, Trajectory], dict[str, str]]:
     """Per-vehicle (times, positions, speeds) on the highway axis and on the ramp axis."""
     highway_len = info.highway_route_length
-    ramp_len = info.ramp_route_length
-    ramp_only = set(info.ramp_lanes) - set(info.highway_lanes) - {info.internal_lane("ramp")}
+    # Each ramp-only lane -> the length of its ramp's route, from which its ramp position follows.
+    ramp_len = {lane: info.exit_distance[lanes[0]]
+                for k, lanes in enumerate(info.ramp_chains, 1)
+                for lane in set(lanes) - set(info.highway_lanes) - {info.internal_lane("ramp", k)}}
     main = defaultdict(lambda: ([], [], []))
     ramp = defaultdict(lambda: ([], [], []))
     types: dict[str, str] = {}
@@ -43,9 +46,9 @@ def trajectories(fcd: str | os.PathLike,
             continue
         to_exit = info.exit_distance[rec.lane] - rec.pos
         types[rec.veh_id] = rec.veh_type
-        if rec.lane in ramp_only:
+        if rec.lane in ramp_len:
             t, x, v = ramp[rec.veh_id]
-            x.append(ramp_len - to_exit)
+            x.append(ramp_len[rec.lane] - to_exit)
         else:
             t, x, v = main[rec.veh_id]
             x.append(highway_len - to_exit)
@@ -75,8 +78,7 @@ def plot_timespace(fcds: list[tuple[str, str | os.PathLike]], out: str | os.Path
     fig, axes = plt.subplots(2, len(runs), figsize=(max(11, 7 * len(runs)), 7.5), sharex=True, sharey="row",
                              squeeze=False, gridspec_kw={"height_ratios": [3, 1]})
     vmax = cfg.speed_limit
-    merge_at = info.highway_route_length - info.exit_distance[f"{network.EXIT_EDGE}_0"] \
-        - info.lane_length[info.internal_lane("highway")]
+    merges_at = [info.merge_position(k) for k in range(1, info.ramps + 1)]
     sc = None
     for col, (label, main, ramp, types) in enumerate(runs):
         ax, axr = axes[0, col], axes[1, col]
@@ -91,8 +93,9 @@ def plot_timespace(fcds: list[tuple[str, str | os.PathLike]], out: str | os.Path
             for vid, (tt, xx, _) in data.items():
                 if types.get(vid) == network.AV_TYPE:
                     axis.plot(tt, xx, color="black", linewidth=0.6)
-        ax.axhline(merge_at, color="0.3", linestyle="--", linewidth=0.8)
-        ax.text(0.0, merge_at, " merge", va="bottom", ha="left", fontsize=8, color="0.3")
+        for merge_at in merges_at:
+            ax.axhline(merge_at, color="0.3", linestyle="--", linewidth=0.8)
+            ax.text(0.0, merge_at, " merge", va="bottom", ha="left", fontsize=8, color="0.3")
         ax.set_ylim(0, info.highway_route_length)
         axr.set_ylim(0, info.ramp_route_length - info.exit_distance[info.internal_lane("ramp")])
         axr.set_xlabel("time (s)")

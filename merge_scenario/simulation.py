@@ -188,7 +188,7 @@ class MergeSimulation:
         self.cfg = cfg
         self.files = network.scenario_files(cfg, Path(cache_dir) if cache_dir else None)
         self.net = network.network_info(str(self.files.net))
-        self.network_length = self.net.total_length
+        self.network_length = self.net.feature_length  # L of the features (observation.py)
         self.sumo_output = Path(sumo_output) if sumo_output else None
         self.sumo_args = tuple(sumo_args)
         self.closed = False

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from fleet_control.comms import CommError, check_trainable, parse_comm
-from merge_scenario.config import DEFAULT_SCENARIO
+from merge_scenario.config import DEFAULT_SCENARIO, NAMED_SCENARIOS
 from merge_scenario.reward import REWARDS
 
 
@@ -34,7 +34,7 @@ class PPOConfig:
     """One training run: every setting, its default and its `avfleet train --option` (the CLI is
     generated from these fields). Flow's / the paper's PPO settings are the defaults."""
 
-    scenario: str = setting(DEFAULT_SCENARIO, "merge0, merge1, merge2 (or 'toy': a tiny numpy task)")
+    scenario: str = setting(DEFAULT_SCENARIO, f"{', '.join(NAMED_SCENARIOS)} (or 'toy': a tiny numpy task)")
     arch: str = setting("attention", "the policy network", choices=("attention", "mlp"))
     timesteps: int = setting(5_000_000, "control steps to train for (e.g. 5000000)", required=True)
     seed: int = setting(0, "initial weights, traffic and sampling seeds")

@@ -9,12 +9,16 @@ starts a fresh ``VehicleController``: no state leaks from one vehicle to the nex
 policy or a rule-based controller (``fleet_control.classical``), and a swap may replace either
 with either.
 
-A slot with no vehicle bound listens only to its own observation topic: the roster and the
-neighbours' topics are subscribed on a second node (``SwitchedNode``) that is on the executor only
-while the slot is bound. Switched off, their messages wait in DDS and never reach Python. Most of
-a pool is idle at any time, and idle controllers taking every message cost the fleet more CPU
-than the bound ones did. The slot's own observation says it is bound; switching on then hands
-over what waited, of which only the current step's messages are kept (older steps are answered).
+The roster and the other slots' observations are heard once per process (``Neighbourhood``), for
+all of its controller nodes: a node per slot holding its own readers of every topic would make a
+pool of P slots hold P² readers, and deliver, and authenticate, each observation once per node.
+The process's listening node is a ``SwitchedNode``, on the executor only while one of its slots
+is bound. Switched off, the messages wait in DDS and never reach Python. Most of a pool is idle
+at any time, and idle controllers taking every message cost the fleet more CPU than the bound
+ones did. A slot's own observation (on a subscription of its own node) says it is bound;
+switching on then hands over what waited, of which only the current step's messages are kept
+(older steps are answered), and a slot bound while the process already listens gets what the
+process heard of that step.
 
 Two ways a message can reach DDS and still not reach Python in time, both seen on this machine
 under load, are handled here. Switching a node off and on changes its DDS listener, and a message
@@ -99,11 +103,123 @@ class _StepBuffer:
     next_poll: float | None = None         # perf_counter time to poll the subscriptions
 
 
+def drop_counts(log: auth.RejectionLog) -> dict[str, int]:
+    return {f"{kind}_{reason}": n for (kind, reason), n in sorted(log.totals.items())}
+
+
+@dataclass
+class _Heard:
+    roster: object | None = None                                   # the step's FleetRoster
+    observations: dict[int, object] = field(default_factory=dict)  # slot -> the step's Observation
+
+
+class Neighbourhood:
+    """What a controller process hears for its nodes: the roster and the observation topic of every
+    slot but its own ones (whose observations its nodes share here), on one listening node named
+    for the process's slots (``topics.listener``). Each message is authenticated once and handed to
+    every bound controller of the process; the newest steps' messages are kept for a slot bound
+    later in the step."""
+
+    KEEP_STEPS = 2
+
+    def __init__(self, namespace: str, context, executor, slots, pool: int, keys: auth.FleetKeys):
+        import av_msgs.msg
+
+        self.slots = sorted(set(slots))
+        self.keys = keys
+        self.listen = SwitchedNode(listening_node(topics.listener(self.slots), namespace, context), executor)
+        self.rejections = auth.RejectionLog()  # forged or misslotted messages dropped, by kind
+        self.heard_bridge: float | None = None  # monotonic time of the newest authentic bridge message
+        self.attached: list[ControllerNode] = []  # the process's bound controllers
+        self._steps: dict[tuple[int, int], _Heard] = {}
+        qos = topics.reliable()
+        node = self.listen.node
+        node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
+        for s in range(pool):
+            if s not in self.slots:
+                node.create_subscription(av_msgs.msg.Observation, topics.observation(s),
+                                         lambda m, s=s: self._on_observation(s, m), qos)
+
+    def _drop(self, kind: str, reason: str) -> None:
+        line = self.rejections.note(kind, reason, time.monotonic())
+        if line:
+            self.listen.node.get_logger().warning(f"slots {self.slots}: {line}")
+
+    def dropped(self) -> dict[str, int]:
+        """Roster and neighbour messages dropped as not the bridge's, by kind and reason."""
+        return drop_counts(self.rejections)
+
+    def _on_roster(self, msg) -> None:
+        if not auth.verify(self.keys.bridge, auth.roster_bytes(msg), msg.mac):
+            self._drop("roster", "forged")
+            return
+        self.heard_bridge = time.monotonic()
+        self._step(msg.episode, msg.step).roster = msg
+        for c in list(self.attached):
+            c.roster(msg)
+
+    def _on_observation(self, slot: int, msg) -> None:
+        if msg.slot != slot:  # the bridge's own observation of another slot, copied onto this topic
+            self._drop("observation", "misslotted")
+            return
+        if not auth.verify(self.keys.bridge, auth.observation_bytes(msg), msg.mac):
+            self._drop("observation", "forged")
+            return
+        self.heard_bridge = time.monotonic()
+        self.share(slot, msg)
+
+    def share(self, slot: int, msg) -> None:
+        """An authentic observation of ``slot``: kept for its step and handed to every bound controller
+        of the process but slot's own."""
+        self._step(msg.episode, msg.step).observations[slot] = msg
+        for c in list(self.attached):
+            if c.slot != slot:
+                c.neighbour(slot, msg)
+
+    def _step(self, episode: int, step: int) -> _Heard:
+        key = (episode, step)
+        heard = self._steps.get(key)
+        if heard is None:
+            heard = self._steps[key] = _Heard()
+            for old in sorted(self._steps)[:-self.KEEP_STEPS]:
+                del self._steps[old]
+        return heard
+
+    def attach(self, controller: ControllerNode, key: tuple[int, int]) -> int | None:
+        """``controller`` is bound at step ``key``: it hears from now on, starting with what the
+        process already heard of that step. Returns how many waiting messages switching listening on
+        took (None: the controller was attached already)."""
+        if controller in self.attached:
+            return None
+        # What was heard before, then what waits: handed over once each.
+        heard = self._steps.get(key)
+        if heard is not None:
+            for slot, msg in list(heard.observations.items()):
+                if slot != controller.slot:
+                    controller.neighbour(slot, msg)
+            if heard.roster is not None:
+                controller.roster(heard.roster)
+        self.attached.append(controller)
+        return self.listen.switch(True) or 0
+
+    def detach(self, controller: ControllerNode) -> None:
+        if controller in self.attached:
+            self.attached.remove(controller)
+        if not self.attached:
+            self.listen.switch(False)
+
+    def drain(self) -> int:
+        """Take what the subscriptions hold now (a message DDS has not announced); returns how many."""
+        return self.listen.drain()
+
+
 class ControllerNode:
-    """One slot's controller logic on an rclpy node (several may share a process and executor)."""
+    """One slot's controller logic on an rclpy node (several may share a process, its executor and
+    its ``Neighbourhood``; without one given, the node gets one of its own)."""
 
     def __init__(self, node, executor, slot: int, pool: int, policy, comm: CommConfig, keys: auth.FleetKeys,
-                 gather_timeout_s: float = 0.2, policy_path: str = "", loader=None):
+                 gather_timeout_s: float = 0.2, policy_path: str = "", loader=None,
+                 hub: Neighbourhood | None = None):
         import av_msgs.msg
         import av_msgs.srv
         from rcl_interfaces.msg import ParameterDescriptor
@@ -132,15 +248,8 @@ class ControllerNode:
         self.link_totals = LinkStats()  # neighbour messages over all the vehicles this slot drove
         qos = topics.reliable()
         self.cmd_pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(slot), qos)
-        node.create_subscription(av_msgs.msg.Observation, topics.observation(slot),
-                                 lambda m: self._on_observation(slot, m), qos)
-        self.listen = SwitchedNode(listening_node(f"_{node.get_name()}_listen", node.get_namespace(), node.context),
-                                   executor)
-        self.listen.node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
-        for s in range(pool):
-            if s != slot:
-                self.listen.node.create_subscription(av_msgs.msg.Observation, topics.observation(s),
-                                                     lambda m, s=s: self._on_observation(s, m), qos)
+        node.create_subscription(av_msgs.msg.Observation, topics.observation(slot), self._on_own_observation, qos)
+        self.hub = hub or Neighbourhood(node.get_namespace(), node.context, executor, [slot], pool, keys)
         self._own_step: tuple[int, int] = (-1, -1)  # newest step of an own observation
         # Read-only: a parameter set carries no MAC, so swaps go through the authenticated service.
         node.declare_parameter("policy_path", policy_path, ParameterDescriptor(
@@ -210,13 +319,10 @@ class ControllerNode:
 
     def dropped(self) -> dict[str, int]:
         """Messages dropped as not the bridge's (or not this fleet's), by kind and reason."""
-        return {f"{kind}_{reason}": n for (kind, reason), n in sorted(self.rejections.totals.items())}
+        return drop_counts(self.rejections)
 
-    def _on_roster(self, msg) -> None:
-        if not auth.verify(self.keys.bridge, auth.roster_bytes(msg), msg.mac):
-            self._drop("roster", "forged")
-            return
-        self.heard_bridge = time.monotonic()
+    def roster(self, msg) -> None:
+        """An authentic roster (from the process's ``Neighbourhood``)."""
         key = (msg.episode, msg.step)
         buf = self._buffer(key)
         if buf is None:
@@ -230,19 +336,27 @@ class ControllerNode:
             self._last_acted = key
             self._buffers = {k: b for k, b in self._buffers.items() if k > key}
             if key >= self._own_step:  # not an older roster left in DDS while detached
-                self.listen.switch(False)
+                self.hub.detach(self)
             return
         buf.expected = bound - {self.slot}
         self._try_act(key, buf)
 
-    def _on_observation(self, slot: int, msg) -> None:
-        if msg.slot != slot:  # the bridge's own observation of another slot, copied onto this topic
+    def _on_own_observation(self, msg) -> None:
+        if msg.slot != self.slot:  # the bridge's own observation of another slot, copied onto this topic
             self._drop("observation", "misslotted")
             return
         if not auth.verify(self.keys.bridge, auth.observation_bytes(msg), msg.mac):
             self._drop("observation", "forged")
             return
         self.heard_bridge = time.monotonic()
+        self.hub.share(self.slot, msg)  # the process's other controllers hear it as a neighbour
+        self._take(self.slot, msg)
+
+    def neighbour(self, slot: int, msg) -> None:
+        """An authentic observation of another slot (from the process's ``Neighbourhood``)."""
+        self._take(slot, msg)
+
+    def _take(self, slot: int, msg) -> None:
         try:
             heard = heard_from(msg.vehicle_id, msg.features, msg.feature_names, msg.position,
                                self.policy.obs_spec.feature_names)
@@ -259,7 +373,7 @@ class ControllerNode:
             now = time.perf_counter()
             buf.deadline, buf.next_poll = now + self.gather_timeout_s, now + REPOLL_S
             self._own_step = key
-            waiting = self.listen.switch(True)
+            waiting = self.hub.attach(self, key)
             if waiting is not None:  # so a later gather timeout can be matched against the attach
                 self.node.get_logger().info(f"episode {key[0]} step {key[1]}: bound to {msg.vehicle_id}, "
                                             f"listening again ({waiting} waiting messages taken)")
@@ -294,7 +408,7 @@ class ControllerNode:
                 self._try_act(key, buf, timed_out=True)
                 continue
             if buf.next_poll <= now:
-                taken = self.listen.drain()
+                taken = self.hub.drain()
                 if taken:
                     waited = now - (buf.deadline - self.gather_timeout_s)
                     self.node.get_logger().info(f"episode {key[0]} step {key[1]}: incomplete {waited * 1e3:.0f} ms "

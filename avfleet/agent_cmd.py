@@ -141,13 +141,17 @@ class DriverLoader:
             raise CommandError(f"cannot use {text}: {e}") from None
 
 
+def _merged(a: dict[str, int], b: dict[str, int]) -> dict[str, int]:
+    return {k: a.get(k, 0) + b.get(k, 0) for k in sorted(a.keys() | b.keys())}
+
+
 def run(args: argparse.Namespace) -> int:
     import rclpy
     import torch
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental.events_executor import EventsExecutor
 
-    from av_agent_node.node import BridgeWatch, ControllerNode, spin
+    from av_agent_node.node import BridgeWatch, ControllerNode, Neighbourhood, spin
     from avfleet.commandline import CommandError
 
     processes.batch_scheduling()  # before rclpy starts its threads, so they inherit it
@@ -164,12 +168,14 @@ def run(args: argparse.Namespace) -> int:
 
     context = rosenv.init(log_dir=args.log_dir, peers=args.peers)
     executor = EventsExecutor(context=context)
+    namespace = args.namespace or "/"
+    hub = Neighbourhood(namespace, context, executor, args.slot, args.pool, keys)
     nodes, controllers = [], []
     for slot in args.slot:
-        node = rclpy.create_node(f"av_controller_{slot}", namespace=args.namespace or "/", context=context,
+        node = rclpy.create_node(f"av_controller_{slot}", namespace=namespace, context=context,
                                  parameter_overrides=topics.sim_time())
         controllers.append(ControllerNode(node, executor, slot, args.pool, policy, comm, keys, args.gather_timeout,
-                                          policy_path=source, loader=loader))
+                                          policy_path=source, loader=loader, hub=hub))
         executor.add_node(node)
         nodes.append(node)
     nodes[0].get_logger().info(
@@ -177,24 +183,31 @@ def run(args: argparse.Namespace) -> int:
     code = 0
     try:
         def heard():
-            return max((c.heard_bridge for c in controllers if c.heard_bridge is not None), default=None)
+            times = [t for t in [hub.heard_bridge, *(c.heard_bridge for c in controllers)] if t is not None]
+            return max(times, default=None)
 
         if not spin(executor, controllers, context, BridgeWatch(nodes[0], args.bridge_gone_timeout, heard)):
             code = 3
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if context.ok():
+            raise
+        # A signal shut the context down while a callback ran: its rcl calls fail; a clean stop.
     finally:
         for c in controllers:
             c.release()
         if args.stats:
             from fleet_contract.report import write_json
 
+            # What the process's Neighbourhood dropped is counted once, on its first slot.
+            first = hub.dropped()
             write_json(args.stats, {str(c.slot): {"offered": c.link_totals.offered,
                                                       "delivered": c.link_totals.delivered,
-                                                      "dropped": c.dropped()}
-                                    for c in controllers})
+                                                      "dropped": _merged(c.dropped(), first if i == 0 else {})}
+                                    for i, c in enumerate(controllers)})
         executor.shutdown()
-        for node in nodes + [c.listen.node for c in controllers]:
+        for node in [*nodes, hub.listen.node]:
             node.destroy_node()
         context.try_shutdown()
     return code

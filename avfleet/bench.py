@@ -14,6 +14,8 @@ measured in the same run):
    time, memory per controller, CPU per AV-step;
 5. scaling: merge2 and its dense presets (2x, 4x, 8x the AVs on the road) through the hybrid fleet:
    AVs on the road, bridge step time, CPU per AV-step, latency and the real-time factor reached.
+   Its AVs are driven by the FollowerStopper (``SCALING_DRIVER``): the merge2 policy holds the dense
+   presets' AVs back at their entrances (docs/scenario.md), so it would not put their AVs on the road.
 
 Repeated sections report medians. The targets (docs/BENCHMARKS.md) are checked at the end.
 """
@@ -66,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sections", default="sim,eval,train,fleet,scaling",
                    help="comma list of sections to run (default all: sim,eval,train,fleet,scaling)")
     p.add_argument("--policy", default=str(fleet_options.DEFAULT_POLICY), metavar="CKPT",
-                   help="the policy of the eval, fleet and scaling sections (default the bundled one)")
+                   help="the policy of the eval and fleet sections (default the bundled one)")
     p.add_argument("--scenario", default="merge2",
                    help="the scenario of the sim, eval and fleet sections (default merge2; scaling runs merge2 and "
                         "its dense presets)")
@@ -197,15 +199,15 @@ def memory_kib(pid: int) -> tuple[int, int] | None:
     return vals.get("Rss", 0), vals.get("Pss", 0)
 
 
-def fleet_run(out: Path, scenario: str, pool: int, policy: str, *, mode: tuple[str, ...], horizon: int | None = None,
-              seed: int = 0, domain_id: int | None = None) -> dict:
+def fleet_run(out: Path, scenario: str, pool: int, driver: tuple[str, ...], *, mode: tuple[str, ...],
+              horizon: int | None = None, seed: int = 0, domain_id: int | None = None) -> dict:
     """One `avfleet run` in lockstep, its processes watched through /proc: CPU from "fleet ready" to the
     end per process, and each controller process's memory, sampled every 0.5 s (the last sample)."""
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("pids.json", "bridge.log", "results.json"):
         (out / stale).unlink(missing_ok=True)
     cmd = [str(Path(sys.executable).with_name("avfleet")), "run", "--scenario", scenario, "--pool", str(pool),
-           "--policy", policy, "--seed", str(seed), "--out", str(out), *mode]
+           *driver, "--seed", str(seed), "--out", str(out), *mode]
     if horizon is not None:
         cmd += ["--horizon", str(horizon)]
     if domain_id is not None:
@@ -284,7 +286,8 @@ def section_fleet(plan: Plan, cfg, policy: str, pool: int, work: Path, domain_id
         per_vehicle = section_eval(plan, cfg, policy, pool)["per_vehicle"]
     rows = {}
     for name, mode in FLEET_MODES.items():
-        runs = [fleet_run(work / f"fleet_{i}", cfg.name, pool, policy, mode=mode, seed=cfg.seed, domain_id=domain_id)
+        runs = [fleet_run(work / f"fleet_{i}", cfg.name, pool, ("--policy", policy), mode=mode, seed=cfg.seed,
+                          domain_id=domain_id)
                 for i in range(plan.fleet_repeats)]
         def med(key, runs=runs):
             return statistics.median(r[key] for r in runs)
@@ -312,11 +315,14 @@ def scaling_pool(scenario: str) -> tuple[int, int]:
     return pool, -(-pool // SCALING_PROCESSES)
 
 
-def section_scaling(plan: Plan, policy: str, work: Path, domain_id: int | None) -> dict:
+SCALING_DRIVER = ("--controller", "follower-stopper")
+
+
+def section_scaling(plan: Plan, work: Path, domain_id: int | None) -> dict:
     rows = {}
     for scenario in SCALING:
         pool, k = scaling_pool(scenario)
-        rows[scenario] = fleet_run(work / f"scale_{scenario}", scenario, pool, policy,
+        rows[scenario] = fleet_run(work / f"scale_{scenario}", scenario, pool, SCALING_DRIVER,
                                    mode=("--mode", "processes", "--nodes-per-process", str(k)),
                                    horizon=plan.scaling_horizon, domain_id=domain_id) | {"nodes_per_process": k}
     return rows
@@ -421,8 +427,10 @@ def markdown(res: dict, command: str) -> str:
     if "scaling" in res:
         lines += ["## Scaling (hybrid fleet, lockstep, seed 0)", "",
                   "Merge2 and its dense presets (docs/scenario.md, \"Highways with several merges\"); a slot for the",
-                  f"most AVs seen at once under IDM, in {SCALING_PROCESSES} controller processes. Real-time factor:",
-                  "simulated seconds per wall-clock second (one control step is one simulated second).", "",
+                  f"most AVs seen at once under IDM, in {SCALING_PROCESSES} controller processes, each AV driven by",
+                  f"`{' '.join(SCALING_DRIVER)}` through its controller node (the merge2 policy holds the dense",
+                  "presets' AVs at their entrances, so they would not be on the road). Real-time factor: simulated",
+                  "seconds per wall-clock second (one control step is one simulated second).", "",
                   "| scenario | steps | AVs on the road (mean) | pool / per process | step wall ms | bridge CPU "
                   "ms/step | CPU per AV-step ms | p50 ms | p99 ms | real-time factor |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
@@ -482,7 +490,7 @@ def run(args: argparse.Namespace) -> int:
                 res["fleet"] = section_fleet(plan, cfg, args.policy, args.pool, work, args.domain_id,
                                              res.get("eval", {}).get("per_vehicle"))
             elif name == "scaling":
-                res["scaling"] = section_scaling(plan, args.policy, work, args.domain_id)
+                res["scaling"] = section_scaling(plan, work, args.domain_id)
             bar.update()
     res["wall_s"] = time.perf_counter() - t0
     res["targets"] = targets(res)

@@ -19,6 +19,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -134,6 +135,9 @@ class Children:
         self._server: processes.CliForkServer | None = None
         self._private: str | None = None
         self._stopped = False
+        # tend() runs in the thread that follows the bridge, stop() in the caller's: once stopping,
+        # a controller that exits is not restarted.
+        self._lock = threading.Lock()
 
     def private_dir(self) -> str:
         """A folder (mode 0700) for the run's secrets, removed by ``stop``."""
@@ -152,6 +156,11 @@ class Children:
 
     def tend(self, say) -> None:
         """Notice dead controllers (tell the bridge at once, schedule a restart) and restart those due."""
+        with self._lock:
+            if not self._stopped:
+                self._tend(say)
+
+    def _tend(self, say) -> None:
         now = time.monotonic()
         for slots, proc in self.agents.items():
             if proc.poll() is None or slots in self._due:
@@ -188,10 +197,11 @@ class Children:
 
     def stop(self) -> None:
         """Every child at once: SIGINT, then SIGTERM, then SIGKILL, a bounded wait after each. Once."""
-        if self._stopped:
-            return
-        self._stopped = True
-        children = ([self.bridge] if self.bridge else []) + list(self.agents.values())
+        with self._lock:
+            if self._stopped:
+                return
+            self._stopped = True
+            children = ([self.bridge] if self.bridge else []) + list(self.agents.values())
         processes.stop_all(children)
         for log in self.logs:
             log.close()

@@ -32,6 +32,35 @@ def controller_load_policy(slot: int) -> str:
     return f"av/slot_{slot}/load_policy"
 
 
+def listener(slots) -> str:
+    """The node that hears the roster and every slot's observations for the controllers of ``slots``
+    (one per controller process): ``_av_controller_<slots>_listen``, the slots as runs, e.g. [3] ->
+    '_av_controller_3_listen', [0, 1, 2, 5] -> '_av_controller_0to2_5_listen'. The leading underscore
+    hides it from ROS tools; the bridge reads the slots back (``listener_slots``) to know the fleet
+    is heard in full."""
+    runs: list[list[int]] = []
+    for slot in sorted(set(slots)):
+        if runs and slot == runs[-1][1] + 1:
+            runs[-1][1] = slot
+        else:
+            runs.append([slot, slot])
+    return "_av_controller_" + "_".join(str(a) if a == b else f"{a}to{b}" for a, b in runs) + "_listen"
+
+
+def listener_slots(node_name: str) -> set[int] | None:
+    """The slots a ``listener`` node name stands for; None for any other name."""
+    import re
+
+    m = re.fullmatch(r"_av_controller_(\d+(?:to\d+)?(?:_\d+(?:to\d+)?)*)_listen", node_name)
+    if m is None:
+        return None
+    slots: set[int] = set()
+    for run in m.group(1).split("_"):
+        lo, _, hi = run.partition("to")
+        slots.update(range(int(lo), int(hi or lo) + 1))
+    return slots
+
+
 def qualified(namespace: str, name: str) -> str:
     """The absolute name ``name`` resolves to under ``namespace`` ('' or '/' is the root)."""
     return f"{namespace.rstrip('/')}/{name}" if not name.startswith("/") else name

@@ -60,7 +60,7 @@ def controller(slot: int, pool: int, bound: int) -> None:
 
     ex = EventsExecutor(context=ctx)
     main = rclpy.create_node(f"floor_ctrl_{slot}", context=ctx)
-    listen = listening_node(f"floor_ctrl_{slot}_listen", ctx)
+    listen = listening_node(f"floor_ctrl_{slot}_listen", "/", ctx)
     qos = topics.reliable()
     pub = main.create_publisher(m.AccelCmd, topics.accel_cmd(slot), qos)
     heard: dict[int, int] = {}  # step -> messages of that step so far

@@ -243,20 +243,34 @@ class Bridge:
             self.node.get_logger().warning(line)
 
     # -- fleet readiness and supervision --------------------------------------------------------
+    def _listeners(self) -> dict[str, set[int]]:
+        """This namespace's listening nodes on the roster (one per controller process,
+        ``topics.listener``), with the slots each hears for."""
+        ns = self.node.get_namespace()
+        infos = self.node.get_subscriptions_info_by_topic(self.node.resolve_topic_name(topics.ROSTER))
+        return {i.node_name: slots for i in infos
+                if i.node_namespace == ns and (slots := topics.listener_slots(i.node_name)) is not None}
+
     def _controller_endpoints(self, slot: int) -> dict[str, set[bytes]]:
         """The DDS endpoints, by GID, through which slot's controller (named ``av_controller_<k>`` in
-        this namespace, with its helper ``_av_controller_<k>_listen``) publishes its commands and
-        listens to its observations and the roster."""
+        this namespace) publishes its commands and listens to its observations, and its process's
+        listening node (``topics.listener``) to the roster."""
         node, ns = self.node, self.node.get_namespace()
         name = f"av_controller_{slot}"
 
-        def gids(infos, owner: str) -> set[bytes]:
-            return {bytes(i.endpoint_gid) for i in infos if i.node_namespace == ns and i.node_name == owner}
+        def gids(infos, owner) -> set[bytes]:
+            return {bytes(i.endpoint_gid) for i in infos if i.node_namespace == ns and owner(i.node_name)}
+
+        def controller(node_name: str) -> bool:
+            return node_name == name
+
+        def hears(node_name: str) -> bool:
+            return slot in (topics.listener_slots(node_name) or ())
 
         resolve = node.resolve_topic_name
-        return {"cmd": gids(node.get_publishers_info_by_topic(resolve(topics.accel_cmd(slot))), name),
-                "obs": gids(node.get_subscriptions_info_by_topic(resolve(topics.observation(slot))), name),
-                "roster": gids(node.get_subscriptions_info_by_topic(resolve(topics.ROSTER)), f"_{name}_listen")}
+        return {"cmd": gids(node.get_publishers_info_by_topic(resolve(topics.accel_cmd(slot))), controller),
+                "obs": gids(node.get_subscriptions_info_by_topic(resolve(topics.observation(slot))), controller),
+                "roster": gids(node.get_subscriptions_info_by_topic(resolve(topics.ROSTER)), hears)}
 
     def _controller_discovered(self, slot: int) -> bool:
         """Whether slot's controller is on the graph with every endpoint, other than those of a dead
@@ -299,10 +313,14 @@ class Bridge:
             return 0.0
 
         def ready() -> bool:
-            # Matched readers, so that nothing published now is lost; and the controllers by name,
-            # so that a stranger's subscriptions on the domain do not count as the fleet's.
-            return (self.roster_pub.get_subscription_count() >= n
-                    and all(p.get_subscription_count() >= n for p in self.obs_pubs)
+            # Matched readers, so that nothing published now is lost: the roster by every process's
+            # listening node, slot s's observation by its controller and every listening node that
+            # does not hear for s; and the controllers by name, so that a stranger's subscriptions on
+            # the domain do not count as the fleet's.
+            listeners = list(self._listeners().values())
+            return (self.roster_pub.get_subscription_count() >= len(listeners)
+                    and all(p.get_subscription_count() >= 1 + sum(s not in heard for heard in listeners)
+                            for s, p in enumerate(self.obs_pubs))
                     and all(self._controller_discovered(s) for s in range(n)))
 
         while not ready():

@@ -106,3 +106,66 @@ def test_agent_skips_and_counts_malformed_observations_and_unknown_slots(spawn, 
     assert agent.wait(timeout=30) == 0
     dropped = json.loads(stats.read_text())["0"]["dropped"]
     assert dropped == {"observation_nonfinite": 2, "observation_wrong_features": 2, "roster_unknown_slot": 1}
+
+
+def test_a_process_hears_its_neighbours_once_for_all_its_controllers(spawn, tmp_path, fleet_key):
+    import json
+
+    import av_msgs.msg
+
+    from fleet_contract import topics
+    from merge_scenario import FEATURE_NAMES
+
+    policy = make_policy(tmp_path / "policy")
+    stats = tmp_path / "stats.json"
+    # slots 0-2 in one process, slot 3 (its neighbour) left to the test
+    agent = spawn("avfleet.cli", "agent", "--slot", "0-2", "--pool", "4", "--policy", str(policy),
+                  "--gather-timeout", str(GATHER_S), "--key-file", fleet_key.path, "--stats", str(stats), name="agent")
+    m = av_msgs.msg
+    with ros_node("fake_bridge") as (node, executor):
+        qos = topics.reliable()
+        roster = node.create_publisher(m.FleetRoster, topics.ROSTER, qos)
+        obs = [node.create_publisher(m.Observation, topics.observation(s), qos) for s in range(4)]
+        cmds = []
+        for s in range(3):
+            node.create_subscription(m.AccelCmd, topics.accel_cmd(s), cmds.append, qos)
+        spin_until(executor, lambda: roster.get_subscription_count() >= 1 and all(
+            node.count_publishers(topics.accel_cmd(s)) >= 1 for s in range(3)), 60, f"the agent ({agent.log_path})")
+        # one listening node for the process, named for its slots; it reads only the other slots' topics
+        def readers():
+            return [{i.node_name for i in node.get_subscriptions_info_by_topic(f"/{t}")}
+                    for t in [topics.ROSTER, *(topics.observation(s) for s in range(4))]]
+
+        expected = [{"_av_controller_0to2_listen"}, {"av_controller_0"}, {"av_controller_1"}, {"av_controller_2"},
+                    {"_av_controller_0to2_listen"}]
+        try:
+            spin_until(executor, lambda: readers() == expected, 20, "the readers' names")
+        except AssertionError:
+            assert readers() == expected
+
+        def observation(slot, step):
+            return signed(fleet_key.keys, m.Observation(
+                episode=0, step=step, vehicle_id=f"rl_{slot}", slot=slot, position=400.0 - 30 * slot, speed=10.0,
+                edge_id="inflow_highway", lane_index=0, features=[0.5] * len(FEATURE_NAMES),
+                feature_names=list(FEATURE_NAMES)))
+
+        for step in range(3):
+            roster.publish(signed(fleet_key.keys, m.FleetRoster(episode=0, step=step, entries=[
+                m.RosterEntry(slot=s, vehicle_id=f"rl_{s}") for s in range(4)])))
+            for s in (3, 2, 1, 0):
+                obs[s].publish(observation(s, step))
+            spin_until(executor, lambda n=3 * (step + 1): len(cmds) >= n, 10, f"the commands of step {step}")
+        # each controller heard the other three: two from its own process, one through the listener
+        assert sorted((c.step, c.slot, c.neighbours_used) for c in cmds) == [
+            (step, s, 3) for step in range(3) for s in range(3)]
+        # a forgery on slot 3's topic reaches the process once, not once per controller
+        forged = observation(3, 3)
+        forged.mac = bytes(32)
+        obs[3].publish(forged)
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+    agent.send_signal(signal.SIGINT)
+    assert agent.wait(timeout=30) == 0
+    dropped = {slot: s["dropped"] for slot, s in json.loads(stats.read_text()).items()}
+    assert dropped == {"0": {"observation_forged": 1}, "1": {}, "2": {}}

@@ -67,7 +67,7 @@ def test_memory_of_a_process_counts_shared_pages_once():
 
 @pytest.mark.ros
 def test_a_fleet_run_is_watched_from_ready_to_end(ros_env, tmp_path):
-    r = bench.fleet_run(tmp_path / "run", "merge2", 4, str(bench.fleet_options.DEFAULT_POLICY),
+    r = bench.fleet_run(tmp_path / "run", "merge2", 4, ("--policy", str(bench.fleet_options.DEFAULT_POLICY)),
                         mode=("--mode", "processes", "--nodes-per-process", "2"), horizon=40)
     assert r["steps"] == 40 and r["av_steps"] > 0
     assert set(r["cpu_s"]) == {"bridge", "agents 0-1", "agents 2-3"} and all(v > 0 for v in r["cpu_s"].values())

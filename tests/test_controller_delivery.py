@@ -73,7 +73,7 @@ def fleet(ros_env, tmp_path, fleet_key):
     yield SimpleNamespace(ctrl=ctrl, executor=executor, cmds=cmds, subscribe_commands=subscribe_commands,
                           spin_until=spin_until, publish_step=publish_step)
     executor.shutdown()
-    for n in (ctrl_node, ctrl.listen.node, bridge):
+    for n in (ctrl_node, ctrl.hub.listen.node, bridge):
         n.destroy_node()
     context.try_shutdown()
 
@@ -85,10 +85,10 @@ def test_messages_dds_holds_unannounced_are_polled_long_before_the_gather_timeou
     fleet.spin_until(lambda: fleet.ctrl.cmd_pub.get_subscription_count() >= 1, 10, "the command topic")
     # Listening is on, but its subscriptions' callbacks are gone: what arrives for them stays in
     # DDS unannounced, as after a switch that lost a notification.
-    fleet.ctrl.listen.switch(True)
+    fleet.ctrl.hub.listen.switch(True)
     for _ in range(3):
         fleet.executor.spin_once(timeout_sec=0.01)
-    fleet.executor.remove_node(fleet.ctrl.listen.node)
+    fleet.executor.remove_node(fleet.ctrl.hub.listen.node)
     for _ in range(3):
         fleet.executor.spin_once(timeout_sec=0.01)  # the executor drops the callbacks here
     sent = fleet.publish_step(0)

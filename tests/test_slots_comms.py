@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from scipy import stats
 
 from fleet_control.comms import CommConfig, CommError, Link, Receiver, mean_burst_length_ge
@@ -151,3 +153,21 @@ def test_mask_vs_reuse_between_receptions():
 def test_bad_comm_settings_are_refused(kwargs, message):
     with pytest.raises(CommError, match=message):
         CommConfig(**kwargs)
+
+
+@given(st.sets(st.integers(0, 499), min_size=1))
+def test_a_listener_name_gives_back_its_slots(slots):
+    from fleet_contract import topics
+
+    name = topics.listener(slots)
+    assert topics.listener_slots(name) == slots
+    assert name.startswith("_av_controller_") and name.endswith("_listen")
+
+
+def test_listener_names_by_hand():
+    from fleet_contract import topics
+
+    assert topics.listener([3]) == "_av_controller_3_listen"
+    assert topics.listener([5, 0, 1, 2]) == "_av_controller_0to2_5_listen"
+    for other in ("av_controller_3", "_av_controller_3_listen_x", "_av_controller__listen", "_av_controller_2to_listen"):
+        assert topics.listener_slots(other) is None

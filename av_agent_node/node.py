@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 from fleet_contract import auth, topics
 from fleet_control.comms import CommConfig, LinkStats
-from fleet_control.controller import BadObservation, VehicleController, heard_from
+from fleet_control.controller import BadObservation, Heard, VehicleController, heard_from
 
 # How long a bound step may wait for its roster or neighbours before the subscriptions are polled.
 REPOLL_S = 0.02
@@ -132,6 +132,9 @@ class Neighbourhood:
         self.heard_bridge: float | None = None  # monotonic time of the newest authentic bridge message
         self.attached: list[ControllerNode] = []  # the process's bound controllers
         self._steps: dict[tuple[int, int], _Heard] = {}
+        self._parsed: dict[tuple, tuple] = {}  # (slot, feature names) -> (its newest message, parsed)
+        self._polled = -float("inf")  # perf_counter time of the last poll
+        self.due = float("inf")  # perf_counter time of the earliest deadline of its controllers (``spin``)
         qos = topics.reliable()
         node = self.listen.node
         node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
@@ -185,6 +188,23 @@ class Neighbourhood:
                 del self._steps[old]
         return heard
 
+    def parse(self, slot: int, msg, names: tuple[str, ...]) -> Heard:
+        """``heard_from`` of an observation, once per process for the controllers that share a policy's
+        feature names (raises BadObservation)."""
+        key = (slot, names)
+        last = self._parsed.get(key)
+        if last is not None and last[0] is msg:  # another controller of this process parsed it
+            parsed = last[1]
+        else:
+            try:
+                parsed = heard_from(msg.vehicle_id, msg.features, msg.feature_names, msg.position, names)
+            except BadObservation as e:
+                parsed = e
+            self._parsed[key] = (msg, parsed)
+        if isinstance(parsed, BadObservation):
+            raise parsed
+        return parsed
+
     def attach(self, controller: ControllerNode, key: tuple[int, int]) -> int | None:
         """``controller`` is bound at step ``key``: it hears from now on, starting with what the
         process already heard of that step. Returns how many waiting messages switching listening on
@@ -208,8 +228,12 @@ class Neighbourhood:
         if not self.attached:
             self.listen.switch(False)
 
-    def drain(self) -> int:
-        """Take what the subscriptions hold now (a message DDS has not announced); returns how many."""
+    def poll(self, now: float) -> int:
+        """Take what the subscriptions hold (a message DDS has not announced), at most once per
+        ``REPOLL_S`` for all the process's controllers; returns how many were taken."""
+        if now - self._polled < REPOLL_S:
+            return 0
+        self._polled = now
         return self.listen.drain()
 
 
@@ -358,8 +382,7 @@ class ControllerNode:
 
     def _take(self, slot: int, msg) -> None:
         try:
-            heard = heard_from(msg.vehicle_id, msg.features, msg.feature_names, msg.position,
-                               self.policy.obs_spec.feature_names)
+            heard = self.hub.parse(slot, msg, tuple(self.policy.obs_spec.feature_names))
         except BadObservation as e:
             self._drop("observation", e.reason)
             return
@@ -372,6 +395,7 @@ class ControllerNode:
             buf.own = msg
             now = time.perf_counter()
             buf.deadline, buf.next_poll = now + self.gather_timeout_s, now + REPOLL_S
+            self.hub.due = min(self.hub.due, buf.next_poll)
             self._own_step = key
             waiting = self.hub.attach(self, key)
             if waiting is not None:  # so a later gather timeout can be matched against the attach
@@ -408,7 +432,7 @@ class ControllerNode:
                 self._try_act(key, buf, timed_out=True)
                 continue
             if buf.next_poll <= now:
-                taken = self.hub.drain()
+                taken = self.hub.poll(now)
                 if taken:
                     waited = now - (buf.deadline - self.gather_timeout_s)
                     self.node.get_logger().info(f"episode {key[0]} step {key[1]}: incomplete {waited * 1e3:.0f} ms "
@@ -518,12 +542,20 @@ class BridgeWatch:
 def spin(executor, controllers: list[ControllerNode], context, watch: BridgeWatch | None = None) -> bool:
     """Run controllers until shutdown, waking for messages and for gather timeouts; returns False
     when it stopped because the bridge was gone."""
+    # Every controller's deadlines are checked when the earliest of them is due: a step's first one
+    # (REPOLL_S after its own observation) lowers its Neighbourhood's ``due`` as it is buffered.
+    # Checking every controller after every message would cost a process of K nodes K calls per message.
+    hubs = list({id(c.hub): c.hub for c in controllers}.values())
     while context.ok():
         if watch is not None and watch.bridge_gone():
             watch.node.get_logger().error(f"the bridge has been gone for over {watch.gone_after_s:g} s; exiting")
             return False
         now = time.perf_counter()
-        deadlines = [d for c in controllers if (d := c.check_deadlines(now)) is not None]
-        timeout = 0.1 if not deadlines else max(0.0, min(deadlines) - time.perf_counter())
+        if now >= min(h.due for h in hubs):
+            deadlines = [d for c in controllers if (d := c.check_deadlines(now)) is not None]
+            for h in hubs:
+                h.due = min(deadlines, default=float("inf"))
+        due = min(h.due for h in hubs)
+        timeout = 0.1 if due == float("inf") else max(0.0, due - time.perf_counter())
         executor.spin_once(timeout_sec=min(timeout, BridgeWatch.CHECK_EVERY_S))
     return True

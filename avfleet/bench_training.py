@@ -81,8 +81,10 @@ def train_copy(run: Run, iterations: int, threads: int = 1) -> dict:
         for name in ("config.json", STATE_FILE, PROGRESS_CSV):
             shutil.copy2(run.path / name, Path(d) / name)
         reached = run.state["global_step"]
+        # The copy resumes from the run's own state: a warm start's weights (init_from, which may
+        # have moved since) would be overwritten by it.
         cfg = dataclasses.replace(run.config, out=d, resume=True, progress=False, threads=threads,
-                                  checkpoint_every=10**6,
+                                  checkpoint_every=10**6, init_from=None,
                                   timesteps=reached + iterations * run.config.episodes_per_iter * horizon)
         t = time.perf_counter()
         train(cfg)

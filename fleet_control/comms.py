@@ -148,6 +148,9 @@ class Link:
         if step < self._next_step:
             raise ValueError(f"link asked for step {step} after step {self._next_step - 1}")
         c = self.config
+        if c.model == "bernoulli" and c.loss == 0:
+            self._next_step = step + 1  # every message gets through whatever the draws: none are made
+            return True
         draws = self._rng.random((step - self._next_step + 1, 2))
         self._next_step = step + 1
         if c.model == "bernoulli":

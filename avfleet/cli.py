@@ -23,13 +23,14 @@ from avfleet import (
     swap,
     sweep,
     train_cmds,
+    tune,
 )
 from avfleet.commandline import CommandError
 from fleet_contract.rosenv import RosEnvError
 
 # Modules that contribute subcommands, in the order `avfleet --help` lists them.
 COMMAND_MODULES = [doctor, launch, bridge_cmd, scenario_cmds, agent_cmd, swap, keygen, bag_cmd, replay, sweep,
-                   train_cmds, compare, bench]
+                   train_cmds, compare, tune, bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

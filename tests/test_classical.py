@@ -316,3 +316,125 @@ def test_a_running_fleet_swaps_from_a_policy_to_a_controller(spawn, ros_env, tmp
     ep = _finish(bridge, tmp_path)
     spans = [(p["policy_hash"], p["first_step"]) for p in ep["policies"]]
     assert spans[-1] == (new_hash, 120) and spans[0][0] != new_hash
+
+
+# -- avfleet tune and the comparison of single entries ---------------------------------------------
+
+def test_refinement_goes_halfway_to_the_grid_neighbours_within_bounds():
+    from avfleet.tune import Grid, refinements
+
+    grid = Grid("v_des", (6.0, 10.0, 14.0), ({},))
+    assert refinements(grid, 10.0, 0, 40) == [8.0, 12.0]
+    assert refinements(grid, 14.0, 0, 40) == [12.0, 16.0]   # past the end by half the last spacing
+    assert refinements(grid, 6.0, 0, 7) == [4.0]             # 8 is out of bounds
+    assert refinements(grid, 6.0, 5, 7) == []                # and 4 too
+    assert refinements(Grid("v_des", (6.0,), ({},)), 6.0, 0, 40) == []
+
+
+def test_of_equal_scores_the_first_point_evaluated_is_the_best():
+    from avfleet.tune import best_point
+
+    points = [{"score": 0.9, "v": 6}, {"score": 0.97, "v": 30}, {"score": 0.95, "v": 28}, {"score": 0.97, "v": 32}]
+    assert best_point(points)["v"] == 30  # 32 m/s drives as 30 where the AVs cannot go faster
+
+
+def test_tune_writes_the_best_point_as_a_spec_file_that_drives(tmp_path):
+    import os
+
+    out = tmp_path / "tuned"
+    r = avfleet(dict(os.environ), "tune", "--scenarios", "merge0", "--controllers", "follower-stopper",
+                "--values", "8,20", "--episodes", "1", "--horizon", "40", "--seed", "3", "--out", str(out),
+                "--no-progress", "--json", str(tmp_path / "t.json"))
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "t.json").read_text())
+    c = res["scenarios"]["merge0"]["controllers"]["follower-stopper"]
+    points = c["points"]
+    assert len(points) == 2 * 3 + 2  # two values x three band settings, then two refinements
+    assert c["best"]["score"] == max(p["score"] for p in points)
+    idm = res["scenarios"]["merge0"]["idm"]
+    best = c["best"]
+    assert best["score"] == pytest.approx((best["outflow_veh_per_hour"] / idm["outflow_veh_per_hour"]
+                                           + best["system_mean_speed"] / idm["system_mean_speed"]) / 2)
+    spec = parse_spec(str(out / "merge0_follower_stopper.toml"))
+    assert spec.policy_hash == best["policy_hash"] and spec.tuned["scenario"] == "merge0"
+    assert spec.tuned["seeds"] == [3, 3] and spec.tuned["points"] == len(points)
+    assert json.loads((out / "tune.json").read_text()) == res
+    # the file drives: eval on the same seed reproduces the tuned figure
+    again = _eval("--scenario", "merge0", "--horizon", "40", "--seed", "3", "--controller",
+                  str(out / "merge0_follower_stopper.toml"))
+    assert again["system_mean_speed"] == pytest.approx(best["system_mean_speed"])
+    assert again["policy_training"]["tuned"]["scenario"] == "merge0"
+    bad = avfleet(dict(os.environ), "tune", "--controllers", "follower-stopper", "--values", "8,50", "--out",
+                  str(out))
+    assert bad.returncode == 2 and "v_des must be in [0, 40] m/s, got 50" in bad.stderr
+
+
+def test_entries_are_resolved_per_scenario():
+    from avfleet.commandline import CommandError
+    from avfleet.compare import parse_entries
+
+    got = parse_entries(["FS=ckpt/{scenario}_fs.toml", "att@merge0=a0", "att=a2", "PI=pi-saturation:v_catch=2"],
+                        ["merge0", "merge2"])
+    assert got == {"FS": {"merge0": "ckpt/merge0_fs.toml", "merge2": "ckpt/merge2_fs.toml"},
+                   "att": {"merge0": "a0", "merge2": "a2"},  # the scenario's own, whatever the order
+                   "PI": {"merge0": "pi-saturation:v_catch=2", "merge2": "pi-saturation:v_catch=2"}}
+    assert parse_entries(["only@merge0=a0"], ["merge0", "merge2"]) == {"only": {"merge0": "a0"}}
+    for bad, says in (("noequals", "not LABEL=WHAT"), ("a@merge9=x", "'merge9' is not one of --scenarios"),
+                      ("=x", "not LABEL=WHAT")):
+        with pytest.raises(CommandError, match=says):
+            parse_entries([bad], ["merge0", "merge2"])
+    with pytest.raises(CommandError, match="given twice"):
+        parse_entries(["a=x", "a=y"], ["merge0"])
+
+
+def test_the_default_is_tested_against_the_best_controller_on_each_measure():
+    from scipy import stats
+
+    from avfleet.compare import default_tests
+
+    def entry(label, kind, outflow, backlog):
+        values = {"outflow_veh_per_hour": outflow, "system_mean_speed": [v / 300 for v in outflow],
+                  "insertion_backlog": backlog, "mean_speed": [10.0, 11.0, 12.0]}
+        return {"label": label, "scenario": "merge2", "kind": kind, "values": values,
+                **{k: sum(v) / len(v) for k, v in values.items()}}
+
+    results = {"entries": [entry("att", "policy", [1800.0, 1790.0, 1810.0], [50.0, 52.0, 48.0]),
+                           entry("FS", "follower-stopper", [1500.0, 1520.0, 1490.0], [90.0, 80.0, 85.0]),
+                           entry("PI", "pi-saturation", [1400.0, 1410.0, 1390.0], [70.0, 60.0, 65.0]),
+                           entry("MLP", "policy", [1900.0, 1950.0, 1920.0], [10.0, 12.0, 11.0])]}
+    lines = default_tests(results, "att", ["merge2"])
+    tests = {t["measure"]: t for t in results["tests"]}
+    # the best controller is per measure (the MLP is a policy, not a controller): FS on outflow, PI on backlog
+    assert tests["outflow_veh_per_hour"]["classical"] == "FS" and tests["insertion_backlog"]["classical"] == "PI"
+    t, p = stats.ttest_ind([1800.0, 1790.0, 1810.0], [1500.0, 1520.0, 1490.0], equal_var=False)
+    assert tests["outflow_veh_per_hour"]["t"] == pytest.approx(t) and tests["outflow_veh_per_hour"]["welch_p"] == pytest.approx(p)
+    assert tests["outflow_veh_per_hour"]["verdict"] == "att better (Welch p < 0.05)"
+    assert tests["insertion_backlog"]["verdict"] == "att better (Welch p < 0.05)"  # lower is better
+    # equal samples: no difference, not a NaN
+    assert tests["mean_speed"]["t"] == 0.0 and tests["mean_speed"]["verdict"] == "no significant difference"
+    assert tests["outflow_veh_per_hour"]["mann_whitney_p"] == pytest.approx(0.1)  # 3 vs 3, no overlap: 2 / C(6, 3)
+    assert sum(line.startswith("| merge2 |") for line in lines) == 4
+
+
+def test_compare_puts_controllers_and_policies_beside_idm_on_the_same_seeds(tmp_path):
+    import os
+
+    policy = make_policy(tmp_path / "att", seed=4)
+    out = tmp_path / "table"
+    r = avfleet(dict(os.environ), "compare", "--scenarios", "merge2", "--seed", "7", "--episodes", "2", "--horizon",
+                "100", "--entry", "FS=follower-stopper:v_des=20", "--entry", f"att={policy}", "--default", "att",
+                "--out", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.with_suffix(".json").read_text())
+    fs, att = res["entries"]
+    assert (fs["kind"], fs["policy_hash"]) == ("follower-stopper", parse_spec("follower-stopper:v_des=20").policy_hash)
+    assert att["kind"] == "policy" and att["evaluation"] == "decentralised"
+    # the controller's row is its own `avfleet eval` on the same seeds
+    alone = _eval("--scenario", "merge2", "--seed", "7", "--episodes", "2", "--horizon", "100", "--controller",
+                  "follower-stopper:v_des=20")
+    assert fs["values"]["system_mean_speed"] == [e["system_mean_speed"] for e in alone["episodes"]]
+    assert [t["classical"] for t in res["tests"]] == ["FS"] * 4
+    md = out.with_suffix(".md").read_text()
+    assert "| IDM | merge2 | SUMO's IDM | - |" in md and "| FS | merge2 | `follower-stopper:v_des=20` |" in md
+    r = avfleet(dict(os.environ), "compare", "--entry", "a=follower-stopper", "--default", "b", "--out", str(out))
+    assert r.returncode == 2 and "--default 'b' is not an --entry label (a)" in r.stderr

@@ -174,7 +174,7 @@ def section_train(plan: Plan, run_dir: Path) -> dict:
     run = bench_training.read_run(run_dir)
     raw = bench_training.raw_parallel(run.config.scenario, 4 if plan.repeats < 5 else 8, {}, cores)
     train = bench_training.train_copy(run, plan.train_iterations)
-    return {"run": str(run_dir), "raw_all_cores": raw, "cores": cores, "train": train,
+    return {"run": _shown(run_dir), "raw_all_cores": raw, "cores": cores, "train": train,
             "ratio": train["steps_per_s"] / raw["steps_per_s"]}
 
 
@@ -367,16 +367,33 @@ def machine() -> dict:
             "kernel": platform.release(), "loadavg_start": os.getloadavg()}
 
 
-def markdown(res: dict, command: str) -> str:
+def _shown(path: Path) -> str:
+    """A path as a user of the repository would type it."""
+    path = path.resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
+# The report's hand-written part: kept from the file being replaced, from this heading to the end.
+NOTES_HEADING = "## Where the time goes"
+
+
+def kept_notes(out: Path) -> str:
+    text = out.read_text() if out.exists() else ""
+    return text[text.index(NOTES_HEADING):] if NOTES_HEADING in text else ""
+
+
+def markdown(res: dict, command: str, notes: str = "") -> str:
     f = lambda v, d=2: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
     m = res["machine"]
     lines = ["# Benchmarks", "",
              f"Written by `{command}` (medians of repeated runs where a section repeats; every speed beside its",
              "baseline measured in the same run). Rerun it to refresh this file; the figures move by a few percent",
-             "between runs on a shared machine.", "",
+             f"between runs on a shared machine. The section \"{NOTES_HEADING[3:]}\" at the end is written by",
+             "hand, each figure with its command, and kept when the file is rewritten.", "",
              f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB; Linux {m['kernel']}; Python "
              f"{m['python']}, SUMO {m['sumo']}, torch {m['torch']}; load average at the start "
-             f"{', '.join(f'{x:.2f}' for x in m['loadavg_start'])}. Plan: {res['plan']}.", ""]
+             f"{', '.join(f'{x:.2f}' for x in m['loadavg_start'])}, at the end "
+             f"{', '.join(f'{x:.2f}' for x in res['loadavg_end'])}. Plan: {res['plan']}.", ""]
     if "sim" in res:
         s = res["sim"]
         lines += [f"## Simulation ({res['scenario']}, one episode of {s['raw']['runs'][0]['steps']} control steps)",
@@ -443,7 +460,8 @@ def markdown(res: dict, command: str) -> str:
         lines.append("")
     lines += ["## Targets", "", "| target | measured | met |", "|---|---|---|"]
     lines += [f"| {t} | {v} | {'yes' if ok else '**no**'} |" for t, v, ok in res["targets"]]
-    return "\n".join(lines) + "\n"
+    text = "\n".join(lines) + "\n"
+    return text + ("\n" + notes if notes else "")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -473,7 +491,7 @@ def run(args: argparse.Namespace) -> int:
     if "train" in sections and not (run_dir / "trainer_state.pt").is_file():
         raise CommandError(f"--training-run: {run_dir} is not a training run folder (no trainer_state.pt)")
     res: dict = {"machine": machine(), "plan": ("quick: " if args.quick else "full: ") + repr(plan),
-                 "scenario": cfg.name, "policy": args.policy}
+                 "scenario": cfg.name, "policy": _shown(Path(args.policy))}
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="avfleet-bench-") as d, \
             tqdm(total=len(sections), unit="section", desc="bench") as bar:
@@ -494,8 +512,10 @@ def run(args: argparse.Namespace) -> int:
             bar.update()
     res["wall_s"] = time.perf_counter() - t0
     res["targets"] = targets(res)
+    res["loadavg_end"] = os.getloadavg()
     command = " ".join(["avfleet bench", *sys.argv[2:]]) if sys.argv[1:2] == ["bench"] else "avfleet bench"
-    out.write_text(markdown(res, command))
+    report_text = markdown(res, command, kept_notes(out))
+    out.write_text(report_text)
     print(markdown(res, command))
     print(f"wrote {out} in {res['wall_s']:.0f} s")
     if args.json:

@@ -20,6 +20,7 @@ from avfleet import (
     launch,
     replay,
     scenario_cmds,
+    study,
     swap,
     sweep,
     train_cmds,
@@ -30,7 +31,7 @@ from fleet_contract.rosenv import RosEnvError
 
 # Modules that contribute subcommands, in the order `avfleet --help` lists them.
 COMMAND_MODULES = [doctor, launch, bridge_cmd, scenario_cmds, agent_cmd, swap, keygen, bag_cmd, replay, sweep,
-                   train_cmds, compare, tune, bench]
+                   train_cmds, compare, study, tune, bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -15,6 +15,8 @@ from avfleet import bench
 
 def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
     md, js = tmp_path / "B.md", tmp_path / "b.json"
+    notes = f"{bench.NOTES_HEADING}\n\nWritten by hand, kept.\n"
+    md.write_text("# Benchmarks\n\nold figures\n\n" + notes)
     r = subprocess.run([str(AVFLEET), "bench", "--quick", "--sections", "sim", "--out", str(md), "--json", str(js)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
@@ -28,6 +30,7 @@ def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
     assert f"Written by `avfleet bench --quick --sections sim --out {md} --json {js}`" in text
     assert f"{raw['steps_per_s']:.0f}" in text and "SUMO 1.28.0" in text
     assert res["targets"] == []  # no section with a target ran
+    assert text.endswith(notes) and "old figures" not in text
 
 
 @pytest.mark.parametrize("args, message", [

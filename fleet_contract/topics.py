@@ -7,6 +7,7 @@ fleets on one domain never share a topic or service. ``/clock`` is absolute, as 
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -32,7 +33,7 @@ def controller_load_policy(slot: int) -> str:
     return f"av/slot_{slot}/load_policy"
 
 
-def listener(slots) -> str:
+def listener(slots: Iterable[int]) -> str:
     """The node that hears the roster and every slot's observations for the controllers of ``slots``
     (one per controller process): ``_av_controller_<slots>_listen``, the slots as runs, e.g. [3] ->
     '_av_controller_3_listen', [0, 1, 2, 5] -> '_av_controller_0to2_5_listen'. The leading underscore

@@ -311,7 +311,7 @@ def _groups(train: dict, runs: list) -> list[Group]:
 
 def _evaluation(ev) -> Evaluation | None:
     from merge_scenario import get_scenario
-    from training.ppo import TRAIN_SEED_BASE
+    from training.config import TRAIN_SEED_BASE
 
     if ev is None:
         return None
@@ -792,7 +792,8 @@ def render_figure(study: Study, fig: Figure) -> bytes | None:
                 continue
             steps, mean, ci, _ = curve(runs, metric)
             g = study.group(name)
-            line, = ax.plot(steps, mean, label=f"{g.label} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+            seeds = f"{len(runs)} seed{'s' if len(runs) > 1 else ''}"
+            line, = ax.plot(steps, mean, marker="o", markersize=3, label=f"{g.label} ({seeds})")
             ax.fill_between(steps, [m - c for m, c in zip(mean, ci)], [m + c for m, c in zip(mean, ci)],
                             color=line.get_color(), alpha=0.2, linewidth=0)
         if fig.idm and metric in IDM_METRICS and study.evaluation is not None:
@@ -835,6 +836,14 @@ def _digits(k: str) -> int:
     return 0 if k in ("outflow_veh_per_hour", "insertion_backlog") else 1 if "return" in k else 2
 
 
+def _eval_reward_note(study: Study, table: Table) -> str:
+    """Which reward the held-out returns are in: the evaluated scenario's, whatever a run trained on."""
+    rewards = sorted({(read_json(eval_path(study, s, "idm")) or {}).get("config", {}).get("reward") or "?"
+                      for s in table.scenarios})
+    return (f" The held-out return is under the evaluated scenario's reward ({', '.join(rewards)}) for every "
+            "policy, whatever it was trained with; the training returns are each run's own reward.")
+
+
 def render_table(study: Study, table: Table) -> str:
     """The markdown table: the held-out evaluation of every group against IDM, the training
     measures, and every pair of groups by Welch's t and Mann-Whitney U over the training seeds."""
@@ -850,7 +859,8 @@ def render_table(study: Study, table: Table) -> str:
              f"held-out traffic seeds {ev.seed}-{ev.seeds[-1]} ({ev.episodes} episodes"
              + (f", horizon {ev.horizon}" if ev.horizon else "") + "), deterministic policies. Mean ± 95% CI "
              "over training seeds (each the mean of its episodes); in brackets the ratio to IDM on the same "
-             "seeds. Only finished runs count: `seeds` says how many of each group's there are.", "",
+             "seeds. Only finished runs count: `seeds` says how many of each group's there are."
+             + _eval_reward_note(study, table), "",
              "| group | evaluated on | seeds | " + " | ".join(HEADERS[k] for k in MEASURES) + " | collisions |",
              "|---|---|---|" + "---|" * len(MEASURES) + "---|"]
     values: dict[tuple[str, str], dict[str, list[float]]] = {}

@@ -50,7 +50,7 @@ REFINEMENTS = 2  # points of the main parameter's refinement, one each side of t
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from training.ppo import TRAIN_SEED_BASE
+    from training.config import TRAIN_SEED_BASE
 
     p = sub.add_parser("tune", help="grid-search the rule-based controllers' parameters on training seeds")
     p.add_argument("--scenarios", default="merge0,merge1,merge2", help="comma-separated (default merge0,merge1,merge2)")

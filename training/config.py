@@ -12,6 +12,9 @@ from fleet_control.comms import CommError, check_trainable, parse_comm
 from merge_scenario.config import DEFAULT_SCENARIO, NAMED_SCENARIOS
 from merge_scenario.reward import REWARDS
 
+# Training episodes use traffic seeds >= this; evaluations use seeds below it.
+TRAIN_SEED_BASE = 100_000_000
+
 
 def setting(default: Any = None, help: str = "", **cli: Any) -> Any:
     """A PPOConfig field: its default, the help text of its `avfleet train` option, and any other

@@ -48,13 +48,12 @@ from fleet_policy.serialise import HASH_CHARS
 
 from .batch import Batch, epoch_minibatches, make_batch, pad_batch, width_of
 from .compiled import Compiled
-from .config import PPOConfig
+from .config import TRAIN_SEED_BASE, PPOConfig
 from .envs import EnvSpec
 from .rollout import Job, RolloutPool
 from .trajectory import Trajectory
 from .value_update import VALUE_PREFIX, apply_result, value_job
 
-TRAIN_SEED_BASE = 100_000_000  # training episodes use env seeds >= this; evaluate on seeds below it
 STATE_FILE = "trainer_state.pt"
 PROGRESS_CSV = "progress.csv"
 EPISODES_CSV = "episodes.csv"

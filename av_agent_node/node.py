@@ -103,6 +103,15 @@ class _StepBuffer:
     next_poll: float | None = None         # perf_counter time to poll the subscriptions
 
 
+def refusal(keys: auth.FleetKeys, slot: int, msg) -> str | None:
+    """Why an observation heard on ``slot``'s topic is not the bridge's for that slot, or None."""
+    if msg.slot != slot:  # the bridge's own observation of another slot, copied onto this topic
+        return "misslotted"
+    if not auth.verify(keys.bridge, auth.observation_bytes(msg), msg.mac):
+        return "forged"
+    return None
+
+
 def drop_counts(log: auth.RejectionLog) -> dict[str, int]:
     return {f"{kind}_{reason}": n for (kind, reason), n in sorted(log.totals.items())}
 
@@ -162,11 +171,9 @@ class Neighbourhood:
             c.roster(msg)
 
     def _on_observation(self, slot: int, msg) -> None:
-        if msg.slot != slot:  # the bridge's own observation of another slot, copied onto this topic
-            self._drop("observation", "misslotted")
-            return
-        if not auth.verify(self.keys.bridge, auth.observation_bytes(msg), msg.mac):
-            self._drop("observation", "forged")
+        refused = refusal(self.keys, slot, msg)
+        if refused:
+            self._drop("observation", refused)
             return
         self.heard_bridge = time.monotonic()
         self.share(slot, msg)
@@ -366,11 +373,9 @@ class ControllerNode:
         self._try_act(key, buf)
 
     def _on_own_observation(self, msg) -> None:
-        if msg.slot != self.slot:  # the bridge's own observation of another slot, copied onto this topic
-            self._drop("observation", "misslotted")
-            return
-        if not auth.verify(self.keys.bridge, auth.observation_bytes(msg), msg.mac):
-            self._drop("observation", "forged")
+        refused = refusal(self.keys, self.slot, msg)
+        if refused:
+            self._drop("observation", refused)
             return
         self.heard_bridge = time.monotonic()
         self.hub.share(self.slot, msg)  # the process's other controllers hear it as a neighbour

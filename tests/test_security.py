@@ -170,7 +170,7 @@ def test_rejection_log_throttles_per_sender_and_kind():
 
 
 # -- real fleets -----------------------------------------------------------------------------------
-HORIZON = 80
+HORIZON = 300  # the attacker needs up to about 1.5 s (some 200 steps) to be matched by the fleet
 FLEET = ("--scenario", "merge2", "--horizon", str(HORIZON), "--pool", "6", "--mode", "threads", "--seed", "11")
 
 
@@ -210,6 +210,7 @@ class Attacker:
         self.clients = [self.node.create_client(av_msgs.srv.LoadPolicy, topics.LOAD_POLICY),
                         self.node.create_client(av_msgs.srv.LoadPolicy, topics.controller_load_policy(0))]
         self.replayed: set[tuple[int, int]] = set()
+        self.rostered: set[int] = set()
         self.stop = threading.Event()
 
     def matched(self) -> bool:
@@ -236,8 +237,10 @@ class Attacker:
         self.sent["observations"] += 1
         roster = m.FleetRoster(episode=o.episode, step=o.step, stamp=o.stamp, entries=[])
         roster.mac = auth.mac(self.key.bridge, auth.roster_bytes(roster))
-        self.roster_pub.publish(roster)
-        self.sent["rosters"] += 1
+        if o.step not in self.rostered:  # one per step: a flood would overflow the reader's queue
+            self.rostered.add(o.step)
+            self.roster_pub.publish(roster)
+            self.sent["rosters"] += 1
 
     def on_cmd(self, slot, c):
         if (c.policy_hash == "intruder" or (slot, c.seq) in self.replayed or not self.matched()
@@ -275,10 +278,11 @@ class Attacker:
 def test_an_attacker_on_the_domain_changes_nothing_and_every_forgery_is_counted(ros_env, tmp_path, policy_dir):
     clean = run_fleet(ros_env, tmp_path / "clean", *FLEET, "--policy", str(policy_dir))
     ns = "/fleet_under_attack"
+    # In place before the fleet starts, so it has matched the fleet by the time the first AV enters.
+    attacker = Attacker(ns, 6, str(policy_dir), last_step=HORIZON - 20)
     proc = subprocess.Popen([str(AVFLEET), "run", "--out", str(tmp_path / "attacked"), *FLEET,
                              "--policy", str(policy_dir), "--namespace", ns], env=ros_env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-    attacker = Attacker(ns, 6, str(policy_dir), last_step=HORIZON - 20)
     try:
         attacker.run(until=lambda: proc.poll() is not None)
         out = proc.communicate(timeout=60)[0].decode()
@@ -306,7 +310,7 @@ def test_an_attacker_on_the_domain_changes_nothing_and_every_forgery_is_counted(
     dropped = res["messages_dropped"]
     # each forged observation reaches its slot's controller, and the listening neighbours
     assert dropped["observation_forged"] >= sent["observations"]
-    assert dropped["roster_forged"] >= sent["rosters"]
+    assert dropped["roster_forged"] == sent["rosters"]  # one process, one listening node
     assert answers and not any(a.success for a in answers)
     assert all("refused" in a.message for a in answers)
     assert res["load_policy_refused"]["total"] + dropped.get("load_policy_unauthenticated", 0) \

@@ -11,13 +11,16 @@
 #            run s7 (checkpoints/flow/merge2_2700k/, which already serves the demand) fine-tuned on merge2
 #            and on merge0 (merge0's MLP from checkpoints/flow/merge0_3600k/merge0_mlp_s0), seeds 0-2, in
 #            runs/train_finetune/ (STEPS default 1000000)
+#   mix      cross-context: the merge2 default (checkpoints/merge2_attention) fine-tuned with reward `demand`
+#            on merge0+merge1+merge2 (each episode one of them), seeds 0-2, in runs/train_finetune/mix_attention_s<seed>
+#            (STEPS default 1000000)
 #   flow     the paper's attention/MLP pairs with Flow's reward, in runs/train/ (STEPS default 300000;
 #            MERGE0_STEPS=N gives the merge0 pair a budget of its own)
 #   dropout  the paper's figure 1c: merge2, max_rel_pos 1, Flow's reward, edge dropout 0-0.8, seeds 0-2,
 #            in runs/train/ (STEPS default 300000)
 set -u
 cd "$(dirname "$0")/.."
-SET=${1:?usage: scripts/train_queue.sh demand|finetune|flow|dropout [STEPS]}
+SET=${1:?usage: scripts/train_queue.sh demand|finetune|mix|flow|dropout [STEPS]}
 AVFLEET=.venv/bin/avfleet
 # Torch threads for the policy's half of the PPO update. Its value half runs at the same time in
 # rollout worker 0, so on a 2-core machine 1 keeps both cores busy and 2 is slower (docs/training.md);
@@ -63,6 +66,11 @@ case $SET in
         done
       done
     done ;;
+  mix)
+    for seed in 0 1 2; do
+      train "${2:-1000000}" "runs/train_finetune/mix_attention_s$seed" --scenario merge0+merge1+merge2 --arch attention \
+        --seed "$seed" --reward demand --init-from checkpoints/merge2_attention
+    done ;;
   flow)
     declare -A PAIR_STEPS=([merge2]=${2:-300000} [merge0]=${MERGE0_STEPS:-${2:-300000}})
     for scenario in merge2 merge0; do
@@ -80,6 +88,6 @@ case $SET in
           --edge-dropout "$p" --seed "$seed" --reward flow
       done
     done ;;
-  *) echo "unknown SET $SET: demand, finetune, flow or dropout" >&2; exit 2 ;;
+  *) echo "unknown SET $SET: demand, finetune, mix, flow or dropout" >&2; exit 2 ;;
 esac
 echo "$(date +%T) queue finished"

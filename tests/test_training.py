@@ -577,6 +577,49 @@ def test_train_and_eval_on_merge_via_cli(tmp_path):
     assert json.loads((tmp_path / "eval2.json").read_text())["episodes"][0]["mean_speed"] == d["episodes"][0]["mean_speed"]
 
 
+def test_a_mix_of_scenarios_runs_each_episode_exactly_as_its_own_scenario():
+    from merge_scenario import ScenarioError
+
+    net = build_net(PolicyConfig(arch="attention"), ObservationSpec(EnvSpec("merge0").feature_names())).eval()
+    mix, alone = EnvSpec("merge0+merge2", {"horizon": 30}), {n: EnvSpec(n, {"horizon": 30}) for n in ("merge0", "merge2")}
+    assert mix.contexts == ("merge0", "merge2") and mix.num_rl() == 17 and mix.horizon() == 30
+    assert [c["name"] for c in mix.describe()["contexts"]] == ["merge0", "merge2"]
+    env = mix.make()
+    try:
+        trajs = [run_episode(env, numpy_actor(net), Job(k, seed, 3), (-1.5, 1.5)) for k, seed in enumerate((8, 5, 6))]
+        assert env.sim.cfg.name == "merge0"  # seed 6 % 2: the first context
+    finally:
+        env.close()
+    for seed, traj in zip((8, 5, 6), trajs):
+        single = alone[("merge0", "merge2")[seed % 2]].make()
+        try:
+            ref = run_episode(single, numpy_actor(net), Job(0, seed, 3), (-1.5, 1.5))
+        finally:
+            single.close()
+        for f in ("counts", "obs", "actions", "rewards"):
+            assert np.array_equal(getattr(traj, f), getattr(ref, f)), (seed, f)
+        assert traj.metrics == ref.metrics
+    for bad, what in (("merge0+merge0", "distinct"), ("merge0+toy", "distinct"), ("merge0+merge9", "unknown")):
+        with pytest.raises(ScenarioError, match=what):
+            EnvSpec(bad).describe()
+    with pytest.raises(ValueError, match="no SUMO output"):
+        mix.make(sumo_output="/tmp/x")
+
+
+def test_a_mix_trains_attention_and_refuses_the_mlp(tmp_path):
+    out = tmp_path / "mix"
+    r = _cli("train", "--scenario", "merge0+merge1", "--timesteps", "80", "--seed", "0", "--out", str(out),
+             "--workers", "2", "--horizon", "20", "--episodes-per-iter", "4", "--no-progress", "--no-compile")
+    assert r.returncode == 0, r.stderr[-3000:]
+    pol = load_checkpoint(out / "policy")
+    assert pol.training["scenario"] == "merge0+merge1"
+    assert [c["name"] for c in pol.training["scenario_config"]["contexts"]] == ["merge0", "merge1"]
+    episodes = list(csv.DictReader((out / "episodes.csv").open()))
+    assert len(episodes) == 4
+    r = _cli("train", "--scenario", "merge0+merge1", "--arch", "mlp", "--timesteps", "10", "--out", str(tmp_path / "m"))
+    assert r.returncode == 2 and "use attention" in r.stderr
+
+
 def test_cli_user_errors(tmp_path):
     r = _cli("eval", "--scenario", "merge0", "--policy", str(tmp_path / "missing"))
     assert r.returncode == 2 and "no such checkpoint" in r.stderr

@@ -12,6 +12,8 @@ from fleet_control.comms import CommError, check_trainable, parse_comm
 from merge_scenario.config import DEFAULT_SCENARIO, NAMED_SCENARIOS
 from merge_scenario.reward import REWARDS
 
+from .envs import MIX
+
 # Training episodes use traffic seeds >= this; evaluations use seeds below it.
 TRAIN_SEED_BASE = 100_000_000
 
@@ -37,7 +39,9 @@ class PPOConfig:
     """One training run: every setting, its default and its `avfleet train --option` (the CLI is
     generated from these fields). Flow's / the paper's PPO settings are the defaults."""
 
-    scenario: str = setting(DEFAULT_SCENARIO, f"{', '.join(NAMED_SCENARIOS)} (or 'toy': a tiny numpy task)")
+    scenario: str = setting(DEFAULT_SCENARIO, f"{', '.join(NAMED_SCENARIOS)}, several joined by {MIX} "
+                                                "(attention across contexts: each episode one of them, e.g. "
+                                                f"merge0{MIX}merge1{MIX}merge2), or 'toy' (a tiny numpy task)")
     arch: str = setting("attention", "the policy network", choices=("attention", "mlp"))
     timesteps: int = setting(5_000_000, "control steps to train for (e.g. 5000000)", required=True)
     seed: int = setting(0, "initial weights, traffic and sampling seeds")
@@ -91,6 +95,9 @@ class PPOConfig:
                 raise ConfigError(name, f"{what}, got {getattr(self, name)!r}")
 
         need("arch", self.arch in ("attention", "mlp"), "must be attention or mlp")
+        need("arch", not (self.arch == "mlp" and MIX in self.scenario),
+             f"cannot train on a mix of scenarios ({self.scenario}): the MLP's input size is fixed by one "
+             "scenario's AV count; use attention")
         need("reward", self.reward in REWARDS, f"must be one of {', '.join(REWARDS)}")
         need("timesteps", self.timesteps > 0, "must be > 0")
         need("edge_dropout", 0.0 <= self.edge_dropout < 1.0, "must be in [0, 1)")

@@ -3,7 +3,9 @@
 ``EnvSpec("merge0")`` is the SUMO merge scenario from ``merge_scenario`` (one libsumo
 simulation per process, so it is only ever built inside a rollout worker or the evaluator);
 ``EnvSpec("toy")`` is ``training.toy.ToyRoad``, a pure-numpy stand-in with the same interface
-used by the fast learning tests.
+used by the fast learning tests. ``EnvSpec("merge0+merge1+merge2")`` trains across contexts: each
+episode runs one of the named scenarios, chosen by its traffic seed (``ScenarioMix``), so which
+context an episode gets depends on neither the worker count nor which worker ran it.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 TOY = "toy"
+MIX = "+"  # joins the scenarios of a cross-context training: "merge0+merge1+merge2"
 
 
 @dataclass(frozen=True)
@@ -23,13 +26,24 @@ class EnvSpec:
     def is_toy(self) -> bool:
         return self.scenario == TOY
 
+    @property
+    def contexts(self) -> tuple[str, ...]:
+        """The scenarios an episode may run: one, or those of a mix."""
+        return tuple(self.scenario.split(MIX))
+
+    def configs(self) -> list:
+        """Every context's validated config, each with the same overrides (raises ScenarioError)."""
+        from merge_scenario import ScenarioError, get_scenario
+
+        if len(set(self.contexts)) != len(self.contexts) or TOY in self.contexts and len(self.contexts) > 1:
+            raise ScenarioError("scenario", f"a mix names distinct SUMO scenarios, got {self.scenario!r}")
+        return [get_scenario(name, **self.overrides) for name in self.contexts]
+
     def config(self):
-        """The scenario's validated config (None for the toy)."""
+        """The scenario's validated config (None for the toy; a mix's first context)."""
         if self.is_toy:
             return None
-        from merge_scenario import get_scenario
-
-        return get_scenario(self.scenario, **self.overrides)
+        return self.configs()[0]
 
     def make(self, sumo_output=None):
         """The environment; ``sumo_output``: a folder for SUMO's outputs of every episode."""
@@ -41,7 +55,12 @@ class EnvSpec:
             return ToyRoad(**self.overrides)
         from merge_scenario import MergeSimulation
 
-        return MergeSimulation(self.config(), sumo_output=sumo_output)
+        cfgs = self.configs()
+        if len(cfgs) > 1:
+            if sumo_output is not None:
+                raise ValueError("a mix of scenarios writes no SUMO output: evaluate on one of them")
+            return ScenarioMix(cfgs)
+        return MergeSimulation(cfgs[0], sumo_output=sumo_output)
 
     def feature_names(self) -> tuple[str, ...]:
         if self.is_toy:
@@ -62,16 +81,52 @@ class EnvSpec:
             from .toy import ToyRoad
 
             return ToyRoad(**self.overrides).num_rl
-        return int(self.config().num_rl)
+        return max(int(c.num_rl) for c in self.configs())
 
     def horizon(self) -> int:
         if self.is_toy:
             from .toy import ToyRoad
 
             return ToyRoad(**self.overrides).horizon
-        return int(self.config().horizon)
+        return max(int(c.horizon) for c in self.configs())
 
     def describe(self) -> dict[str, Any]:
         if self.is_toy:
             return {"name": TOY, **self.overrides}
-        return self.config().to_dict()
+        cfgs = self.configs()
+        if len(cfgs) > 1:
+            return {"name": self.scenario, "contexts": [c.to_dict() for c in cfgs]}
+        return cfgs[0].to_dict()
+
+
+class ScenarioMix:
+    """The environment of a cross-context training: each ``reset(seed)`` runs the scenario
+    ``configs[seed % len(configs)]``. libsumo holds one simulation per process, so the mix keeps one
+    MergeSimulation open and replaces it when an episode's context differs from the last one's."""
+
+    def __init__(self, configs):
+        self.configs = list(configs)
+        self.sim = None
+
+    def reset(self, seed: int) -> None:
+        from merge_scenario import MergeSimulation
+
+        cfg = self.configs[int(seed) % len(self.configs)]
+        if self.sim is None or self.sim.cfg is not cfg:
+            self.close()
+            self.sim = MergeSimulation(cfg)
+        self.sim.reset(seed)
+
+    def observations(self):
+        return self.sim.observations()
+
+    def step(self, actions):
+        return self.sim.step(actions)
+
+    def metrics(self):
+        return self.sim.metrics()
+
+    def close(self) -> None:
+        if self.sim is not None:
+            self.sim.close()
+            self.sim = None

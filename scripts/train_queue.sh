@@ -3,7 +3,7 @@
 # Sequential (each run uses both cores through 2 rollout workers), resumable: rerunning the script
 # resumes an interrupted run from its last finished iteration and skips finished ones; rerunning it
 # with a larger STEPS extends every run of the set from where it stopped (the same run, continued).
-#   [THREADS=1] scripts/train_queue.sh SET [STEPS]      logs in <run folder>/train.log
+#   [THREADS=1] [SEEDS="0 1 2"] scripts/train_queue.sh SET [STEPS]      logs in <run folder>/train.log
 # SET is one of
 #   demand   the product's defaults, reward `demand`: attention and MLP on merge2 and merge0, seeds 0-2,
 #            in runs/train_demand/ (STEPS default 3000000); seed by seed, so pairs finish together
@@ -26,6 +26,7 @@ AVFLEET=.venv/bin/avfleet
 # rollout worker 0, so on a 2-core machine 1 keeps both cores busy and 2 is slower (docs/training.md);
 # more only on a machine with more cores.
 THREADS=${THREADS:-1}
+SEEDS=${SEEDS:-0 1 2}
 export OMP_NUM_THREADS=$THREADS
 
 train() {  # steps, run folder, then avfleet train options
@@ -46,7 +47,7 @@ train() {  # steps, run folder, then avfleet train options
 
 case $SET in
   demand)
-    for seed in 0 1 2; do
+    for seed in $SEEDS; do
       for scenario in merge2 merge0; do
         for arch in attention mlp; do
           train "${2:-3000000}" "runs/train_demand/${scenario}_${arch}_s$seed" --scenario "$scenario" --arch "$arch" \
@@ -55,7 +56,7 @@ case $SET in
       done
     done ;;
   finetune)
-    for seed in 0 1 2; do
+    for seed in $SEEDS; do
       for scenario in merge2 merge0; do
         for arch in attention mlp; do
           parent=checkpoints/flow/merge2_2700k/merge2_${arch}_s7/policy
@@ -67,14 +68,14 @@ case $SET in
       done
     done ;;
   mix)
-    for seed in 0 1 2; do
+    for seed in $SEEDS; do
       train "${2:-1000000}" "runs/train_finetune/mix_attention_s$seed" --scenario merge0+merge1+merge2 --arch attention \
         --seed "$seed" --reward demand --init-from checkpoints/merge2_attention
     done ;;
   flow)
     declare -A PAIR_STEPS=([merge2]=${2:-300000} [merge0]=${MERGE0_STEPS:-${2:-300000}})
     for scenario in merge2 merge0; do
-      for seed in 0 1 2; do
+      for seed in $SEEDS; do
         for arch in attention mlp; do
           train "${PAIR_STEPS[$scenario]}" "runs/train/${scenario}_${arch}_s$seed" --scenario "$scenario" --arch "$arch" \
             --seed "$seed" --reward flow
@@ -82,7 +83,7 @@ case $SET in
       done
     done ;;
   dropout)
-    for seed in 0 1 2; do
+    for seed in $SEEDS; do
       for p in 0 0.2 0.5 0.8; do
         train "${2:-300000}" "runs/train/merge2_k1_drop${p}_s$seed" --scenario merge2 --arch attention --max-rel-pos 1 \
           --edge-dropout "$p" --seed "$seed" --reward flow

@@ -65,6 +65,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=str(DEFAULT_OUT), metavar="MD",
                    help=f"the report to write (default {DEFAULT_OUT.relative_to(REPO)})")
     p.add_argument("--json", metavar="PATH", help="also write every figure as JSON")
+    p.add_argument("--compare", metavar="JSON",
+                   help="an earlier run's --json: the report gives every headline figure beside it, as a ratio")
     p.add_argument("--sections", default="sim,eval,train,fleet,scaling",
                    help="comma list of sections to run (default all: sim,eval,train,fleet,scaling)")
     p.add_argument("--policy", default=str(fleet_options.DEFAULT_POLICY), metavar="CKPT",
@@ -355,6 +357,48 @@ def targets(res: dict) -> list[tuple[str, str, bool | None]]:
     return out
 
 
+def headline(res: dict) -> dict[str, float]:
+    """The figures a rerun is compared on (``--compare``), by name."""
+    out = {}
+    for key in ("raw", "idm"):
+        if "sim" in res:
+            out[f"simulation: {key} steps/s"] = res["sim"][key]["steps_per_s"]
+    for key in ("per_vehicle", "batched"):
+        if "eval" in res:
+            out[f"eval {key.replace('_', ' ')}: s per episode"] = res["eval"][key]["wall_s"]
+    if "train" in res:
+        out["training: steps/s"] = res["train"]["train"]["steps_per_s"]
+        out["training: share of raw SUMO on all cores"] = res["train"]["ratio"]
+    for name, r in res.get("fleet", {}).get("modes", {}).items():
+        out[f"fleet {name}: episode s"] = r["wall_s"]
+        out[f"fleet {name}: p99 ms"] = r["latency_p99_ms"]
+        out[f"fleet {name}: CPU per AV-step ms"] = r["cpu_per_av_step_ms"]
+    for name, r in res.get("scaling", {}).items():
+        out[f"{name}: step wall ms"] = r["step_wall_ms"]
+        out[f"{name}: CPU per AV-step ms"] = r["cpu_per_av_step_ms"]
+        out[f"{name}: p99 ms"] = r["latency_ms"]["p99"]
+        out[f"{name}: real-time factor"] = r["real_time_factor"]
+    return {k: v for k, v in out.items() if v is not None}
+
+
+def comparison(res: dict, earlier: dict, name: str) -> list[str]:
+    """The report's table of ``res``'s headline figures against those of ``earlier`` (another run's JSON)."""
+    now, then = headline(res), headline(earlier)
+    shared = [k for k in now if then.get(k)]
+    if not shared:
+        return []
+    ratios = [now[k] / then[k] for k in shared]
+    spread = sorted(max(r, 1 / r) - 1 for r in ratios)  # symmetric: a halving counts as a doubling
+    lines = [f"## Against an earlier run ({name})", "",
+             f"The earlier run's load average at its start: "
+             f"{', '.join(f'{x:.2f}' for x in earlier['machine']['loadavg_start'])}. Of {len(shared)} figures, "
+             f"half moved less than {100 * statistics.median(spread):.0f}%, and the most {100 * spread[-1]:.0f}%.", "",
+             "| figure | this run | earlier | ratio |", "|---|---|---|---|"]
+    g = lambda v: f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"  # noqa: E731
+    lines += [f"| {k} | {g(now[k])} | {g(then[k])} | {r:.2f} |" for k, r in zip(shared, ratios)]
+    return lines + [""]
+
+
 def machine() -> dict:
     import libsumo
     import torch
@@ -382,13 +426,14 @@ def kept_notes(out: Path) -> str:
     return text[text.index(NOTES_HEADING):] if NOTES_HEADING in text else ""
 
 
-def markdown(res: dict, command: str, notes: str = "") -> str:
+def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ()) -> str:
     f = lambda v, d=2: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
     m = res["machine"]
     lines = ["# Benchmarks", "",
              f"Written by `{command}` (medians of repeated runs where a section repeats; every speed beside its",
-             "baseline measured in the same run). Rerun it to refresh this file; the figures move by a few percent",
-             f"between runs on a shared machine. The section \"{NOTES_HEADING[3:]}\" at the end is written by",
+             "baseline measured in the same run). Rerun it to refresh this file; `--compare` an earlier run's JSON",
+             "gives every headline figure beside that run's, which shows how far they move between runs on this",
+             f"machine. The section \"{NOTES_HEADING[3:]}\" at the end is written by",
              "hand, each figure with its command, and kept when the file is rewritten.", "",
              f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB; Linux {m['kernel']}; Python "
              f"{m['python']}, SUMO {m['sumo']}, torch {m['torch']}; load average at the start "
@@ -460,6 +505,7 @@ def markdown(res: dict, command: str, notes: str = "") -> str:
         lines.append("")
     lines += ["## Targets", "", "| target | measured | met |", "|---|---|---|"]
     lines += [f"| {t} | {v} | {'yes' if ok else '**no**'} |" for t, v, ok in res["targets"]]
+    lines += ["", *compared] if compared else []
     text = "\n".join(lines) + "\n"
     return text + ("\n" + notes if notes else "")
 
@@ -479,6 +525,14 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"--out: directory {out.parent} does not exist")
     if args.json:
         fleet_options.json_path(args.json)
+    earlier = None
+    if args.compare:
+        try:
+            earlier = json.loads(Path(args.compare).read_text())
+            headline(earlier)
+            earlier["machine"]["loadavg_start"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise CommandError(f"--compare {args.compare}: not the JSON of an avfleet bench run ({e})") from None
     from avfleet.agent_cmd import load_policy
 
     load_policy(args.policy)  # a bad checkpoint is refused before anything runs
@@ -514,9 +568,9 @@ def run(args: argparse.Namespace) -> int:
     res["targets"] = targets(res)
     res["loadavg_end"] = os.getloadavg()
     command = " ".join(["avfleet bench", *sys.argv[2:]]) if sys.argv[1:2] == ["bench"] else "avfleet bench"
-    report_text = markdown(res, command, kept_notes(out))
-    out.write_text(report_text)
-    print(markdown(res, command))
+    compared = comparison(res, earlier, _shown(Path(args.compare))) if earlier else []
+    out.write_text(markdown(res, command, kept_notes(out), compared))
+    print(markdown(res, command, compared=compared))
     print(f"wrote {out} in {res['wall_s']:.0f} s")
     if args.json:
         report.write_json(args.json, res)

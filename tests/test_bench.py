@@ -33,6 +33,31 @@ def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
     assert text.endswith(notes) and "old figures" not in text
 
 
+def test_compare_puts_every_headline_figure_beside_the_earlier_runs(tmp_path):
+    now = {"machine": {"loadavg_start": [0.5, 0.4, 0.3]},
+           "sim": {"raw": {"steps_per_s": 2000.0}, "idm": {"steps_per_s": 1500.0}},
+           "scaling": {"merge2-x4": {"step_wall_ms": 40.0, "cpu_per_av_step_ms": 2.0, "latency_ms": {"p99": 60.0},
+                                     "real_time_factor": 25.0}}}
+    then = json.loads(json.dumps(now))
+    then["sim"]["raw"]["steps_per_s"] = 4000.0  # halved: 100% in either direction
+    then["sim"]["idm"]["steps_per_s"] = 1250.0  # 1.2x
+    del then["scaling"]                         # figures the earlier run lacks are left out
+    text = "\n".join(bench.comparison(now, then, "old.json"))
+    assert "| simulation: raw steps/s | 2000 | 4000 | 0.50 |" in text
+    assert "| simulation: idm steps/s | 1500 | 1250 | 1.20 |" in text and "merge2-x4" not in text
+    assert "Of 2 figures, half moved less than 60%, and the most 100%." in text
+    js, md = tmp_path / "earlier.json", tmp_path / "B.md"
+    js.write_text(json.dumps(then))
+    r = subprocess.run([str(AVFLEET), "bench", "--quick", "--sections", "sim", "--out", str(md), "--compare", str(js)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"## Against an earlier run ({js})" in md.read_text() and "| simulation: raw steps/s |" in r.stdout
+    (tmp_path / "bad.json").write_text('{"sim": 3}')
+    r = subprocess.run([str(AVFLEET), "bench", "--compare", str(tmp_path / "bad.json")], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "not the JSON of an avfleet bench run" in r.stderr, r.stderr
+
+
 @pytest.mark.parametrize("args, message", [
     (["--sections", "sim,warp"], "--sections: unknown warp"),
     (["--out", "/nowhere/B.md"], "--out: directory /nowhere does not exist"),

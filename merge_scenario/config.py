@@ -222,8 +222,14 @@ DENSE_SCENARIOS: dict[str, ScenarioConfig] = {
 }
 
 
+# merge2 with twice its AV share on Flow's one merge: twice its AVs on the road at once (26.9
+# against 13.4 on average under IDM, seeds 0-9, `avfleet baseline --episodes 10`; at most 33).
+SHARE_VARIANTS: dict[str, ScenarioConfig] = {
+    "merge2-share2x": SCENARIOS["merge2"].replace(name="merge2-share2x", av_share=0.667, num_rl=33),
+}
+
 # Every scenario known by name: what get_scenario and the commands' --scenario take.
-NAMED_SCENARIOS: dict[str, ScenarioConfig] = SCENARIOS | DENSE_SCENARIOS
+NAMED_SCENARIOS: dict[str, ScenarioConfig] = SCENARIOS | DENSE_SCENARIOS | SHARE_VARIANTS
 
 # The scenario every command runs unless told otherwise (the bundled default policy's).
 DEFAULT_SCENARIO = "merge2"

@@ -139,6 +139,13 @@ def test_presets_are_merge2_on_more_merges():
     assert get_scenario("merge0", ramps=5).ramps == 5  # any scenario takes ramps
 
 
+def test_the_share_variant_is_merge2_with_twice_its_av_share_and_nothing_else():
+    share = get_scenario("merge2-share2x").to_dict()
+    base = SCENARIOS["merge2"].to_dict()
+    assert {k for k in share if share[k] != base[k]} == {"name", "av_share", "num_rl"}
+    assert share["av_share"] == pytest.approx(2 * base["av_share"], abs=0.002)
+
+
 # Files the single-merge code wrote for merge2 (SUMO 1.28.0): sha256 prefixes, the net file
 # without its "generated on" line.
 MERGE2_KEY = "f66e81593fc37cc5"

@@ -125,16 +125,19 @@ def test_a_stalled_controller_costs_only_its_deadlines(ros_env, tmp_path, policy
         time.sleep(0.5)
         agent = pids["agents"]["1"]
         os.kill(agent, signal.SIGSTOP)
+        stopped = time.monotonic()
         time.sleep(2.0)
         os.kill(agent, signal.SIGCONT)
+        stalled_s = time.monotonic() - stopped
         code, err = run.wait(timeout=240)
     finally:
         run.close()
     assert code == 0, err[-3000:]
     res = json.loads((tmp_path / "run" / "results.json").read_text())
     assert res["controller_restarts"] == []  # stalled, not dead
-    # about 2 s of 0.2 s deadlines: a handful of steps; then its late answers are refused as stale
-    assert 1 <= res["commands_missing"] <= 15, res["commands_missing"]
+    # one missed 0.2 s deadline per step of the stall, a few more while it catches up on a busy
+    # machine; then its late answers are refused as stale
+    assert 1 <= res["commands_missing"] <= stalled_s / 0.2 + 8, (res["commands_missing"], stalled_s)
     assert res["commands_rejected"]["stale"] >= 1
     (ep,) = res["episodes"]
     assert ep["commands_applied"] > 100

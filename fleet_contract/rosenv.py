@@ -226,8 +226,9 @@ def prepare(
     )
 
 
-def udp_sockets(pid: int) -> list[tuple[str, int]]:
-    """(local address as /proc/net/udp writes it, port) of every UDP socket process ``pid`` holds."""
+def sockets(pid: int, tables: tuple[str, ...] = ("tcp", "tcp6", "udp", "udp6")) -> list[tuple[str, str, str, str]]:
+    """(table, local, remote, state) of every socket of ``tables`` that process ``pid`` holds,
+    addresses as /proc/net writes them."""
     inodes = set()
     for fd in os.listdir(f"/proc/{pid}/fd"):
         try:
@@ -237,13 +238,17 @@ def udp_sockets(pid: int) -> list[tuple[str, int]]:
         if target.startswith("socket:["):
             inodes.add(target[8:-1])
     found = []
-    for table in ("udp", "udp6"):
+    for table in tables:
         for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
             cols = line.split()
             if cols[9] in inodes:
-                addr, port = cols[1].split(":")
-                found.append((addr, int(port, 16)))
+                found.append((table, cols[1], cols[2], cols[3]))
     return found
+
+
+def udp_sockets(pid: int) -> list[tuple[str, int]]:
+    """(local address as /proc/net/udp writes it, port) of every UDP socket process ``pid`` holds."""
+    return [(local.split(":")[0], int(local.split(":")[1], 16)) for _, local, _, _ in sockets(pid, ("udp", "udp6"))]
 
 
 def dotted(addr_hex: str) -> str:

@@ -23,6 +23,7 @@ from conftest import session_members
 
 from avfleet import study as st
 from avfleet.commandline import CommandError
+from fleet_contract import rosenv
 from training import ppo
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -340,22 +341,8 @@ def loopback(addr_hex: str) -> bool:
 
 def sockets(pid: int) -> list[tuple[str, str, str, str]]:
     """(table, local, remote, state) of every TCP and UDP socket process ``pid`` holds."""
-    inodes = set()
     try:
-        for fd in os.listdir(f"/proc/{pid}/fd"):
-            try:
-                target = os.readlink(f"/proc/{pid}/fd/{fd}")
-            except OSError:
-                continue
-            if target.startswith("socket:["):
-                inodes.add(target[8:-1])
-        found = []
-        for table in ("tcp", "tcp6", "udp", "udp6"):
-            for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
-                cols = line.split()
-                if cols[9] in inodes:
-                    found.append((table, cols[1], cols[2], cols[3]))
-        return found
+        return rosenv.sockets(pid)
     except OSError:  # the process ended meanwhile
         return []
 

@@ -120,6 +120,20 @@ def earlier_policies(path: Path, results: dict) -> list[dict]:
     return earlier["policies"]
 
 
+def digits(k: str) -> int:
+    """Decimals a measure is shown with."""
+    return 0 if k in ("outflow_veh_per_hour", "insertion_backlog") else 1 if k == "return" else 2
+
+
+def measure_cell(k: str, mean: float, ci: float | None, idm: dict) -> str:
+    """A table cell: the mean, ± its 95% CI (None: not shown), and its ratio to ``idm`` where it has one."""
+    d = digits(k)
+    text = f"{mean:.{d}f}" + ("" if ci is None else f" ± {ci:.{d}f}")
+    if k in report.RATIO_KEYS:
+        text += f" ({mean / idm[k]:.2f}x)" if idm[k] else " (n/a)"
+    return text
+
+
 def table_lines(results: dict, groups: list[str], scenarios: list[str]) -> list[str]:
     """One row per (trained on, arch, evaluated on): mean ± 95% CI over the training seeds, and the
     ratio to IDM of every measure that has one; then the tests."""
@@ -129,11 +143,7 @@ def table_lines(results: dict, groups: list[str], scenarios: list[str]) -> list[
 
     def cell(k, rows, idm):
         mean, ci = report.mean_ci95([r[k] for r in rows])
-        digits = 0 if k in ("outflow_veh_per_hour", "insertion_backlog") else 1 if k == "return" else 2
-        text = f"{mean:.{digits}f}" + ("" if len(rows) < 2 else f" ± {ci:.{digits}f}")
-        if k in report.RATIO_KEYS:
-            text += f" ({mean / idm[k]:.2f}x)" if idm[k] else " (n/a)"
-        return text
+        return measure_cell(k, mean, ci if len(rows) >= 2 else None, idm)
 
     first, last = results["seed"], results["seed"] + results["episodes"] - 1
     lines = [f"Held-out traffic seeds {first}..{last}, deterministic policies; mean ± 95% CI over training seeds "
@@ -250,8 +260,8 @@ def default_tests(results: dict, default: str, scenarios: list[str]) -> list[str
             results["tests"].append({"scenario": scen, "measure": k, "default": default, "classical": best["label"],
                                      "default_mean": d[k], "classical_mean": best[k], "t": t, "welch_p": pw,
                                      "mann_whitney_p": float(pu), "verdict": verdict})
-            digits = 0 if k in ("outflow_veh_per_hour", "insertion_backlog") else 2
-            lines.append(f"| {scen} | {HEADERS[k]} | {best['label']} | {d[k]:.{digits}f} | {best[k]:.{digits}f} "
+            n = digits(k)
+            lines.append(f"| {scen} | {HEADERS[k]} | {best['label']} | {d[k]:.{n}f} | {best[k]:.{n}f} "
                          f"| {t:.2f} | {pw:.3g} | {pu:.3g} | {verdict} |")
     if lines:
         lines = ["", f"{default} against the best rule-based controller on each measure (Welch's t and Mann-Whitney "
@@ -263,13 +273,6 @@ def default_tests(results: dict, default: str, scenarios: list[str]) -> list[str
 
 
 def entry_table_lines(results: dict, labels: list[str], scenarios: list[str]) -> list[str]:
-    def cell(k, mean, ci, idm):
-        digits = 0 if k in ("outflow_veh_per_hour", "insertion_backlog") else 2
-        text = f"{mean:.{digits}f} ± {ci:.{digits}f}"
-        if k in report.RATIO_KEYS:
-            text += f" ({mean / idm[k]:.2f}x)" if idm[k] else " (n/a)"
-        return text
-
     first, last = results["seed"], results["seed"] + results["episodes"] - 1
     lines = [f"Traffic seeds {first}..{last}; mean ± 95% CI over the episodes, and in brackets the ratio to IDM on "
              "the same seeds. Policies are deterministic; attention policies and controllers decide per vehicle, "
@@ -279,13 +282,13 @@ def entry_table_lines(results: dict, labels: list[str], scenarios: list[str]) ->
     for scen in scenarios:
         idm = results["idm"][scen]
         lines.append(f"| IDM | {scen} | SUMO's IDM | - | "
-                     + " | ".join(cell(k, idm[k], idm["ci95"][k], idm) for k in ENTRY_MEASURES)
+                     + " | ".join(measure_cell(k, idm[k], idm["ci95"][k], idm) for k in ENTRY_MEASURES)
                      + f" | {idm['collisions']} |")
         for label in labels:
             for r in results["entries"]:
                 if r["label"] == label and r["scenario"] == scen:
                     lines.append(f"| {label} | {scen} | `{r['what']}` | {r['policy_hash']} | "
-                                 + " | ".join(cell(k, r[k], r["ci95"][k], idm) for k in ENTRY_MEASURES)
+                                 + " | ".join(measure_cell(k, r[k], r["ci95"][k], idm) for k in ENTRY_MEASURES)
                                  + f" | {r['collisions']} |")
     return lines
 

@@ -102,7 +102,8 @@ def comparison_lines(table: dict, groups: list[str], scenarios: list[str], resul
                              f"| {pv:.3f} | {pu:.3f} |")
     if lines:
         lines = ["", "Attention against the MLP trained on the same scenario (Welch's t and Mann-Whitney U over "
-                 "training seeds, uncorrected for the several tests; t > 0: attention ahead):", "",
+                 "training seeds, uncorrected for the several tests; t > 0: attention higher, which is ahead "
+                 "on every measure but the backlog, where lower is better):", "",
                  "| trained on | evaluated on | measure | seeds | t | Welch p | Mann-Whitney p |",
                  "|---|---|---|---|---|---|---|", *lines]
     return lines

@@ -8,10 +8,11 @@ The spec names groups of training runs (any `avfleet train` option, one run per 
 evaluation and the figures and tables. The command trains what is missing (a run folder with a
 trainer state resumes with ``--resume``; one that reached its budget is left alone), evaluates
 every final policy and the IDM baseline with `avfleet eval` / `avfleet baseline` on the held-out
-seeds, copies each finished run's logs (progress.csv, config.json, the final policy) and every
-evaluation's JSON into the study folder, and then regenerates every figure (learning curves,
-mean and 95% CI over seeds) and table (held-out evaluation and training, Welch's t and
-Mann-Whitney U between groups) from that folder alone. Rerunning the same command after a kill
+seeds, sweeps it over message loss with `avfleet sweep-loss` where the spec has a [sweep], copies
+each finished run's logs (progress.csv, config.json, the final policy) and every evaluation's and
+sweep's JSON into the study folder, and then regenerates every figure (learning curves, mean and
+95% CI over seeds; loss figures, avfleet/loss_figure.py) and table (held-out evaluation and
+training, Welch's t and Mann-Whitney U between groups) from that folder alone. Rerunning the same command after a kill
 continues where it stopped. The spec's format is in docs/RESULTS.md ("Studies").
 
 Each task is one `avfleet` command in its own process: locally up to ``--workers`` at once, or,
@@ -140,6 +141,41 @@ class Evaluation:
 
 
 @dataclasses.dataclass(frozen=True)
+class Sweep:
+    """The loss sweep of every finished run's final policy (the paper's figure 1c)."""
+    scenario: str
+    rates: tuple[float, ...]
+    seed: int
+    episodes: int
+    model: str
+    via: str
+    horizon: int | None
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.seed, self.seed + self.episodes))
+
+    def argv(self) -> list[str]:
+        """`avfleet sweep-loss` arguments (without the policy and the output)."""
+        return ["--scenario", self.scenario, "--rates", ",".join(repr(r) for r in self.rates), "--seed",
+                str(self.seed), "--episodes", str(self.episodes), "--model", self.model, "--via", self.via,
+                *(["--horizon", str(self.horizon)] if self.horizon is not None else [])]
+
+    def made(self, res: dict) -> bool:
+        """Whether a sweep-loss result is of these settings."""
+        return ([r.get("rate") for r in res.get("rates", [])] == list(self.rates)
+                and all(res.get(k) == getattr(self, k) for k in ("scenario", "seed", "episodes", "model", "via",
+                                                                 "horizon")))
+
+
+@dataclasses.dataclass(frozen=True)
+class LossFigure:
+    name: str
+    title: str
+    groups: tuple[str, ...]
+
+
+@dataclasses.dataclass(frozen=True)
 class Figure:
     name: str
     title: str
@@ -167,6 +203,8 @@ class Study:
     evaluation: Evaluation | None
     figures: tuple[Figure, ...]
     tables: tuple[Table, ...]
+    sweep: Sweep | None = None
+    loss_figures: tuple[LossFigure, ...] = ()
 
     def group(self, name: str) -> Group:
         return next(g for g in self.groups if g.name == name)
@@ -331,6 +369,33 @@ def _evaluation(ev) -> Evaluation | None:
     return Evaluation(tuple(scen), seed, episodes, horizon)
 
 
+def _sweep(sw) -> Sweep | None:
+    from merge_scenario import get_scenario
+    from training.config import TRAIN_SEED_BASE
+
+    if sw is None:
+        return None
+    _table("sweep", sw, ("scenario", "rates", "seed", "episodes", "model", "via", "horizon"))
+    scenario = _str("sweep.scenario", sw.get("scenario"))
+    horizon = None if sw.get("horizon") is None else _int("sweep.horizon", sw["horizon"], 1)
+    try:
+        get_scenario(scenario, **({} if horizon is None else {"horizon": horizon}))
+    except (ValueError, TypeError) as e:
+        raise SpecError("sweep.scenario", str(e)) from None
+    rates = sw.get("rates")
+    if (not isinstance(rates, list) or not rates or len(set(rates)) != len(rates)
+            or not all(isinstance(r, (int, float)) and not isinstance(r, bool) and 0 <= r <= 1 for r in rates)):
+        raise SpecError("sweep.rates", f"must be a list of distinct loss rates in [0, 1], got {rates!r}")
+    episodes = _int("sweep.episodes", sw.get("episodes", 3), 1)
+    seed = _int("sweep.seed", sw.get("seed", 100), 0, TRAIN_SEED_BASE - episodes)
+    choices = {"model": ("bernoulli", "gilbert-elliott"), "via": ("ros", "inprocess")}
+    picked = {k: sw.get(k, v[0]) for k, v in choices.items()}
+    for k, v in picked.items():
+        if v not in choices[k]:
+            raise SpecError(f"sweep.{k}", f"must be one of {', '.join(choices[k])}, got {v!r}")
+    return Sweep(scenario, tuple(float(r) for r in rates), seed, episodes, picked["model"], picked["via"], horizon)
+
+
 def load_spec(path: str, runs_dir: str | None = None) -> Study:
     """The study of a spec file, every field checked (a SpecError names the first bad one)."""
     from training.ppo import PROGRESS_FIELDS
@@ -349,7 +414,7 @@ def load_spec(path: str, runs_dir: str | None = None) -> Study:
 
 
 def _study(spec: Path, raw: dict, runs_dir: str | None, progress_fields: list[str]) -> Study:
-    _table("", raw, ("study", "train", "runs", "eval", "figure", "table"))
+    _table("", raw, ("study", "train", "runs", "eval", "sweep", "figure", "table", "loss_figure"))
     head = _table("study", raw.get("study", {}), ("title", "out", "runs_dir"))
     title = _str("study.title", head.get("title", spec.stem))
     folder = spec.parent / _str("study.out", head.get("out", spec.stem))
@@ -357,23 +422,35 @@ def _study(spec: Path, raw: dict, runs_dir: str | None, progress_fields: list[st
     groups = _groups(raw.get("train", {}), raw.get("runs"))
     names = [g.name for g in groups]
     evaluation = _evaluation(raw.get("eval"))
+    sweep = _sweep(raw.get("sweep"))
     metrics = [f for f in progress_fields if f not in ("iteration", "timesteps", "episodes", "policy_hash")]
-    figures, tables, files = [], [], set()
-    for kind, entries in (("figure", raw.get("figure", [])), ("table", raw.get("table", []))):
+    figures, tables, loss_figures, files = [], [], [], set()
+    for kind, entries in (("figure", raw.get("figure", [])), ("table", raw.get("table", [])),
+                          ("loss_figure", raw.get("loss_figure", []))):
         if not isinstance(entries, list):
             raise SpecError(kind, f"must be [[{kind}]] tables")
         for i, t in enumerate(entries):
             where = f"{kind}[{i}]"
-            keys = ("name", "title", "groups", "metrics", "idm") if kind == "figure" else \
-                ("name", "title", "groups", "scenarios", "training")
+            keys = {"figure": ("name", "title", "groups", "metrics", "idm"),
+                    "table": ("name", "title", "groups", "scenarios", "training"),
+                    "loss_figure": ("name", "title", "groups")}[kind]
             _table(where, t, keys)
             name = _str(f"{where}.name", t.get("name"), FILE_NAME)
-            if (kind, name) in files:
-                raise SpecError(f"{where}.name", f"a second {kind} named {name!r}")
-            files.add((kind, name))
+            # a loss figure writes a figure and a table of its name
+            made = {"figure": ("figure",), "table": ("table",), "loss_figure": ("figure", "table")}[kind]
+            if any((m, name) in files for m in made):
+                raise SpecError(f"{where}.name", f"a second figure or table named {name!r}")
+            files.update((m, name) for m in made)
             title_t = _str(f"{where}.title", t.get("title", name))
             in_groups = _names(f"{where}.groups", t.get("groups", names), names)
-            if kind == "figure":
+            if kind == "loss_figure":
+                if sweep is None:
+                    raise SpecError(where, "a loss figure needs the loss sweep: give [sweep]")
+                labels = [g.label for g in groups if g.name in in_groups]
+                if len(set(labels)) != len(labels):
+                    raise SpecError(f"{where}.groups", f"two of its groups have one label: {labels}")
+                loss_figures.append(LossFigure(name, title_t, in_groups))
+            elif kind == "figure":
                 ms = _names(f"{where}.metrics", t.get("metrics", list(DEFAULT_METRICS)), metrics)
                 idm = t.get("idm", True)
                 if not isinstance(idm, bool):
@@ -386,7 +463,8 @@ def _study(spec: Path, raw: dict, runs_dir: str | None, progress_fields: list[st
                               list(evaluation.scenarios))
                 training = _names(f"{where}.training", t.get("training", list(DEFAULT_METRICS)), metrics)
                 tables.append(Table(name, title_t, in_groups, scen, training))
-    return Study(spec, title, folder, runs, tuple(groups), evaluation, tuple(figures), tuple(tables))
+    return Study(spec, title, folder, runs, tuple(groups), evaluation, tuple(figures), tuple(tables), sweep,
+                 tuple(loss_figures))
 
 
 # -- the study folder: what is logged -------------------------------------------------------------
@@ -431,11 +509,25 @@ def eval_path(study: Study, scenario: str, what: str) -> Path:
     return study.folder / "evals" / scenario / f"{what}.json"
 
 
-def eval_current(study: Study, path: Path, want_hash: str | None) -> bool:
+def sweep_path(study: Study, what: str) -> Path:
+    return study.folder / "sweeps" / f"{what}.json"
+
+
+def sweep_current(study: Study, run: str) -> dict | None:
+    """A run's sweep from the study folder if it is of the spec's settings and of the run's current
+    final policy."""
+    res = read_json(sweep_path(study, run))
+    have = logged_run(study, run)["policy_hash"]
+    if res is None or have is None or res.get("policy_hash") != have or not study.sweep.made(res):
+        return None
+    return res
+
+
+def eval_current(study: Study, path: Path, want_hash: str | None, ev: Evaluation | Sweep | None = None) -> bool:
     """Whether an evaluation JSON is of these held-out seeds (and horizon) and, for a policy, of its
-    current final policy."""
+    current final policy; of the sweep's seeds for its IDM baseline (``ev``)."""
     res = read_json(path)
-    ev = study.evaluation
+    ev = ev or study.evaluation
     if res is None or [e.get("seed") for e in res.get("episodes", [])] != ev.seeds:
         return False
     if ev.horizon is not None and res.get("config", {}).get("horizon") != ev.horizon:
@@ -486,10 +578,15 @@ def train_task(study: Study, group: Group, seed: int, runs_dir: Path) -> dict:
             "cpus": max(1, group.options.get("workers", _ppo_default("workers")))}
 
 
+def _policy_inputs(study: Study, run: str) -> dict[str, bytes]:
+    """A finished run's final policy from the study folder, as a task's input files."""
+    policy = study.folder / "logs" / run / "policy"
+    return {f"policy/{p.name}": p.read_bytes() for p in sorted(policy.iterdir()) if p.is_file()}
+
+
 def eval_task(study: Study, run: str) -> list[dict]:
     """The evaluations of a finished run's final policy (taken from the study folder) on every scenario."""
-    policy = study.folder / "logs" / run / "policy"
-    inputs = {f"policy/{p.name}": p.read_bytes() for p in sorted(policy.iterdir()) if p.is_file()}
+    inputs = _policy_inputs(study, run)
     return [{"kind": "eval", "name": f"{run} on {scen}", "cpus": 1, "inputs": inputs,
              "argv": ["eval", *study.evaluation.scenario_argv(scen), "--policy", "{tmp}/policy",
                       "--json", "{tmp}/eval.json", "--no-progress"],
@@ -497,11 +594,33 @@ def eval_task(study: Study, run: str) -> list[dict]:
             for scen in study.evaluation.scenarios]
 
 
-def pending_evals(study: Study, run: str) -> list[dict]:
-    """The evaluations of a finished run that the study folder does not hold for its current policy."""
+def sweep_task(study: Study, run: str) -> dict:
+    """The loss sweep of a finished run's final policy; through ROS its fleet gets a namespace of its
+    own, so that sweeps running at once on one host and domain do not hear each other."""
+    namespace = "study_" + re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9]", "_", run)).strip("_")
+    return {"kind": "sweep", "name": f"{run} loss sweep", "cpus": 2 if study.sweep.via == "ros" else 1,
+            "inputs": _policy_inputs(study, run),
+            "argv": ["sweep-loss", *study.sweep.argv(), "--policy", "{tmp}/policy", "--out", "{tmp}/sweep",
+                     "--json", "{tmp}/sweep.json", *(["--namespace", namespace] if study.sweep.via == "ros" else [])],
+            "outputs": {str(sweep_path(study, run).relative_to(study.folder)): "{tmp}/sweep.json"}}
+
+
+def followups_per_run(study: Study) -> int:
+    """The tasks each finished training is followed by: its evaluations and its loss sweep."""
+    return (len(study.evaluation.scenarios) if study.evaluation else 0) + (1 if study.sweep else 0)
+
+
+def pending_followups(study: Study, run: str) -> list[dict]:
+    """The evaluations and the sweep of a finished run that the study folder does not hold for its
+    current policy."""
     have = logged_run(study, run)["policy_hash"]
-    return [t for t in eval_task(study, run)
-            if not eval_current(study, study.folder / next(iter(t["outputs"])), have)]
+    todo = []
+    if study.evaluation is not None:
+        todo += [t for t in eval_task(study, run)
+                 if not eval_current(study, study.folder / next(iter(t["outputs"])), have)]
+    if study.sweep is not None and sweep_current(study, run) is None:
+        todo.append(sweep_task(study, run))
+    return todo
 
 
 def idm_task(study: Study, scenario: str) -> dict:
@@ -509,6 +628,16 @@ def idm_task(study: Study, scenario: str) -> dict:
             "argv": ["baseline", *study.evaluation.scenario_argv(scenario), "--json", "{tmp}/idm.json",
                      "--no-progress"],
             "outputs": {str(eval_path(study, scenario, "idm").relative_to(study.folder)): "{tmp}/idm.json"}}
+
+
+def sweep_idm_task(study: Study) -> dict:
+    """IDM on the sweep's traffic seeds: its level in the loss figures (IDM does not communicate)."""
+    sw = study.sweep
+    return {"kind": "idm", "name": f"IDM on {sw.scenario}, the sweep's seeds", "cpus": 1, "inputs": {},
+            "argv": ["baseline", "--scenario", sw.scenario, "--seed", str(sw.seed), "--episodes", str(sw.episodes),
+                     *(["--horizon", str(sw.horizon)] if sw.horizon is not None else []),
+                     "--json", "{tmp}/idm.json", "--no-progress"],
+            "outputs": {str(sweep_path(study, "idm").relative_to(study.folder)): "{tmp}/idm.json"}}
 
 
 # Child processes of the tasks running in this process (the local path), so that an interrupt
@@ -684,21 +813,23 @@ def _result(task: dict, get) -> dict:
 def plan(study: Study, runs_dir: Path) -> tuple[list[dict], list[str], int]:
     """The tasks to start now (trainings and the evaluations that need no training), the runs whose
     evaluations follow their training, and how many tasks that makes in all."""
-    trains, later, evals = [], [], []
+    trains, later, follow = [], [], []
     for group, seed in study.runs():
         run = f"{group.name}_s{seed}"
         have = logged_run(study, run)
         if have["policy_hash"] is None or have["steps"] < group.budget:
             trains.append(train_task(study, group, seed, runs_dir))
             later.append(run)
-        elif study.evaluation is not None:
-            evals += pending_evals(study, run)
-    if study.evaluation is None:
-        return trains, [], len(trains)
-    idms = [idm_task(study, s) for s in study.evaluation.scenarios
-            if not eval_current(study, eval_path(study, s, "idm"), None)]
-    total = len(trains) + len(idms) + len(evals) + len(later) * len(study.evaluation.scenarios)
-    return idms + evals + trains, later, total
+        else:
+            follow += pending_followups(study, run)
+    idms = [] if study.evaluation is None else [idm_task(study, s) for s in study.evaluation.scenarios
+                                               if not eval_current(study, eval_path(study, s, "idm"), None)]
+    if study.sweep is not None and not eval_current(study, sweep_path(study, "idm"), None, study.sweep):
+        idms.append(sweep_idm_task(study))
+    per_run = followups_per_run(study)
+    later = later if per_run else []
+    total = len(trains) + len(idms) + len(follow) + len(later) * per_run
+    return idms + follow + trains, later, total
 
 
 def run_tasks(study: Study, executor, runs_dir: Path, progress: bool) -> list[dict]:
@@ -719,10 +850,10 @@ def run_tasks(study: Study, executor, runs_dir: Path, progress: bool) -> list[di
                 bar.update(1)
                 if res["state"] == "failed":
                     bar.write(f"FAILED: {res['name']}\n{res['tail']}")
-                if res["kind"] == "train" and res["name"] in follow and study.evaluation is not None:
-                    todo = [] if res["state"] == "failed" else pending_evals(study, res["name"])
+                if res["kind"] == "train" and res["name"] in follow:
+                    todo = [] if res["state"] == "failed" else pending_followups(study, res["name"])
                     queue[:0] = todo  # its evaluations go first, so that results arrive run by run
-                    bar.total -= len(study.evaluation.scenarios) - len(todo)
+                    bar.total -= followups_per_run(study) - len(todo)
             bar.set_postfix_str(_running_view(executor, runs_dir), refresh=True)
     except KeyboardInterrupt:
         bar.write("interrupted: stopping the running tasks (each training keeps its last finished iteration)")
@@ -944,6 +1075,34 @@ def render_table(study: Study, table: Table) -> str:
     return "\n".join(lines) + "\n"
 
 
+def render_loss_figure(study: Study, lf: LossFigure) -> tuple[bytes, str] | None:
+    """The loss figure (PNG bytes) and its table (Markdown) from the study folder's sweeps of the
+    groups' finished runs (None: no run of its groups has a current sweep yet)."""
+    from avfleet import loss_figure
+
+    lines, per_seed = {}, {}
+    for name in lf.groups:
+        g = study.group(name)
+        found = {run: res for run in g.run_names() if (res := sweep_current(study, run)) is not None}
+        if found:
+            lines[g.label], per_seed[g.label] = loss_figure.combine(found)
+    if not lines:
+        return None
+    sw = study.sweep
+    idm = read_json(sweep_path(study, "idm")) if eval_current(study, sweep_path(study, "idm"), None, sw) else None
+    found_tests = loss_figure.tests(per_seed)
+    text = [f"# {lf.title}", "",
+            f"Generated by `avfleet study {study.spec.name}` from the logs in `{study.folder.name}/logs` and the "
+            f"sweeps in `{study.folder.name}/sweeps`: each finished run's final policy swept by `avfleet "
+            f"sweep-loss {' '.join(sw.argv())}` ({sw.model} loss, via {sw.via}; traffic seeds {sw.seed}-"
+            f"{sw.seeds[-1]}, the same at every rate). Mean ± 95% CI over training seeds (each the mean of its "
+            "episodes); in brackets the ratio to IDM on the same seeds. Only finished runs count: `seeds` "
+            "says how many of each group's there are.", "",
+            *loss_figure.markdown(lines, found_tests, idm, "group")]
+    png = loss_figure.render_png(lines, idm, f"{lf.title}: mean and 95% CI over training seeds", "group")
+    return png, "\n".join(text) + "\n"
+
+
 def regenerate(study: Study) -> dict[str, list[str]]:
     """Every figure and table of the study from its folder; returns what was written, unchanged or
     left out (no finished run yet)."""
@@ -959,6 +1118,14 @@ def regenerate(study: Study) -> dict[str, list[str]]:
         path = study.folder / "tables" / f"{table.name}.md"
         changed = write_if_changed(path, render_table(study, table).encode())
         out["written" if changed else "unchanged"].append(str(path))
+    for lf in study.loss_figures:
+        paths = (study.folder / "figures" / f"{lf.name}.png", study.folder / "tables" / f"{lf.name}.md")
+        made = render_loss_figure(study, lf)
+        if made is None:
+            out["empty"] += [str(p) for p in paths]
+            continue
+        for path, data in zip(paths, (made[0], made[1].encode())):
+            out["written" if write_if_changed(path, data) else "unchanged"].append(str(path))
     return out
 
 
@@ -977,7 +1144,7 @@ def summary(study: Study, runs_dir: Path, results: list[dict], made: dict) -> di
         runs.append({"run": name, "group": group.name, "seed": seed, "budget": group.budget, "steps": steps,
                      "state": state, "policy_hash": have["policy_hash"]})
     failed = [{"task": r["name"], "output": r["tail"]} for r in results if r["state"] == "failed"]
-    evals = [r["name"] for r in results if r["kind"] in ("eval", "idm") and r["state"] == "done"]
+    evals = [r["name"] for r in results if r["kind"] in ("eval", "idm", "sweep") and r["state"] == "done"]
     return {"spec": str(study.spec), "folder": str(study.folder), "runs_dir": str(runs_dir), "runs": runs,
             "tasks_run": len(results), "evaluated": evals, "failed": failed, **made}
 

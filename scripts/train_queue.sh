@@ -16,11 +16,10 @@
 #            (STEPS default 1000000)
 #   flow     the paper's attention/MLP pairs with Flow's reward, in runs/train/ (STEPS default 300000;
 #            MERGE0_STEPS=N gives the merge0 pair a budget of its own)
-#   dropout  the paper's figure 1c: merge2, max_rel_pos 1, Flow's reward, edge dropout 0-0.8, seeds 0-2,
-#            in runs/train/ (STEPS default 300000)
+# (The paper's figure 1c, edge dropout, is a study: avfleet study studies/fig1c.toml.)
 set -u
 cd "$(dirname "$0")/.."
-SET=${1:?usage: scripts/train_queue.sh demand|finetune|mix|flow|dropout [STEPS]}
+SET=${1:?usage: scripts/train_queue.sh demand|finetune|mix|flow [STEPS]}
 AVFLEET=.venv/bin/avfleet
 # Torch threads for the policy's half of the PPO update. Its value half runs at the same time in
 # rollout worker 0, so on a 2-core machine 1 keeps both cores busy and 2 is slower (docs/training.md);
@@ -82,13 +81,6 @@ case $SET in
         done
       done
     done ;;
-  dropout)
-    for seed in $SEEDS; do
-      for p in 0 0.2 0.5 0.8; do
-        train "${2:-300000}" "runs/train/merge2_k1_drop${p}_s$seed" --scenario merge2 --arch attention --max-rel-pos 1 \
-          --edge-dropout "$p" --seed "$seed" --reward flow
-      done
-    done ;;
-  *) echo "unknown SET $SET: demand, finetune, mix, flow or dropout" >&2; exit 2 ;;
+  *) echo "unknown SET $SET: demand, finetune, mix or flow" >&2; exit 2 ;;
 esac
 echo "$(date +%T) queue finished"

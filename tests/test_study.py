@@ -275,6 +275,70 @@ def test_committed_figures_and_tables_regenerate_bit_for_bit(spec, tmp_path):
         assert a.read_bytes() == b.read_bytes(), f"{a} does not regenerate from its logs"
 
 
+# -- the loss sweep (figure 1c) ---------------------------------------------------------------------
+
+SWEEP = """
+[sweep]
+scenario = "merge0"
+rates = [0, 0.5]
+seed = 100
+episodes = 2
+horizon = 40
+via = "inprocess"
+
+[[loss_figure]]
+name = "loss"
+title = "tiny loss"
+"""
+
+
+def test_a_loss_sweep_follows_each_training_and_makes_its_figure(tmp_path):
+    spec = write_spec(tmp_path, 200, TINY + SWEEP)
+    res = subprocess.run(study_cmd(spec, "--json", str(tmp_path / "summary.json")), cwd=tmp_path,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert {"k1_s0 loss sweep", "k1_s1 loss sweep", "IDM on merge0, the sweep's seeds"} <= set(summary["evaluated"])
+    folder = tmp_path / "tiny"
+    study = st.load_spec(str(spec))
+    sweeps = {}
+    for r in summary["runs"]:
+        sweeps[r["run"]] = json.loads((folder / "sweeps" / f"{r['run']}.json").read_text())
+        assert sweeps[r["run"]]["policy_hash"] == r["policy_hash"] and study.sweep.made(sweeps[r["run"]])
+        assert [x["rate"] for x in sweeps[r["run"]]["rates"]] == [0.0, 0.5]
+    idm = json.loads((folder / "sweeps" / "idm.json").read_text())
+    assert [e["seed"] for e in idm["episodes"]] == [100, 101] and idm["config"]["horizon"] == 40
+    table = (folder / "tables" / "loss.md").read_text()
+    # the line is the two seeds' mean at each rate
+    want = (sweeps["k1_s0"]["rates"][1]["system_mean_speed"] + sweeps["k1_s1"]["rates"][1]["system_mean_speed"]) / 2
+    assert "| C = 3 | 2 | 0.5 | " in table and f" | {want:.2f} ± " in table
+    assert "| IDM | | any | " in table and "sweep-loss --scenario merge0 --rates 0.0,0.5 --seed 100" in table
+    png = (folder / "figures" / "loss.png").read_bytes()
+    assert png.startswith(b"\x89PNG")
+    assert st.plan(study, tmp_path / "runs") == ([], [], 0)  # every sweep is current: nothing to do
+    # a sweep of other settings, or of another policy, is not counted and is run again
+    other = st.load_spec(str(write_spec(tmp_path / "other", 200, TINY + SWEEP.replace("rates = [0, 0.5]",
+                                                                                    "rates = [0, 0.8]"))))
+    other = dataclasses.replace(other, folder=folder)
+    queue, _, total = st.plan(other, tmp_path / "runs")
+    assert sorted(t["name"] for t in queue) == ["k1_s0 loss sweep", "k1_s1 loss sweep"] and total == 2
+    assert st.render_loss_figure(other, other.loss_figures[0]) is None
+    (folder / "logs" / "k1_s1" / "policy" / "policy.json").write_text(json.dumps({"content_hash": "f" * 16}))
+    st.regenerate(study)
+    assert "| C = 3 | 1 | 0.5 | " in (folder / "tables" / "loss.md").read_text()
+
+
+def test_the_sweep_task_gives_each_fleet_its_own_namespace(tmp_path):
+    spec = write_spec(tmp_path, 200, TINY + SWEEP.replace('via = "inprocess"', 'via = "ros"'))
+    study = st.load_spec(str(spec))
+    (study.folder / "logs" / "k1.5_s0" / "policy").mkdir(parents=True)
+    task = st.sweep_task(study, "k1.5_s0")
+    ns = task["argv"][task["argv"].index("--namespace") + 1]
+    assert ns == "study_k1_5_s0" and task["cpus"] == 2
+    from avfleet.fleet_options import ros_namespace
+    assert ros_namespace(ns) == "/study_k1_5_s0"
+
+
 # -- bad specs --------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("edit, message", [
@@ -307,6 +371,32 @@ def test_bad_spec_names_the_field(tmp_path, edit, message):
     with pytest.raises(CommandError) as e:
         st.load_spec(str(spec))
     assert str(e.value).startswith(f"{spec}: {message}"), str(e.value)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("rates = [0, 0.5]", "rates = [0, 1.5]"), "sweep.rates: must be a list of distinct loss rates in [0, 1]"),
+    (("rates = [0, 0.5]", "rates = [0, 0]"), "sweep.rates: must be a list of distinct"),
+    (('via = "inprocess"', 'via = "carrier pigeon"'), "sweep.via: must be one of ros, inprocess"),
+    (('scenario = "merge0"\nrates', 'scenario = "merge9"\nrates'), "sweep.scenario: "),
+    (("episodes = 2\nhorizon = 40\nvia", "episodes = 0\nhorizon = 40\nvia"), "sweep.episodes: must be an integer >= 1"),
+    (('name = "loss"', 'name = "table"'), "loss_figure[0].name: a second figure or table named 'table'"),
+    (("[sweep]", "[sweeps]"), "sweeps: unknown key"),
+])
+def test_bad_sweep_spec_names_the_field(tmp_path, edit, message):
+    text = TINY.format(runs="runs", steps=600) + SWEEP
+    assert edit[0] in text
+    spec = tmp_path / "bad.toml"
+    spec.write_text(text.replace(*edit, 1))
+    with pytest.raises(CommandError) as e:
+        st.load_spec(str(spec))
+    assert str(e.value).startswith(f"{spec}: {message}"), str(e.value)
+
+
+def test_a_loss_figure_needs_the_sweep(tmp_path):
+    spec = tmp_path / "bad.toml"
+    spec.write_text(TINY.format(runs="runs", steps=600) + '\n[[loss_figure]]\nname = "loss"\n')
+    with pytest.raises(CommandError, match="loss_figure\\[0\\]: a loss figure needs the loss sweep"):
+        st.load_spec(str(spec))
 
 
 def test_bad_spec_exits_2_with_one_line(tmp_path):

@@ -112,8 +112,21 @@ def refusal(keys: auth.FleetKeys, slot: int, msg) -> str | None:
     return None
 
 
-def drop_counts(log: auth.RejectionLog) -> dict[str, int]:
-    return {f"{kind}_{reason}": n for (kind, reason), n in sorted(log.totals.items())}
+class Drops:
+    """Messages dropped as not the bridge's for their topic (or not this fleet's), counted by kind and
+    reason, each kind logged under ``who`` as often as RejectionLog allows (a flood costs a few lines)."""
+
+    def __init__(self, logger, who: str):
+        self._log = auth.RejectionLog()
+        self._logger, self._who = logger, who
+
+    def __call__(self, kind: str, reason: str) -> None:
+        line = self._log.note(kind, reason, time.monotonic())
+        if line:
+            self._logger.warning(f"{self._who}: {line}")
+
+    def counts(self) -> dict[str, int]:
+        return {f"{kind}_{reason}": n for (kind, reason), n in sorted(self._log.totals.items())}
 
 
 @dataclass
@@ -137,7 +150,7 @@ class Neighbourhood:
         self.slots = sorted(set(slots))
         self.keys = keys
         self.listen = SwitchedNode(listening_node(topics.listener(self.slots), namespace, context), executor)
-        self.rejections = auth.RejectionLog()  # forged or misslotted messages dropped, by kind
+        self._drop = Drops(self.listen.node.get_logger(), f"slots {self.slots}")
         self.heard_bridge: float | None = None  # monotonic time of the newest authentic bridge message
         self.attached: list[ControllerNode] = []  # the process's bound controllers
         self._steps: dict[tuple[int, int], _Heard] = {}
@@ -152,14 +165,9 @@ class Neighbourhood:
                 node.create_subscription(av_msgs.msg.Observation, topics.observation(s),
                                          lambda m, s=s: self._on_observation(s, m), qos)
 
-    def _drop(self, kind: str, reason: str) -> None:
-        line = self.rejections.note(kind, reason, time.monotonic())
-        if line:
-            self.listen.node.get_logger().warning(f"slots {self.slots}: {line}")
-
     def dropped(self) -> dict[str, int]:
         """Roster and neighbour messages dropped as not the bridge's, by kind and reason."""
-        return drop_counts(self.rejections)
+        return self._drop.counts()
 
     def _on_roster(self, msg) -> None:
         if not auth.verify(self.keys.bridge, auth.roster_bytes(msg), msg.mac):
@@ -269,7 +277,7 @@ class ControllerNode:
         self._cmd_key = keys.slot(slot)
         self.seq = auth.sequence_start()
         self.requests = auth.RequestGate(keys)
-        self.rejections = auth.RejectionLog()  # forged or misslotted messages dropped, by kind
+        self._drop = Drops(node.get_logger(), f"slot {slot}")
         self.heard_bridge: float | None = None  # monotonic time of the newest authentic bridge message
         # Live swaps: ``loader(path)`` validates and loads a checkpoint or a rule-based controller spec
         # (raising CheckpointError or ControllerSpecError with the reason);
@@ -343,14 +351,9 @@ class ControllerNode:
             buf = self._buffers[key] = _StepBuffer()
         return buf
 
-    def _drop(self, kind: str, reason: str) -> None:
-        line = self.rejections.note(kind, reason, time.monotonic())
-        if line:
-            self.node.get_logger().warning(f"slot {self.slot}: {line}")
-
     def dropped(self) -> dict[str, int]:
         """Messages dropped as not the bridge's (or not this fleet's), by kind and reason."""
-        return drop_counts(self.rejections)
+        return self._drop.counts()
 
     def roster(self, msg) -> None:
         """An authentic roster (from the process's ``Neighbourhood``)."""

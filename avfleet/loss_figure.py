@@ -16,7 +16,7 @@ import io
 import math
 import warnings
 
-from fleet_contract.report import COMPARED_KEYS, mean_ci95
+from fleet_contract.report import COMPARED_KEYS, RATIO_KEYS, mean_ci95
 
 NAMES = {"outflow_veh_per_hour": "outflow (veh/h)", "system_mean_speed": "system speed (m/s)",
          "insertion_backlog": "backlog (veh)", "mean_speed": "mean speed (m/s)", "return": "return"}
@@ -82,9 +82,10 @@ def tests(per_seed: dict[str, list[list[dict]]]) -> list[dict]:
 
 
 def _cell(k: str, mean: float, ci: float, idm: dict | None) -> str:
+    """mean ± CI, with the ratio to IDM for the measures a result states against it."""
     d = DIGITS.get(k, 2)
     text = f"{mean:.{d}f} ± {ci:.{d}f}"
-    if idm is not None and idm.get(k):
+    if idm is not None and k in RATIO_KEYS and idm.get(k):
         text += f" ({mean / idm[k]:.2f}x)"
     return text
 

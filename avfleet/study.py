@@ -509,15 +509,21 @@ def eval_path(study: Study, scenario: str, what: str) -> Path:
     return study.folder / "evals" / scenario / f"{what}.json"
 
 
+def finished_hash(study: Study, group: Group, run: str) -> str | None:
+    """The final policy's hash of a logged run that reached its group's budget (None: not finished,
+    e.g. logged at a budget the spec has since raised)."""
+    have = logged_run(study, run)
+    return have["policy_hash"] if have["steps"] >= group.budget else None
+
+
 def sweep_path(study: Study, what: str) -> Path:
     return study.folder / "sweeps" / f"{what}.json"
 
 
-def sweep_current(study: Study, run: str) -> dict | None:
-    """A run's sweep from the study folder if it is of the spec's settings and of the run's current
-    final policy."""
+def sweep_current(study: Study, run: str, have: str | None) -> dict | None:
+    """A run's sweep from the study folder if it is of the spec's settings and of the policy whose
+    hash is ``have``."""
     res = read_json(sweep_path(study, run))
-    have = logged_run(study, run)["policy_hash"]
     if res is None or have is None or res.get("policy_hash") != have or not study.sweep.made(res):
         return None
     return res
@@ -618,7 +624,7 @@ def pending_followups(study: Study, run: str) -> list[dict]:
     if study.evaluation is not None:
         todo += [t for t in eval_task(study, run)
                  if not eval_current(study, study.folder / next(iter(t["outputs"])), have)]
-    if study.sweep is not None and sweep_current(study, run) is None:
+    if study.sweep is not None and sweep_current(study, run, have) is None:
         todo.append(sweep_task(study, run))
     return todo
 
@@ -879,11 +885,11 @@ def _running_view(executor, runs_dir: Path) -> str:
 # -- figures and tables, from the study folder alone ----------------------------------------------
 
 def group_logs(study: Study, group: Group) -> dict[int, list[dict]]:
-    """seed -> progress rows of the group's runs that the study folder holds."""
+    """seed -> progress rows of the group's finished runs that the study folder holds."""
     out = {}
     for seed in sorted(group.seeds):
         rows = read_progress(study.folder / "logs" / f"{group.name}_s{seed}" / "progress.csv")
-        if rows:
+        if rows and finished_hash(study, group, f"{group.name}_s{seed}"):
             out[seed] = rows
     return out
 
@@ -1003,7 +1009,7 @@ def render_table(study: Study, table: Table) -> str:
         for g in groups:
             rows = []
             for name in g.run_names():
-                have = policy_hash(study.folder / "logs" / name / "policy")
+                have = finished_hash(study, g, name)
                 res = read_json(eval_path(study, scen, name))
                 if have is not None and res is not None and res.get("policy_hash") == have:
                     rows.append(res)
@@ -1029,7 +1035,6 @@ def render_table(study: Study, table: Table) -> str:
               "|---|---|---|" + "---|" * (2 * len(table.training))]
     for g in groups:
         runs = group_logs(study, g)
-        runs = {s: r for s, r in runs.items() if policy_hash(study.folder / "logs" / f"{g.name}_s{s}" / "policy")}
         if not runs:
             lines.append(f"| {g.label} | 0 | |" + " |" * (2 * len(table.training)))
             continue
@@ -1083,7 +1088,8 @@ def render_loss_figure(study: Study, lf: LossFigure) -> tuple[bytes, str] | None
     lines, per_seed = {}, {}
     for name in lf.groups:
         g = study.group(name)
-        found = {run: res for run in g.run_names() if (res := sweep_current(study, run)) is not None}
+        found = {run: res for run in g.run_names()
+                 if (res := sweep_current(study, run, finished_hash(study, g, run))) is not None}
         if found:
             lines[g.label], per_seed[g.label] = loss_figure.combine(found)
     if not lines:

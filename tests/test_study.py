@@ -254,6 +254,11 @@ def test_tables_and_figures_from_hand_written_logs(tmp_path):
     st.regenerate(study)
     table = (study.folder / "tables" / "table.md").read_text()
     assert "| C = 3 | merge0 | 2 | 1550 ± " in table and "| C = 1 | merge0 | 2 | 1250 ± " in table
+    # a larger budget: a run logged under it is not finished and counts nowhere (k1_s0 reached 1,000)
+    spec.write_text(HAND.format(runs=tmp_path / "no-runs-here").replace("timesteps = 100", "timesteps = 1001"))
+    st.regenerate(st.load_spec(str(spec)))
+    table = (study.folder / "tables" / "table.md").read_text()
+    assert "| C = 3 | merge0 | 1 | 1600 (1.00x) |" in table and "| C = 3 | 2 | 1,001-1,002 | " in table
 
 
 @pytest.mark.parametrize("spec", sorted((ROOT / "studies").glob("*.toml")), ids=lambda p: p.name)

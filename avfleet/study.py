@@ -9,8 +9,8 @@ evaluation and the figures and tables. The command trains what is missing (a run
 trainer state resumes with ``--resume``; one that reached its budget is left alone), evaluates
 every final policy and the IDM baseline with `avfleet eval` / `avfleet baseline` on the held-out
 seeds, sweeps it over message loss with `avfleet sweep-loss` where the spec has a [sweep], copies
-each finished run's logs (progress.csv, config.json, the final policy) and every evaluation's and
-sweep's JSON into the study folder, and then regenerates every figure (learning curves, mean and
+each finished run's logs (progress.csv, config.json, trainer_state.pt, the final policy) and every
+evaluation's and sweep's JSON into the study folder, and then regenerates every figure (learning curves, mean and
 95% CI over seeds; loss figures, avfleet/loss_figure.py) and table (held-out evaluation and
 training, Welch's t and Mann-Whitney U between groups) from that folder alone. Rerunning the same command after a kill
 continues where it stopped. The spec's format is in docs/RESULTS.md ("Studies").
@@ -577,11 +577,21 @@ def write_if_changed(path: Path, data: bytes) -> bool:
 
 # -- tasks ------------------------------------------------------------------------------------------
 
+# What a run folder needs to continue where a logged run stopped (`avfleet train --resume`).
+RESUME_FILES = ("progress.csv", "config.json", "trainer_state.pt")
+
+
 def train_task(study: Study, group: Group, seed: int, runs_dir: Path) -> dict:
+    """A run's training. Where its run folder has no trainer state (a fresh checkout, another node)
+    but the study folder logged one, the task carries the logged state, so that the run continues
+    from it instead of starting again."""
     name = f"{group.name}_s{seed}"
+    logged = study.folder / "logs" / name
+    resumable = not (runs_dir / name / "trainer_state.pt").exists() and (logged / "trainer_state.pt").exists()
     return {"kind": "train", "name": name, "run_dir": str(runs_dir / name), "budget": group.budget,
             "argv": group.train_argv(seed), "threads": group.options.get("threads", _ppo_default("threads")),
-            "cpus": max(1, group.options.get("workers", _ppo_default("workers")))}
+            "cpus": max(1, group.options.get("workers", _ppo_default("workers"))),
+            "inputs": {rel: (logged / rel).read_bytes() for rel in RESUME_FILES} if resumable else {}}
 
 
 def _policy_inputs(study: Study, run: str) -> dict[str, bytes]:
@@ -707,6 +717,10 @@ def execute(task: dict) -> dict:
 def _execute_train(task: dict, t0: float) -> dict:
     """Train (or resume, or leave alone) one run folder, then hand back its logs."""
     run_dir = Path(task["run_dir"])
+    if task["inputs"] and not (run_dir / "trainer_state.pt").exists():  # continue the logged run
+        run_dir.mkdir(parents=True, exist_ok=True)
+        for rel, data in task["inputs"].items():
+            (run_dir / rel).write_bytes(data)
     done = (run_dir / "policy" / "policy.json").exists() and reached(run_dir / "progress.csv") >= task["budget"]
     rc, state, tail = 0, "done", b""
     if not done:
@@ -725,7 +739,7 @@ def _execute_train(task: dict, t0: float) -> dict:
     files = {}
     if rc == 0:
         name = task["name"]
-        for rel in ("progress.csv", "config.json"):
+        for rel in RESUME_FILES:
             files[f"logs/{name}/{rel}"] = (run_dir / rel).read_bytes()
         for p in sorted((run_dir / "policy").iterdir()):
             if p.is_file():

@@ -151,6 +151,20 @@ def test_local_study_resumes_an_interrupted_run_and_evaluates(tmp_path):
     bigger = st.load_spec(str(write_spec(tmp_path / "bigger", steps + 100)))
     queue, _, total = st.plan(dataclasses.replace(bigger, folder=folder, runs_dir=runs), runs)
     assert sorted(t["name"] for t in queue if t["kind"] == "train") == ["k1_s0", "k1_s1"] and total == 4
+    assert not any(t["inputs"] for t in queue if t["kind"] == "train")  # the run folders hold their state
+    # ... and continues them from the study folder's logs where the run folders are gone (a fresh checkout)
+    assert (folder / "logs" / "k1_s0" / "trainer_state.pt").read_bytes() == (runs / "k1_s0" / "trainer_state.pt").read_bytes()
+    fresh = tmp_path / "fresh-runs"
+    queue, _, _ = st.plan(dataclasses.replace(bigger, folder=folder, runs_dir=fresh), fresh)
+    task = next(t for t in queue if t["name"] == "k1_s0")
+    assert sorted(task["inputs"]) == ["config.json", "progress.csv", "trainer_state.pt"]
+    res = st.execute(task)
+    assert res["state"] == "resumed", res["tail"]
+    assert [int(r["iteration"]) for r in rows(fresh / "k1_s0" / "progress.csv")] == list(range(1, 8))
+    assert st.reached(fresh / "k1_s0" / "progress.csv") == steps + 100
+    # the same policy as one run of the larger budget, never stopped
+    assert st.policy_hash(fresh / "k1_s0" / "policy") == ppo.train(tiny_cfg(tmp_path / "ref7", 0, steps + 100))[
+        "policy_hash"]
 
 
 # -- figures and tables from the logs alone -------------------------------------------------------

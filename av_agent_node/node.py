@@ -268,6 +268,7 @@ class ControllerNode:
         self._policy_hash = policy.policy_hash  # stamped on every command; computing it is not free
         self.comm = comm
         self.gather_timeout_s = gather_timeout_s
+        self.gather_timeouts = 0  # steps decided after the timeout without every listed neighbour
         self._cmd_type = av_msgs.msg.AccelCmd
         self._vehicle: VehicleController | None = None
         self._binding: tuple[int, str] | None = None  # (episode, vehicle id)
@@ -422,6 +423,7 @@ class ControllerNode:
         if not (complete or timed_out):
             return
         if not complete:
+            self.gather_timeouts += 1
             missing = "the roster" if buf.expected is None else f"slots {sorted(buf.expected - buf.others.keys())}"
             self.node.get_logger().warning(
                 f"episode {key[0]} step {key[1]}: acting after the {self.gather_timeout_s:g} s gather timeout "

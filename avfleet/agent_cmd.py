@@ -204,6 +204,7 @@ def run(args: argparse.Namespace) -> int:
             first = hub.dropped()
             write_json(args.stats, {str(c.slot): {"offered": c.link_totals.offered,
                                                       "delivered": c.link_totals.delivered,
+                                                      "gather_timeouts": c.gather_timeouts,
                                                       "dropped": _merged(c.dropped(), first if i == 0 else {})}
                                     for i, c in enumerate(controllers)})
         executor.shutdown()

@@ -70,20 +70,22 @@ def _summary(args, cfg, policy_hash: str, bridge: dict) -> dict:
     )
 
 
-def _controller_stats(out: Path) -> tuple[float | None, dict[str, int]]:
+def _controller_stats(out: Path) -> tuple[float | None, dict[str, int], int]:
     """What the controllers wrote on exit: the fraction of neighbour messages their communication
-    models let through, and the messages they dropped as not the bridge's, by kind and reason."""
+    models let through, the messages they dropped as not the bridge's, by kind and reason, and the
+    steps they decided after the gather timeout without every neighbour the roster listed."""
     import json
 
-    offered = delivered = 0
+    offered = delivered = timeouts = 0
     dropped: dict[str, int] = {}
     for f in out.glob("agent_*_links.json"):
         for slot in json.loads(f.read_text()).values():
             offered += slot["offered"]
             delivered += slot["delivered"]
+            timeouts += slot["gather_timeouts"]
             for k, n in slot.get("dropped", {}).items():
                 dropped[k] = dropped.get(k, 0) + n
-    return (delivered / offered if offered else None), {"total": sum(dropped.values()), **dropped}
+    return (delivered / offered if offered else None), {"total": sum(dropped.values()), **dropped}, timeouts
 
 
 def _print_summary(res: dict, out: Path) -> None:
@@ -109,6 +111,9 @@ def _print_summary(res: dict, out: Path) -> None:
         print("refused: " + ", ".join(f"{what} {k} {n}" for what in ("commands_rejected", "messages_dropped",
                                                                           "load_policy_refused")
                                        for k, n in res[what].items() if k != "total" and n))
+    if res["gather_timeouts"]:
+        print(f"{res['gather_timeouts']} AV-steps were decided after the gather timeout without every neighbour "
+              "the roster listed (a loaded machine): the same seeds may give other figures; see the agent logs")
     if "x_idm" in res:
         print(report.ratio_line(res, res["idm"]))
     print(f"results and logs in {out}")
@@ -423,7 +428,7 @@ class Fleet:
         res["controller_restarts"] = self.children.restarts
         res["controllers_failed"] = sorted({r["slots"] for r in self.children.restarts})
         res["comm"] = self.comm.describe()
-        res["delivered_ratio"], res["messages_dropped"] = _controller_stats(out)
+        res["delivered_ratio"], res["messages_dropped"], res["gather_timeouts"] = _controller_stats(out)
         res["namespace"] = args.namespace
         res["fleet_ready_s"] = self.first_step_s  # from launch to the first step, as a user waits
         if args.vs_idm:

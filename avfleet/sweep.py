@@ -86,7 +86,8 @@ def _run_rate_ros(args, rate: float, spec: str, out: Path) -> dict:
         log = out.parent / (out.name + ".log")
         raise CommandError(f"the fleet run for loss {rate} failed (exit {code}); see {log}")
     res = json.loads((out / "results.json").read_text())
-    return {"episodes": res["episodes"], "delivered_ratio": res["delivered_ratio"], "comm": res["comm"]}
+    return {"episodes": res["episodes"], "delivered_ratio": res["delivered_ratio"], "comm": res["comm"],
+            "gather_timeouts": res["gather_timeouts"]}
 
 
 class _InProcess:
@@ -126,6 +127,9 @@ def summarise(rate: float, raw: dict) -> dict:
         row[k] = mean
         row[f"{k}_ci95"] = ci
     row["collisions"] = sum(e["collisions"] for e in raw["episodes"])
+    # through ROS, the AV-steps decided without every neighbour the roster listed (a loaded machine
+    # makes them; in-process there are none to count)
+    row["gather_timeouts"] = raw.get("gather_timeouts")
     return row
 
 

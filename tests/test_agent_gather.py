@@ -71,8 +71,9 @@ def hand_bridge(fleet_key, pool: int, agent_slots: range):
 
 def test_agent_acts_after_the_gather_timeout_without_a_lost_neighbour(spawn, tmp_path, fleet_key):
     policy = make_policy(tmp_path / "policy")
+    stats = tmp_path / "stats.json"
     agent = spawn("avfleet.cli", "agent", "--slot", "0", "--pool", "2", "--policy", str(policy),
-                  "--gather-timeout", str(GATHER_S), "--key-file", fleet_key.path, name="agent")
+                  "--gather-timeout", str(GATHER_S), "--key-file", fleet_key.path, "--stats", str(stats), name="agent")
     with hand_bridge(fleet_key, 2, range(1)) as bridge:
         bridge.wait_for(agent, observed=range(2))
 
@@ -96,6 +97,9 @@ def test_agent_acts_after_the_gather_timeout_without_a_lost_neighbour(spawn, tmp
     log = agent.log_path.read_text()
     assert "episode 0 step 0: acting after the 0.4 s gather timeout without slots [1]" in log
     assert "step 1: acting after" not in log
+    agent.send_signal(signal.SIGINT)
+    assert agent.wait(timeout=30) == 0
+    assert json.loads(stats.read_text())["0"]["gather_timeouts"] == 1  # counted, for `avfleet run`'s result
 
 
 def test_agent_skips_and_counts_malformed_observations_and_unknown_slots(spawn, tmp_path, fleet_key):

@@ -44,6 +44,7 @@ def test_inprocess_sweep_writes_csv_json_plot_and_resumes(tmp_path, policy_dir):
     assert [row["rate"] for row in res["rates"]] == [0.0, 1.0]
     zero, one = res["rates"]
     assert zero["delivered_ratio"] == 1.0 and one["delivered_ratio"] == 0.0
+    assert zero["gather_timeouts"] is None  # in-process nobody waits for a message
     assert {"mean_speed", "mean_speed_ci95", "return_ci95", "outflow_veh_per_hour_ci95", "system_mean_speed_ci95",
             "insertion_backlog_ci95"} <= zero.keys()
     assert {(t["rate_a"], t["rate_b"], t["metric"]) for t in res["welch"]} == {
@@ -78,4 +79,6 @@ def test_sweep_through_the_ros_fleet(ros_env, tmp_path, policy_dir):
     res = json.loads((out / "results.json").read_text())
     assert res["via"] == "ros"
     assert [row["delivered_ratio"] for row in res["rates"]] == [1.0, 0.0]
+    # counted per rate (test_agent_gather checks the count itself); how many depends on the load
+    assert all(isinstance(row["gather_timeouts"], int) and row["gather_timeouts"] >= 0 for row in res["rates"])
     assert (out / "rates" / "0.0" / "results.json").exists()

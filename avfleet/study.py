@@ -124,9 +124,9 @@ class Group:
         return argv + ["--seed", str(seed)]
 
 
-@dataclasses.dataclass(frozen=True)
-class Evaluation:
-    scenarios: tuple[str, ...]
+class HeldOutTraffic:
+    """Traffic seeds ``seed`` .. ``seed + episodes - 1`` (and a horizon) that no training episode
+    uses: what the held-out evaluation and the loss sweep run on, and their IDM baselines."""
     seed: int
     episodes: int
     horizon: int | None
@@ -141,7 +141,15 @@ class Evaluation:
 
 
 @dataclasses.dataclass(frozen=True)
-class Sweep:
+class Evaluation(HeldOutTraffic):
+    scenarios: tuple[str, ...]
+    seed: int
+    episodes: int
+    horizon: int | None
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep(HeldOutTraffic):
     """The loss sweep of every finished run's final policy (the paper's figure 1c)."""
     scenario: str
     rates: tuple[float, ...]
@@ -150,10 +158,6 @@ class Sweep:
     model: str
     via: str
     horizon: int | None
-
-    @property
-    def seeds(self) -> list[int]:
-        return list(range(self.seed, self.seed + self.episodes))
 
     def argv(self) -> list[str]:
         """`avfleet sweep-loss` arguments (without the policy and the output)."""
@@ -347,10 +351,25 @@ def _groups(train: dict, runs: list) -> list[Group]:
     return groups
 
 
-def _evaluation(ev) -> Evaluation | None:
+def _held_out(where: str, t: dict, key: str, scenarios: list[str], seed: int,
+              episodes: int) -> tuple[int, int, int | None]:
+    """The ``[where]`` table's seed, episodes and horizon (``seed`` and ``episodes`` the defaults),
+    each of ``scenarios`` (its ``key``) built with that horizon."""
     from merge_scenario import get_scenario
     from training.config import TRAIN_SEED_BASE
 
+    horizon = None if t.get("horizon") is None else _int(f"{where}.horizon", t["horizon"], 1)
+    for s in scenarios:
+        try:
+            get_scenario(s, **({} if horizon is None else {"horizon": horizon}))
+        except (ValueError, TypeError) as e:
+            raise SpecError(f"{where}.{key}", str(e)) from None
+    episodes = _int(f"{where}.episodes", t.get("episodes", episodes), 1)
+    seed = _int(f"{where}.seed", t.get("seed", seed), 0, TRAIN_SEED_BASE - episodes)  # below every training seed
+    return seed, episodes, horizon
+
+
+def _evaluation(ev) -> Evaluation | None:
     if ev is None:
         return None
     _table("eval", ev, ("scenarios", "seed", "episodes", "horizon"))
@@ -358,42 +377,27 @@ def _evaluation(ev) -> Evaluation | None:
     if (not isinstance(scen, list) or not scen or not all(isinstance(s, str) for s in scen)
             or len(set(scen)) != len(scen)):
         raise SpecError("eval.scenarios", f"must be a non-empty list of distinct scenario names, got {scen!r}")
-    horizon = None if ev.get("horizon") is None else _int("eval.horizon", ev["horizon"], 1)
-    for s in scen:
-        try:
-            get_scenario(s, **({} if horizon is None else {"horizon": horizon}))
-        except (ValueError, TypeError) as e:
-            raise SpecError("eval.scenarios", str(e)) from None
-    episodes = _int("eval.episodes", ev.get("episodes", 5), 1)
-    seed = _int("eval.seed", ev.get("seed", 1000), 0, TRAIN_SEED_BASE - episodes)  # below every training seed
-    return Evaluation(tuple(scen), seed, episodes, horizon)
+    seed, episodes, horizon = _held_out("eval", ev, "scenarios", scen, 1000, 5)
+    return Evaluation(scenarios=tuple(scen), seed=seed, episodes=episodes, horizon=horizon)
 
 
 def _sweep(sw) -> Sweep | None:
-    from merge_scenario import get_scenario
-    from training.config import TRAIN_SEED_BASE
-
     if sw is None:
         return None
     _table("sweep", sw, ("scenario", "rates", "seed", "episodes", "model", "via", "horizon"))
     scenario = _str("sweep.scenario", sw.get("scenario"))
-    horizon = None if sw.get("horizon") is None else _int("sweep.horizon", sw["horizon"], 1)
-    try:
-        get_scenario(scenario, **({} if horizon is None else {"horizon": horizon}))
-    except (ValueError, TypeError) as e:
-        raise SpecError("sweep.scenario", str(e)) from None
+    seed, episodes, horizon = _held_out("sweep", sw, "scenario", [scenario], 100, 3)
     rates = sw.get("rates")
     if (not isinstance(rates, list) or not rates or len(set(rates)) != len(rates)
             or not all(isinstance(r, (int, float)) and not isinstance(r, bool) and 0 <= r <= 1 for r in rates)):
         raise SpecError("sweep.rates", f"must be a list of distinct loss rates in [0, 1], got {rates!r}")
-    episodes = _int("sweep.episodes", sw.get("episodes", 3), 1)
-    seed = _int("sweep.seed", sw.get("seed", 100), 0, TRAIN_SEED_BASE - episodes)
     choices = {"model": ("bernoulli", "gilbert-elliott"), "via": ("ros", "inprocess")}
     picked = {k: sw.get(k, v[0]) for k, v in choices.items()}
     for k, v in picked.items():
         if v not in choices[k]:
             raise SpecError(f"sweep.{k}", f"must be one of {', '.join(choices[k])}, got {v!r}")
-    return Sweep(scenario, tuple(float(r) for r in rates), seed, episodes, picked["model"], picked["via"], horizon)
+    return Sweep(scenario=scenario, rates=tuple(float(r) for r in rates), seed=seed, episodes=episodes,
+                 model=picked["model"], via=picked["via"], horizon=horizon)
 
 
 def load_spec(path: str, runs_dir: str | None = None) -> Study:
@@ -529,7 +533,7 @@ def sweep_current(study: Study, run: str, have: str | None) -> dict | None:
     return res
 
 
-def eval_current(study: Study, path: Path, want_hash: str | None, ev: Evaluation | Sweep | None = None) -> bool:
+def eval_current(study: Study, path: Path, want_hash: str | None, ev: HeldOutTraffic | None = None) -> bool:
     """Whether an evaluation JSON is of these held-out seeds (and horizon) and, for a policy, of its
     current final policy; of the sweep's seeds for its IDM baseline (``ev``)."""
     res = read_json(path)
@@ -639,21 +643,12 @@ def pending_followups(study: Study, run: str) -> list[dict]:
     return todo
 
 
-def idm_task(study: Study, scenario: str) -> dict:
-    return {"kind": "idm", "name": f"IDM on {scenario}", "cpus": 1, "inputs": {},
-            "argv": ["baseline", *study.evaluation.scenario_argv(scenario), "--json", "{tmp}/idm.json",
-                     "--no-progress"],
-            "outputs": {str(eval_path(study, scenario, "idm").relative_to(study.folder)): "{tmp}/idm.json"}}
-
-
-def sweep_idm_task(study: Study) -> dict:
-    """IDM on the sweep's traffic seeds: its level in the loss figures (IDM does not communicate)."""
-    sw = study.sweep
-    return {"kind": "idm", "name": f"IDM on {sw.scenario}, the sweep's seeds", "cpus": 1, "inputs": {},
-            "argv": ["baseline", "--scenario", sw.scenario, "--seed", str(sw.seed), "--episodes", str(sw.episodes),
-                     *(["--horizon", str(sw.horizon)] if sw.horizon is not None else []),
-                     "--json", "{tmp}/idm.json", "--no-progress"],
-            "outputs": {str(sweep_path(study, "idm").relative_to(study.folder)): "{tmp}/idm.json"}}
+def idm_task(study: Study, traffic: HeldOutTraffic, scenario: str, path: Path, name: str) -> dict:
+    """IDM's baseline on ``traffic``'s seeds, written to ``path`` in the study folder: the held-out
+    evaluation's, or the sweep's (its level in the loss figures: IDM does not communicate)."""
+    return {"kind": "idm", "name": name, "cpus": 1, "inputs": {},
+            "argv": ["baseline", *traffic.scenario_argv(scenario), "--json", "{tmp}/idm.json", "--no-progress"],
+            "outputs": {str(path.relative_to(study.folder)): "{tmp}/idm.json"}}
 
 
 # Child processes of the tasks running in this process (the local path), so that an interrupt
@@ -836,16 +831,17 @@ def plan(study: Study, runs_dir: Path) -> tuple[list[dict], list[str], int]:
     trains, later, follow = [], [], []
     for group, seed in study.runs():
         run = f"{group.name}_s{seed}"
-        have = logged_run(study, run)
-        if have["policy_hash"] is None or have["steps"] < group.budget:
+        if finished_hash(study, group, run) is None:
             trains.append(train_task(study, group, seed, runs_dir))
             later.append(run)
         else:
             follow += pending_followups(study, run)
-    idms = [] if study.evaluation is None else [idm_task(study, s) for s in study.evaluation.scenarios
-                                               if not eval_current(study, eval_path(study, s, "idm"), None)]
-    if study.sweep is not None and not eval_current(study, sweep_path(study, "idm"), None, study.sweep):
-        idms.append(sweep_idm_task(study))
+    ev, sw = study.evaluation, study.sweep
+    idms = [] if ev is None else [idm_task(study, ev, s, eval_path(study, s, "idm"), f"IDM on {s}")
+                                  for s in ev.scenarios if not eval_current(study, eval_path(study, s, "idm"), None)]
+    if sw is not None and not eval_current(study, sweep_path(study, "idm"), None, sw):
+        idms.append(idm_task(study, sw, sw.scenario, sweep_path(study, "idm"),
+                             f"IDM on {sw.scenario}, the sweep's seeds"))
     per_run = followups_per_run(study)
     later = later if per_run else []
     total = len(trains) + len(idms) + len(follow) + len(later) * per_run

@@ -360,6 +360,16 @@ def test_the_sweep_task_gives_each_fleet_its_own_namespace(tmp_path):
 
 # -- bad specs --------------------------------------------------------------------------------------
 
+def assert_refused(tmp_path: Path, text: str, edit: tuple[str, str], message: str) -> None:
+    """The spec ``text`` with ``edit`` made is refused, the error starting with ``message``."""
+    assert edit[0] in text
+    spec = tmp_path / "bad.toml"
+    spec.write_text(text.replace(*edit, 1))
+    with pytest.raises(CommandError) as e:
+        st.load_spec(str(spec))
+    assert str(e.value).startswith(f"{spec}: {message}"), str(e.value)
+
+
 @pytest.mark.parametrize("edit, message", [
     (("max_rel_pos = 1", "max_rel_pos = -1"), "runs[0].max_rel_pos: must be >= 0, got -1"),
     (("max_rel_pos = 1", "max_rel_pos = 1\nlr = 'fast'"), "runs[0].lr: must be a number, got 'fast'"),
@@ -382,14 +392,9 @@ def test_the_sweep_task_gives_each_fleet_its_own_namespace(tmp_path):
 ])
 def test_bad_spec_names_the_field(tmp_path, edit, message):
     text = TINY.format(runs="runs", steps=600)
-    assert edit[0] in text
     if "names two groups" in message:
         text = text.replace("max_rel_pos = 1", "max_rel_pos = [1, 0]")
-    spec = tmp_path / "bad.toml"
-    spec.write_text(text.replace(*edit, 1))
-    with pytest.raises(CommandError) as e:
-        st.load_spec(str(spec))
-    assert str(e.value).startswith(f"{spec}: {message}"), str(e.value)
+    assert_refused(tmp_path, text, edit, message)
 
 
 @pytest.mark.parametrize("edit, message", [
@@ -402,13 +407,7 @@ def test_bad_spec_names_the_field(tmp_path, edit, message):
     (("[sweep]", "[sweeps]"), "sweeps: unknown key"),
 ])
 def test_bad_sweep_spec_names_the_field(tmp_path, edit, message):
-    text = TINY.format(runs="runs", steps=600) + SWEEP
-    assert edit[0] in text
-    spec = tmp_path / "bad.toml"
-    spec.write_text(text.replace(*edit, 1))
-    with pytest.raises(CommandError) as e:
-        st.load_spec(str(spec))
-    assert str(e.value).startswith(f"{spec}: {message}"), str(e.value)
+    assert_refused(tmp_path, TINY.format(runs="runs", steps=600) + SWEEP, edit, message)
 
 
 def test_a_loss_figure_needs_the_sweep(tmp_path):

@@ -35,9 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import re
-import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -80,8 +78,6 @@ def comparison_lines(table: dict, groups: list[str], scenarios: list[str], resul
     """Attention against the MLP trained on the same scenario: Welch's t and Mann-Whitney U over
     the training seeds, per evaluated scenario and measure (uncorrected for the several tests);
     also into ``results["comparisons"]``."""
-    from scipy import stats
-
     lines, results["comparisons"] = [], []
     for g in groups:
         if not g.endswith("_attention") or g.replace("_attention", "_mlp") not in groups:
@@ -93,11 +89,10 @@ def comparison_lines(table: dict, groups: list[str], scenarios: list[str], resul
                 continue
             for k in MEASURES:
                 xa, xb = [r[k] for r in a], [r[k] for r in b]
-                t, pv = stats.ttest_ind(xa, xb, equal_var=False)
-                pu = stats.mannwhitneyu(xa, xb, alternative="two-sided").pvalue
+                t, pv, pu = report.two_sample_tests(xa, xb)
                 results["comparisons"].append({"attention": g, "mlp": mlp, "scenario": scen, "measure": k,
-                                               "seeds": [len(a), len(b)], "t": float(t), "welch_p": float(pv),
-                                               "mann_whitney_p": float(pu)})
+                                               "seeds": [len(a), len(b)], "t": t, "welch_p": pv,
+                                               "mann_whitney_p": pu})
                 lines.append(f"| {g.split('_')[0]} | {scen} | {HEADERS[k]} | {len(a)} vs {len(b)} | {t:.2f} "
                              f"| {pv:.3f} | {pu:.3f} |")
     if lines:
@@ -235,8 +230,6 @@ def best_rows(rows: list[dict], measure: str) -> dict:
 def default_tests(results: dict, default: str, scenarios: list[str]) -> list[str]:
     """``default`` against the best rule-based controller on each measure, per scenario: Welch's t
     and Mann-Whitney U (two-sided) over the episodes; also into ``results["tests"]``."""
-    from scipy import stats
-
     lines, results["tests"] = [], []
     for scen in scenarios:
         rows = [r for r in results["entries"] if r["scenario"] == scen]
@@ -250,17 +243,13 @@ def default_tests(results: dict, default: str, scenarios: list[str]) -> list[str
             xa, xb = d["values"][k], best["values"][k]
             if len(xa) < 2 or len(xb) < 2:
                 continue
-            with warnings.catch_warnings():  # nearly constant samples (a backlog of 0): scipy says so, t is fine
-                warnings.simplefilter("ignore", RuntimeWarning)
-                t, pw = stats.ttest_ind(xa, xb, equal_var=False)
-            pu = stats.mannwhitneyu(xa, xb, alternative="two-sided").pvalue
-            t, pw = (0.0, 1.0) if math.isnan(t) else (float(t), float(pw))  # equal, constant samples
+            t, pw, pu = report.two_sample_tests(xa, xb)
             ahead = (d[k] < best[k]) if k in LOWER_IS_BETTER else (d[k] > best[k])
             verdict = ("no significant difference" if pw >= 0.05
                        else f"{default} {'better' if ahead else 'worse'} (Welch p < 0.05)")
             results["tests"].append({"scenario": scen, "measure": k, "default": default, "classical": best["label"],
                                      "default_mean": d[k], "classical_mean": best[k], "t": t, "welch_p": pw,
-                                     "mann_whitney_p": float(pu), "verdict": verdict})
+                                     "mann_whitney_p": pu, "verdict": verdict})
             n = digits(k)
             lines.append(f"| {scen} | {HEADERS[k]} | {best['label']} | {d[k]:.{n}f} | {best[k]:.{n}f} "
                          f"| {t:.2f} | {pw:.3g} | {pu:.3g} | {verdict} |")

@@ -14,9 +14,8 @@ from __future__ import annotations
 
 import io
 import math
-import warnings
 
-from fleet_contract.report import COMPARED_KEYS, RATIO_KEYS, mean_ci95
+from fleet_contract.report import COMPARED_KEYS, RATIO_KEYS, mean_ci95, two_sample_tests
 
 NAMES = {"outflow_veh_per_hour": "outflow (veh/h)", "system_mean_speed": "system speed (m/s)",
          "insertion_backlog": "backlog (veh)", "mean_speed": "mean speed (m/s)", "return": "return"}
@@ -61,8 +60,6 @@ def combine(sweeps: dict[str, dict]) -> tuple[list[dict], list[list[dict]]]:
 
 def tests(per_seed: dict[str, list[list[dict]]]) -> list[dict]:
     """Every line against the first, at each rate, on each measure, over the seeds' means."""
-    from scipy import stats
-
     out = []
     reference, base = next(iter(per_seed.items()))
     for label, sweeps in per_seed.items():
@@ -72,12 +69,9 @@ def tests(per_seed: dict[str, list[list[dict]]]) -> list[dict]:
             for m in COMPARED_KEYS:
                 xa = [rows[i][m] for rows in base]
                 xb = [rows[i][m] for rows in sweeps]
-                with warnings.catch_warnings():  # identical samples: scipy warns and gives nan
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    t, pw = stats.ttest_ind(xb, xa, equal_var=False)
-                pu = stats.mannwhitneyu(xb, xa, alternative="two-sided").pvalue
+                t, pw, pu = two_sample_tests(xb, xa)
                 out.append({"line": label, "against": reference, "rate": rate, "metric": m,
-                            "t": float(t), "welch_p": float(pw), "mannwhitney_p": float(pu)})
+                            "t": t, "welch_p": pw, "mannwhitney_p": pu})
     return out
 
 

@@ -962,19 +962,6 @@ def render_figure(study: Study, fig: Figure) -> bytes | None:
     return buf.getvalue()
 
 
-def _tests(xa: list[float], xb: list[float]) -> tuple[float, float, float]:
-    """Welch's t, its p and the Mann-Whitney U test's p (two-sided); t = 0, p = 1 for equal constants."""
-    import warnings
-
-    from scipy import stats
-
-    with warnings.catch_warnings():  # constant samples: scipy warns, the answer below is right
-        warnings.simplefilter("ignore", RuntimeWarning)
-        t, pw = stats.ttest_ind(xa, xb, equal_var=False)
-    pu = stats.mannwhitneyu(xa, xb, alternative="two-sided").pvalue
-    return (0.0, 1.0, float(pu)) if math.isnan(t) else (float(t), float(pw), float(pu))
-
-
 def _fmt(v: float, digits: int) -> str:
     return "n/a" if v is None or math.isnan(v) else f"{v:.{digits}f}"
 
@@ -995,7 +982,7 @@ def render_table(study: Study, table: Table) -> str:
     """The markdown table: the held-out evaluation of every group against IDM, the training
     measures, and every pair of groups by Welch's t and Mann-Whitney U over the training seeds."""
     from avfleet.compare import HEADERS, MEASURES
-    from fleet_contract.report import RATIO_KEYS, mean_ci95
+    from fleet_contract.report import RATIO_KEYS, mean_ci95, two_sample_tests
 
     ev = study.evaluation
     groups = [study.group(g) for g in table.groups]
@@ -1069,14 +1056,14 @@ def render_table(study: Study, table: Table) -> str:
             va, vb = values.get((a.name, scen)), values.get((b.name, scen))
             for k in MEASURES:
                 if va and vb and len(va[k]) > 1 and len(vb[k]) > 1:
-                    t, pw, pu = _tests(va[k], vb[k])
+                    t, pw, pu = two_sample_tests(va[k], vb[k])
                     tests.append(f"| {a.label} | {b.label} | held out on {scen} | {HEADERS[k]} | {len(va[k])} vs "
                                  f"{len(vb[k])} | {t:.2f} | {pw:.3f} | {pu:.3f} |")
         ta, tb = training.get(a.name), training.get(b.name)
         for key in (ta or {}):
             if tb and len(ta[key]) > 1 and len(tb[key]) > 1:
                 k, stat = key.split(":")
-                t, pw, pu = _tests(ta[key], tb[key])
+                t, pw, pu = two_sample_tests(ta[key], tb[key])
                 tests.append(f"| {a.label} | {b.label} | training, {stat} | {METRIC_LABELS.get(k, k)} | "
                              f"{len(ta[key])} vs {len(tb[key])} | {t:.2f} | {pw:.3f} | {pu:.3f} |")
     lines += ["", "Every pair of groups, over their training seeds (Welch's t and the Mann-Whitney U test, "

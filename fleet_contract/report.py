@@ -24,6 +24,20 @@ def mean_ci95(values: Sequence[float]) -> tuple[float, float]:
     return mean, float(stats.t.ppf(0.975, n - 1) * math.sqrt(var / n))
 
 
+def two_sample_tests(xa: Sequence[float], xb: Sequence[float]) -> tuple[float, float, float]:
+    """Welch's t of ``xa`` against ``xb``, its p and the Mann-Whitney U test's p, both two-sided.
+    Equal constant samples give t = 0 and p = 1 (scipy gives nan: no difference to test)."""
+    import warnings
+
+    from scipy import stats
+
+    with warnings.catch_warnings():  # constant samples: scipy warns; the answer below is the right one
+        warnings.simplefilter("ignore", RuntimeWarning)
+        t, pw = stats.ttest_ind(xa, xb, equal_var=False)
+    pu = float(stats.mannwhitneyu(xa, xb, alternative="two-sided").pvalue)
+    return (0.0, 1.0, pu) if math.isnan(t) else (float(t), float(pw), pu)
+
+
 def format_table(headers: Sequence[str], rows: Iterable[Sequence[object]]) -> str:
     """A plain aligned text table; floats get 3 significant decimals."""
 

@@ -14,6 +14,10 @@
 #   mix      cross-context: the merge2 default (checkpoints/merge2_attention) fine-tuned with reward `demand`
 #            on merge0+merge1+merge2 (each episode one of them), seeds 0-2, in runs/train_finetune/mix_attention_s<seed>
 #            (STEPS default 1000000)
+#   merge0best  merge0's default by a longer warm start, reward `demand`: the flow-reward merge0 attention runs
+#            that already serve merge0's demand best (checkpoints/flow/merge0_3600k/merge0_attention_s<seed>;
+#            s2 and s5: 1.04-1.05x IDM's outflow, 1.17-1.18x its system speed on seeds 1000-1004) fine-tuned on
+#            merge0, in runs/train_finetune/merge0best_attention_s<seed> (SEEDS default "2 5", STEPS default 1000000)
 #   flow     the paper's attention/MLP pairs with Flow's reward, in runs/train/ (STEPS default 300000;
 #            MERGE0_STEPS=N gives the merge0 pair a budget of its own)
 # (The paper's figure 1c, edge dropout, is a study: avfleet study studies/fig1c.toml.)
@@ -25,6 +29,7 @@ AVFLEET=.venv/bin/avfleet
 # rollout worker 0, so on a 2-core machine 1 keeps both cores busy and 2 is slower (docs/training.md);
 # more only on a machine with more cores.
 THREADS=${THREADS:-1}
+SEEDS_GIVEN=${SEEDS:-}
 SEEDS=${SEEDS:-0 1 2}
 export OMP_NUM_THREADS=$THREADS
 
@@ -70,6 +75,11 @@ case $SET in
     for seed in $SEEDS; do
       train "${2:-1000000}" "runs/train_finetune/mix_attention_s$seed" --scenario merge0+merge1+merge2 --arch attention \
         --seed "$seed" --reward demand --init-from checkpoints/merge2_attention
+    done ;;
+  merge0best)
+    for seed in ${SEEDS_GIVEN:-2 5}; do
+      train "${2:-1000000}" "runs/train_finetune/merge0best_attention_s$seed" --scenario merge0 --arch attention \
+        --seed "$seed" --reward demand --init-from "checkpoints/flow/merge0_3600k/merge0_attention_s$seed/policy"
     done ;;
   flow)
     declare -A PAIR_STEPS=([merge2]=${2:-300000} [merge0]=${MERGE0_STEPS:-${2:-300000}})

@@ -13,7 +13,6 @@ Used by `avfleet study` (a spec's [[loss_figure]]) and scripts/plot_loss_sweeps.
 from __future__ import annotations
 
 import io
-import math
 
 from fleet_contract.report import COMPARED_KEYS, RATIO_KEYS, mean_ci95, two_sample_tests
 
@@ -47,15 +46,22 @@ def combine(sweeps: dict[str, dict]) -> tuple[list[dict], list[list[dict]]]:
         if [r["rate"] for r in rows] != rates:
             raise SweepError(f"{where}: rates {[r['rate'] for r in rows]} differ from {rates}")
     if len(rows_of) == 1:
-        return ([{"rate": r["rate"], "seeds": 1, **{k: r[k] for m in COMPARED_KEYS for k in (m, f"{m}_ci95")}}
-                 for r in rows_of[0]], rows_of)
+        return ([{"rate": r["rate"], "seeds": 1, "gather_timeouts": _timeouts([r]),
+                  **{k: r[k] for m in COMPARED_KEYS for k in (m, f"{m}_ci95")}} for r in rows_of[0]], rows_of)
     out = []
     for i, rate in enumerate(rates):
-        row = {"rate": rate, "seeds": len(rows_of)}
+        row = {"rate": rate, "seeds": len(rows_of), "gather_timeouts": _timeouts([rows[i] for rows in rows_of])}
         for m in COMPARED_KEYS:
             row[m], row[f"{m}_ci95"] = mean_ci95([rows[i][m] for rows in rows_of])
         out.append(row)
     return out, rows_of
+
+
+def _timeouts(rows: list[dict]) -> int | None:
+    """The AV-steps decided without a neighbour the roster listed, summed over the sweeps of one
+    rate (a ROS sweep counts them); None where a sweep has no count (in-process, or an older sweep)."""
+    counts = [r.get("gather_timeouts") for r in rows]
+    return None if any(c is None for c in counts) else sum(int(c) for c in counts)
 
 
 def tests(per_seed: dict[str, list[list[dict]]]) -> list[dict]:
@@ -84,27 +90,24 @@ def _cell(k: str, mean: float, ci: float, idm: dict | None) -> str:
     return text
 
 
-def _p(p: float) -> str:
-    return "n/a" if math.isnan(p) else f"{p:.3f}"
-
-
 def markdown(lines: dict[str, list[dict]], found: list[dict], idm: dict | None, what: str) -> list[str]:
     """The table (every line at every rate, IDM's row first) and the tests, in Markdown; ``what``
     heads the first column."""
-    out = [f"| {what} | seeds | loss | " + " | ".join(NAMES[k] for k in COMPARED_KEYS) + " |",
-           "|---|---|---|" + "---|" * len(COMPARED_KEYS)]
+    out = [f"| {what} | seeds | loss | " + " | ".join(NAMES[k] for k in COMPARED_KEYS) + " | gather timeouts |",
+           "|---|---|---|" + "---|" * (len(COMPARED_KEYS) + 1)]
     if idm is not None:
         out.append("| IDM | | any | " + " | ".join(_cell(k, idm[k], idm["ci95"][k], None) for k in COMPARED_KEYS)
-                   + " |")
+                   + " | |")
     for label, rows in lines.items():
         out += [f"| {label} | {r['seeds']} | {r['rate']} | "
-                + " | ".join(_cell(k, r[k], r[f"{k}_ci95"], idm) for k in COMPARED_KEYS) + " |" for r in rows]
+                + " | ".join(_cell(k, r[k], r[f"{k}_ci95"], idm) for k in COMPARED_KEYS)
+                + f" | {'n/a' if r['gather_timeouts'] is None else r['gather_timeouts']} |" for r in rows]
     if found:
         out += ["", "Each line against the first, over the training seeds (Welch's t and the Mann-Whitney U test, "
                 "two-sided, uncorrected for the several tests; t > 0: the line's mean is higher):", "",
                 "| line | against | loss | measure | t | Welch p | Mann-Whitney p |", "|---|---|---|---|---|---|---|"]
         out += [f"| {t['line']} | {t['against']} | {t['rate']} | {NAMES[t['metric']]} | {t['t']:.2f} | "
-                f"{_p(t['welch_p'])} | {_p(t['mannwhitney_p'])} |" for t in found]
+                f"{t['welch_p']:.3f} | {t['mannwhitney_p']:.3f} |" for t in found]
     return out
 
 

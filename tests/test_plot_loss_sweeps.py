@@ -16,17 +16,21 @@ def plot(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
 
 
-def sweep(folder: Path, by_rate: dict[float, float]) -> str:
-    """A sweep-loss folder whose every measure at rate r is by_rate[r] (CI 0.5)."""
-    rows = [{"rate": r, **{k: v for k in KEYS}, **{f"{k}_ci95": 0.5 for k in KEYS}} for r, v in by_rate.items()]
+def sweep(folder: Path, by_rate: dict[float, float], timeouts: dict[float, int] | None = None) -> str:
+    """A sweep-loss folder whose every measure at rate r is by_rate[r] (CI 0.5), with timeouts[r]
+    gather timeouts where given (a ROS sweep's count)."""
+    rows = [{"rate": r, **{k: v for k in KEYS}, **{f"{k}_ci95": 0.5 for k in KEYS},
+             **({"gather_timeouts": timeouts[r]} if timeouts else {})} for r, v in by_rate.items()]
     folder.mkdir(parents=True)
     (folder / "results.json").write_text(json.dumps({"rates": rows}))
     return str(folder)
 
 
 def test_lines_are_means_over_seeds_with_t_intervals_and_tests_against_the_first(tmp_path):
-    base = [sweep(tmp_path / f"a{s}", {0.0: 10.0 + s, 0.8: 4.0 + s}) for s in range(3)]   # 10,11,12 / 4,5,6
-    other = [sweep(tmp_path / f"b{s}", {0.0: 9.0 + s, 0.8: 8.0 + 2 * s}) for s in range(3)]  # 9,10,11 / 8,10,12
+    base = [sweep(tmp_path / f"a{s}", {0.0: 10.0 + s, 0.8: 4.0 + s}, {0.0: 0, 0.8: s}) for s in range(3)]  # 10,11,12 / 4,5,6
+    # 9,10,11 / 8,10,12; the last seed's sweep has no gather-timeout count
+    other = [sweep(tmp_path / f"b{s}", {0.0: 9.0 + s, 0.8: 8.0 + 2 * s}, {0.0: 1, 0.8: 1} if s < 2 else None)
+             for s in range(3)]
     idm = tmp_path / "idm.json"
     idm.write_text(json.dumps({**{k: 5.0 for k in KEYS}, "ci95": {k: 0.0 for k in KEYS}}))
     r = plot("--out", str(tmp_path / "f.png"), "--json", str(tmp_path / "f.json"), "--idm", str(idm),
@@ -47,6 +51,10 @@ def test_lines_are_means_over_seeds_with_t_intervals_and_tests_against_the_first
     assert t8[0]["mannwhitney_p"] == 0.1  # 3 against 3, fully separated: the smallest two-sided p
     assert len(res["tests"]) == 2 * len(KEYS)  # one other line, two rates
     assert "(2.20x)" in r.stdout  # 11 / IDM's 5, in the table
+    # gather timeouts summed over a line's seeds at each rate; unknown where a sweep has no count
+    assert [row["gather_timeouts"] for row in res["lines"]["0"]] == [0, 0 + 1 + 2]
+    assert [row["gather_timeouts"] for row in res["lines"]["0.8"]] == [None, None]
+    assert "| 0 | 3 | 0.8 | " in r.stdout and r.stdout.count(" | n/a |") == 2
 
 
 def test_bad_inputs_are_refused_with_the_reason(tmp_path):

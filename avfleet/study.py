@@ -76,7 +76,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--figures-only", action="store_true",
                    help="only regenerate the figures and tables, from the study folder's logs")
     p.add_argument("--workers", type=fleet_options.bounded_int(1), default=1,
-                   help="tasks at once on this machine (default 1: a training already uses 2 cores)")
+                   help="tasks at once on this machine (default 1: a training already uses 2 cores); "
+                        "a loss sweep through ROS always runs alone")
     p.add_argument("--ray-address", metavar="ADDR",
                    help="run each task on this Ray cluster (HOST:PORT of its head) instead of locally")
     p.add_argument("--runs-dir", metavar="DIR",
@@ -618,10 +619,13 @@ def sweep_task(study: Study, run: str) -> dict:
     """The loss sweep of a finished run's final policy; through ROS its fleet gets a namespace of its
     own, so that sweeps running at once on one host and domain do not hear each other."""
     namespace = "study_" + re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9]", "_", run)).strip("_")
-    return {"kind": "sweep", "name": f"{run} loss sweep", "cpus": 2 if study.sweep.via == "ros" else 1,
+    ros = study.sweep.via == "ros"
+    # a lockstep fleet that a busy machine slows past its gather timeout decides without a neighbour
+    # and gives other figures, so locally a ROS sweep runs alone
+    return {"kind": "sweep", "name": f"{run} loss sweep", "cpus": 2 if ros else 1, "alone": ros,
             "inputs": _policy_inputs(study, run),
             "argv": ["sweep-loss", *study.sweep.argv(), "--policy", "{tmp}/policy", "--out", "{tmp}/sweep",
-                     "--json", "{tmp}/sweep.json", *(["--namespace", namespace] if study.sweep.via == "ros" else [])],
+                     "--json", "{tmp}/sweep.json", *(["--namespace", namespace] if ros else [])],
             "outputs": {str(sweep_path(study, run).relative_to(study.folder)): "{tmp}/sweep.json"}}
 
 
@@ -748,14 +752,17 @@ def _tail(data: bytes, lines: int = 15) -> str:
 
 
 class LocalExecutor:
-    """Up to ``workers`` tasks at once, each in its own child process of this one."""
+    """Up to ``workers`` tasks at once, each in its own child process of this one; a task marked
+    ``alone`` (a sweep through ROS) starts once the others have finished and runs by itself."""
 
     def __init__(self, workers: int):
         self.workers = workers
         self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers)
         self.running: dict[concurrent.futures.Future, dict] = {}
 
-    def has_room(self) -> bool:
+    def has_room(self, task: dict) -> bool:
+        if task.get("alone") or any(t.get("alone") for t in self.running.values()):
+            return not self.running
         return len(self.running) < self.workers
 
     def submit(self, task: dict) -> None:
@@ -795,7 +802,7 @@ class RayExecutor:
         self.remote = ray.remote(execute)
         self.running: dict = {}
 
-    def has_room(self) -> bool:
+    def has_room(self, task: dict) -> bool:
         return True  # Ray queues the tasks until a node has their CPUs
 
     def submit(self, task: dict) -> None:
@@ -858,7 +865,7 @@ def run_tasks(study: Study, executor, runs_dir: Path, progress: bool) -> list[di
     bar = tqdm(total=total, unit="task", desc=f"study {study.spec.stem}", disable=not progress, dynamic_ncols=True)
     try:
         while queue or executor.running:
-            while queue and executor.has_room():
+            while queue and executor.has_room(queue[0]):
                 executor.submit(queue.pop(0))
             for res in executor.wait(POLL_S):
                 results.append(res)

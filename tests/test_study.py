@@ -353,9 +353,29 @@ def test_the_sweep_task_gives_each_fleet_its_own_namespace(tmp_path):
     (study.folder / "logs" / "k1.5_s0" / "policy").mkdir(parents=True)
     task = st.sweep_task(study, "k1.5_s0")
     ns = task["argv"][task["argv"].index("--namespace") + 1]
-    assert ns == "study_k1_5_s0" and task["cpus"] == 2
+    assert ns == "study_k1_5_s0" and task["cpus"] == 2 and task["alone"]
     from avfleet.fleet_options import ros_namespace
     assert ros_namespace(ns) == "/study_k1_5_s0"
+
+
+def test_locally_a_ros_sweep_runs_alone():
+    import concurrent.futures
+
+    train, ros_sweep = {"name": "t", "kind": "train"}, {"name": "s", "kind": "sweep", "alone": True}
+    ex = st.LocalExecutor(2)
+    try:
+        assert ex.has_room(train) and ex.has_room(ros_sweep)
+        ex.running[concurrent.futures.Future()] = train
+        assert ex.has_room(train) and not ex.has_room(ros_sweep)  # waits for the training to end
+        ex.running.clear()
+        ex.running[concurrent.futures.Future()] = ros_sweep
+        assert not ex.has_room(train) and not ex.has_room(ros_sweep)  # nothing joins it
+        ex.running.clear()
+        ex.running.update({concurrent.futures.Future(): train, concurrent.futures.Future(): train})
+        assert not ex.has_room(train)  # --workers 2
+    finally:
+        ex.running.clear()
+        ex.close()
 
 
 # -- bad specs --------------------------------------------------------------------------------------

@@ -16,6 +16,8 @@ from typing import Any
 
 from .reward import REWARDS
 
+INFLOW_PROCESSES = ("periodic", "poisson")
+
 # Most on-ramps of a highway: 20 merges are about 12 km of road.
 MAX_RAMPS = 20
 
@@ -62,6 +64,10 @@ class ScenarioConfig:
     initial_vehicles: int = 5        # humans at speed 0 spread evenly over the network at t=0
     depart_speed_highway: float = 10.0
     depart_speed_ramp: float = 7.5
+    # How each inflow inserts its vehicles: "periodic", Flow's (SUMO's vehsPerHour: one vehicle
+    # every 3600/rate s, the same pattern on every seed), or "poisson" (exponential gaps at the
+    # same mean rate, drawn from the episode's seed).
+    inflow_process: str = "periodic"
 
     # --- network (m, m/s) ---
     pre_merge_length: float = 500.0   # edge `left`
@@ -92,8 +98,11 @@ class ScenarioConfig:
             raise ScenarioError("name", f"must be 1-64 letters, digits, '_', '.', '-', got {self.name!r}")
         if self.reward not in REWARDS:
             raise ScenarioError("reward", f"must be one of {', '.join(REWARDS)}, got {self.reward!r}")
+        if self.inflow_process not in INFLOW_PROCESSES:
+            raise ScenarioError("inflow_process", f"must be one of {', '.join(INFLOW_PROCESSES)}, "
+                                                  f"got {self.inflow_process!r}")
         for f in fields(self):
-            if f.name in ("name", "reward"):
+            if f.name in ("name", "reward", "inflow_process"):
                 continue
             value = getattr(self, f.name)
             integer = f.type in ("int", int)
@@ -174,9 +183,13 @@ class ScenarioConfig:
 
     def traffic_params(self) -> dict[str, Any]:
         """The fields the route/additional files depend on (with the network, the file cache key)."""
-        return {k: getattr(self, k) for k in
-                ("highway_inflow", "av_share", "ramp_inflow", "initial_vehicles",
-                 "depart_speed_highway", "depart_speed_ramp", "sim_step")}
+        params = {k: getattr(self, k) for k in
+                  ("highway_inflow", "av_share", "ramp_inflow", "initial_vehicles",
+                   "depart_speed_highway", "depart_speed_ramp", "sim_step")}
+        # as the ramps in network_params: Flow's periodic inflows keep the cache keys they had
+        if self.inflow_process != "periodic":
+            params["inflow_process"] = self.inflow_process
+        return params
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

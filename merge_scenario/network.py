@@ -224,8 +224,11 @@ def routes_xml(cfg: ScenarioConfig, info: NetworkInfo) -> str:
     for fid, vtype, route, vph, speed in flows:
         if vph <= 0:
             continue  # SUMO rejects a flow of 0 veh/h
+        # SUMO's period="exp(r)": exponential gaps of mean 1/r s, from the simulation's seed
+        rate = (f'vehsPerHour="{_fmt(vph)}"' if cfg.inflow_process == "periodic"
+                else f'period="exp({vph / 3600.0:.9g})"')
         lines.append(f'    <flow id="{fid}" type="{vtype}" route="{route}" '
-                     f'begin="{_fmt(FLOW_BEGIN)}" end="{_fmt(FLOW_END)}" vehsPerHour="{_fmt(vph)}" '
+                     f'begin="{_fmt(FLOW_BEGIN)}" end="{_fmt(FLOW_END)}" {rate} '
                      f'departLane="free" departSpeed="{_fmt(speed)}"/>')
     lines.append("</routes>")
     return "\n".join(lines) + "\n"

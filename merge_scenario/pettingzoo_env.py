@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import ACCEL_BOUNDS, ScenarioConfig, get_scenario
+from .config import ACCEL_BOUNDS, ScenarioConfig, ScenarioError, get_scenario
 from .network import AV_FLOW_ID, FLOW_BEGIN
 from .observation import NUM_FEATURES, AVObservation
 from .simulation import MergeSimulation
@@ -45,6 +45,9 @@ except ImportError as e:  # pragma: no cover - both are pinned in requirements.t
 
 def possible_av_ids(cfg: ScenarioConfig) -> list[str]:
     """Ids SUMO gives the AV flow's vehicles up to the end of the episode."""
+    if cfg.inflow_process != "periodic":
+        raise ScenarioError("inflow_process", "the PettingZoo environment names its possible agents in advance, "
+                                              f"which needs periodic inflows, got {cfg.inflow_process!r}")
     if cfg.av_inflow <= 0:
         return []
     period = 3600.0 / cfg.av_inflow

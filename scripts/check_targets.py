@@ -2,12 +2,13 @@
 
     .venv/bin/python scripts/check_targets.py [--seed 5000] [--episodes 10] [--via eval,run] \\
         [--merge2 checkpoints/merge2_attention] [--merge0 checkpoints/merge0_attention] \\
-        [--out docs/figures/targets]      # writes targets.md and targets.json
+        [--set FIELD=VALUE ...] [--out docs/figures/targets]      # writes targets.md and targets.json
 
 Each default runs on its own scenario with `avfleet eval` (in-process, each AV deciding alone as the
 fleet does) and `avfleet run` (the ROS fleet, lockstep, no loss), and on the other scenarios
 (cross-context) with `avfleet eval`; every result carries `--vs-idm`, the IDM baseline on the same
-seeds. Each target is a ratio to IDM (backlog: at most IDM's) or a count, and is printed with its
+seeds; `--set` changes a field of every scenario, policy and IDM alike (`--set inflow_process=poisson`:
+Poisson inflows instead of Flow's periodic ones). Each target is a ratio to IDM (backlog: at most IDM's) or a count, and is printed with its
 measured value and PASS or FAIL. Exits 1 when a target is missed.
 """
 
@@ -66,9 +67,12 @@ def main() -> int:
     ap.add_argument("--via", default="eval,run", help="eval, run or both (default eval,run)")
     ap.add_argument("--merge2", default=str(REPO / "checkpoints" / "merge2_attention"))
     ap.add_argument("--merge0", default=str(REPO / "checkpoints" / "merge0_attention"))
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a scenario field for every run, e.g. inflow_process=poisson")
     ap.add_argument("--out", default=str(REPO / "docs" / "figures" / "targets"))
     args = ap.parse_args()
-    common = ["--seed", str(args.seed), "--episodes", str(args.episodes), "--vs-idm"]
+    common = ["--seed", str(args.seed), "--episodes", str(args.episodes), "--vs-idm",
+              *(a for item in args.set for a in ("--set", item))]
     via = args.via.split(",")
 
     checks = []
@@ -89,7 +93,8 @@ def main() -> int:
             print(f"{trained} default on {scen}: done", file=sys.stderr)
 
     lines = [f"Traffic seeds {args.seed}..{args.seed + args.episodes - 1} (never used in training), "
-             "deterministic policies, IDM on the same seeds; mean over the episodes.", "",
+             "deterministic policies, IDM on the same seeds; mean over the episodes"
+             + (f"; scenario fields set: {', '.join(args.set)}" if args.set else "") + ".", "",
              "| policy (trained on) | evaluated on | via | measure | value | IDM | ratio | target | |",
              "|---|---|---|---|---|---|---|---|---|"]
     for c in checks:
@@ -102,7 +107,7 @@ def main() -> int:
     lines += ["", f"{failed} of {sum(len(c['rows']) for c in checks)} targets missed."]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({"seed": args.seed, "episodes": args.episodes,
+    out.with_suffix(".json").write_text(json.dumps({"seed": args.seed, "episodes": args.episodes, "set": args.set,
                                                     "checks": checks}, indent=2) + "\n")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -18,12 +18,15 @@
 #            that already serve merge0's demand best (checkpoints/flow/merge0_3600k/merge0_attention_s<seed>;
 #            s2 and s5: 1.04-1.05x IDM's outflow, 1.17-1.18x its system speed on seeds 1000-1004) fine-tuned on
 #            merge0, in runs/train_finetune/merge0best_attention_s<seed> (SEEDS default "2 5", STEPS default 1000000)
+#   poisson  the merge2 default fine-tuned with reward `demand` on merge2 with Poisson inflows
+#            (`--set inflow_process=poisson`: exponential gaps, drawn per episode, instead of Flow's fixed
+#            periods), seeds SEEDS, in runs/train_finetune/merge2_poisson_attention_s<seed> (STEPS default 1000000)
 #   flow     the paper's attention/MLP pairs with Flow's reward, in runs/train/ (STEPS default 300000;
 #            MERGE0_STEPS=N gives the merge0 pair a budget of its own)
 # (The paper's figure 1c, edge dropout, is a study: avfleet study studies/fig1c.toml.)
 set -u
 cd "$(dirname "$0")/.."
-SET=${1:?usage: scripts/train_queue.sh demand|finetune|mix|flow [STEPS]}
+SET=${1:?usage: scripts/train_queue.sh demand|finetune|mix|merge0best|poisson|flow [STEPS]}
 AVFLEET=.venv/bin/avfleet
 # Torch threads for the policy's half of the PPO update. Its value half runs at the same time in
 # rollout worker 0, so on a 2-core machine 1 keeps both cores busy and 2 is slower (docs/training.md);
@@ -80,6 +83,11 @@ case $SET in
     for seed in ${SEEDS_GIVEN:-2 5}; do
       train "${2:-1000000}" "runs/train_finetune/merge0best_attention_s$seed" --scenario merge0 --arch attention \
         --seed "$seed" --reward demand --init-from "checkpoints/flow/merge0_3600k/merge0_attention_s$seed/policy"
+    done ;;
+  poisson)
+    for seed in $SEEDS; do
+      train "${2:-1000000}" "runs/train_finetune/merge2_poisson_attention_s$seed" --scenario merge2 --arch attention \
+        --seed "$seed" --reward demand --set inflow_process=poisson --init-from checkpoints/merge2_attention
     done ;;
   flow)
     declare -A PAIR_STEPS=([merge2]=${2:-300000} [merge0]=${MERGE0_STEPS:-${2:-300000}})

@@ -52,6 +52,7 @@ def test_get_scenario_overrides_and_is_frozen():
     ("post_merge_length", -100), ("speed_limit", 0), ("depart_speed_highway", 31),
     ("depart_speed_ramp", -1), ("seed", -1), ("seed", 2**31), ("speed_mode", 500),
     ("target_velocity", 0), ("initial_vehicles", 10_000), ("name", "has space"), ("name", ""),
+    ("inflow_process", "uniform"), ("inflow_process", 1),
 ])
 def test_invalid_parameter_names_the_field(field, value):
     with pytest.raises(ScenarioError) as err:
@@ -81,6 +82,9 @@ def test_cache_keys_follow_the_parameters():
     assert network.network_key(a) == network.network_key(get_scenario("merge2"))
     assert network.files_key(a) != network.files_key(get_scenario("merge2"))
     assert network.network_key(a) != network.network_key(a.replace(pre_merge_length=300))
+    # Flow's periodic inflows keep their keys (the field is absent); Poisson inflows are other files
+    assert "inflow_process" not in a.traffic_params()
+    assert network.files_key(a) != network.files_key(a.replace(inflow_process="poisson"))
 
 
 def test_variant_can_be_renamed():

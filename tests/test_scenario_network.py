@@ -103,6 +103,11 @@ def test_routes_flows_and_initial_vehicles():
         assert (vt.get("carFollowModel"), vt.get("accel"), vt.get("decel"), vt.get("tau"), vt.get("minGap"),
                 vt.get("maxSpeed"), vt.get("length")) == ("IDM", "2.6", "4.5", "1.0", "2.5", "30", "5")
     assert sorted(vt.get("id") for vt in vtypes) == ["human", "rl"]
+    # Poisson inflows: SUMO's exponential gaps at the same rates, in vehicles per second
+    poisson = ET.parse(network.scenario_files(cfg.replace(inflow_process="poisson")).routes).getroot()
+    assert {f.get("id"): f.get("period") for f in poisson.iter("flow")} == \
+        {"human_highway": "exp(0.370555556)", "rl_highway": "exp(0.185)", "human_ramp": "exp(0.0277777778)"}
+    assert all(f.get("vehsPerHour") is None for f in poisson.iter("flow"))
     # No flow line for a zero inflow (SUMO rejects vehsPerHour=0).
     empty = ET.parse(network.scenario_files(cfg.replace(ramp_inflow=0)).routes).getroot()
     assert "human_ramp" not in {f.get("id") for f in empty.iter("flow")}

@@ -79,3 +79,10 @@ def test_agents_come_and_go(make_env):
     assert env.sim.seed == 11
     env.reset()
     assert env.sim.seed == 12
+
+
+def test_poisson_inflows_are_refused_with_the_reason():
+    from merge_scenario import ScenarioError
+
+    with pytest.raises(ScenarioError, match="inflow_process: the PettingZoo environment names its possible agents"):
+        possible_av_ids(get_scenario("merge0", inflow_process="poisson"))

@@ -133,6 +133,34 @@ def test_same_seed_same_metrics_different_seed_differs(sims):
     assert a["seed"] == 3 and c["seed"] == 4
 
 
+def _av_entry_gaps(sim, seed: int) -> list[int]:
+    """Control steps between consecutive AVs' first appearances over one IDM episode."""
+    sim.reset(seed)
+    first_seen: dict[str, int] = {}
+    while not sim.done:
+        sim.step({})
+        for v in sim.av_ids:
+            first_seen.setdefault(v, sim.step_index)
+    steps = sorted(first_seen.values())
+    return [b - a for a, b in zip(steps, steps[1:])]
+
+
+@pytest.mark.parametrize("process", ["periodic", "poisson"])
+def test_inflow_process_periodic_or_poisson(sims, process):
+    # 250 AVs/h on a light road, so each enters as it is due: one every 14.4 s on average
+    cfg = get_scenario("merge0", highway_inflow=500, av_share=0.5, ramp_inflow=0, inflow_process=process)
+    sim = sims.get(cfg)
+    gaps = _av_entry_gaps(sim, 1)
+    assert _av_entry_gaps(sim, 1) == gaps
+    mean = sum(gaps) / len(gaps)
+    cv = math.sqrt(sum((g - mean) ** 2 for g in gaps) / (len(gaps) - 1)) / mean
+    if process == "periodic":  # Flow's: the same fixed period on every seed
+        assert set(gaps[1:]) <= {14, 15} and _av_entry_gaps(sim, 2) == gaps  # the first AV enters at t = 1 s
+    else:  # exponential gaps (coefficient of variation 1) at the same mean rate, redrawn per seed
+        assert 10 < mean < 20 and cv > 0.6, (mean, cv)
+        assert _av_entry_gaps(sim, 2) != gaps
+
+
 def test_reset_clears_everything_and_ids_repeat_across_resets(sims):
     sim = sims.get(get_scenario("merge2", horizon=60))
     sim.reset(1)

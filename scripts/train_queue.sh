@@ -21,12 +21,14 @@
 #   poisson  the merge2 default fine-tuned with reward `demand` on merge2 with Poisson inflows
 #            (`--set inflow_process=poisson`: exponential gaps, drawn per episode, instead of Flow's fixed
 #            periods), seeds SEEDS, in runs/train_finetune/merge2_poisson_attention_s<seed> (STEPS default 1000000)
+#   poisson_scratch  attention from scratch with reward `demand` on merge2 with Poisson inflows, seeds SEEDS,
+#            in runs/train_finetune/merge2_poisson_scratch_attention_s<seed> (STEPS default 5000000)
 #   flow     the paper's attention/MLP pairs with Flow's reward, in runs/train/ (STEPS default 300000;
 #            MERGE0_STEPS=N gives the merge0 pair a budget of its own)
 # (The paper's figure 1c, edge dropout, is a study: avfleet study studies/fig1c.toml.)
 set -u
 cd "$(dirname "$0")/.."
-SET=${1:?usage: scripts/train_queue.sh demand|finetune|mix|merge0best|poisson|flow [STEPS]}
+SET=${1:?usage: scripts/train_queue.sh demand|finetune|mix|merge0best|poisson|poisson_scratch|flow [STEPS]}
 AVFLEET=.venv/bin/avfleet
 # Torch threads for the policy's half of the PPO update. Its value half runs at the same time in
 # rollout worker 0, so on a 2-core machine 1 keeps both cores busy and 2 is slower (docs/training.md);
@@ -88,6 +90,11 @@ case $SET in
     for seed in $SEEDS; do
       train "${2:-1000000}" "runs/train_finetune/merge2_poisson_attention_s$seed" --scenario merge2 --arch attention \
         --seed "$seed" --reward demand --set inflow_process=poisson --init-from checkpoints/merge2_attention
+    done ;;
+  poisson_scratch)
+    for seed in $SEEDS; do
+      train "${2:-5000000}" "runs/train_finetune/merge2_poisson_scratch_attention_s$seed" --scenario merge2 \
+        --arch attention --seed "$seed" --reward demand --set inflow_process=poisson
     done ;;
   flow)
     declare -A PAIR_STEPS=([merge2]=${2:-300000} [merge0]=${MERGE0_STEPS:-${2:-300000}})

@@ -22,7 +22,7 @@
 #            (`--set inflow_process=poisson`: exponential gaps, drawn per episode, instead of Flow's fixed
 #            periods), seeds SEEDS, in runs/train_finetune/merge2_poisson_attention_s<seed> (STEPS default 1000000)
 #   poisson_scratch  attention from scratch with reward `demand` on merge2 with Poisson inflows, seeds SEEDS,
-#            in runs/train_finetune/merge2_poisson_scratch_attention_s<seed> (STEPS default 5000000)
+#            in runs/train_demand/merge2_poisson_attention_s<seed> (STEPS default 5000000)
 #   flow     the paper's attention/MLP pairs with Flow's reward, in runs/train/ (STEPS default 300000;
 #            MERGE0_STEPS=N gives the merge0 pair a budget of its own)
 # (The paper's figure 1c, edge dropout, is a study: avfleet study studies/fig1c.toml.)
@@ -34,8 +34,9 @@ AVFLEET=.venv/bin/avfleet
 # rollout worker 0, so on a 2-core machine 1 keeps both cores busy and 2 is slower (docs/training.md);
 # more only on a machine with more cores.
 THREADS=${THREADS:-1}
-SEEDS_GIVEN=${SEEDS:-}
-SEEDS=${SEEDS:-0 1 2}
+# merge0best starts from the two flow-reward runs that serve merge0 best; every other set from seeds 0-2
+[[ $SET == merge0best ]] && DEFAULT_SEEDS="2 5" || DEFAULT_SEEDS="0 1 2"
+SEEDS=${SEEDS:-$DEFAULT_SEEDS}
 export OMP_NUM_THREADS=$THREADS
 
 train() {  # steps, run folder, then avfleet train options
@@ -82,7 +83,7 @@ case $SET in
         --seed "$seed" --reward demand --init-from checkpoints/merge2_attention
     done ;;
   merge0best)
-    for seed in ${SEEDS_GIVEN:-2 5}; do
+    for seed in $SEEDS; do
       train "${2:-1000000}" "runs/train_finetune/merge0best_attention_s$seed" --scenario merge0 --arch attention \
         --seed "$seed" --reward demand --init-from "checkpoints/flow/merge0_3600k/merge0_attention_s$seed/policy"
     done ;;
@@ -93,7 +94,7 @@ case $SET in
     done ;;
   poisson_scratch)
     for seed in $SEEDS; do
-      train "${2:-5000000}" "runs/train_finetune/merge2_poisson_scratch_attention_s$seed" --scenario merge2 \
+      train "${2:-5000000}" "runs/train_demand/merge2_poisson_attention_s$seed" --scenario merge2 \
         --arch attention --seed "$seed" --reward demand --set inflow_process=poisson
     done ;;
   flow)

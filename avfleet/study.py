@@ -120,9 +120,12 @@ class Group:
             argv += ([opt] if v else ["--no-" + k.replace("_", "-")]) if isinstance(v, bool) else [opt, str(v)]
         if self.horizon is not None:
             argv += ["--horizon", str(self.horizon)]
-        for k, v in self.sets.items():
-            argv += ["--set", f"{k}={json.dumps(v)}"]
-        return argv + ["--seed", str(seed)]
+        return argv + set_argv(self.sets) + ["--seed", str(seed)]
+
+
+def set_argv(sets: dict) -> list[str]:
+    """Scenario overrides as `--set FIELD=VALUE` options (VALUE as JSON, as the commands parse it)."""
+    return [a for k, v in sets.items() for a in ("--set", f"{k}={json.dumps(v)}")]
 
 
 class HeldOutTraffic:
@@ -143,10 +146,20 @@ class HeldOutTraffic:
 
 @dataclasses.dataclass(frozen=True)
 class Evaluation(HeldOutTraffic):
-    scenarios: tuple[str, ...]
+    scenarios: tuple[str, ...]  # named scenarios and variants: each is the folder evals/<name>/
     seed: int
     episodes: int
     horizon: int | None
+    variants: dict = dataclasses.field(default_factory=dict)  # name -> (named scenario, its overrides)
+
+    def scenario_argv(self, scenario: str) -> list[str]:
+        base, sets = self.variants.get(scenario, (scenario, {}))
+        return super().scenario_argv(base) + set_argv(sets)
+
+    def configured(self, scenario: str, res: dict) -> bool:
+        """Whether an evaluation ran on the scenario fields that ``scenario`` (a variant) sets."""
+        _, sets = self.variants.get(scenario, (scenario, {}))
+        return all(res.get("config", {}).get(k) == v for k, v in sets.items())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -352,19 +365,20 @@ def _groups(train: dict, runs: list) -> list[Group]:
     return groups
 
 
-def _held_out(where: str, t: dict, key: str, scenarios: list[str], seed: int,
+def _held_out(where: str, t: dict, scenarios: list[tuple[str, str, dict]], seed: int,
               episodes: int) -> tuple[int, int, int | None]:
     """The ``[where]`` table's seed, episodes and horizon (``seed`` and ``episodes`` the defaults),
-    each of ``scenarios`` (its ``key``) built with that horizon."""
+    each of ``scenarios`` (where it was given, its named scenario, its overrides) built with that
+    horizon."""
     from merge_scenario import get_scenario
     from training.config import TRAIN_SEED_BASE
 
     horizon = None if t.get("horizon") is None else _int(f"{where}.horizon", t["horizon"], 1)
-    for s in scenarios:
+    for given, base, sets in scenarios:
         try:
-            get_scenario(s, **({} if horizon is None else {"horizon": horizon}))
+            get_scenario(base, **sets, **({} if horizon is None else {"horizon": horizon}))
         except (ValueError, TypeError) as e:
-            raise SpecError(f"{where}.{key}", str(e)) from None
+            raise SpecError(given, str(e)) from None
     episodes = _int(f"{where}.episodes", t.get("episodes", episodes), 1)
     seed = _int(f"{where}.seed", t.get("seed", seed), 0, TRAIN_SEED_BASE - episodes)  # below every training seed
     return seed, episodes, horizon
@@ -373,13 +387,33 @@ def _held_out(where: str, t: dict, key: str, scenarios: list[str], seed: int,
 def _evaluation(ev) -> Evaluation | None:
     if ev is None:
         return None
-    _table("eval", ev, ("scenarios", "seed", "episodes", "horizon"))
+    from merge_scenario.config import NAMED_SCENARIOS
+
+    _table("eval", ev, ("scenarios", "variants", "seed", "episodes", "horizon"))
     scen = ev.get("scenarios")
     if (not isinstance(scen, list) or not scen or not all(isinstance(s, str) for s in scen)
             or len(set(scen)) != len(scen)):
         raise SpecError("eval.scenarios", f"must be a non-empty list of distinct scenario names, got {scen!r}")
-    seed, episodes, horizon = _held_out("eval", ev, "scenarios", scen, 1000, 5)
-    return Evaluation(scenarios=tuple(scen), seed=seed, episodes=episodes, horizon=horizon)
+    given = _table("eval.variants", ev.get("variants", {}), tuple(ev.get("variants", {})))
+    variants = {}
+    for name, v in given.items():
+        where = f"eval.variants.{name}"
+        _str(where, name, FILE_NAME)
+        if name in NAMED_SCENARIOS:
+            raise SpecError(where, f"{name!r} is a named scenario: give the variant a name of its own")
+        if name not in scen:
+            raise SpecError(where, "not evaluated: add it to eval.scenarios")
+        _table(where, v, ("scenario", "set"))
+        sets = _table(f"{where}.set", v.get("set", {}), tuple(v.get("set", {})))
+        if not sets:
+            raise SpecError(f"{where}.set", 'give the fields it overrides, e.g. set = {inflow_process = "poisson"}')
+        for k in ("horizon", "seed", "name"):
+            if k in sets:
+                raise SpecError(f"{where}.set.{k}", "the held-out traffic is [eval]'s: give its horizon and seed there")
+        variants[name] = (_str(f"{where}.scenario", v.get("scenario")), dict(sets))
+    seed, episodes, horizon = _held_out("eval", ev, [(f"eval.variants.{s}" if s in variants else "eval.scenarios",
+                                                      *variants.get(s, (s, {}))) for s in scen], 1000, 5)
+    return Evaluation(scenarios=tuple(scen), seed=seed, episodes=episodes, horizon=horizon, variants=variants)
 
 
 def _sweep(sw) -> Sweep | None:
@@ -387,7 +421,7 @@ def _sweep(sw) -> Sweep | None:
         return None
     _table("sweep", sw, ("scenario", "rates", "seed", "episodes", "model", "via", "horizon"))
     scenario = _str("sweep.scenario", sw.get("scenario"))
-    seed, episodes, horizon = _held_out("sweep", sw, "scenario", [scenario], 100, 3)
+    seed, episodes, horizon = _held_out("sweep", sw, [("sweep.scenario", scenario, {})], 100, 3)
     rates = sw.get("rates")
     if (not isinstance(rates, list) or not rates or len(set(rates)) != len(rates)
             or not all(isinstance(r, (int, float)) and not isinstance(r, bool) and 0 <= r <= 1 for r in rates)):
@@ -534,14 +568,18 @@ def sweep_current(study: Study, run: str, have: str | None) -> dict | None:
     return res
 
 
-def eval_current(study: Study, path: Path, want_hash: str | None, ev: HeldOutTraffic | None = None) -> bool:
-    """Whether an evaluation JSON is of these held-out seeds (and horizon) and, for a policy, of its
-    current final policy; of the sweep's seeds for its IDM baseline (``ev``)."""
+def eval_current(study: Study, path: Path, want_hash: str | None, ev: HeldOutTraffic | None = None,
+                 scenario: str | None = None) -> bool:
+    """Whether an evaluation JSON is of these held-out seeds (and horizon), of ``scenario``'s fields
+    (a variant) and, for a policy, of its current final policy; of the sweep's seeds for its IDM
+    baseline (``ev``)."""
     res = read_json(path)
     ev = ev or study.evaluation
     if res is None or [e.get("seed") for e in res.get("episodes", [])] != ev.seeds:
         return False
     if ev.horizon is not None and res.get("config", {}).get("horizon") != ev.horizon:
+        return False
+    if scenario is not None and not ev.configured(scenario, res):
         return False
     return want_hash is None or res.get("policy_hash") == want_hash
 
@@ -640,8 +678,8 @@ def pending_followups(study: Study, run: str) -> list[dict]:
     have = logged_run(study, run)["policy_hash"]
     todo = []
     if study.evaluation is not None:
-        todo += [t for t in eval_task(study, run)
-                 if not eval_current(study, study.folder / next(iter(t["outputs"])), have)]
+        todo += [t for scen, t in zip(study.evaluation.scenarios, eval_task(study, run))
+                 if not eval_current(study, eval_path(study, scen, run), have, scenario=scen)]
     if study.sweep is not None and sweep_current(study, run, have) is None:
         todo.append(sweep_task(study, run))
     return todo
@@ -845,7 +883,8 @@ def plan(study: Study, runs_dir: Path) -> tuple[list[dict], list[str], int]:
             follow += pending_followups(study, run)
     ev, sw = study.evaluation, study.sweep
     idms = [] if ev is None else [idm_task(study, ev, s, eval_path(study, s, "idm"), f"IDM on {s}")
-                                  for s in ev.scenarios if not eval_current(study, eval_path(study, s, "idm"), None)]
+                                  for s in ev.scenarios
+                                  if not eval_current(study, eval_path(study, s, "idm"), None, scenario=s)]
     if sw is not None and not eval_current(study, sweep_path(study, "idm"), None, sw):
         idms.append(idm_task(study, sw, sw.scenario, sweep_path(study, "idm"),
                              f"IDM on {sw.scenario}, the sweep's seeds"))
@@ -985,6 +1024,14 @@ def _eval_reward_note(study: Study, table: Table) -> str:
             "policy, whatever it was trained with; the training returns are each run's own reward.")
 
 
+def _variants_note(ev: Evaluation, table: Table) -> str:
+    """What the table's variants are: each a named scenario with some fields set."""
+    used = [s for s in table.scenarios if s in ev.variants]
+    return "".join(f" `{s}` is {ev.variants[s][0]} with "
+                   + ", ".join(f"{k} = {json.dumps(v)}" for k, v in ev.variants[s][1].items()) + "."
+                   for s in used)
+
+
 def render_table(study: Study, table: Table) -> str:
     """The markdown table: the held-out evaluation of every group against IDM, the training
     measures, and every pair of groups by Welch's t and Mann-Whitney U over the training seeds."""
@@ -1001,7 +1048,7 @@ def render_table(study: Study, table: Table) -> str:
              + (f", horizon {ev.horizon}" if ev.horizon else "") + "), deterministic policies. Mean ± 95% CI "
              "over training seeds (each the mean of its episodes); in brackets the ratio to IDM on the same "
              "seeds. Only finished runs count: `seeds` says how many of each group's there are."
-             + _eval_reward_note(study, table), "",
+             + _eval_reward_note(study, table) + _variants_note(ev, table), "",
              "| group | evaluated on | seeds | " + " | ".join(HEADERS[k] for k in MEASURES) + " | collisions |",
              "|---|---|---|" + "---|" * len(MEASURES) + "---|"]
     values: dict[tuple[str, str], dict[str, list[float]]] = {}

@@ -275,6 +275,61 @@ def test_tables_and_figures_from_hand_written_logs(tmp_path):
     assert "| C = 3 | merge0 | 1 | 1600 (1.00x) |" in table and "| C = 3 | 2 | 1,001-1,002 | " in table
 
 
+# A variant of merge0 evaluated beside it: merge0 with Poisson arrivals.
+VARIANT = ("scenarios = [\"merge0\"]",
+           'scenarios = ["merge0", "merge0-poisson"]\nvariants.merge0-poisson = '
+           '{ scenario = "merge0", set = { inflow_process = "poisson" } }')
+
+
+def test_a_variant_is_evaluated_with_its_fields_set(tmp_path):
+    spec = tmp_path / "variant.toml"
+    spec.write_text(TINY.format(runs=tmp_path / "runs", steps=600).replace(*VARIANT))
+    study = st.load_spec(str(spec))
+    assert study.evaluation.variants == {"merge0-poisson": ("merge0", {"inflow_process": "poisson"})}
+    queue, _, _ = st.plan(study, tmp_path / "runs")
+    idm = {t["name"]: t for t in queue if t["kind"] == "idm"}
+    assert idm["IDM on merge0"]["argv"][:3] == ["baseline", "--scenario", "merge0"]
+    assert "--set" not in idm["IDM on merge0"]["argv"]
+    variant = idm["IDM on merge0-poisson"]
+    assert variant["argv"][:3] == ["baseline", "--scenario", "merge0"]
+    assert variant["argv"][-5:-3] == ["--set", 'inflow_process="poisson"']
+    assert list(variant["outputs"]) == ["evals/merge0-poisson/idm.json"]
+    # the real baseline under the variant; its JSON counts for the variant, the periodic one does not
+    res = st.execute(variant)
+    assert res["state"] == "done", res.get("tail")
+    st.write_files(study.folder, res["files"])
+    made = json.loads((study.folder / "evals" / "merge0-poisson" / "idm.json").read_text())
+    assert made["config"]["name"] == "merge0" and made["config"]["inflow_process"] == "poisson"
+    path = study.folder / "evals" / "merge0-poisson" / "idm.json"
+    assert st.eval_current(study, path, None, scenario="merge0-poisson")
+    path.write_text(json.dumps({**made, "config": {**made["config"], "inflow_process": "periodic"}}))
+    assert not st.eval_current(study, path, None, scenario="merge0-poisson")
+    assert st.eval_current(study, path, None, scenario="merge0")  # a named scenario sets no field
+    # its tables say what the variant is
+    hand = tmp_path / "hand.toml"
+    hand.write_text(HAND.format(runs=tmp_path / "no-runs").replace(*VARIANT))
+    hs = st.load_spec(str(hand))
+    hand_logs(hs.folder)
+    st.regenerate(hs)
+    table = (hs.folder / "tables" / "table.md").read_text()
+    assert '`merge0-poisson` is merge0 with inflow_process = "poisson".' in table
+    assert "| C = 3 | merge0 | 3 | 1600 ± " in table and "| C = 3 | merge0-poisson | 0 |" in table
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("variants.merge0-poisson", "variants.merge2"), "eval.variants.merge2: 'merge2' is a named scenario"),
+    (("variants.merge0-poisson", "variants.other"), "eval.variants.other: not evaluated"),
+    (('inflow_process = "poisson"', 'inflow_process = "bursty"'), "eval.variants.merge0-poisson: inflow_process"),
+    (('inflow_process = "poisson"', "lanes = 3"), "eval.variants.merge0-poisson: "),
+    (('inflow_process = "poisson"', "horizon = 10"), "eval.variants.merge0-poisson.set.horizon: the held-out"),
+    (('set = { inflow_process = "poisson" }', "set = {}"), "eval.variants.merge0-poisson.set: give the fields"),
+    (('scenario = "merge0", set', 'scenario = "merge9", set'), "eval.variants.merge0-poisson: "),
+    (('scenario = "merge0", set', 'sceanrio = "merge0", set'), "eval.variants.merge0-poisson.sceanrio: unknown key"),
+])
+def test_bad_variant_names_the_field(tmp_path, edit, message):
+    assert_refused(tmp_path, TINY.format(runs="runs", steps=600).replace(*VARIANT), edit, message)
+
+
 @pytest.mark.parametrize("spec", sorted((ROOT / "studies").glob("*.toml")), ids=lambda p: p.name)
 def test_committed_figures_and_tables_regenerate_bit_for_bit(spec, tmp_path):
     """Every committed figure and table of a study, from its committed logs alone."""

@@ -128,6 +128,7 @@ def set_argv(sets: dict) -> list[str]:
     return [a for k, v in sets.items() for a in ("--set", f"{k}={json.dumps(v)}")]
 
 
+@dataclasses.dataclass(frozen=True)
 class HeldOutTraffic:
     """Traffic seeds ``seed`` .. ``seed + episodes - 1`` (and a horizon) that no training episode
     uses: what the held-out evaluation and the loss sweep run on, and their IDM baselines."""
@@ -147,9 +148,6 @@ class HeldOutTraffic:
 @dataclasses.dataclass(frozen=True)
 class Evaluation(HeldOutTraffic):
     scenarios: tuple[str, ...]  # named scenarios and variants: each is the folder evals/<name>/
-    seed: int
-    episodes: int
-    horizon: int | None
     variants: dict = dataclasses.field(default_factory=dict)  # name -> (named scenario, its overrides)
 
     def scenario_argv(self, scenario: str) -> list[str]:
@@ -167,11 +165,8 @@ class Sweep(HeldOutTraffic):
     """The loss sweep of every finished run's final policy (the paper's figure 1c)."""
     scenario: str
     rates: tuple[float, ...]
-    seed: int
-    episodes: int
     model: str
     via: str
-    horizon: int | None
 
     def argv(self) -> list[str]:
         """`avfleet sweep-loss` arguments (without the policy and the output)."""

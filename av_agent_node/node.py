@@ -33,7 +33,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-from fleet_contract import auth, topics
+from fleet_contract import auth, rosenv, topics
 from fleet_control.comms import CommConfig, LinkStats
 from fleet_control.controller import BadObservation, Heard, VehicleController, heard_from
 
@@ -567,5 +567,5 @@ def spin(executor, controllers: list[ControllerNode], context, watch: BridgeWatc
                 h.due = min(deadlines, default=float("inf"))
         due = min(h.due for h in hubs)
         timeout = 0.1 if due == float("inf") else max(0.0, due - time.perf_counter())
-        executor.spin_once(timeout_sec=min(timeout, BridgeWatch.CHECK_EVERY_S))
+        rosenv.spin_once(executor, min(timeout, BridgeWatch.CHECK_EVERY_S))
     return True

@@ -168,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
 
     context = rosenv.init(log_dir=args.log_dir, peers=args.peers)
     executor = EventsExecutor(context=context)
+    rosenv.defer_stop_signals()
     namespace = args.namespace or "/"
     hub = Neighbourhood(namespace, context, executor, args.slot, args.pool, keys)
     nodes, controllers = [], []
@@ -190,10 +191,6 @@ def run(args: argparse.Namespace) -> int:
             code = 3
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except Exception:
-        if context.ok():
-            raise
-        # A signal shut the context down while a callback ran: its rcl calls fail; a clean stop.
     finally:
         for c in controllers:
             c.release()

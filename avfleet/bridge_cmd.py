@@ -71,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     node = rclpy.create_node("sumo_bridge", namespace=args.namespace or "/", context=context,
                              parameter_overrides=topics.sim_time())
     executor = EventsExecutor(context=context)
+    rosenv.defer_stop_signals()
     executor.add_node(node)
     sim = MergeSimulation(cfg, sumo_output=sumo_output)
     bridge = Bridge(node, executor, sim, options, keys, Supervision(sys.stdin.fileno()) if args.supervised else None)

@@ -23,6 +23,7 @@ import signal
 import socket
 import sys
 import tempfile
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from rclpy.context import Context
+    from rclpy.executors import Executor
 
 PROFILE_PATH = Path(__file__).with_name("fastdds_loopback.xml")
 RMW = "rmw_fastrtps_cpp"
@@ -332,3 +334,26 @@ def init(args: list[str] | None = None, **prepare_kwargs) -> Context:
     # A closed terminal (SIGHUP) stops a node as cleanly as Ctrl-C does.
     signal.signal(signal.SIGHUP, lambda *_: os.kill(os.getpid(), signal.SIGINT))
     return context
+
+
+_stop_signalled = threading.Event()
+
+
+def defer_stop_signals() -> None:
+    """SIGINT and SIGTERM (and SIGHUP, which init() makes a SIGINT) only note that a stop was asked
+    for; ``spin_once`` raises KeyboardInterrupt for it, between callbacks.
+
+    For a process that spins rclpy's EventsExecutor. Otherwise Python raises KeyboardInterrupt
+    wherever the main thread is, often inside a subscription callback, which the executor runs from
+    C++: it logs the interrupt as a FATAL callback exception and, on a busy machine, re-raises it
+    as a RuntimeError ("Unable to convert call argument '0' to Python object"), a traceback on a
+    clean stop. Call it after creating the executor: the executor installs handlers of its own."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: _stop_signalled.set())
+
+
+def spin_once(executor: Executor, timeout_sec: float) -> None:
+    """``executor.spin_once``, then KeyboardInterrupt if a stop signal came (``defer_stop_signals``)."""
+    executor.spin_once(timeout_sec=timeout_sec)
+    if _stop_signalled.is_set():
+        raise KeyboardInterrupt

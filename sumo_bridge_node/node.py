@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleet_contract import auth, topics
+from fleet_contract import auth, rosenv, topics
 from fleet_control.slots import SlotPool
 from sumo_bridge_node.inbox import REJECT_REASONS, CommandGate, CommandInbox
 from sumo_bridge_node.supervision import Supervision
@@ -175,12 +175,12 @@ class Bridge:
         while not all(self._swap_clients[s].service_is_ready() for s in requests):
             if time.monotonic() > deadline:
                 break
-            self._swap_executor.spin_once(timeout_sec=0.05)
+            rosenv.spin_once(self._swap_executor, 0.05)
         clients = self._swap_clients
         futures = {s: clients[s].call_async(auth.sign_request(self.keys, clients[s].service_name, r))
                    for s, r in requests.items() if clients[s].service_is_ready()}
         while not all(f.done() for f in futures.values()) and time.monotonic() < deadline:
-            self._swap_executor.spin_once(timeout_sec=0.05)
+            rosenv.spin_once(self._swap_executor, 0.05)
         return {s: (futures[s].result() if s in futures and futures[s].done() else None) for s in requests}
 
     def _on_load_policy(self, request, response):
@@ -334,7 +334,7 @@ class Bridge:
                 self.node.get_logger().warning(f"fleet not ready after {self.options.ready_timeout_s:g} s: {what}; "
                                                "starting anyway (--allow-partial)")
                 break
-            self.executor.spin_once(timeout_sec=0.05)
+            rosenv.spin_once(self.executor, 0.05)
         return time.monotonic() - t0
 
     # -- one episode ---------------------------------------------------------------------------
@@ -375,7 +375,7 @@ class Bridge:
             left = self._deadline - time.perf_counter()
             if left <= 0:
                 break
-            self.executor.spin_once(timeout_sec=min(left, 0.05))
+            rosenv.spin_once(self.executor, min(left, 0.05))
             if self.supervision is not None and not self.inbox.complete:
                 self._supervise(self.inbox.episode, self.inbox.step)
 

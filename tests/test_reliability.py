@@ -114,7 +114,13 @@ def test_any_stop_signal_stops_everything_within_10_s(ros_env, tmp_path, policy_
     name = signal.Signals(sig).name
     assert (f"got {name}" in err) if sig != signal.SIGINT else ("interrupted" in err)
     _no_leftovers(pids, shm_before)
-    assert "Traceback" not in (tmp_path / "run" / "bridge.log").read_text()
+    # a clean stop in every process: no traceback, and no interrupt inside a callback (which the
+    # EventsExecutor logs as a FATAL callback exception, or turns into a RuntimeError)
+    logs = sorted((tmp_path / "run").glob("*.log"))
+    assert len(logs) >= 9  # the bridge and 8 controllers
+    for log in logs:
+        text = log.read_text()
+        assert "Traceback" not in text and "[FATAL]" not in text, f"{log.name}: {text[-2000:]}"
 
 
 def test_a_stalled_controller_costs_only_its_deadlines(ros_env, tmp_path, policy_dir):
@@ -206,4 +212,4 @@ def test_a_hand_started_controller_stops_cleanly_on_hangup_and_terminate(spawn, 
     _wait_for(agent.log_path, "waiting for the bridge", 60, agent)
     agent.send_signal(sig)
     assert agent.wait(timeout=10) == 0
-    assert "Traceback" not in agent.log_path.read_text()
+    assert "Traceback" not in agent.log_path.read_text() and "[FATAL]" not in agent.log_path.read_text()

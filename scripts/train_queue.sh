@@ -22,7 +22,7 @@
 #            (`--set inflow_process=poisson`: exponential gaps, drawn per episode, instead of Flow's fixed
 #            periods), seeds SEEDS, in runs/train_finetune/merge2_poisson_attention_s<seed> (STEPS default 1000000)
 #   poisson_scratch  attention from scratch with reward `demand` on merge2 with Poisson inflows, seeds SEEDS,
-#            in runs/train_demand/merge2_poisson_attention_s<seed> (STEPS default 5000000)
+#            in runs/train_demand/merge2_poisson_attention_s<seed> (STEPS default 3300000, the committed run)
 #   flow     the paper's attention/MLP pairs with Flow's reward, in runs/train/ (STEPS default 300000;
 #            MERGE0_STEPS=N gives the merge0 pair a budget of its own)
 # (The paper's figure 1c, edge dropout, is a study: avfleet study studies/fig1c.toml.)
@@ -94,7 +94,7 @@ case $SET in
     done ;;
   poisson_scratch)
     for seed in $SEEDS; do
-      train "${2:-5000000}" "runs/train_demand/merge2_poisson_attention_s$seed" --scenario merge2 \
+      train "${2:-3300000}" "runs/train_demand/merge2_poisson_attention_s$seed" --scenario merge2 \
         --arch attention --seed "$seed" --reward demand --set inflow_process=poisson
     done ;;
   flow)

@@ -489,7 +489,7 @@ class ControllerNode:
         if self.cmd_pub.get_subscription_count() == 0:
             self._await_bridge(key)
         self.seq += 1
-        cmd = self._cmd_type(episode=episode, step=step, vehicle_id=own.vehicle_id, slot=self.slot,
+        cmd = self._cmd_type(header=own.header, episode=episode, step=step, vehicle_id=own.vehicle_id, slot=self.slot,
                              accel=float(decision.accel), policy_hash=self._policy_hash,
                              neighbours_used=decision.neighbours_used, seq=self.seq)
         cmd.mac = auth.mac(self._cmd_key, auth.command_bytes(cmd))

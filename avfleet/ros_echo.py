@@ -14,7 +14,7 @@ import hashlib
 from fleet_contract import rosenv
 from fleet_contract.topics import reliable as echo_qos
 
-MESSAGE_TYPES = ("Observation", "AccelCmd", "FleetRoster", "RosterEntry")
+MESSAGE_TYPES = ("Observation", "AccelCmd", "FleetRoster", "RosterEntry", "FleetState")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -125,21 +125,26 @@ def _floats(values: Iterable[float]) -> bytes:
     return struct.pack(f">I{len(items)}d", len(items), *items)
 
 
+def _header(h: Any) -> bytes:
+    """A std_msgs/Header: its stamp and frame id."""
+    return struct.pack(">iI", h.stamp.sec, h.stamp.nanosec) + _str(h.frame_id)
+
+
 def command_bytes(m: Any) -> bytes:
-    return b"".join((b"AccelCmd\0", struct.pack(">IQI", m.episode, m.step, m.slot), _str(m.vehicle_id),
-                     struct.pack(">dIQ", m.accel, m.neighbours_used, m.seq), _str(m.policy_hash)))
+    return b"".join((b"AccelCmd\0", _header(m.header), struct.pack(">IQI", m.episode, m.step, m.slot),
+                     _str(m.vehicle_id), struct.pack(">dIQ", m.accel, m.neighbours_used, m.seq),
+                     _str(m.policy_hash)))
 
 
 def observation_bytes(m: Any) -> bytes:
-    return b"".join((b"Observation\0", struct.pack(">IQiIIddi", m.episode, m.step, m.stamp.sec, m.stamp.nanosec,
-                                                     m.slot, m.position, m.speed, m.lane_index),
+    return b"".join((b"Observation\0", _header(m.header),
+                     struct.pack(">IQIddi", m.episode, m.step, m.slot, m.position, m.speed, m.lane_index),
                      _str(m.vehicle_id), _str(m.edge_id), _floats(m.features), _strs(m.feature_names)))
 
 
 def roster_bytes(m: Any) -> bytes:
     entries = list(m.entries)
-    return b"".join((b"FleetRoster\0", struct.pack(">IQiII", m.episode, m.step, m.stamp.sec, m.stamp.nanosec,
-                                                     len(entries)),
+    return b"".join((b"FleetRoster\0", _header(m.header), struct.pack(">IQI", m.episode, m.step, len(entries)),
                      b"".join(struct.pack(">I", e.slot) + _str(e.vehicle_id) for e in entries),
                      _strs(m.unbound_vehicle_ids)))
 

@@ -16,6 +16,8 @@ if TYPE_CHECKING:
 ROSTER = "fleet/roster"
 CLOCK = "/clock"
 LOAD_POLICY = "fleet/load_policy"
+# The frame of every header the fleet stamps: positions are along the road, in the network's frame.
+FRAME_ID = "map"
 # Depth covers a few steps of backlog: a controller that stalls briefly still sees the step
 # it is working on, and a bridge in lockstep never has more than one step in flight.
 DEPTH = 20

@@ -18,14 +18,16 @@ endif()
 find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(builtin_interfaces REQUIRED)
+find_package(std_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Observation.msg"
   "msg/AccelCmd.msg"
   "msg/RosterEntry.msg"
   "msg/FleetRoster.msg"
+  "msg/FleetState.msg"
   "srv/LoadPolicy.srv"
-  DEPENDENCIES builtin_interfaces
+  DEPENDENCIES builtin_interfaces std_msgs
 )
 
 # The ROS wheels export their *__rosidl_generator_py targets with the include dirs of the

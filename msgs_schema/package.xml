@@ -3,13 +3,14 @@
 <package format="3">
   <name>av_msgs</name>
   <version>0.1.0</version>
-  <description>avfleet's ROS 2 interfaces: per-vehicle observations, acceleration commands, the fleet roster and the load-policy service.</description>
+  <description>avfleet's ROS 2 interfaces: per-vehicle observations, acceleration commands, the fleet roster, the fleet state and the load-policy service.</description>
   <maintainer email="avfleet@example.com">avfleet developers</maintainer>
   <license>MIT</license>
 
   <buildtool_depend>ament_cmake</buildtool_depend>
   <buildtool_depend>rosidl_default_generators</buildtool_depend>
   <depend>builtin_interfaces</depend>
+  <depend>std_msgs</depend>
   <exec_depend>rosidl_default_runtime</exec_depend>
   <member_of_group>rosidl_interface_packages</member_of_group>
 

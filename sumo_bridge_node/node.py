@@ -120,12 +120,14 @@ class Bridge:
                  supervision: Supervision | None = None):
         import av_msgs.msg
         import rosgraph_msgs.msg
+        import std_msgs.msg
 
         from merge_scenario import ACCEL_BOUNDS, FEATURE_NAMES
 
         self.node, self.executor, self.sim, self.options = node, executor, sim, options
         self._msg = av_msgs.msg
         self._clock_type = rosgraph_msgs.msg.Clock
+        self._header_type = std_msgs.msg.Header
         self.feature_names = list(FEATURE_NAMES)
         self.pool = SlotPool(options.pool)
         self.inbox = CommandInbox(ACCEL_BOUNDS)
@@ -342,16 +344,17 @@ class Bridge:
         m = self._msg
         t = self.sim.time
         stamp = self._stamp(t)
+        header = self._header_type(stamp=stamp, frame_id=topics.FRAME_ID)
         self.clock_pub.publish(self._clock_type(clock=stamp))
         self.roster_pub.publish(self._signed(auth.roster_bytes, m.FleetRoster(
-            episode=episode, step=step, stamp=stamp,
+            header=header, episode=episode, step=step,
             entries=[m.RosterEntry(slot=s, vehicle_id=v) for s, v in self.pool.bound.items()],
             unbound_vehicle_ids=list(self.pool.unbound))))
         obs = self.sim.observations()
         for slot, vid in self.pool.bound.items():
             o = obs[vid]
             self.obs_pubs[slot].publish(self._signed(auth.observation_bytes, m.Observation(
-                episode=episode, step=step, stamp=stamp, vehicle_id=vid, slot=slot,
+                header=header, episode=episode, step=step, vehicle_id=vid, slot=slot,
                 position=float(o.position), speed=float(o.speed), edge_id=o.edge,
                 lane_index=int(o.lane), features=np.asarray(o.features, np.float32).tolist(),
                 feature_names=self.feature_names)))

@@ -9,23 +9,29 @@ pytestmark = pytest.mark.ros
 
 
 def _samples():
-    from av_msgs.msg import AccelCmd, FleetRoster, Observation, RosterEntry
+    from av_msgs.msg import AccelCmd, FleetRoster, FleetState, Observation, RosterEntry
     from builtin_interfaces.msg import Time
+    from std_msgs.msg import Header
 
     return {
         "Observation": Observation(
-            episode=3, step=123456789012, stamp=Time(sec=61, nanosec=500_000_000), vehicle_id="av_3.7",
+            header=Header(stamp=Time(sec=61, nanosec=500_000_000), frame_id="map"), episode=3, step=123456789012,
+            vehicle_id="av_3.7",
             slot=4, position=812.25, speed=13.5, edge_id=":center_0", lane_index=0,
             features=[0.45, -0.01, 0.02, 0.1, 1.0],
             feature_names=["speed", "lead_rel_speed", "lead_gap", "follow_rel_speed", "follow_gap"],
         ),
-        "AccelCmd": AccelCmd(episode=3, step=7, vehicle_id="av_3.7", slot=4, accel=-1.25,
+        "AccelCmd": AccelCmd(header=Header(stamp=Time(sec=7), frame_id="map"), episode=3, step=7, vehicle_id="av_3.7", slot=4, accel=-1.25,
                              policy_hash="ab" * 32, neighbours_used=3, seq=2**40),
         "RosterEntry": RosterEntry(slot=2, vehicle_id="av_0.1"),
         "FleetRoster": FleetRoster(
-            episode=3, step=9, stamp=Time(sec=9), entries=[RosterEntry(slot=0, vehicle_id="a"),
+            header=Header(stamp=Time(sec=9), frame_id="map"), episode=3, step=9, entries=[RosterEntry(slot=0, vehicle_id="a"),
                                                 RosterEntry(slot=5, vehicle_id="b")],
             unbound_vehicle_ids=["c", "d"],
+        ),
+        "FleetState": FleetState(
+            header=Header(stamp=Time(sec=12), frame_id="map"), run_id="0f" * 16, started_ns=2**62, swaps=2,
+            last_nonce=2**50, policy_path="/ckpt/b", policy_hash="cd" * 8, policy_from_step=40,
         ),
     }
 

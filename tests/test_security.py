@@ -36,8 +36,12 @@ def test_keys_derive_by_label_as_documented():
         auth.FleetKeys(b"short")
 
 
+def _header(sec, nanosec, frame_id="map"):
+    return SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=nanosec), frame_id=frame_id)
+
+
 def _observation(**kw):
-    base = dict(episode=1, step=7, stamp=SimpleNamespace(sec=3, nanosec=500_000_000), vehicle_id="rl_0", slot=2,
+    base = dict(header=_header(3, 500_000_000), episode=1, step=7, vehicle_id="rl_0", slot=2,
                 position=400.0, speed=12.5, edge_id="inflow_highway", lane_index=0, features=[0.1, 0.2],
                 feature_names=["a", "b"])
     return SimpleNamespace(**(base | kw))
@@ -55,7 +59,7 @@ def test_every_field_of_an_observation_is_covered(data):
                      features=data.draw(st.lists(st.floats(width=32, allow_nan=False), max_size=4)),
                      feature_names=data.draw(st.lists(names, max_size=3)))
     field = data.draw(st.sampled_from(["episode", "step", "slot", "position", "speed", "lane_index", "vehicle_id",
-                                       "edge_id", "features", "feature_names", "stamp", "shift"]))
+                                       "edge_id", "features", "feature_names", "header", "shift"]))
     if field == "shift":  # the same characters, split between two fields differently
         joined = a.vehicle_id + a.edge_id
         cut = data.draw(st.integers(0, len(joined)))
@@ -67,7 +71,7 @@ def test_every_field_of_an_observation_is_covered(data):
                "position": st.floats(allow_nan=False), "speed": st.floats(allow_nan=False), "vehicle_id": names,
                "edge_id": names, "features": st.lists(st.floats(width=32, allow_nan=False), max_size=4),
                "feature_names": st.lists(names, max_size=3),
-               "stamp": st.builds(SimpleNamespace, sec=st.integers(0, 2**31 - 1), nanosec=u32)}[field]
+               "header": st.builds(_header, st.integers(0, 2**31 - 1), u32, names)}[field]
         value = data.draw(new.filter(lambda v: v != getattr(a, field)))
         b = _observation(**(vars(a) | {field: value}))
     assert auth.observation_bytes(a) != auth.observation_bytes(b)
@@ -76,9 +80,9 @@ def test_every_field_of_an_observation_is_covered(data):
 def test_kinds_never_share_an_encoding_and_float32_is_exact():
     import numpy as np
 
-    cmd = SimpleNamespace(episode=0, step=4, vehicle_id="rl_0", slot=2, accel=0.5, policy_hash="h",
-                          neighbours_used=1, seq=10)
-    roster = SimpleNamespace(episode=0, step=4, stamp=SimpleNamespace(sec=0, nanosec=0), entries=[],
+    cmd = SimpleNamespace(header=_header(0, 0), episode=0, step=4, vehicle_id="rl_0", slot=2, accel=0.5,
+                          policy_hash="h", neighbours_used=1, seq=10)
+    roster = SimpleNamespace(header=_header(0, 0), episode=0, step=4, entries=[],
                              unbound_vehicle_ids=[])
     tags = {auth.command_bytes(cmd)[:12], auth.observation_bytes(_observation())[:12], auth.roster_bytes(roster)[:12]}
     assert len(tags) == 3
@@ -118,8 +122,8 @@ def test_keygen_cli(tmp_path):
 
 
 def _cmd(**kw):
-    base = dict(episode=0, step=4, vehicle_id="rl_0", slot=2, accel=0.5, policy_hash="h", neighbours_used=1,
-                seq=10, mac=b"")
+    base = dict(header=_header(0, 0), episode=0, step=4, vehicle_id="rl_0", slot=2, accel=0.5, policy_hash="h",
+                neighbours_used=1, seq=10, mac=b"")
     return SimpleNamespace(**(base | kw))
 
 
@@ -230,12 +234,12 @@ class Attacker:
                 c.mac = auth.mac(self.key.slot(slot), auth.command_bytes(c))
             self.cmd_pubs[slot].publish(c)
             self.sent["commands"] += 1
-        fake = m.Observation(episode=o.episode, step=o.step, stamp=o.stamp, vehicle_id=o.vehicle_id, slot=slot,
+        fake = m.Observation(header=o.header, episode=o.episode, step=o.step, vehicle_id=o.vehicle_id, slot=slot,
                              position=o.position, speed=0.0, edge_id=o.edge_id, lane_index=o.lane_index,
                              features=[0.0] * len(o.features), feature_names=list(o.feature_names), mac=b"forged!")
         self.obs_pubs[slot].publish(fake)
         self.sent["observations"] += 1
-        roster = m.FleetRoster(episode=o.episode, step=o.step, stamp=o.stamp, entries=[])
+        roster = m.FleetRoster(header=o.header, episode=o.episode, step=o.step, entries=[])
         roster.mac = auth.mac(self.key.bridge, auth.roster_bytes(roster))
         if o.step not in self.rostered:  # one per step: a flood would overflow the reader's queue
             self.rostered.add(o.step)

@@ -1,5 +1,8 @@
 # An acceleration command from the controller of one slot, published on /av/slot_<k>/accel_cmd.
 
+# stamp: simulation time of the step it answers (the stamp of that step's observation); frame_id: "map".
+std_msgs/Header header
+
 # Episode index within the run (0-based); steps restart at 0 each episode.
 uint32 episode
 # The control step whose observation this command answers.

@@ -1,11 +1,12 @@
 # Which AV is bound to which controller slot at one control step, published on /fleet/roster.
 
+# stamp: simulation time at the start of that step (the fleet's clock); frame_id: "map".
+std_msgs/Header header
+
 # Episode index within the run (0-based); steps restart at 0 each episode.
 uint32 episode
 # Control step the roster belongs to.
 uint64 step
-# Simulation time at the start of that step.
-builtin_interfaces/Time stamp
 # Bound slots; a slot absent from the list is free.
 RosterEntry[] entries
 # AVs on the road that found no free slot and are driven by SUMO's IDM.

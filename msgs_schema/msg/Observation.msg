@@ -1,11 +1,12 @@
 # One AV's observation at one control step, published by the bridge on /av/slot_<k>/observation.
 
+# stamp: simulation time at the start of that step (the fleet's clock); frame_id: "map".
+std_msgs/Header header
+
 # Episode index within the run (0-based); steps restart at 0 each episode.
 uint32 episode
 # Control step this observation belongs to (0 = first step after reset).
 uint64 step
-# Simulation time at the start of that step.
-builtin_interfaces/Time stamp
 # SUMO vehicle id of the AV bound to this slot.
 string vehicle_id
 # Controller slot the vehicle is bound to.

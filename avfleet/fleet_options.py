@@ -213,8 +213,10 @@ def add_bridge(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sync", choices=["lockstep", "free-run"], default="lockstep")
     p.add_argument("--deadline", type=positive_float, default=0.5, metavar="S",
                    help="lockstep: longest wait for one step's commands (default 0.5 s)")
-    p.add_argument("--real-time-factor", type=positive_float, default=1.0, metavar="X",
-                   help="free-run: simulated seconds per wall-clock second (default 1)")
+    p.add_argument("--real-time-factor", type=positive_float, metavar="X",
+                   help="simulated seconds per wall-clock second: free-run's clock (default 1); in lockstep "
+                        "at most X, so that an episode lasts at least horizon x control step / X wall seconds "
+                        "(default: as fast as the controllers answer)")
     p.add_argument("--ready-timeout", type=positive_float, default=60.0, metavar="S",
                    help="longest wait for the controllers to be discovered (default 60 s); past it the run "
                         "fails unless --allow-partial")

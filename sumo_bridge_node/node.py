@@ -34,7 +34,9 @@ class BridgeOptions:
     pool: int = 20
     sync: str = "lockstep"          # or "free-run"
     deadline_s: float = 0.5         # lockstep: longest wait for the commands of one step
-    real_time_factor: float = 1.0   # free-run: simulated seconds per wall-clock second
+    # Simulated seconds per wall-clock second: free-run's clock (None: 1); in lockstep an upper bound
+    # (None: as fast as the controllers answer), so that an episode lasts a known wall time at least.
+    real_time_factor: float | None = None
     ready_timeout_s: float = 60.0   # how long to wait for the controllers to be discovered
     wait_for_agents: bool = True
     allow_partial: bool = False     # start after the ready timeout without every controller
@@ -46,7 +48,7 @@ class BridgeOptions:
             raise ValueError(f"pool must be >= 0, got {self.pool}")
         if not self.deadline_s > 0:
             raise ValueError(f"deadline must be > 0 s, got {self.deadline_s}")
-        if not self.real_time_factor > 0:
+        if self.real_time_factor is not None and not self.real_time_factor > 0:
             raise ValueError(f"real-time factor must be > 0, got {self.real_time_factor}")
 
 
@@ -382,6 +384,13 @@ class Bridge:
             if self.supervision is not None and not self.inbox.complete:
                 self._supervise(self.inbox.episode, self.inbox.step)
 
+    def _hold(self, until: float) -> float:
+        """Paced lockstep: serve callbacks until ``until``; the next tick counts from the later of it
+        and now, so that a step that ran late is not caught up by a burst of fast ones."""
+        while (left := until - time.perf_counter()) > 0:
+            rosenv.spin_once(self.executor, min(left, 0.05))
+        return max(until, time.perf_counter())
+
     def _warn_missing(self, episode: int, step: int, slots: set[int]) -> None:
         """Once per outage: a slot that keeps missing (a dead controller) is counted, not logged, every step."""
         wait = (f"the {self.options.deadline_s:g} s lockstep deadline" if self.options.sync == "lockstep"
@@ -398,7 +407,7 @@ class Bridge:
         self.pool.reset()
         log = EpisodeLog()
         missing: set[int] = set()  # slots whose command for the last step did not come in time
-        period = sim.cfg.control_dt / opts.real_time_factor
+        period = sim.cfg.control_dt / (opts.real_time_factor or 1.0)
         next_tick = time.perf_counter()
         done = False
         while not done:
@@ -410,6 +419,8 @@ class Bridge:
             self._publish_step(episode, step)
             if opts.sync == "lockstep":
                 self._collect(time.perf_counter() + opts.deadline_s)
+                if opts.real_time_factor is not None:
+                    next_tick = self._hold(next_tick + period)
             else:
                 published = time.perf_counter()
                 next_tick += period

@@ -65,13 +65,19 @@ def _no_leftovers(pids: dict, shm_before: set[str]) -> None:
     assert not left, f"shared-memory files left: {sorted(left)[:5]}"
 
 
+# A paced lockstep (at most 40x real time, merge2's 1 s control step): an episode of HORIZON steps
+# lasts at least HORIZON / 40 s on a fast machine, longer on a slow one, with lockstep's results.
+PACED = ("--real-time-factor", "40")
+
+
 def test_a_killed_controller_is_replaced_and_its_slot_returns(ros_env, tmp_path, policy_dir):
     shm_before = _shm_files()
+    # 750 steps: at least 18.75 s, against the restart's 0.5 s back-off plus a fork and DDS discovery
     run = Launch(ros_env, tmp_path / "run", "--scenario", "merge2", "--horizon", "750", "--pool", "6",
-                 "--policy", str(policy_dir))
+                 "--policy", str(policy_dir), *PACED)
     try:
         pids = run.ready()
-        time.sleep(1.0)
+        time.sleep(1.0)  # slot 0 drives a while first (about 40 steps; the episode is paced)
         os.kill(pids["agents"]["0"], signal.SIGKILL)
         code, err = run.wait(timeout=240)
     finally:
@@ -84,7 +90,7 @@ def test_a_killed_controller_is_replaced_and_its_slot_returns(ros_env, tmp_path,
     events = json.loads((tmp_path / "run" / "bridge" / "bridge.json").read_text())["slot_events"]
     assert [(e["slot"], e["event"]) for e in events] == [(0, "out"), (0, "back")]
     out, back = events
-    assert back["step"] > out["step"] and back["wall"] - restart["died_wall"] < 30
+    assert back["step"] > out["step"] and back["wall"] - restart["died_wall"] >= 0.5  # the first back-off
     (ep,) = res["episodes"]
     # the slot left the pool at once: no deadline was waited out for it, step after step
     assert res["commands_missing"] <= 2, res["commands_missing"]

@@ -3,12 +3,12 @@
 Measures, on this machine, one section after the other (each speed also as a ratio to its baseline,
 measured in the same run):
 
-1. simulation: raw SUMO stepping (libsumo, every AV on IDM, no observations) against the IDM baseline
-   through ``MergeSimulation`` (observations read every step, as a policy would);
+1. simulation: true libsumo stepping (every AV on IDM, no observations: ``bench_libsumo``) against the
+   IDM baseline through ``MergeSimulation`` (observations read every step, as a policy would);
 2. evaluation: ``avfleet eval`` of the bundled policy per vehicle (each AV alone, as the fleet decides)
    and batched (one forward over all AVs), against the IDM baseline;
-3. training: PPO iterations of a copy of the bundled default's training run against raw SUMO on every
-   core (one process per core);
+3. training: PPO iterations of a copy of the bundled default's training run against libsumo in one
+   process and in one process per core side by side;
 4. the fleet per mode (processes, threads, hybrid) on merge2 in lockstep against the per-vehicle
    evaluation of the same episode: wall time and ratio, parity, control latency p50/p99, fleet ready
    time, memory per controller, CPU per AV-step;
@@ -35,6 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from avfleet import fleet_options
+from avfleet.bench_libsumo import libsumo_episode, libsumo_parallel
+from avfleet.bench_load import LoadWatch
 from fleet_contract import report
 
 REPO = Path(__file__).resolve().parents[1]
@@ -86,30 +88,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # -- 1. simulation -----------------------------------------------------------------------------------
 
-def raw_sumo_episode(cfg) -> dict:
-    """The scenario's own .sumocfg stepped in libsumo for the episode, every AV on IDM. Its only
-    Python per vehicle is the speed and lane-change mode set at departure: without them the
-    traffic is a different, much slower flow and the comparison would be meaningless."""
-    import libsumo
-
-    from merge_scenario import network, scenario_files
-
-    files = scenario_files(cfg)
-    w0, c0 = time.perf_counter(), time.process_time()
-    libsumo.start(["sumo", "-c", str(files.sumocfg), "--seed", str(cfg.seed), "--end", repr(cfg.episode_seconds),
-                   "--no-step-log", "true", "--no-warnings", "true"])
-    arrivals = 0
-    for _ in range(cfg.horizon * cfg.sims_per_step):
-        libsumo.simulationStep()
-        for vid in libsumo.simulation.getDepartedIDList():
-            libsumo.vehicle.setSpeedMode(vid, cfg.speed_mode)
-            libsumo.vehicle.setLaneChangeMode(vid, network.LANE_CHANGE_MODE)
-        arrivals += libsumo.simulation.getArrivedNumber()
-    libsumo.close()
-    return {"wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0, "steps": cfg.horizon,
-            "arrivals": arrivals}
-
-
 def idm_episode(cfg) -> dict:
     """What `avfleet baseline` runs, reading every AV's observation each step as a policy would."""
     from merge_scenario import MergeSimulation
@@ -127,15 +105,15 @@ def idm_episode(cfg) -> dict:
 
 
 def section_sim(plan: Plan, cfg) -> dict:
-    raw_sumo_episode(cfg), idm_episode(cfg)  # warm the file cache, imports and page cache
-    raw, idm = [], []
+    libsumo_episode(cfg), idm_episode(cfg)  # warm the file cache, imports and page cache
+    lib, idm = [], []
     for _ in range(plan.repeats):  # alternating, so a slow moment of the machine hits both
-        raw.append(raw_sumo_episode(cfg))
+        lib.append(libsumo_episode(cfg))
         idm.append(idm_episode(cfg))
-    if raw[0]["arrivals"] != idm[0]["arrivals"]:
-        raise RuntimeError(f"raw SUMO and MergeSimulation ran different traffic: {raw[0]['arrivals']} and "
+    if lib[0]["arrivals"] != idm[0]["arrivals"]:
+        raise RuntimeError(f"libsumo and MergeSimulation ran different traffic: {lib[0]['arrivals']} and "
                            f"{idm[0]['arrivals']} arrivals")
-    return {"raw": _rate(raw), "idm": _rate(idm)}
+    return {"libsumo": _rate(lib), "idm": _rate(idm)}
 
 
 def _rate(runs: list[dict]) -> dict:
@@ -174,10 +152,13 @@ def section_train(plan: Plan, run_dir: Path) -> dict:
 
     cores = os.cpu_count() or 1
     run = bench_training.read_run(run_dir)
-    raw = bench_training.raw_parallel(run.config.scenario, 4 if plan.repeats < 5 else 8, {}, cores)
+    episodes = 4 if plan.repeats < 5 else 8
+    one = libsumo_parallel(run.config.scenario, episodes, 1)
+    every = libsumo_parallel(run.config.scenario, episodes, cores)
     train = bench_training.train_copy(run, plan.train_iterations)
-    return {"run": _shown(run_dir), "raw_all_cores": raw, "cores": cores, "train": train,
-            "ratio": train["steps_per_s"] / raw["steps_per_s"]}
+    return {"run": _shown(run_dir), "scenario": run.config.scenario, "cores": cores,
+            "libsumo_one_process": one, "libsumo_all_cores": every,
+            "train": train, "ratio": train["steps_per_s"] / every["steps_per_s"]}
 
 
 # -- 4 and 5. the fleet --------------------------------------------------------------------------------
@@ -333,34 +314,42 @@ def section_scaling(plan: Plan, work: Path, domain_id: int | None) -> dict:
 # -- targets and the report ----------------------------------------------------------------------------
 
 def targets(res: dict) -> list[tuple[str, str, bool | None]]:
-    """(target, measured, met) of issue-level goals; None where the section did not run."""
+    """(target, measured, met) of issue-level goals; None where the section did not run. A figure
+    from a section measured on a loaded machine says so beside its value."""
     out = []
     fleet = res.get("fleet", {}).get("modes", {}).get("processes")
     scale = res.get("scaling", {})
+
+    def measured(section: str, text: str) -> str:
+        loaded = res.get("load", {}).get(section, {}).get("loaded")
+        return f"{text} (loaded machine)" if loaded else text
+
     if fleet:
         out.append((f"control latency p99 < 20 ms at merge2 size ({res['fleet']['scenario']}, processes mode, "
                     f"pool {res['fleet']['pool']})",
-                    f"{fleet['latency_p99_ms']:.1f} ms", fleet["latency_p99_ms"] < 20))
+                    measured("fleet", f"{fleet['latency_p99_ms']:.1f} ms"), fleet["latency_p99_ms"] < 20))
     if "merge2-x4" in scale:
         p99 = scale["merge2-x4"]["latency_ms"]["p99"]
-        out.append(("control latency p99 < 50 ms at 4x (merge2-x4)", f"{p99:.1f} ms", p99 < 50))
+        out.append(("control latency p99 < 50 ms at 4x (merge2-x4)", measured("scaling", f"{p99:.1f} ms"), p99 < 50))
     if "merge2-x8" in scale:
         rtf = scale["merge2-x8"]["real_time_factor"]
-        out.append(("lockstep at 8x at least 10x real time (merge2-x8)", f"{rtf:.1f}x", rtf >= 10))
+        out.append(("lockstep at 8x at least 10x real time (merge2-x8)", measured("scaling", f"{rtf:.1f}x"),
+                    rtf >= 10))
     if "merge2-x4" in scale and "merge2" in scale:
         a, b = scale["merge2-x4"]["cpu_per_av_step_ms"], scale["merge2"]["cpu_per_av_step_ms"]
-        out.append(("CPU per AV-step at 4x no more than at 1x", f"{a:.2f} against {b:.2f} ms ({a / b:.2f}x)", a <= b))
+        out.append(("CPU per AV-step at 4x no more than at 1x",
+                    measured("scaling", f"{a:.2f} against {b:.2f} ms ({a / b:.2f}x)"), a <= b))
     if "train" in res:
         r = res["train"]["ratio"]
-        out.append((f"training at least 50% of raw SUMO on all {res['train']['cores']} cores",
-                    f"{100 * r:.0f}%", r >= 0.5))
+        out.append((f"training at least 50% of libsumo on all {res['train']['cores']} cores",
+                    measured("train", f"{100 * r:.0f}%"), r >= 0.5))
     return out
 
 
 def headline(res: dict) -> dict[str, float]:
     """The figures a rerun is compared on (``--compare``), by name."""
     out = {}
-    for key in ("raw", "idm"):
+    for key in ("libsumo", "idm"):
         if "sim" in res:
             out[f"simulation: {key} steps/s"] = res["sim"][key]["steps_per_s"]
     for key in ("per_vehicle", "batched"):
@@ -368,7 +357,7 @@ def headline(res: dict) -> dict[str, float]:
             out[f"eval {key.replace('_', ' ')}: s per episode"] = res["eval"][key]["wall_s"]
     if "train" in res:
         out["training: steps/s"] = res["train"]["train"]["steps_per_s"]
-        out["training: share of raw SUMO on all cores"] = res["train"]["ratio"]
+        out["training: share of libsumo on all cores"] = res["train"]["ratio"]
     for name, r in res.get("fleet", {}).get("modes", {}).items():
         out[f"fleet {name}: episode s"] = r["wall_s"]
         out[f"fleet {name}: p99 ms"] = r["latency_p99_ms"]
@@ -426,6 +415,20 @@ def kept_notes(out: Path) -> str:
     return text[text.index(NOTES_HEADING):] if NOTES_HEADING in text else ""
 
 
+def load_note(res: dict, section: str) -> list[str]:
+    """The line under a section's table: the machine's load around it, and a flag when it was loaded."""
+    load = res.get("load", {}).get(section)
+    if load is None:
+        return []
+    line = (f"Load: average {load['loadavg_before']:.2f} before, {load['loadavg_after']:.2f} after; threads of other "
+            f"processes runnable: {load['others_runnable_mean']:.1f} on average (at most "
+            f"{load['others_runnable_max']}) on {load['cores']} cores.")
+    if load["loaded"]:
+        line += (" **Measured on a loaded machine (above the cores' count): these figures are not results; "
+                 "rerun on a quiet machine.**")
+    return ["", line]
+
+
 def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ()) -> str:
     f = lambda v, d=2: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
     m = res["machine"]
@@ -441,13 +444,14 @@ def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ())
              f"{', '.join(f'{x:.2f}' for x in res['loadavg_end'])}. Plan: {res['plan']}.", ""]
     if "sim" in res:
         s = res["sim"]
-        lines += [f"## Simulation ({res['scenario']}, one episode of {s['raw']['runs'][0]['steps']} control steps)",
+        lines += [f"## Simulation ({res['scenario']}, one episode of {s['libsumo']['runs'][0]['steps']} control steps)",
                   "",
-                  "| run | wall s | CPU s | control steps/s | vs raw SUMO |", "|---|---|---|---|---|"]
-        for name, key in (("raw SUMO (libsumo, IDM)", "raw"), ("IDM baseline through MergeSimulation", "idm")):
+                  "| run | wall s | CPU s | control steps/s | vs libsumo |", "|---|---|---|---|---|"]
+        for name, key in (("libsumo (IDM, no observations)", "libsumo"),
+                          ("IDM baseline through MergeSimulation", "idm")):
             lines.append(f"| {name} | {f(s[key]['wall_s'], 3)} | {f(s[key]['cpu_s'], 3)} | "
-                         f"{s[key]['steps_per_s']:.0f} | {s[key]['wall_s'] / s['raw']['wall_s']:.2f}x time |")
-        lines.append("")
+                         f"{s[key]['steps_per_s']:.0f} | {s[key]['wall_s'] / s['libsumo']['wall_s']:.2f}x time |")
+        lines += [*load_note(res, "sim"), ""]
     if "eval" in res:
         e = res["eval"]
         base = res.get("sim", {}).get("idm")
@@ -457,19 +461,22 @@ def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ())
                           ("batched (one forward over all AVs)", "batched")):
             ratio = f"{e[key]['wall_s'] / base['wall_s']:.2f}x time" if base else "n/a"
             lines.append(f"| {name} | {f(e[key]['wall_s'], 3)} | {e[key]['steps_per_s']:.0f} | {ratio} |")
-        lines.append("")
+        lines += [*load_note(res, "eval"), ""]
     if "train" in res:
         t = res["train"]
         lines += ["## Training throughput", "",
                   f"PPO iterations of a copy of `{t['run']}` (the bundled default's run: its weights, optimiser",
                   f"state and settings), {t['train']['steady_iterations']} timed after one warm-up iteration, against",
-                  f"raw SUMO in {t['cores']} processes at once (every core).", "",
-                  "| what | env steps/s | vs raw SUMO on all cores |", "|---|---|---|",
-                  f"| raw SUMO, {t['cores']} processes (IDM) | {t['raw_all_cores']['steps_per_s']:.0f} | 1.00 |",
+                  f"libsumo stepping {t['scenario']} with every AV on IDM (`bench_libsumo`), in one process and in",
+                  f"{t['cores']} at once (every core).", "",
+                  "| what | env steps/s | vs libsumo on all cores |", "|---|---|---|",
+                  f"| libsumo, 1 process | {t['libsumo_one_process']['steps_per_s']:.0f} | "
+                  f"{t['libsumo_one_process']['steps_per_s'] / t['libsumo_all_cores']['steps_per_s']:.2f} |",
+                  f"| libsumo, {t['cores']} processes | {t['libsumo_all_cores']['steps_per_s']:.0f} | 1.00 |",
                   f"| training (2 rollout workers + PPO update) | {t['train']['steps_per_s']:.0f} | "
                   f"**{100 * t['ratio']:.0f}%** |", "",
                   f"Per iteration: collection {t['train']['collect_s_per_iter']:.2f} s, update "
-                  f"{t['train']['update_s_per_iter']:.2f} s.", ""]
+                  f"{t['train']['update_s_per_iter']:.2f} s.", *load_note(res, "train"), ""]
     if "fleet" in res:
         fl = res["fleet"]
         lines += [f"## The fleet per mode ({fl['scenario']}, pool {fl['pool']}, lockstep, seed 0)", "",
@@ -485,7 +492,7 @@ def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ())
             lines.append(f"| {name} | {f(r['wall_s'])} | {f(r['ratio_to_eval'])}x | {f(r['latency_p50_ms'], 1)} | "
                          f"{f(r['latency_p99_ms'], 1)} | {f(r['fleet_ready_s'], 1)} | {f(r['cpu_per_av_step_ms'])} | "
                          f"{mem_s} | {'yes' if r['parity'] else '**no**'} |")
-        lines.append("")
+        lines += [*load_note(res, "fleet"), ""]
     if "scaling" in res:
         lines += ["## Scaling (hybrid fleet, lockstep, seed 0)", "",
                   "Merge2 and its dense presets (docs/scenario.md, \"Highways with several merges\"); a slot for the",
@@ -502,7 +509,7 @@ def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ())
                          f"{f(r['cpu_per_av_step_ms'])} | "
                          f"{f(r['latency_ms']['p50'], 1)} | {f(r['latency_ms']['p99'], 1)} | "
                          f"{f(r['real_time_factor'], 1)}x |")
-        lines.append("")
+        lines += [*load_note(res, "scaling"), ""]
     lines += ["## Targets", "", "| target | measured | met |", "|---|---|---|"]
     lines += [f"| {t} | {v} | {'yes' if ok else '**no**'} |" for t, v, ok in res["targets"]]
     lines += ["", *compared] if compared else []
@@ -550,19 +557,19 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="avfleet-bench-") as d, \
             tqdm(total=len(sections), unit="section", desc="bench") as bar:
         work = Path(d)
+        sections_run = {
+            "sim": lambda: section_sim(plan, cfg),
+            "eval": lambda: section_eval(plan, cfg, args.policy, args.pool),
+            "train": lambda: section_train(plan, run_dir),
+            "fleet": lambda: section_fleet(plan, cfg, args.policy, args.pool, work, args.domain_id,
+                                           res.get("eval", {}).get("per_vehicle")),
+            "scaling": lambda: section_scaling(plan, work, args.domain_id),
+        }
         for name in sections:
             bar.set_postfix_str(name)
-            if name == "sim":
-                res["sim"] = section_sim(plan, cfg)
-            elif name == "eval":
-                res["eval"] = section_eval(plan, cfg, args.policy, args.pool)
-            elif name == "train":
-                res["train"] = section_train(plan, run_dir)
-            elif name == "fleet":
-                res["fleet"] = section_fleet(plan, cfg, args.policy, args.pool, work, args.domain_id,
-                                             res.get("eval", {}).get("per_vehicle"))
-            elif name == "scaling":
-                res["scaling"] = section_scaling(plan, work, args.domain_id)
+            with LoadWatch() as load:
+                res[name] = sections_run[name]()
+            res.setdefault("load", {})[name] = load.to_dict()
             bar.update()
     res["wall_s"] = time.perf_counter() - t0
     res["targets"] = targets(res)

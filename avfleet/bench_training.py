@@ -1,46 +1,14 @@
-"""Training throughput for `avfleet bench`: raw SUMO on every core, and PPO iterations of a copy of a
-training run (its weights, optimiser state and settings, resumed in a temporary folder; the run itself
-is not touched). An untrained policy keeps about twice the AVs of a trained one on merge2's road, and
-the update's cost grows with them, so the figure that matters is a trained run's."""
+"""Training throughput for `avfleet bench`: PPO iterations of a copy of a training run (its weights,
+optimiser state and settings, resumed in a temporary folder; the run itself is not touched). An
+untrained policy keeps about twice the AVs of a trained one on merge2's road, and the update's cost
+grows with them, so the figure that matters is a trained run's."""
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import tempfile
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
-
-
-def _raw(scenario: str, episodes: int, seed0: int, overrides: dict, q=None) -> dict:
-    from merge_scenario import MergeSimulation, get_scenario
-
-    sim = MergeSimulation(get_scenario(scenario, **overrides))
-    steps = 0
-    t = time.perf_counter()
-    for i in range(episodes):
-        steps += sim.run_episode(None, seed0 + i).steps
-    dt = time.perf_counter() - t
-    sim.close()
-    res = {"steps": steps, "wall_s": dt, "steps_per_s": steps / dt}
-    if q is not None:
-        q.put(res)
-    return res
-
-
-def raw_parallel(scenario: str, episodes: int, overrides: dict, procs: int) -> dict:
-    """``procs`` processes stepping the scenario with every AV on IDM at once: the ceiling for as many
-    rollout workers. Each times its own episodes, so process start-up is not counted."""
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    ps = [ctx.Process(target=_raw, args=(scenario, episodes, 1000 + 100 * k, overrides, q)) for k in range(procs)]
-    for p in ps:
-        p.start()
-    res = [q.get() for _ in ps]
-    for p in ps:
-        p.join()
-    return {"processes": res, "steps": sum(r["steps"] for r in res),
-            "steps_per_s": sum(r["steps_per_s"] for r in res)}
 
 
 class Run(NamedTuple):

@@ -10,7 +10,7 @@ import subprocess
 import pytest
 from fleet_util import AVFLEET
 
-from avfleet import bench
+from avfleet import bench, bench_libsumo, bench_load
 
 
 def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
@@ -21,7 +21,7 @@ def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     res = json.loads(js.read_text())
-    raw, idm = res["sim"]["raw"], res["sim"]["idm"]
+    raw, idm = res["sim"]["libsumo"], res["sim"]["idm"]
     assert len(raw["runs"]) == len(idm["runs"]) == bench.Plan.of(True).repeats
     # the same traffic both ways, and the rate is the episode's steps over its median wall time
     assert {r["arrivals"] for r in raw["runs"]} == {r["arrivals"] for r in idm["runs"]}
@@ -30,20 +30,23 @@ def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
     assert f"Written by `avfleet bench --quick --sections sim --out {md} --json {js}`" in text
     assert f"{raw['steps_per_s']:.0f}" in text and "SUMO 1.28.0" in text
     assert res["targets"] == []  # no section with a target ran
+    load = res["load"]["sim"]
+    assert load["cores"] == os.cpu_count() and load["loadavg_after"] >= 0
+    assert f"Load: average {load['loadavg_before']:.2f} before" in text
     assert text.endswith(notes) and "old figures" not in text
 
 
 def test_compare_puts_every_headline_figure_beside_the_earlier_runs(tmp_path):
     now = {"machine": {"loadavg_start": [0.5, 0.4, 0.3]},
-           "sim": {"raw": {"steps_per_s": 2000.0}, "idm": {"steps_per_s": 1500.0}},
+           "sim": {"libsumo": {"steps_per_s": 2000.0}, "idm": {"steps_per_s": 1500.0}},
            "scaling": {"merge2-x4": {"step_wall_ms": 40.0, "cpu_per_av_step_ms": 2.0, "latency_ms": {"p99": 60.0},
                                      "real_time_factor": 25.0}}}
     then = json.loads(json.dumps(now))
-    then["sim"]["raw"]["steps_per_s"] = 4000.0  # halved: 100% in either direction
+    then["sim"]["libsumo"]["steps_per_s"] = 4000.0  # halved: 100% in either direction
     then["sim"]["idm"]["steps_per_s"] = 1250.0  # 1.2x
     del then["scaling"]                         # figures the earlier run lacks are left out
     text = "\n".join(bench.comparison(now, then, "old.json"))
-    assert "| simulation: raw steps/s | 2000 | 4000 | 0.50 |" in text
+    assert "| simulation: libsumo steps/s | 2000 | 4000 | 0.50 |" in text
     assert "| simulation: idm steps/s | 1500 | 1250 | 1.20 |" in text and "merge2-x4" not in text
     assert "Of 2 figures, half moved less than 60%, and the most 100%." in text
     js, md = tmp_path / "earlier.json", tmp_path / "B.md"
@@ -51,7 +54,7 @@ def test_compare_puts_every_headline_figure_beside_the_earlier_runs(tmp_path):
     r = subprocess.run([str(AVFLEET), "bench", "--quick", "--sections", "sim", "--out", str(md), "--compare", str(js)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    assert f"## Against an earlier run ({js})" in md.read_text() and "| simulation: raw steps/s |" in r.stdout
+    assert f"## Against an earlier run ({js})" in md.read_text() and "| simulation: libsumo steps/s |" in r.stdout
     (tmp_path / "bad.json").write_text('{"sim": 3}')
     r = subprocess.run([str(AVFLEET), "bench", "--compare", str(tmp_path / "bad.json")], capture_output=True,
                        text=True, timeout=120)
@@ -103,3 +106,61 @@ def test_a_fleet_run_is_watched_from_ready_to_end(ros_env, tmp_path):
     assert r["real_time_factor"] == pytest.approx(40 * 1.0 / r["wall_s"])
     mem = r["memory_kib_per_controller"]
     assert 0 < mem["pss"] <= mem["rss"]
+
+
+def test_the_denominator_is_libsumo_itself_and_runs_the_scenarios_traffic():
+    """One process of the training denominator steps the same traffic as the project's simulation
+    of the same seed (its arrivals), and its rate is its steps over its own wall time."""
+    from merge_scenario import MergeSimulation, get_scenario
+
+    one = bench_libsumo.libsumo_parallel("merge2", 1, 1)
+    (proc,) = one["processes"]
+    assert proc["steps"] == 750 and proc["steps_per_s"] == pytest.approx(750 / proc["wall_s"])
+    sim = MergeSimulation(get_scenario("merge2"))
+    try:
+        assert proc["arrivals"] == [sim.run_episode(None, 1000).arrivals]
+    finally:
+        sim.close()
+    # the stepping loop is libsumo's own: no MergeSimulation in it
+    import inspect
+    assert "MergeSimulation" not in inspect.getsource(bench_libsumo)
+
+
+def _busy_outside_our_tree(n: int) -> list[int]:
+    """``n`` busy loops reparented away from this process (a parent that exits at once), by PID."""
+    import sys
+    code = ("import os, subprocess, sys\n"
+            f"ps = [subprocess.Popen([sys.executable, '-c', 'while True: pass'], stdin=subprocess.DEVNULL, "
+            "stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) "
+            f"for _ in range({n})]\n"
+            "print(' '.join(str(p.pid) for p in ps), flush=True)\nos._exit(0)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    return [int(pid) for pid in r.stdout.split()]
+
+
+def test_a_section_under_other_load_is_flagged_and_its_figures_say_so():
+    import signal
+    import time
+
+    cores = os.cpu_count()
+    pids = _busy_outside_our_tree(cores + 2)
+    try:
+        assert not set(pids) & bench_load.descendants(os.getpid())
+        with bench_load.LoadWatch(every_s=0.1) as load:
+            time.sleep(1.5)
+    finally:
+        for pid in pids:
+            os.kill(pid, signal.SIGKILL)
+    # every busy loop is runnable all the time (on the CPU or waiting for it)
+    assert load.others_mean >= cores + 1 and load.loaded
+    res = {"load": {"train": load.to_dict()}, "train": {"ratio": 0.6, "cores": cores}}
+    ((_, shown, met),) = bench.targets(res)
+    assert shown == "60% (loaded machine)" and met
+    assert "Measured on a loaded machine" in bench.load_note(res, "train")[1]
+
+
+def test_a_quiet_section_is_not_flagged():
+    quiet = bench_load.SectionLoad(cores=2, loadavg_before=1.9, loadavg_after=3.5, others_runnable=[0, 1, 2])
+    assert not quiet.loaded  # the bench's own load after it does not count; others' mean is 1
+    assert bench_load.SectionLoad(cores=2, loadavg_before=2.1).loaded
+    assert bench_load.SectionLoad(cores=2, loadavg_before=0.0, others_runnable=[3, 3]).loaded

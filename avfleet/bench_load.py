@@ -1,0 +1,105 @@
+"""The machine's load around a benchmark section, so that a figure taken on a busy machine says so.
+
+The load average alone cannot tell: the bench's own sections load the machine (the fleet's
+controllers, the rollout workers), and a figure is distorted by *other* work competing for the
+cores. So each section records the 1-minute load average before and after it, and samples, twice a
+second, how many threads outside the bench's own process tree are runnable. A section is flagged
+when the load average before it, or the mean of those runnable others, is above the cores' count.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+SAMPLE_EVERY_S = 0.5
+
+
+def _stat_fields(path: Path) -> list[str] | None:
+    """The fields of a /proc stat file after the command name (which may hold spaces)."""
+    try:
+        text = path.read_text()
+    except OSError:
+        return None
+    return text[text.rindex(")") + 2:].split()
+
+
+def descendants(root: int) -> set[int]:
+    """``root`` and every live process below it."""
+    parent_of = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and (fields := _stat_fields(entry / "stat")) is not None:
+            parent_of[int(entry.name)] = int(fields[1])
+    tree, grew = {root}, True
+    while grew:
+        below = {pid for pid, ppid in parent_of.items() if ppid in tree} - tree
+        tree |= below
+        grew = bool(below)
+    return tree
+
+
+def runnable_others(root: int) -> int:
+    """Runnable threads (state R) of processes outside ``root``'s tree, this sampler's own excluded."""
+    ours = descendants(root)
+    count = 0
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) in ours:
+            continue
+        try:
+            tasks = list((entry / "task").iterdir())
+        except OSError:
+            continue
+        count += sum(1 for t in tasks if (f := _stat_fields(t / "stat")) is not None and f[0] == "R")
+    return count
+
+
+@dataclass
+class SectionLoad:
+    """What the machine was doing around one section."""
+
+    cores: int
+    loadavg_before: float
+    loadavg_after: float | None = None
+    others_runnable: list[int] = field(default_factory=list)
+
+    @property
+    def others_mean(self) -> float:
+        return sum(self.others_runnable) / len(self.others_runnable) if self.others_runnable else 0.0
+
+    @property
+    def loaded(self) -> bool:
+        """Whether the section's figures were measured while other work loaded the machine past its cores."""
+        return self.loadavg_before > self.cores or self.others_mean > self.cores
+
+    def to_dict(self) -> dict:
+        return {"cores": self.cores, "loadavg_before": self.loadavg_before, "loadavg_after": self.loadavg_after,
+                "others_runnable_mean": self.others_mean,
+                "others_runnable_max": max(self.others_runnable, default=0), "loaded": self.loaded}
+
+
+class LoadWatch:
+    """``with LoadWatch() as load:`` around a section; ``load`` is its SectionLoad once the block ends."""
+
+    def __init__(self, every_s: float = SAMPLE_EVERY_S, root: int | None = None):
+        self.every_s = every_s
+        self.root = os.getpid() if root is None else root
+        self._stop = threading.Event()
+        self.load = SectionLoad(os.cpu_count() or 1, os.getloadavg()[0])
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+
+    def _sample(self) -> None:
+        while True:
+            self.load.others_runnable.append(runnable_others(self.root))
+            if self._stop.wait(self.every_s):
+                return
+
+    def __enter__(self) -> SectionLoad:
+        self._thread.start()
+        return self.load
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.load.loadavg_after = os.getloadavg()[0]

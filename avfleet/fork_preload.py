@@ -35,6 +35,7 @@ from type_description_interfaces.srv import GetTypeDescription
 
 import av_agent_node.node  # noqa: F401
 import avfleet.cli  # noqa: F401  (and with it every subcommand's module: light, their heavy imports are lazy)
+import fleet_contract.lifeline  # noqa: F401
 import fleet_control.policy_loading  # noqa: F401
 import fleet_policy.attention  # noqa: F401
 import fleet_policy.mlp  # noqa: F401

@@ -14,11 +14,9 @@ import argparse
 import os
 import secrets
 import select
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -126,7 +124,9 @@ RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
 class Children:
     """The processes of one fleet: the bridge and the controllers, and their log files. It restarts
     a controller that dies (telling the bridge, which takes its slots out of the pool until the new
-    node is discovered); ``stop`` ends every child by its PID."""
+    node is discovered); ``stop`` ends every child by its PID. Every child also ends by itself if the
+    launcher dies (``fleet_contract.lifeline``), and the reaper (``avfleet.reaper``) then removes the
+    run's private folder and the children's shared memory."""
 
     def __init__(self):
         self.bridge: subprocess.Popen | None = None
@@ -139,22 +139,44 @@ class Children:
         self._death: dict[str, dict] = {}  # slots -> its last entry in restarts
         self._server: processes.CliForkServer | None = None
         self._private: str | None = None
+        self._reaper: subprocess.Popen | None = None
         self._stopped = False
         # tend() runs in the thread that follows the bridge, stop() in the caller's: once stopping,
         # a controller that exits is not restarted.
         self._lock = threading.Lock()
 
+    def start_reaper(self) -> None:
+        """Start the reaper, which makes the run's private folder: whatever ends the launcher, the
+        folder and the children's shared-memory files do not outlive it for long."""
+        self._reaper = processes.start_python("avfleet.reaper", stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                              stderr=subprocess.DEVNULL)
+        self._private = self._reaper.stdout.readline().decode().strip()
+        self._reaper.stdout.close()
+
     def private_dir(self) -> str:
-        """A folder (mode 0700) for the run's secrets, removed by ``stop``."""
-        if self._private is None:
-            self._private = tempfile.mkdtemp(prefix="avfleet-")
+        """A folder (mode 0700) for the run's secrets, removed by the reaper when the run ends."""
         return self._private
+
+    def reaper_pid(self) -> int | None:
+        return self._reaper.pid if self._reaper else None
+
+    def started(self, child) -> None:
+        """Tell the reaper of a child, so that it waits for it before cleaning up after a killed launcher."""
+        self._to_reaper(f"pid {child.pid}")
+
+    def _to_reaper(self, line: str) -> None:
+        try:
+            self._reaper.stdin.write(line.encode() + b"\n")
+            self._reaper.stdin.flush()
+        except (BrokenPipeError, ValueError):
+            pass  # the reaper is gone: nothing is left to clean up after a kill
 
     def start_agent(self, slots: str, argv: list[str], log_path: Path) -> None:
         if self._server is None:
             self._server = processes.CliForkServer()
         self._argv[slots], self._log_path[slots] = argv, log_path
         self.agents[slots] = self._server.start(argv, log_path)
+        self.started(self.agents[slots])
 
     def sentinels(self) -> list[int]:
         return [p.sentinel for p in self.agents.values() if p.poll() is None]
@@ -189,6 +211,7 @@ class Children:
                 n = sum(1 for r in self.restarts if r["slots"] == slots)
                 log = self._log_path[slots].with_suffix(f".restart{n}.log")
                 self.agents[slots] = self._server.start(self._argv[slots], log)
+                self.started(self.agents[slots])
                 self._death[slots]["restarted_wall"] = time.time()
                 self._tell_bridge(f"up {_slot_list(slots)}")
                 say(f"avfleet run: controller {slots} restarted (log: {log})")
@@ -210,9 +233,11 @@ class Children:
         processes.stop_all(children)
         for log in self.logs:
             log.close()
-        if self._private:
-            shutil.rmtree(self._private, ignore_errors=True)
         rosenv.clean_shm(settle=True)
+        if self._reaper is not None:  # it removes the private folder, and is done
+            self._to_reaper("done")
+            self._reaper.stdin.close()
+            self._reaper.wait()
 
 
 def _slot_list(slots: str) -> str:
@@ -260,11 +285,13 @@ def start_fleet(args: argparse.Namespace, out: Path, sumo_output: Path | None, f
          "--out", str(out / "bridge"), "--progress", "--supervised",
          *(["--sumo-output", str(sumo_output)] if sumo_output else [])],
         env=env, stdout=subprocess.PIPE, stderr=bridge_log, stdin=subprocess.PIPE)
+    fleet.started(fleet.bridge)
     for slots in groups:
         argv = ["agent", "--slot", slots, *agent_args, "--stats", str(out / f"agent_{slots}_links.json")]
         fleet.start_agent(slots, argv, out / f"agent_{slots}.log")
     report.write_json(out / "pids.json", {"agents": {k: p.pid for k, p in fleet.agents.items()},
-                                          "bridge": fleet.bridge.pid, "namespace": args.namespace})
+                                          "bridge": fleet.bridge.pid, "reaper": fleet.reaper_pid(),
+                                          "namespace": args.namespace})
 
 
 def follow(run: Fleet, bar) -> None:
@@ -345,7 +372,8 @@ class Fleet:
         args.namespace = args.namespace or f"/fleet_{secrets.token_hex(4)}"
         if args.key_file:
             fleet_options.fleet_keys(args)  # refuse an unusable key file before starting anything
-        else:  # a key of this run's own, in a folder only this user can enter
+        self.children.start_reaper()  # first: what it cleans up after a kill must not exist before it
+        if not args.key_file:  # a key of this run's own, in a folder only this user can enter
             args.key_file = str(auth.write_key_file(Path(self.children.private_dir()) / "fleet.key"))
         self.total_steps = self.cfg.horizon * args.episodes
         self.t_launch = time.perf_counter()

@@ -123,10 +123,14 @@ class ForkedChild:
 CLI_ENTRY = "avfleet.cli:main"
 
 
-def _run_cli_child(argv: list[str], log_path: str) -> None:
+def _run_cli_child(argv: list[str], log_path: str, launcher: int) -> None:
     # Own session, so a Ctrl-C in the launcher's terminal reaches only the launcher, which then
-    # stops its children in order; output goes to the child's own log file.
+    # stops its children in order; output goes to the child's own log file. It ends with the
+    # launcher, however the launcher ends (its parent is the fork server, not the launcher).
     os.setsid()
+    from fleet_contract import lifeline
+
+    lifeline.follow_process(launcher)
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
@@ -160,6 +164,6 @@ class CliForkServer:
         self._ctx.set_forkserver_preload(self.PRELOAD)
 
     def start(self, argv: list[str], log_path: str) -> ForkedChild:
-        p = self._ctx.Process(target=_run_cli_child, args=(list(argv), str(log_path)), daemon=False)
+        p = self._ctx.Process(target=_run_cli_child, args=(list(argv), str(log_path), os.getpid()), daemon=False)
         p.start()
         return ForkedChild(p)

@@ -3,12 +3,15 @@
 One line per event: ``down 3`` (slot 3's controller died: take the slot out of the pool now, so
 that its AV rebinds to a free slot or goes to IDM instead of waiting out a deadline every step),
 ``up 3`` (it was restarted: put the slot back once the new node is discovered). Slots are
-comma-separated. The end of the pipe means the launcher is gone: the bridge stops.
+comma-separated. The end of the pipe means the launcher is gone: the bridge stops, at the next
+step when it reads the end, and within ``lifeline.GRACE_S`` whatever it is doing (``lifeline``).
 """
 
 from __future__ import annotations
 
 import os
+
+from fleet_contract import lifeline
 
 
 class LauncherGone(Exception):
@@ -19,6 +22,7 @@ class Supervision:
     def __init__(self, fd: int):
         self.fd = fd
         os.set_blocking(fd, False)
+        lifeline.follow_pipe(fd)
         self._buf = b""
 
     def poll(self) -> list[tuple[str, list[int]]]:

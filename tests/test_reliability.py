@@ -15,6 +15,7 @@ from fleet_util import AVFLEET, make_policy
 from test_fleet import _wait_for
 
 from avfleet import processes
+from fleet_contract import rosenv
 
 pytestmark = pytest.mark.ros
 
@@ -61,8 +62,16 @@ class Launch:
 def _no_leftovers(pids: dict, shm_before: set[str]) -> None:
     children = [pids["bridge"], *pids["agents"].values()]
     assert not [p for p in children if _alive(p)], "children left running"
-    left = _shm_files() - shm_before
+    left = _shm_files() - shm_before - _in_use()
     assert not left, f"shared-memory files left: {sorted(left)[:5]}"
+
+
+def _in_use() -> set[str]:
+    """Fast DDS files that live processes have mapped (another test's fleet, on this shared machine),
+    with their lock files and mutexes."""
+    mapped = {Path(m).name for m in rosenv._mapped_shm()}
+    return {p.name for p in Path("/dev/shm").glob("*fastrtps_*")
+            if p.name.removeprefix("sem.").removesuffix("_mutex").removesuffix("_el") in mapped}
 
 
 # A paced lockstep (at most 40x real time, merge2's 1 s control step): an episode of HORIZON steps
@@ -127,6 +136,42 @@ def test_any_stop_signal_stops_everything_within_10_s(ros_env, tmp_path, policy_
     for log in logs:
         text = log.read_text()
         assert "Traceback" not in text and "[FATAL]" not in text, f"{log.name}: {text[-2000:]}"
+
+
+def _gone_within(paths_and_pids: tuple[list[Path], list[int]], timeout_s: float) -> float | None:
+    """Seconds until every path and process is gone (polled), or None if some still are after ``timeout_s``."""
+    paths, pids = paths_and_pids
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if not any(p.exists() for p in paths) and not any(_alive(pid) for pid in pids):
+            return time.monotonic() - t0
+        time.sleep(0.02)
+    return None
+
+
+def _key_file(pid: int) -> Path:
+    """The --key-file a running process was given, from its command line."""
+    argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+    return Path(argv[argv.index("--key-file") + 1])
+
+
+def test_a_killed_launcher_takes_its_children_and_its_key_with_it(ros_env, tmp_path, policy_dir):
+    shm_before = _shm_files()
+    run = Launch(ros_env, tmp_path / "run", "--scenario", "merge2", "--pool", "6", "--policy", str(policy_dir),
+                 *PACED)  # paced: still running when the launcher is killed, on any machine
+    try:
+        pids = run.ready()
+        key_dir = _key_file(pids["bridge"]).parent
+        assert key_dir.is_dir() and key_dir.stat().st_mode & 0o777 == 0o700
+        children = [pids["bridge"], *pids["agents"].values()]
+        run.proc.kill()
+        took = _gone_within(([key_dir], children), 10)
+        reaper_done = _gone_within(([], [pids["reaper"]]), 30)  # it then cleans the shared memory
+    finally:
+        run.close()
+    assert took is not None and took < 2, (took, [p for p in children if _alive(p)], key_dir.exists())
+    assert reaper_done is not None
+    _no_leftovers(pids, shm_before)
 
 
 def test_a_stalled_controller_costs_only_its_deadlines(ros_env, tmp_path, policy_dir):

@@ -34,6 +34,7 @@ import time
 from dataclasses import dataclass, field
 
 from fleet_contract import auth, rosenv, topics
+from fleet_contract.bounds import Bounds, bounded
 from fleet_control.comms import CommConfig, LinkStats
 from fleet_control.controller import BadObservation, Heard, VehicleController, heard_from
 
@@ -103,8 +104,10 @@ class _StepBuffer:
     next_poll: float | None = None         # perf_counter time to poll the subscriptions
 
 
-def refusal(keys: auth.FleetKeys, slot: int, msg) -> str | None:
+def refusal(keys: auth.FleetKeys, bounds: Bounds, slot: int, msg) -> str | None:
     """Why an observation heard on ``slot``'s topic is not the bridge's for that slot, or None."""
+    if not bounds.observation(msg):  # before the MAC, whose cost grows with the message
+        return "oversized"
     if msg.slot != slot:  # the bridge's own observation of another slot, copied onto this topic
         return "misslotted"
     if not auth.verify(keys.bridge, auth.observation_bytes(msg), msg.mac):
@@ -144,11 +147,13 @@ class Neighbourhood:
 
     KEEP_STEPS = 2
 
-    def __init__(self, namespace: str, context, executor, slots, pool: int, keys: auth.FleetKeys):
+    def __init__(self, namespace: str, context, executor, slots, pool: int, keys: auth.FleetKeys,
+                 bounds: Bounds | None = None):
         import av_msgs.msg
 
         self.slots = sorted(set(slots))
         self.keys = keys
+        self.bounds = bounds or Bounds.largest(pool)
         self.listen = SwitchedNode(listening_node(topics.listener(self.slots), namespace, context), executor)
         self._drop = Drops(self.listen.node.get_logger(), f"slots {self.slots}")
         self.heard_bridge: float | None = None  # monotonic time of the newest authentic bridge message
@@ -159,17 +164,31 @@ class Neighbourhood:
         self.due = float("inf")  # perf_counter time of the earliest deadline of its controllers (``spin``)
         qos = topics.reliable()
         node = self.listen.node
-        node.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, self._on_roster, qos)
+        roster, obs = av_msgs.msg.FleetRoster, av_msgs.msg.Observation
+        # Raw: an oversized message is refused before it is deserialized (fleet_contract.bounds).
+        on_roster = bounded(roster, self.bounds.roster_bytes(), self._on_roster,
+                            lambda: self._drop("roster", "oversized"))
+        node.create_subscription(roster, topics.ROSTER, on_roster, qos, raw=True)
         for s in range(pool):
             if s not in self.slots:
-                node.create_subscription(av_msgs.msg.Observation, topics.observation(s),
-                                         lambda m, s=s: self._on_observation(s, m), qos)
+                node.create_subscription(obs, topics.observation(s), self.bounded_observation(
+                    lambda m, s=s: self._on_observation(s, m)), qos, raw=True)
+
+    def bounded_observation(self, callback):
+        """A raw observation subscription's callback: ``callback`` for those within the bounds."""
+        import av_msgs.msg
+
+        return bounded(av_msgs.msg.Observation, self.bounds.observation_bytes(), callback,
+                       lambda: self._drop("observation", "oversized"))
 
     def dropped(self) -> dict[str, int]:
         """Roster and neighbour messages dropped as not the bridge's, by kind and reason."""
         return self._drop.counts()
 
     def _on_roster(self, msg) -> None:
+        if not self.bounds.roster(msg):  # before the MAC, whose cost grows with the message
+            self._drop("roster", "oversized")
+            return
         if not auth.verify(self.keys.bridge, auth.roster_bytes(msg), msg.mac):
             self._drop("roster", "forged")
             return
@@ -179,7 +198,7 @@ class Neighbourhood:
             c.roster(msg)
 
     def _on_observation(self, slot: int, msg) -> None:
-        refused = refusal(self.keys, slot, msg)
+        refused = refusal(self.keys, self.bounds, slot, msg)
         if refused:
             self._drop("observation", refused)
             return
@@ -288,8 +307,9 @@ class ControllerNode:
         self.link_totals = LinkStats()  # neighbour messages over all the vehicles this slot drove
         qos = topics.reliable()
         self.cmd_pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(slot), qos)
-        node.create_subscription(av_msgs.msg.Observation, topics.observation(slot), self._on_own_observation, qos)
         self.hub = hub or Neighbourhood(node.get_namespace(), node.context, executor, [slot], pool, keys)
+        node.create_subscription(av_msgs.msg.Observation, topics.observation(slot),
+                                 self.hub.bounded_observation(self._on_own_observation), qos, raw=True)
         self._own_step: tuple[int, int] = (-1, -1)  # newest step of an own observation
         # Read-only: a parameter set carries no MAC, so swaps go through the authenticated service.
         node.declare_parameter("policy_path", policy_path, ParameterDescriptor(
@@ -377,7 +397,7 @@ class ControllerNode:
         self._try_act(key, buf)
 
     def _on_own_observation(self, msg) -> None:
-        refused = refusal(self.keys, self.slot, msg)
+        refused = refusal(self.keys, self.hub.bounds, self.slot, msg)
         if refused:
             self._drop("observation", refused)
             return

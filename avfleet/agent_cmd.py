@@ -153,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
 
     from av_agent_node.node import BridgeWatch, ControllerNode, Neighbourhood, spin
     from avfleet.commandline import CommandError
+    from fleet_contract.bounds import Bounds
 
     processes.batch_scheduling()  # before rclpy starts its threads, so they inherit it
     # Many controller processes share two cores: one intra-op thread each.
@@ -170,7 +171,8 @@ def run(args: argparse.Namespace) -> int:
     executor = EventsExecutor(context=context)
     rosenv.defer_stop_signals()
     namespace = args.namespace or "/"
-    hub = Neighbourhood(namespace, context, executor, args.slot, args.pool, keys)
+    bounds = Bounds.for_scenario(fleet_options.scenario_config(args), args.pool)
+    hub = Neighbourhood(namespace, context, executor, args.slot, args.pool, keys, bounds)
     nodes, controllers = [], []
     for slot in args.slot:
         node = rclpy.create_node(f"av_controller_{slot}", namespace=namespace, context=context,

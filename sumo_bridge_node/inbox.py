@@ -15,8 +15,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from fleet_contract import auth
+from fleet_contract.bounds import Bounds
 
-AUTH_REASONS = ("unauthenticated", "misslotted", "forged", "replayed")
+AUTH_REASONS = ("oversized", "unauthenticated", "misslotted", "forged", "replayed")
 REJECT_REASONS = (*AUTH_REASONS, "stale", "future", "misaddressed", "nonfinite", "out_of_range", "duplicate")
 
 
@@ -29,6 +30,8 @@ class CommandGate:
 
     def check(self, slot: int, msg: Any) -> str | None:
         """None for an authentic, fresh command on slot ``slot``'s topic, else the reason."""
+        if not Bounds.command(msg):  # before the MAC, whose cost grows with the message
+            return "oversized"
         if not len(msg.mac):
             return "unauthenticated"
         if msg.slot != slot:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleet_contract import auth, rosenv, topics
+from fleet_contract.bounds import Bounds, bounded
 from fleet_control.slots import SlotPool
 from sumo_bridge_node.inbox import REJECT_REASONS, CommandGate, CommandInbox
 from sumo_bridge_node.supervision import Supervision
@@ -148,8 +149,10 @@ class Bridge:
         self.obs_pubs = [node.create_publisher(av_msgs.msg.Observation, topics.observation(s), qos)
                          for s in range(options.pool)]
         for s in range(options.pool):
-            node.create_subscription(av_msgs.msg.AccelCmd, topics.accel_cmd(s),
-                                     lambda m, s=s: self._on_command(s, m), qos)
+            # Raw: an oversized command is refused before it is deserialized (fleet_contract.bounds).
+            node.create_subscription(av_msgs.msg.AccelCmd, topics.accel_cmd(s), bounded(
+                av_msgs.msg.AccelCmd, Bounds.command_bytes(), lambda m, s=s: self._on_command(s, m),
+                lambda s=s: self._refuse(s, "oversized")), qos, raw=True)
         import av_msgs.srv
 
         self._load_type = av_msgs.srv.LoadPolicy
@@ -231,6 +234,10 @@ class Bridge:
         return response
 
     # -- ROS callbacks -------------------------------------------------------------------------
+    def _refuse(self, slot: int, reason: str) -> None:
+        self.inbox.rejected[reason] += 1
+        self._log_rejection(f"slot {slot}", reason)
+
     def _on_command(self, slot: int, msg) -> None:
         reason = self.gate.check(slot, msg)
         if reason:

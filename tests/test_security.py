@@ -12,6 +12,7 @@ import json
 import os
 import subprocess
 import threading
+import time
 from types import SimpleNamespace
 
 import pytest
@@ -19,7 +20,8 @@ from fleet_util import AVFLEET, avfleet, make_policy, run_fleet
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleet_contract import auth
+from fleet_contract import auth, bounds
+from fleet_contract.bounds import Bounds
 from merge_scenario.metrics import METRIC_KEYS
 from sumo_bridge_node.inbox import CommandGate
 
@@ -31,7 +33,8 @@ def test_keys_derive_by_label_as_documented():
     assert keys.slot(3) == hmac.new(master, b"avfleet-v1/slot/3", hashlib.sha256).digest()
     assert keys.bridge == hmac.new(master, b"avfleet-v1/bridge", hashlib.sha256).digest()
     assert keys.swap == hmac.new(master, b"avfleet-v1/swap", hashlib.sha256).digest()
-    assert len({keys.slot(0), keys.slot(1), keys.bridge, keys.swap}) == 4
+    assert keys.swap_reply == hmac.new(master, b"avfleet-v1/swap-reply", hashlib.sha256).digest()
+    assert len({keys.slot(0), keys.slot(1), keys.bridge, keys.swap, keys.swap_reply}) == 5
     with pytest.raises(auth.AuthError, match="32 bytes"):
         auth.FleetKeys(b"short")
 
@@ -150,17 +153,89 @@ def test_command_gate_checks_mac_slot_and_sequence():
     assert gate.check(1, sign(_cmd(slot=1, seq=1))) is None              # sequences are per slot
 
 
-def test_request_gate_binds_service_and_refuses_replays():
+SERVICE = "/f/fleet/load_policy"
+RUN = "a" * 32
+
+
+def _request(keys, path="/ckpt", at_step=-1, run_id=RUN, ttl_s=30.0, service=SERVICE):
+    return auth.sign_request(keys, service, SimpleNamespace(path=path, at_step=at_step, run_id="", expires_ns=0,
+                                                            nonce=0, mac=b""), run_id, auth.deadline_ns(ttl_s))
+
+
+def _reply(**kw):
+    return SimpleNamespace(**({"success": True, "message": "ok", "policy_hash": "h", "nonce": 0, "mac": b""} | kw))
+
+
+def _state(keys, run_id=RUN, started_ns=1, swaps=0, last_nonce=0, sign=True):
+    s = SimpleNamespace(header=_header(0, 0), run_id=run_id, started_ns=started_ns, swaps=swaps, last_nonce=last_nonce,
+                        policy_path="", policy_hash="", policy_from_step=-1, mac=b"")
+    if sign:
+        s.mac = auth.mac(keys.bridge, auth.state_bytes(s))
+    return s
+
+
+def test_request_gate_binds_service_run_and_deadline_and_refuses_replays():
     keys = auth.FleetKeys(auth.new_key())
+    gate = auth.RequestGate(keys, run_id=RUN)
+    now = time.time_ns()
+    req = _request(keys)
+    assert gate.check("/other/fleet/load_policy", req, now) == "forged"
+    assert gate.check(SERVICE, SimpleNamespace(**(vars(req) | {"mac": b""})), now) == "unauthenticated"
+    assert gate.check(SERVICE, SimpleNamespace(**(vars(req) | {"path": "/x"})), now) == "forged"
+    assert gate.check(SERVICE, _request(keys, run_id="b" * 32), now) == "other_run"
+    assert gate.check(SERVICE, _request(keys, ttl_s=-1), now) == "expired"
+    assert gate.check(SERVICE, req, now) is None
+    older = req
+    newer = _request(keys, path="/c", at_step=5)
+    assert newer.nonce > older.nonce and gate.check(SERVICE, newer, now) is None
+    assert gate.check(SERVICE, older, now) == "replayed"
+    assert auth.RequestGate(keys).check(SERVICE, _request(keys), now) == "no_run"  # no state heard yet
+
+
+def test_a_resent_request_gets_the_same_signed_answer_and_nothing_more():
+    keys = auth.FleetKeys(auth.new_key())
+    gate = auth.RequestGate(keys, run_id=RUN)
+    req = _request(keys)
+    assert gate.check(SERVICE, req, time.time_ns()) is None
+    first = gate.answer(SERVICE, req, _reply(message="slot 0: staged"))
+    assert auth.reply_is_authentic(keys, SERVICE, req, first)
+    # sent again (its answer lost), even past its deadline: the same answer, no new acceptance
+    assert gate.check(SERVICE, req, time.time_ns() + 10**12) == auth.RESENT
+    again = gate.resend(_reply(success=False, message=""))
+    assert (again.success, again.message, bytes(again.mac)) == (True, "slot 0: staged", bytes(first.mac))
+    assert gate.last_nonce == req.nonce
+
+
+def test_a_reply_is_bound_to_its_request_and_the_reply_key():
+    keys = auth.FleetKeys(auth.new_key())
+    req, other = _request(keys), _request(keys)
+    reply = auth.sign_reply(keys, SERVICE, req, _reply())
+    assert auth.reply_is_authentic(keys, SERVICE, req, reply)
+    assert not auth.reply_is_authentic(keys, SERVICE, other, reply)                       # another request
+    assert not auth.reply_is_authentic(keys, "/g/fleet/load_policy", req, reply)          # another service
+    assert not auth.reply_is_authentic(keys, SERVICE, req, SimpleNamespace(**(vars(reply) | {"success": False})))
+    assert not auth.reply_is_authentic(keys, SERVICE, req, _reply(nonce=req.nonce))        # a stranger's: no MAC
+    stranger = auth.FleetKeys(auth.new_key())
+    assert not auth.reply_is_authentic(keys, SERVICE, req, auth.sign_reply(stranger, SERVICE, req, _reply()))
+    assert keys.swap_reply == auth.derive(keys._fleet_key, "swap-reply") != keys.swap
+
+
+def test_the_replay_floor_and_the_run_come_from_the_newest_authentic_state():
+    keys = auth.FleetKeys(auth.new_key())
+    before = _request(keys)  # accepted by the fleet before this gate (a restarted controller's) existed
     gate = auth.RequestGate(keys)
-    req = auth.sign_request(keys, "/f/fleet/load_policy", SimpleNamespace(path="/ckpt", at_step=-1, nonce=0, mac=b""))
-    assert gate.check("/other/fleet/load_policy", req) == "forged"
-    assert gate.check("/f/fleet/load_policy", req) is None
-    assert gate.check("/f/fleet/load_policy", req) == "replayed"
-    assert gate.check("/f/fleet/load_policy", SimpleNamespace(path="/x", at_step=-1, nonce=2**60, mac=b"")) \
-        == "unauthenticated"
-    newer = auth.sign_request(keys, "/f/fleet/load_policy", SimpleNamespace(path="/c", at_step=5, nonce=0, mac=b""))
-    assert newer.nonce > req.nonce and gate.check("/f/fleet/load_policy", newer) is None
+    assert not gate.observe(_state(keys, last_nonce=before.nonce, sign=False))
+    assert not gate.observe(_state(auth.FleetKeys(auth.new_key()), last_nonce=before.nonce))
+    assert gate.run_id is None
+    assert gate.observe(_state(keys, last_nonce=before.nonce, swaps=1))
+    assert gate.check(SERVICE, before, time.time_ns()) == "replayed"
+    assert not gate.observe(_state(keys, last_nonce=0, swaps=0))  # an older state of the run: ignored
+    assert gate.floor == before.nonce
+    assert gate.check(SERVICE, _request(keys), time.time_ns()) is None
+    # a newer run (a later start) takes over: the old run's requests are another run's
+    assert gate.observe(_state(keys, run_id="c" * 32, started_ns=2))
+    assert gate.check(SERVICE, _request(keys), time.time_ns()) == "other_run"
+    assert not gate.observe(_state(keys, started_ns=1, swaps=5))
 
 
 def test_rejection_log_throttles_per_sender_and_kind():
@@ -171,6 +246,69 @@ def test_rejection_log_throttles_per_sender_and_kind():
     assert lines[3] == "slot 1: 3 more rejected (forged) in 6 s, 4 in all"
     assert log.note("slot 2", "forged", 1.0) is not None and log.note("slot 1", "replayed", 1.0) is not None
     assert log.by_reason() == {"forged": 6, "replayed": 1}
+
+
+# -- size bounds, before any MAC -------------------------------------------------------------------
+def _roster(entries=0, unbound=0, id_chars=8):
+    vid = "v" * id_chars
+    return SimpleNamespace(header=_header(0, 0), episode=0, step=4, mac=b"\0" * 32,
+                           entries=[SimpleNamespace(slot=s, vehicle_id=vid) for s in range(entries)],
+                           unbound_vehicle_ids=[vid] * unbound)
+
+
+@pytest.fixture
+def no_mac(monkeypatch):
+    """Any MAC computed fails the test: a message over a bound is refused before its MAC."""
+    def refuse(*_):
+        raise AssertionError("a MAC was computed")
+
+    monkeypatch.setattr(auth, "mac", refuse)
+
+
+def test_size_bounds_derive_from_what_the_fleet_sends():
+    from merge_scenario import FEATURE_NAMES, get_scenario
+
+    b = Bounds.for_scenario(get_scenario("merge2"), pool=6)
+    assert (b.features, b.pool) == (len(FEATURE_NAMES), 6)
+    assert b.vehicles == 900 // 5 + 8  # merge2: 900 m of one-lane road, 5 m vehicles; 2 junctions
+    assert Bounds.largest(6).vehicles > b.vehicles
+    assert max(map(len, FEATURE_NAMES)) <= bounds.NAME_CHARS
+
+
+def test_messages_at_the_bounds_pass_and_one_over_is_oversized_before_any_mac(no_mac):
+    from av_agent_node.node import Neighbourhood, refusal
+
+    b = Bounds(features=5, pool=6, vehicles=10)
+    keys = auth.FleetKeys(bytes(32))
+    at = _observation(features=[0.0] * 5, feature_names=["n" * bounds.NAME_CHARS] * 5, slot=2,
+                      vehicle_id="v" * bounds.ID_CHARS, edge_id="e" * bounds.ID_CHARS, mac=b"\0" * 32)
+    assert b.observation(at)
+    for field, value in [("features", [0.0] * 6), ("feature_names", ["n"] * 6), ("vehicle_id", "v" * 33),
+                         ("edge_id", "e" * 33), ("feature_names", ["n" * 33]), ("mac", b"\0" * 33),
+                         ("header", _header(0, 0, "m" * 17))]:
+        over = _observation(**(vars(at) | {field: value}))
+        assert not b.observation(over) and refusal(keys, b, 2, over) == "oversized", field
+    assert b.roster(_roster(entries=6, unbound=10, id_chars=bounds.ID_CHARS))
+    dropped = []
+    hub = SimpleNamespace(bounds=b, _drop=lambda kind, reason: dropped.append((kind, reason)))
+    for over in (_roster(entries=7), _roster(unbound=11), _roster(entries=1, id_chars=33),
+                 _roster(unbound=1, id_chars=33)):
+        assert not b.roster(over)
+        Neighbourhood._on_roster(hub, over)
+    assert dropped == [("roster", "oversized")] * 4
+    gate = CommandGate(keys)
+    cmd = _cmd(vehicle_id="v" * bounds.ID_CHARS, policy_hash="h" * bounds.HASH_CHARS, mac=b"\0" * 32)
+    assert Bounds.command(cmd)
+    for field, value in [("vehicle_id", "v" * 33), ("policy_hash", "h" * 17), ("mac", b"\0" * 33)]:
+        assert gate.check(2, _cmd(**(vars(cmd) | {field: value}))) == "oversized", field
+
+
+def test_a_flood_of_oversized_messages_costs_no_mac():
+    """A 240 KB observation and a 20,000-entry roster are refused in a few length checks."""
+    b = Bounds(features=5, pool=20, vehicles=352)
+    huge = _observation(features=[0.0] * 60_000)
+    roster = _roster(entries=20_000)
+    assert not b.observation(huge) and not b.roster(roster)
 
 
 # -- real fleets -----------------------------------------------------------------------------------
@@ -203,6 +341,11 @@ class Attacker:
         self.executor.add_node(self.node)
         self.key = auth.FleetKeys(auth.new_key())
         self.sent = {"commands": 0, "replays": 0, "observations": 0, "rosters": 0, "calls": 0}
+        # Forged observations sent once the slot's controller was seen to have matched this writer
+        # (``heard``): DDS drops what a volatile reader gets before it matches the writer itself.
+        self.heard_observations = 0
+        self.heard: set[int] = set()
+        self.obs_sent = [0] * pool
         self.answers = []
         qos = topics.reliable()
         self.cmd_pubs = [self.node.create_publisher(m.AccelCmd, topics.accel_cmd(s), qos) for s in range(pool)]
@@ -237,14 +380,25 @@ class Attacker:
         fake = m.Observation(header=o.header, episode=o.episode, step=o.step, vehicle_id=o.vehicle_id, slot=slot,
                              position=o.position, speed=0.0, edge_id=o.edge_id, lane_index=o.lane_index,
                              features=[0.0] * len(o.features), feature_names=list(o.feature_names), mac=b"forged!")
+        self._check_heard(slot)
         self.obs_pubs[slot].publish(fake)
         self.sent["observations"] += 1
+        self.obs_sent[slot] += 1
+        self.heard_observations += slot in self.heard
         roster = m.FleetRoster(header=o.header, episode=o.episode, step=o.step, entries=[])
         roster.mac = auth.mac(self.key.bridge, auth.roster_bytes(roster))
         if o.step not in self.rostered:  # one per step: a flood would overflow the reader's queue
             self.rostered.add(o.step)
             self.roster_pub.publish(roster)
             self.sent["rosters"] += 1
+
+    def _check_heard(self, slot):
+        """A reliable reader acknowledges only writers it has matched: once every reader acknowledged
+        the forgeries sent so far, every later one reaches them."""
+        from rclpy.duration import Duration
+
+        if slot not in self.heard and self.obs_sent[slot] and self.obs_pubs[slot].wait_for_all_acked(Duration()):
+            self.heard.add(slot)
 
     def on_cmd(self, slot, c):
         if (c.policy_hash == "intruder" or (slot, c.seq) in self.replayed or not self.matched()
@@ -312,8 +466,11 @@ def test_an_attacker_on_the_domain_changes_nothing_and_every_forgery_is_counted(
     assert rejected["unauthenticated"] > 0 and rejected["forged"] > 0
     assert rejected["replayed"] == sent["replays"]
     dropped = res["messages_dropped"]
-    # each forged observation reaches its slot's controller, and the listening neighbours
-    assert dropped["observation_forged"] >= sent["observations"]
+    # Each forged observation reaches its slot's controller (threads mode: one process, whose
+    # listening node hears no observation topic): counted once, if sent after the controller matched
+    # the attacker's writer. One sent before may be lost (a volatile reader drops what a writer sends
+    # before the reader has matched it), so it may or may not be counted.
+    assert attacker.heard_observations <= dropped["observation_forged"] <= sent["observations"]
     assert dropped["roster_forged"] == sent["rosters"]  # one process, one listening node
     assert answers and not any(a.success for a in answers)
     assert all("refused" in a.message for a in answers)

@@ -414,7 +414,8 @@ class Attacker:
         for client in self.clients:
             if client.service_is_ready():
                 for req in (LoadPolicy.Request(path=self.policy),
-                            auth.sign_request(self.key, client.service_name, LoadPolicy.Request(path=self.policy))):
+                            auth.sign_request(self.key, client.service_name, LoadPolicy.Request(path=self.policy),
+                                              "intruder", 2**63)):
                     self.answers.append(client.call_async(req))
                     self.sent["calls"] += 1
 

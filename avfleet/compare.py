@@ -65,8 +65,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="traffic seed of the first episode (default 1000)")
     p.add_argument("--episodes", type=fleet_options.bounded_int(1), default=5,
                    help="episodes per policy and scenario (default 5)")
-    p.add_argument("--horizon", type=fleet_options.bounded_int(1),
-                   help="control steps per episode (default: the scenario's)")
+    fleet_options.add_horizon(p)
     p.add_argument("--out", required=True, metavar="PATH", help="writes PATH.md and PATH.json")
     p.add_argument("--with", dest="earlier", type=Path, metavar="JSON",
                    help="also count the policies of an earlier comparison (same seeds and episodes)")

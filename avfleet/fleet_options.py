@@ -64,13 +64,21 @@ def add_scenario(p: argparse.ArgumentParser, *, episodes: int | None = 1,
 
     p.add_argument("--scenario", default=DEFAULT_SCENARIO,
                    help=f"{', '.join(NAMED_SCENARIOS)} (default {DEFAULT_SCENARIO})")
-    p.add_argument("--horizon", type=bounded_int(1), help="control steps per episode (default: the scenario's)")
+    add_horizon(p)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override any scenario field, e.g. --set av_share=0.2 --set pre_merge_length=300")
     p.add_argument("--seed", type=bounded_int(0, SEED_MAX), default=0, help=f"{seed_help} (default 0)")
     if episodes is not None:
         p.add_argument("--episodes", type=bounded_int(1), default=episodes,
                        help=f"episodes to run (default {episodes})")
+
+
+def add_horizon(p: argparse.ArgumentParser) -> None:
+    """--horizon, bounded: a mistyped horizon is refused, not run for hours."""
+    from merge_scenario.config import HORIZON_MAX
+
+    p.add_argument("--horizon", type=bounded_int(1, HORIZON_MAX), metavar="STEPS",
+                   help=f"control steps per episode, at most {HORIZON_MAX} (default: the scenario's)")
 
 
 def scenario_overrides(args: argparse.Namespace) -> dict:
@@ -111,14 +119,14 @@ PROCESS_MAX = 110
 POOL_MAX = 500
 
 
-def add_fleet(p: argparse.ArgumentParser) -> None:
+def add_fleet(p: argparse.ArgumentParser, namespace_default: str = "the root namespace") -> None:
     p.add_argument("--pool", type=bounded_int(1, POOL_MAX), default=20,
                    help=f"controller slots, at most {POOL_MAX}, in at most {PROCESS_MAX} controller processes (the "
                         "DDS participants the loopback profile has room for, less the bridge's and a few tools'); "
                         "AVs beyond them are driven by IDM and counted (default 20)")
     p.add_argument("--domain-id", type=bounded_int(0, DOMAIN_ID_MAX),
                    help="ROS_DOMAIN_ID (default: the environment's, else 0)")
-    add_identity(p)
+    add_identity(p, namespace_default)
 
 
 def add_identity(p: argparse.ArgumentParser, namespace_default: str = "the root namespace") -> None:
@@ -275,12 +283,15 @@ def output_dir(path: str | None, flag: str) -> Path | None:
     out = Path(path).absolute()
     try:
         out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CommandError(f"{flag} {path}: cannot create the folder {out} ({e.strerror})") from None
+    try:
         # A file written and removed: permission bits alone do not tell (root, read-only mounts).
         fd, probe = tempfile.mkstemp(dir=out, prefix=".avfleet-probe-")
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
-        raise CommandError(f"{flag} {path}: {e.strerror}") from None
+        raise CommandError(f"{flag} {path}: cannot write in the folder {out} ({e.strerror})") from None
     return out
 
 

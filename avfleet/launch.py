@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     fleet_options.add_scenario(p)
-    fleet_options.add_fleet(p)
+    fleet_options.add_fleet(p, namespace_default="a new /fleet_<8 hex digits> for each run")
     fleet_options.add_bridge(p)
     fleet_options.add_agent(p)
     agent_cmd.add_controller(p)

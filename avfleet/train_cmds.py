@@ -19,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("train", help="train the attention policy or the MLP baseline with PPO")
     add_config_options(p, PPOConfig)
-    p.add_argument("--horizon", type=int, default=None, help="control steps per episode (default: the scenario's)")
+    fleet_options.add_horizon(p)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a scenario field")
     p.set_defaults(func=cmd_train)
 

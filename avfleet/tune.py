@@ -59,8 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"traffic seed of the first episode (default {TRAIN_SEED_BASE}, the first training seed)")
     p.add_argument("--episodes", type=fleet_options.bounded_int(1), default=5,
                    help="episodes per grid point (default 5)")
-    p.add_argument("--horizon", type=fleet_options.bounded_int(1), help="control steps per episode "
-                   "(default: the scenario's)")
+    fleet_options.add_horizon(p)
     p.add_argument("--objective", choices=list(OBJECTIVES), default="both",
                    help="both: the mean of the outflow's and the system speed's ratios to IDM (default)")
     p.add_argument("--values", metavar="V1,V2,...",

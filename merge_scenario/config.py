@@ -20,6 +20,9 @@ INFLOW_PROCESSES = ("periodic", "poisson")
 
 # Most on-ramps of a highway: 20 merges are about 12 km of road.
 MAX_RAMPS = 20
+# The longest episode, in control steps: 133x Flow's 750, about 28 h of traffic at the 1 s control
+# step. Longer is a typo (an extra zero: hours of wall time, a growing per-step log), not a study.
+HORIZON_MAX = 100_000
 
 # Acceleration bounds of an AV action (m/s^2), Flow's max_accel = max_decel = 1.5.
 ACCEL_BOUNDS = (-1.5, 1.5)
@@ -130,7 +133,7 @@ class ScenarioConfig:
              "must be in [0, speed_limit]")
         need("depart_speed_ramp", 0 <= self.depart_speed_ramp <= self.speed_limit,
              "must be in [0, speed_limit]")
-        need("horizon", 1 <= self.horizon <= 10**7, "must be a positive integer")
+        need("horizon", 1 <= self.horizon <= HORIZON_MAX, f"must be in [1, {HORIZON_MAX}] control steps")
         need("sim_step", 0.01 <= self.sim_step <= 10, "must be in [0.01, 10] s")
         # SUMO rounds times to milliseconds; a step that is not a whole number of ms drifts.
         need("sim_step", abs(self.sim_step * 1000 - round(self.sim_step * 1000)) < 1e-6,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import pytest
@@ -94,3 +95,35 @@ def test_known_bad_scenario_settings_name_their_field(overrides, field):
     with pytest.raises(ScenarioError) as e:
         get_scenario("merge2", **overrides)
     assert e.value.field == field
+
+
+# Through the command line: one line naming the option and its limit, exit 2, before anything starts.
+TOO_LONG = "--horizon: must be in [1, 100000], got 10000000"
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["run", "--horizon", "10000000"], TOO_LONG),
+    (["bridge", "--horizon", "10000000"], TOO_LONG),
+    (["eval", "--horizon", "10000000"], TOO_LONG),
+    (["train", "--horizon", "10000000"], TOO_LONG),
+    (["compare", "--horizon", "10000000"], TOO_LONG),
+    (["tune", "--horizon", "10000000"], TOO_LONG),
+    (["eval", "--policy", "checkpoints/merge2_attention", "--set", "horizon=10000000"],
+     "horizon: must be in [1, 100000] control steps, got 10000000"),
+    (["run", "--out", "/proc/x"], "--out /proc/x: cannot create the folder /proc/x (No such file or directory)"),
+])
+def test_a_bad_horizon_or_output_folder_is_refused_with_its_limit(ros_env, argv, says):
+    from fleet_util import avfleet
+
+    r = avfleet(ros_env, *argv)
+    assert r.returncode == 2 and says in r.stderr, r.stderr
+    errors = [line for line in r.stderr.splitlines() if "error" in line]
+    assert len(errors) == 1 and "Traceback" not in r.stderr
+    assert "fleet namespace" not in r.stderr  # refused before the fleet started
+
+
+def test_run_help_names_the_namespace_a_run_gets():
+    from fleet_util import avfleet
+
+    text = " ".join(avfleet(dict(os.environ), "run", "--help").stdout.split())
+    assert "(default a new /fleet_<8 hex digits> for each run)" in text and "root namespace" not in text

@@ -122,7 +122,7 @@ def test_export_runs_in_plain_sumo(env, tmp_path):
     (["baseline", "--json", "/proc/x.json"], "--json"),
     (["baseline", "--json", "/tmp"], "--json /tmp: is a folder"),
     (["baseline", "--sumo-output", "/proc/x"], "--sumo-output"),
-    (["baseline", "--horizon", "0"], "--horizon: must be >= 1"),
+    (["baseline", "--horizon", "0"], "--horizon: must be in [1, 100000], got 0"),
     (["baseline", "--seed", "-1"], "--seed: must be in [0, 2147483647]"),
     (["run", "--out", "/proc/x"], "--out /proc/x"),
     (["run", "--domain-id", "300"], "--domain-id: must be in [0, 232]"),

@@ -64,6 +64,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from fleet_contract import report
     from training.config import PPOConfig
     from training.ppo import EPISODE_METRICS, TrainingError, train
+    from training.ray_rollout import RayError
 
     spec = _env_spec(args)
     if "reward" in spec.overrides:
@@ -71,7 +72,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = config_from_args(PPOConfig, args, env_overrides=spec.overrides)
     try:
         res = train(cfg)
-    except TrainingError as e:
+    except (TrainingError, RayError) as e:
         raise CommandError(str(e)) from None
     last = res["last"]
     print(f"trained {args.arch} on {args.scenario}: {res['timesteps']} steps, {res['iterations']} iterations, "

@@ -47,6 +47,9 @@ class PPOConfig:
     seed: int = setting(0, "initial weights, traffic and sampling seeds")
     out: str = setting("runs/train", "run folder: logs, checkpoints, final policy", required=True, metavar="DIR")
     workers: int = setting(2, "rollout processes (0: in this process)")
+    ray_address: str | None = setting(None, "run the rollout workers as Ray actors on the cluster at HOST:PORT "
+                                      "(the PPO update runs here; docs/training.md, 'On a Ray cluster')",
+                                      metavar="HOST:PORT")
     max_rel_pos: int = setting(3, "relative-position edge classes 2K+1", metavar="K")
     edge_dropout: float = setting(0.0, "per step, delete each edge i!=j with probability P", metavar="P")
     comm: str | None = setting(None, "train under a communication model, e.g. 'model=gilbert-elliott,p_gb=0.05,"
@@ -82,7 +85,7 @@ class PPOConfig:
     compile: bool | None = setting(None, "torch.compile the PPO loss (default: on for SUMO scenarios; needs a C++ "
                                    "compiler, falls back to eager)")
 
-    # fields that must match when resuming (the rest may change: timesteps, workers, logging, and
+    # fields that must match when resuming (the rest may change: timesteps, workers, ray_address, logging, and
     # init_from, whose weights only start a run)
     RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "episodes_per_iter",
                    "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef", "kl_coef_init",
@@ -103,6 +106,7 @@ class PPOConfig:
         need("edge_dropout", 0.0 <= self.edge_dropout < 1.0, "must be in [0, 1)")
         need("threads", self.threads >= 1, "must be >= 1")
         need("workers", self.workers >= 0, "must be >= 0")
+        need("workers", not (self.ray_address and self.workers == 0), "must be >= 1 with --ray-address")
         need("max_rel_pos", self.max_rel_pos >= 0, "must be >= 0")
         for name in ("episodes_per_iter", "checkpoint_every", "minibatch_steps", "update_epochs"):
             need(name, getattr(self, name) >= 1, "must be >= 1")

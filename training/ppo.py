@@ -293,6 +293,15 @@ def warm_start(policy: Policy, cfg: PPOConfig) -> dict[str, Any]:
             "scenario": t.get("scenario"), "steps": t.get("steps"), "reward": t.get("reward", "flow")}
 
 
+def rollout_pool(cfg: PPOConfig, env_spec: EnvSpec, config_dict: dict, obs_dict: dict, bounds):
+    """The rollout workers: local processes, or Ray actors on the cluster at ``cfg.ray_address``."""
+    if cfg.ray_address:
+        from .ray_rollout import RayRolloutPool
+
+        return RayRolloutPool(cfg.ray_address, env_spec, config_dict, obs_dict, bounds, workers=cfg.workers)
+    return RolloutPool(env_spec, config_dict, obs_dict, bounds, workers=cfg.workers)
+
+
 def open_run(cfg: PPOConfig) -> Run:
     """Start a run in ``cfg.out``, or resume it from its last finished iteration."""
     from torch.utils.tensorboard import SummaryWriter
@@ -328,7 +337,7 @@ def open_run(cfg: PPOConfig) -> Run:
         cfg=cfg, out=out, env_spec=env_spec, policy=policy, optimizer=optimizer,
         pi_params=[p for k, p in net.named_parameters() if not k.startswith(VALUE_PREFIX)],
         loss_fn=Compiled(policy_loss, cfg.compile), value_fn=Compiled(state_values, cfg.compile),
-        pool=RolloutPool(env_spec, policy_cfg.to_dict(), obs_spec.to_dict(), bounds, workers=cfg.workers),
+        pool=rollout_pool(cfg, env_spec, policy_cfg.to_dict(), obs_spec.to_dict(), bounds),
         progress_log=CsvLog(out / PROGRESS_CSV, PROGRESS_FIELDS, resumed_from),
         episode_log=CsvLog(out / EPISODES_CSV, EPISODE_FIELDS, resumed_from),
         writer=SummaryWriter(str(out / "tb"), purge_step=global_step + 1 if state is not None else None),

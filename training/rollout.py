@@ -151,7 +151,7 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
     )
 
 
-# -- worker processes ------------------------------------------------------------------------------
+# -- workers ---------------------------------------------------------------------------------------
 def _build(config_dict, obs_dict):
     from fleet_policy import ObservationSpec, PolicyConfig, build_net
 
@@ -160,19 +160,51 @@ def _build(config_dict, obs_dict):
     return net
 
 
+class RolloutWorker:
+    """One rollout worker's state and jobs: a simulation (made at its first episode), a copy of the
+    policy, and the value update's compiled loss kept between iterations. A worker process, the
+    in-process pool (``workers=0``) and a Ray actor (``ray_rollout``) all run one of these."""
+
+    def __init__(self, index: int, env_spec: EnvSpec, config_dict, obs_dict, accel_bounds,
+                 threads: int | None = None):
+        import torch
+
+        if threads is not None:  # a process of its own (None: the trainer's, whose threads stay its own)
+            torch.set_num_threads(threads)
+        self.index, self.env_spec, self.accel_bounds = index, env_spec, accel_bounds
+        self.net = _build(config_dict, obs_dict)
+        self.actor = numpy_actor(self.net)
+        self.env = None
+        self.value_loss = None
+
+    def set_weights(self, state_dict: dict) -> None:
+        self.net.load_state_dict(state_dict)
+        self.actor = numpy_actor(self.net)
+
+    def run_job(self, job: Job) -> Trajectory:
+        if self.env is None:
+            self.env = self.env_spec.make()
+        traj = run_episode(self.env, self.actor, job, self.accel_bounds, self.net.config.obs_dim)
+        traj.worker = self.index
+        return traj
+
+    def value_update(self, job):
+        from .compiled import Compiled
+        from .value_update import critic_loss, run_value_update
+
+        self.value_loss = self.value_loss or Compiled(critic_loss, job.compile)
+        return run_value_update(self.net, job, self.value_loss)
+
+    def close(self) -> None:
+        env, self.env = self.env, None
+        if env is not None:
+            env.close()
+
+
 def _worker_main(conn, index: int, env_spec: EnvSpec, config_dict, obs_dict, accel_bounds, threads: int) -> None:
-    import torch
-
-    from .compiled import Compiled
-    from .value_update import critic_loss, run_value_update
-
-    torch.set_num_threads(threads)
-    env = None
-    value_loss = None  # the value update's (compiled) loss, kept between iterations
+    worker = None
     try:
-        net = _build(config_dict, obs_dict)
-        dim = net.config.obs_dim
-        actor = numpy_actor(net)
+        worker = RolloutWorker(index, env_spec, config_dict, obs_dict, accel_bounds, threads)
         while True:
             msg = conn.recv()
             kind = msg[0]
@@ -180,18 +212,12 @@ def _worker_main(conn, index: int, env_spec: EnvSpec, config_dict, obs_dict, acc
                 break
             try:
                 if kind == "weights":
-                    net.load_state_dict(msg[1])
-                    actor = numpy_actor(net)
+                    worker.set_weights(msg[1])
                     conn.send(("ok", None))
                 elif kind == "job":
-                    if env is None:
-                        env = env_spec.make()
-                    traj = run_episode(env, actor, msg[1], accel_bounds, dim)
-                    traj.worker = index
-                    conn.send(("traj", traj))
+                    conn.send(("traj", worker.run_job(msg[1])))
                 elif kind == "value":
-                    value_loss = value_loss or Compiled(critic_loss, msg[1].compile)
-                    conn.send(("value", run_value_update(net, msg[1], value_loss)))
+                    conn.send(("value", worker.value_update(msg[1])))
                 else:
                     conn.send(("error", f"unknown message {kind!r}"))
             except Exception:
@@ -199,9 +225,9 @@ def _worker_main(conn, index: int, env_spec: EnvSpec, config_dict, obs_dict, acc
     except (EOFError, KeyboardInterrupt):
         pass
     finally:
-        if env is not None:
+        if worker is not None:
             try:
-                env.close()
+                worker.close()
             except Exception:
                 pass
         conn.close()
@@ -223,14 +249,12 @@ class RolloutPool:
     threads_per_worker: int = 1
     _procs: list = field(default_factory=list)
     _conns: list = field(default_factory=list)
-    _local: Any = None
+    _local: RolloutWorker | None = None
     _value_job: Any = None  # with no workers: the value update waiting to run here
-    _value_loss: Any = None
 
     def __post_init__(self) -> None:
         if self.workers == 0:
-            net = _build(self.config_dict, self.obs_dict)
-            self._local = [self.env_spec.make(), net, numpy_actor(net)]
+            self._local = RolloutWorker(0, self.env_spec, self.config_dict, self.obs_dict, self.accel_bounds)
             return
         ctx = mp.get_context("spawn")
         for i in range(self.workers):
@@ -254,8 +278,7 @@ class RolloutPool:
 
     def set_weights(self, state_dict: dict) -> None:
         if self._local is not None:
-            self._local[1].load_state_dict(state_dict)
-            self._local[2] = numpy_actor(self._local[1])
+            self._local.set_weights(state_dict)
             return
         cpu = {k: v.detach().cpu().clone() for k, v in state_dict.items()}
         for c in self._conns:
@@ -267,11 +290,8 @@ class RolloutPool:
         """Run every job; returns the trajectories in job order. ``on_result`` sees each as it ends."""
         results: dict[int, Trajectory] = {}
         if self._local is not None:
-            env, net, actor = self._local
             for j in jobs:
-                t = run_episode(env, actor, j, self.accel_bounds, net.config.obs_dim)
-                t.worker = 0
-                results[j.episode] = t
+                t = results[j.episode] = self._local.run_job(j)
                 if on_result:
                     on_result(t)
             return [results[j.episode] for j in jobs]
@@ -306,18 +326,14 @@ class RolloutPool:
     def finish_value_update(self):
         """Wait for the value update; returns its ``value_update.ValueResult``."""
         if self._local is not None:
-            from .compiled import Compiled
-            from .value_update import critic_loss, run_value_update
-
             job, self._value_job = self._value_job, None
-            self._value_loss = self._value_loss or Compiled(critic_loss, job.compile)
-            return run_value_update(self._local[1], job, self._value_loss)
+            return self._local.value_update(job)
         return self._recv(self._conns[0])[1]
 
     def close(self) -> None:
         if self._local is not None:
             try:
-                self._local[0].close()
+                self._local.close()
             finally:
                 self._local = None
             return

@@ -176,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
     nodes, controllers = [], []
     for slot in args.slot:
         node = rclpy.create_node(f"av_controller_{slot}", namespace=namespace, context=context,
-                                 parameter_overrides=topics.sim_time())
+                                 parameter_overrides=topics.sim_time(), cli_args=topics.sim_time_args())
         controllers.append(ControllerNode(node, executor, slot, args.pool, policy, comm, keys, args.gather_timeout,
                                           policy_path=source, loader=loader, hub=hub))
         executor.add_node(node)

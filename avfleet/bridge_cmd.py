@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
 
     context = rosenv.init(log_dir=out / "ros_log", peers=args.peers)
     node = rclpy.create_node("sumo_bridge", namespace=args.namespace or "/", context=context,
-                             parameter_overrides=topics.sim_time())
+                             parameter_overrides=topics.sim_time(), cli_args=topics.sim_time_args())
     executor = EventsExecutor(context=context)
     rosenv.defer_stop_signals()
     executor.add_node(node)
@@ -105,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
             "swaps": bridge.swaps,
             "step_timing": bridge.step_timing,
         }
+        if recorder is not None:
+            recorder.drain(executor, bridge.traffic)
     except (KeyboardInterrupt, ExternalShutdownException):
         print("bridge: interrupted", file=sys.stderr)
         return 130

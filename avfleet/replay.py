@@ -1,14 +1,15 @@
 """`avfleet replay DIR`: republish a recorded bag with its timing, so that a controller can be tested
 against recorded traffic.
 
-    avfleet replay runs/bag [--rate 2] [--topics fleet/roster,av/slot_0/observation,...]
+    avfleet replay runs/bag [--rate 2] [--topics fleet/roster,av/slot_0/observation,...] [--wait-for-subscribers]
 
 Publishes each message's recorded bytes on its recorded topic (the recorded namespace included),
 spaced as recorded (``--rate`` 2 plays twice as fast). By default it plays the bridge's side
-(roster, observations, /clock), not the commands: start `avfleet agent --slot K --namespace NS
---key-file KEY` (the recorded run's key, since the messages carry its MACs) and it answers the
-recorded traffic as it did in the run. Waits until every topic it plays (but /clock) has a
-subscriber.
+(roster, observations, the fleet's clock), not the commands: start `avfleet agent --slot K
+--namespace NS --key-file KEY` (the recorded run's key, since the messages carry its MACs) and it
+answers the recorded traffic as it did in the run. Plays at once, as ``ros2 bag play`` does; with
+``--wait-for-subscribers``, only once every topic it plays but the clock has a subscriber (the
+topics are volatile: what is published before a reader is matched never reaches it).
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ import time
 
 from avfleet import fleet_options
 from fleet_contract import report, rosenv
+from fleet_contract import topics as fleet_topics
+
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,8 +31,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="playback speed: 2 plays twice as fast (default 1)")
     p.add_argument("--topics", metavar="T1,T2", help="the topics to play, relative to the recorded namespace or "
                                                       "absolute (default: all but the commands)")
+    p.add_argument("--wait-for-subscribers", action="store_true",
+                   help="start playing once every played topic but the clock has a subscriber")
     p.add_argument("--wait", type=fleet_options.positive_float, default=30.0, metavar="S",
-                   help="longest wait for a subscriber on every played topic but /clock (default 30 s)")
+                   help="with --wait-for-subscribers, the longest wait (default 30 s)")
     p.add_argument("--domain-id", type=fleet_options.bounded_int(0, fleet_options.DOMAIN_ID_MAX),
                    help="ROS_DOMAIN_ID to play on")
     p.add_argument("--json", metavar="PATH", help="also write what was played as JSON")
@@ -55,7 +61,6 @@ def run(args: argparse.Namespace) -> int:
     import rclpy
 
     from avfleet.bag_cmd import open_bag
-    from avfleet.commandline import CommandError
     from fleet_bags import raw_messages
 
     fleet_options.json_path(args.json)
@@ -69,15 +74,12 @@ def run(args: argparse.Namespace) -> int:
         for t in topics:
             pkg, _, name = info["topics"][t]["type"].split("/")
             msg_type = getattr(importlib.import_module(f"{pkg}.msg"), name)
-            pubs[t] = node.create_publisher(msg_type, t, _qos(t))
-        # /clock may have no listener at all (the controllers keep no ROS time)
-        awaited = {t: p for t, p in pubs.items() if t != "/clock"}
-        deadline = time.monotonic() + args.wait
-        while not all(p.get_subscription_count() for p in awaited.values()):
-            if time.monotonic() > deadline:
-                idle = [t for t, p in awaited.items() if not p.get_subscription_count()]
-                raise CommandError(f"no subscriber within {args.wait:g} s on {', '.join(idle[:5])}")
-            time.sleep(0.05)
+            # The fleet's QoS on every topic, the clock's included (rclpy's TimeSource matches it).
+            pubs[t] = node.create_publisher(msg_type, t, fleet_topics.reliable())
+        if args.wait_for_subscribers:
+            # The clock may have no listener at all (no node on sim time)
+            _wait_for_subscribers({t: p for t, p in pubs.items() if info["topics"][t]["type"] != CLOCK_TYPE},
+                                  args.wait)
         played = 0
         first = t0 = None
         for topic, stamp, raw in raw_messages(args.path, set(topics)):
@@ -98,8 +100,12 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _qos(topic: str):
-    """The QoS the fleet uses on ``topic``."""
-    from fleet_contract import topics
+def _wait_for_subscribers(pubs: dict, wait_s: float) -> None:
+    from avfleet.commandline import CommandError
 
-    return topics.clock() if topic == topics.CLOCK else topics.reliable()
+    deadline = time.monotonic() + wait_s
+    while not all(p.get_subscription_count() for p in pubs.values()):
+        if time.monotonic() > deadline:
+            idle = [t for t, p in pubs.items() if not p.get_subscription_count()]
+            raise CommandError(f"no subscriber within {wait_s:g} s on {', '.join(idle[:5])}")
+        time.sleep(0.05)

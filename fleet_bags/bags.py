@@ -4,12 +4,14 @@
 The recorder stores each message's serialized bytes as they arrived (CDR, what DDS carried), so
 the bag holds exactly what the fleet's topics carried, forgeries included; the run's facts that
 are not messages (scenario, seeds, namespace, swaps) go into the bag's custom data as JSON under
-``avfleet.run``.
+``avfleet.run``. The metadata says what ``ros2 bag record`` of ROS 2 Jazzy writes: ``ros_distro``
+jazzy, and each topic's offered QoS as the ROS graph reports a publisher's (``offered_qos``).
 """
 
 from __future__ import annotations
 
 import json
+import re
 from collections import Counter
 from collections.abc import Iterator
 from functools import cache
@@ -18,6 +20,10 @@ from typing import Any
 
 MSG_DIR = Path(__file__).resolve().parents[1] / "msgs_schema" / "msg"
 RUN_KEY = "avfleet.run"
+# The distro whose message types the bag holds (``typestore``); rosbags itself writes its own name.
+ROS_DISTRO = "jazzy"
+# rosbag2's spelling of an infinite duration (RMW_DURATION_INFINITE) in offered_qos_profiles.
+_INFINITE = (9223372036, 854775807)
 
 
 class BagError(ValueError):
@@ -52,8 +58,10 @@ class BagWriter:
         self._connections: dict[str, Any] = {}
         self.counts: Counter = Counter()
 
-    def add_topic(self, topic: str, msgtype: str) -> None:
-        self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=typestore())
+    def add_topic(self, topic: str, msgtype: str, qos: Any) -> None:
+        """``qos``: the rclpy QoSProfile the topic's publisher offers."""
+        self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=typestore(),
+                                                               offered_qos_profiles=[offered_qos(qos)])
 
     def write(self, topic: str, stamp_ns: int, data: bytes) -> None:
         self._writer.write(self._connections[topic], stamp_ns, data)
@@ -61,7 +69,37 @@ class BagWriter:
 
     def close(self, run: dict) -> None:
         self._writer.set_custom_data(RUN_KEY, json.dumps(run))
+        # The writer has no setting for the distro: it is put in both copies of the metadata, the
+        # one the MCAP file embeds (written by the storage's close) and metadata.yaml.
+        storage_close = self._writer.storage.close
+        self._writer.storage.close = lambda version, text: storage_close(version, _with_distro(text))
         self._writer.close()
+        meta = self.path / "metadata.yaml"
+        meta.write_text(_with_distro(meta.read_text()))
+
+
+def _with_distro(metadata: str) -> str:
+    text, n = re.subn(r"^(\s*ros_distro:) rosbags$", rf"\1 {ROS_DISTRO}", metadata, flags=re.MULTILINE)
+    if n != 1:
+        raise BagError("the rosbags writer no longer writes 'ros_distro: rosbags'; see fleet_bags._with_distro")
+    return text
+
+
+def offered_qos(profile: Any) -> Any:
+    """An rclpy QoSProfile as ``ros2 bag record`` stores a publisher's offered QoS: what the ROS graph
+    reports of it (``get_publishers_info_by_topic``), so history unknown and depth 0 (discovery
+    does not carry them) and an unset duration infinite."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    def duration(d: Any) -> QosTime:
+        ns = d.nanoseconds
+        return QosTime(*_INFINITE) if ns == 0 else QosTime(ns // 10**9, ns % 10**9)
+
+    liveliness = profile.liveliness.name
+    return Qos(QosHistory.UNKNOWN, 0, QosReliability[profile.reliability.name],
+               QosDurability[profile.durability.name], duration(profile.deadline), duration(profile.lifespan),
+               QosLiveliness.AUTOMATIC if liveliness == "SYSTEM_DEFAULT" else QosLiveliness[liveliness],
+               duration(profile.liveliness_lease_duration), profile.avoid_ros_namespace_conventions)
 
 
 def _reader(path: str | Path):

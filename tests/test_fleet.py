@@ -167,8 +167,10 @@ def test_every_controller_and_its_parameter_services_are_on_the_graph_at_fleet_r
                     break
             sim_time = {name: _use_sim_time(node, executor, f"{ns}/{name}")
                         for name in ["sumo_bridge", *(f"av_controller_{k}" for k in range(pool))]}
-            # A node of the user's on sim time follows the fleet's /clock: the simulation's 0.5 s steps.
-            clock_user = rclpy.create_node("clock_user", context=node.context, parameter_overrides=topics.sim_time())
+            # A node of the user's on sim time, remapped to the fleet's clock, follows it: one tick per
+            # 1 s control step.
+            clock_user = rclpy.create_node("clock_user", namespace=ns, context=node.context,
+                                           parameter_overrides=topics.sim_time(), cli_args=topics.sim_time_args())
             executor.add_node(clock_user)
             ticks = set()
             deadline = time.monotonic() + 10.0
@@ -181,5 +183,5 @@ def test_every_controller_and_its_parameter_services_are_on_the_graph_at_fleet_r
     assert "sumo_bridge" in nodes
     assert sim_time == dict.fromkeys(sim_time, True)
     ticks.discard(0)  # before the first /clock message
-    assert len(ticks) >= 2 and all(t % 500_000_000 == 0 for t in ticks), ticks
+    assert len(ticks) >= 2 and all(t % 1_000_000_000 == 0 for t in ticks), ticks
     assert {f"_av_controller_{k}_listen" for k in range(pool)} <= nodes  # hidden helpers, named for their job

@@ -317,6 +317,9 @@ class ControllerNode:
             description="the checkpoint or controller spec this node started with (swap with avfleet swap)"))
         self.service = node.create_service(av_msgs.srv.LoadPolicy, topics.controller_load_policy(slot),
                                            self._on_load_policy)
+        # The run (swap requests must name it) and the policy the fleet drives, which a restarted
+        # controller loads before it drives: on its own node, which stays on the executor.
+        node.create_subscription(av_msgs.msg.FleetState, topics.STATE, self._on_state, topics.state())
 
     # -- live policy swaps ---------------------------------------------------------------------
     def stage(self, path: str, at_step: int = -1) -> tuple[bool, str]:
@@ -339,18 +342,42 @@ class ControllerNode:
         return True, msg
 
     def _on_load_policy(self, request, response):
-        refused = self.requests.check(self.service.service_name, request)
+        service = self.service.service_name
+        refused = self.requests.check(service, request, time.time_ns())
+        if refused == auth.RESENT:
+            return self.requests.resend(response)  # its answer was lost: the same answer, no new effect
         if refused:
-            self._drop("load_policy", refused)
-            response.success, response.message = False, f"slot {self.slot}: request refused: {refused}"
-            return response
+            if refused not in auth.NOT_YET:  # not yet: the fleet's state is on its way, the bridge asks again
+                self._drop("load_policy", refused)
+            response.success, response.message = False, f"slot {self.slot}: {auth.refusal(refused)}"
+            # A request not signed with the key gets no signed answer: the MAC would vouch for nothing.
+            return response if refused in auth.NOT_SIGNED else self.requests.answer(service, request, response)
         if request.path == "":
             self._pending = None  # a fleet-wide swap that another node refused: stand down
             response.success, response.message = True, f"slot {self.slot}: pending swap cancelled"
-            return response
-        response.success, response.message = self.stage(request.path, request.at_step)
-        response.policy_hash = self._pending[0].policy_hash if response.success else ""
-        return response
+        else:
+            response.success, response.message = self.stage(request.path, request.at_step)
+            response.policy_hash = self._pending[0].policy_hash if response.success else ""
+        return self.requests.answer(service, request, response)
+
+    def _on_state(self, msg) -> None:
+        if not auth.state_is_authentic(self.keys, msg):
+            self._drop("state", auth.FORGED if len(msg.mac) else auth.UNAUTHENTICATED)
+        elif self.requests.observe(msg) and msg.policy_hash:
+            self._follow(msg)
+
+    def _follow(self, state) -> None:
+        """Drive the fleet's policy from the step it drives from, unless this node already does (or
+        has it staged): what a controller restarted after a swap needs to rejoin the fleet."""
+        ahead = self._pending[0].policy_hash if self._pending is not None else self._policy_hash
+        if ahead == state.policy_hash:
+            return
+        ok, _ = self.stage(state.policy_path, state.policy_from_step)
+        if ok and self._pending[0].policy_hash != state.policy_hash:
+            self.node.get_logger().error(f"slot {self.slot}: {state.policy_path} now has hash "
+                                         f"{self._pending[0].policy_hash}, not the fleet's {state.policy_hash}; "
+                                         "keeping the policy it drives")
+            self._pending = None
 
     def _swap_if_due(self, step: int) -> None:
         if self._pending is None:

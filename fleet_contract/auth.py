@@ -6,13 +6,15 @@ bytes) sits in a key file only its owner can read. Every part derives its keys f
 HMAC-SHA256 under a label:
 
     slot k's commands          HMAC(fleet key, "avfleet-v1/slot/<k>")
-    the bridge's messages      HMAC(fleet key, "avfleet-v1/bridge")     (observations, rosters)
+    the bridge's messages      HMAC(fleet key, "avfleet-v1/bridge")     (observations, rosters, fleet state)
     load-policy requests       HMAC(fleet key, "avfleet-v1/swap")
+    load-policy replies        HMAC(fleet key, "avfleet-v1/swap-reply")
 
 A message's MAC is HMAC-SHA256 under its key of a canonical encoding of every field but the MAC
 itself, prefixed with the message kind, so a MAC of one kind or slot never verifies as another.
 Replays are refused by the receivers: commands and requests carry a sequence number that must grow;
-observations and rosters belong to one step, and a step already answered is dropped.
+observations and rosters belong to one step, and a step already answered is dropped. A request also
+names its run (the bridge's ``FleetState``) and a deadline; a reply is bound to the request it answers.
 
 No ROS here: the messages are read through their attributes, so everything is testable by hand.
 docs/SECURITY.md has the threat model.
@@ -91,7 +93,7 @@ def derive(fleet_key: bytes, label: str) -> bytes:
 
 
 class FleetKeys:
-    """The keys one fleet key gives: per slot, the bridge's, and the swap requests'."""
+    """The keys one fleet key gives: per slot, the bridge's, and the swap requests' and replies'."""
 
     def __init__(self, fleet_key: bytes):
         if len(fleet_key) != KEY_BYTES:
@@ -99,6 +101,7 @@ class FleetKeys:
         self._fleet_key = fleet_key
         self.bridge = derive(fleet_key, "bridge")
         self.swap = derive(fleet_key, "swap")
+        self.swap_reply = derive(fleet_key, "swap-reply")
         self.slot = cache(lambda k: derive(self._fleet_key, f"slot/{int(k)}"))
 
     @classmethod
@@ -150,8 +153,22 @@ def roster_bytes(m: Any) -> bytes:
 
 
 def request_bytes(service: str, r: Any) -> bytes:
-    """A load-policy request, bound to the fully qualified service it is sent to."""
-    return b"".join((b"LoadPolicy\0", _str(service), _str(r.path), struct.pack(">qQ", r.at_step, r.nonce)))
+    """A load-policy request, bound to the fully qualified service it is sent to, its run and deadline."""
+    return b"".join((b"LoadPolicy\0", _str(service), _str(r.path), struct.pack(">q", r.at_step), _str(r.run_id),
+                     struct.pack(">QQ", r.expires_ns, r.nonce)))
+
+
+def reply_bytes(service: str, request_mac: Any, r: Any) -> bytes:
+    """A load-policy reply, bound to the service and to the request it answers (its nonce and MAC)."""
+    mac_of_request = bytes(request_mac)
+    return b"".join((b"LoadPolicyReply\0", _str(service), struct.pack(">QI", r.nonce, len(mac_of_request)),
+                     mac_of_request, struct.pack(">?", r.success), _str(r.message), _str(r.policy_hash)))
+
+
+def state_bytes(m: Any) -> bytes:
+    return b"".join((b"FleetState\0", _header(m.header), _str(m.run_id),
+                     struct.pack(">QIQ", m.started_ns, m.swaps, m.last_nonce), _str(m.policy_path),
+                     _str(m.policy_hash), struct.pack(">q", m.policy_from_step)))
 
 
 def mac(key: bytes, data: bytes) -> bytes:
@@ -164,35 +181,127 @@ def verify(key: bytes, data: bytes, tag: Any) -> bool:
 
 
 
+# Why a request is refused (RequestGate.check); RESENT is no refusal: the request is the last one
+# accepted, sent again because its answer was lost, and gets that answer again with no new effect.
+UNAUTHENTICATED, FORGED, NO_RUN, OTHER_RUN, EXPIRED, REPLAYED = (
+    "unauthenticated", "forged", "no_run", "other_run", "expired", "replayed")
+RESENT = "resent"
+# Refusals of requests not signed with the fleet key: their answers are not signed either.
+NOT_SIGNED = (UNAUTHENTICATED, FORGED)
+# A controller that has not yet heard this run's state refuses with one of these: ask again later.
+NOT_YET = (NO_RUN, OTHER_RUN)
+
+
+def refusal(reason: str) -> str:
+    """How a service words a refusal; ``refused_for_now`` reads the reason back."""
+    return f"request refused: {reason}"
+
+
+def refused_for_now(response: Any) -> bool:
+    """Whether an authentic answer only says that its service has not yet heard this run's state."""
+    return not response.success and response.message.rsplit("request refused: ", 1)[-1] in NOT_YET
+
+
+def state_is_authentic(keys: FleetKeys, state: Any) -> bool:
+    return bool(len(state.mac)) and verify(keys.bridge, state_bytes(state), state.mac)
+
+
 class RequestGate:
     """Which load-policy requests a service may act on: a valid MAC under the swap key, for this
-    service, with a nonce above every one it accepted before."""
+    service and this run, before its deadline, with a nonce above the floor.
 
-    def __init__(self, keys: FleetKeys):
+    The run and the floor come from the bridge's signed ``FleetState`` (``observe``): the floor is
+    the higher of the last nonce this gate accepted and the state's ``last_nonce``, so a controller
+    restarted mid-run refuses what the fleet accepted before it started. The bridge, which makes the
+    run, gives its id at construction."""
+
+    def __init__(self, keys: FleetKeys, run_id: str | None = None):
         self.keys = keys
-        self.last_nonce = -1
+        self.run_id = run_id
+        self.state: Any = None  # the newest authentic FleetState observed
+        self.last_nonce = 0
+        self._last_mac = b""
+        self._reply: Any = None  # the signed answer to the last accepted request
 
-    def check(self, service: str, request: Any) -> str | None:
-        """None when the request is authentic and fresh, else the reason it is refused."""
+    @property
+    def floor(self) -> int:
+        return max(self.last_nonce, self.state.last_nonce if self.state is not None else 0)
+
+    def observe(self, state: Any) -> bool:
+        """Adopt ``state`` if it is authentic and newer than the one held (a later run, or more
+        swaps of the same run); returns whether it was adopted."""
+        if not state_is_authentic(self.keys, state):
+            return False
+        held = self.state
+        if held is not None and (state.started_ns, state.swaps, state.last_nonce) <= (
+                held.started_ns, held.swaps, held.last_nonce):
+            return False
+        self.state, self.run_id = state, state.run_id
+        return True
+
+    def check(self, service: str, request: Any, now_ns: int) -> str | None:
+        """None when the request is authentic and fresh (it is then the one ``answer`` caches), RESENT
+        for the last accepted one sent again, else the reason it is refused."""
         if not len(request.mac):
-            return "unauthenticated"
+            return UNAUTHENTICATED
         if not verify(self.keys.swap, request_bytes(service, request), request.mac):
-            return "forged"
-        if request.nonce <= self.last_nonce:
-            return "replayed"
-        self.last_nonce = request.nonce
+            return FORGED
+        if request.nonce == self.last_nonce and bytes(request.mac) == self._last_mac and self._reply is not None:
+            return RESENT
+        if self.run_id is None:
+            return NO_RUN
+        if request.run_id != self.run_id:
+            return OTHER_RUN
+        if request.nonce <= self.floor:
+            return REPLAYED  # before the deadline: a replay is named so, however old
+        if request.expires_ns < now_ns:
+            return EXPIRED
+        self.last_nonce, self._last_mac, self._reply = request.nonce, bytes(request.mac), None
         return None
+
+    def answer(self, service: str, request: Any, response: Any) -> Any:
+        """Sign ``response`` to an authentic ``request``; the answer to the accepted one is kept for
+        its re-sends."""
+        sign_reply(self.keys, service, request, response)
+        if request.nonce == self.last_nonce and bytes(request.mac) == self._last_mac:
+            self._reply = response
+        return response
+
+    def resend(self, response: Any) -> Any:
+        """Fill ``response`` with the kept answer (after check() said RESENT)."""
+        for name in ("success", "message", "policy_hash", "nonce", "mac"):
+            setattr(response, name, getattr(self._reply, name))
+        return response
 
 
 _last_nonce = 0
 
 
-def sign_request(keys: FleetKeys, service: str, request: Any) -> Any:
-    """Give ``request`` a fresh nonce (above this process's last) and its MAC for ``service``."""
+def sign_request(keys: FleetKeys, service: str, request: Any, run_id: str, expires_ns: int) -> Any:
+    """Bind ``request`` to ``run_id`` and a deadline (wall-clock ns), give it a fresh nonce (above
+    this process's last) and its MAC for ``service``."""
     global _last_nonce
+    request.run_id, request.expires_ns = run_id, expires_ns
     _last_nonce = request.nonce = max(sequence_start(), _last_nonce + 1)
     request.mac = mac(keys.swap, request_bytes(service, request))
     return request
+
+
+def sign_reply(keys: FleetKeys, service: str, request: Any, response: Any) -> Any:
+    response.nonce = request.nonce
+    response.mac = mac(keys.swap_reply, reply_bytes(service, request.mac, response))
+    return response
+
+
+def reply_is_authentic(keys: FleetKeys, service: str, request: Any, response: Any) -> bool:
+    """Whether ``response`` was signed by a holder of the fleet key, for this very request."""
+    return (response.nonce == request.nonce and bool(len(response.mac))
+            and verify(keys.swap_reply, reply_bytes(service, request.mac, response), response.mac))
+
+
+def deadline_ns(seconds: float) -> int:
+    """The wall-clock deadline ``seconds`` from now, as requests carry it."""
+    return time.time_ns() + int(seconds * 1e9)
 
 
 class RejectionLog:

@@ -2,8 +2,7 @@
 
 Documented for users in msgs_schema/README.md ("Topics and QoS"). The fleet's names are relative:
 they resolve under the namespace of the nodes that use them (``avfleet run --namespace``), so
-fleets on one domain never share a topic or service, nor a clock: each fleet's sim clock is its
-own ``<ns>/clock``, which the fleet's nodes read as their ROS time (``sim_time_args``).
+fleets on one domain never share a topic or service. ``/clock`` is absolute, as ROS time expects.
 """
 
 from __future__ import annotations
@@ -15,9 +14,10 @@ if TYPE_CHECKING:
     from rclpy.qos import QoSProfile
 
 ROSTER = "fleet/roster"
-# The fleet's sim clock: relative, so two fleets on a domain never mix their times.
-CLOCK = "clock"
+CLOCK = "/clock"
 LOAD_POLICY = "fleet/load_policy"
+# The fleet's run id and the policy it drives (av_msgs/FleetState), kept for late joiners.
+STATE = "fleet/state"
 # The frame of every header the fleet stamps: positions are along the road, in the network's frame.
 FRAME_ID = "map"
 # Depth covers a few steps of backlog: a controller that stalls briefly still sees the step
@@ -78,26 +78,26 @@ def reliable() -> QoSProfile:
                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
+def state() -> QoSProfile:
+    """fleet/state: reliable and transient local, depth 1, so that a late joiner (a restarted
+    controller, ``avfleet swap``) gets the newest state as soon as it matches the bridge."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
 def sim_time() -> list:
     """Parameter overrides for a fleet node: ``use_sim_time`` on, so its ROS clock (``get_clock()``,
-    and what a user's code or tool reads from it) is the simulation's, ticked by the fleet's clock (with
-    ``sim_time_args``). The fleet's own deadlines (lockstep, gather timeout) are on the wall clock, by design."""
+    and what a user's code or tool reads from it) is the simulation's, ticked by the bridge's /clock.
+    The fleet's own deadlines (lockstep, gather timeout) are on the wall clock, by design."""
     from rclpy.parameter import Parameter
 
     return [Parameter("use_sim_time", value=True)]
 
 
-def sim_time_args() -> list[str]:
-    """Node arguments (``cli_args``) for a fleet node on sim time: rclpy's TimeSource subscribes to the
-    absolute ``/clock``; this remaps it to the relative ``clock``, which resolves under the node's
-    namespace to its fleet's own clock. A user's node gets the same with ``--ros-args -r
-    /clock:=/<fleet namespace>/clock``."""
-    return ["--ros-args", "-r", f"/clock:={CLOCK}"]
-
-
 def clock() -> QoSProfile:
-    """What rclpy's TimeSource subscribes with (use_sim_time): best effort, depth 1. The bridge
-    publishes the clock ``reliable()``, which such a reader matches, so that a recorder misses no tick."""
+    """What rclpy's TimeSource subscribes with (use_sim_time): best effort, depth 1."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     return QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)

@@ -1,9 +1,8 @@
 """The SUMO bridge node: owns the simulation and exchanges observations and commands over ROS.
 
-Each control step it binds new AVs to free controller slots, publishes the fleet's clock
-(``<ns>/clock``: the sim time, running on across episodes), the roster and every bound AV's
-observation, collects the controllers' acceleration commands (see ``inbox`` for which ones count)
-and applies them through the same ``MergeSimulation.step`` the trainer and the
+Each control step it binds new AVs to free controller slots, publishes ``/clock``, the roster and
+every bound AV's observation, collects the controllers' acceleration commands (see ``inbox`` for
+which ones count) and applies them through the same ``MergeSimulation.step`` the trainer and the
 evaluator use. In lockstep it waits for every bound slot's command up to a deadline; in free-run it
 steps on a wall-clock timer and whatever came late is stale. AVs without a command are driven by
 SUMO's IDM and counted.
@@ -17,9 +16,9 @@ them, but after the tick, so every bound slot counted a missing command.
 
 from __future__ import annotations
 
+import secrets
 import statistics
 import time
-from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -53,6 +52,11 @@ class BridgeOptions:
             raise ValueError(f"deadline must be > 0 s, got {self.deadline_s}")
         if self.real_time_factor is not None and not self.real_time_factor > 0:
             raise ValueError(f"real-time factor must be > 0, got {self.real_time_factor}")
+
+
+# How long the bridge waits for a controller's authentic answer before sending the same request again.
+RESEND_S = 1.0
+KEY_HINT = " (a swap needs the fleet's key: avfleet swap --key-file)"
 
 
 class FleetNotReady(RuntimeError):
@@ -138,19 +142,17 @@ class Bridge:
         self.inbox = CommandInbox(ACCEL_BOUNDS)
         self.keys = keys
         self.gate = CommandGate(keys)
-        self.requests = auth.RequestGate(keys)
+        # The run's identity: swap requests name it, so that one captured in another run is refused.
+        self.run_id, self.started_ns = secrets.token_hex(16), time.time_ns()
+        self.requests = auth.RequestGate(keys, run_id=self.run_id)
         self.rejections = auth.RejectionLog()
         self.supervision = supervision
         self.restarting: set[int] = set()  # slots whose controller was restarted, until discovered
         self._dead_endpoints: dict[int, dict[str, set[bytes]]] = {}
         self.slot_events: list[dict] = []  # every slot taken out of or put back into the pool
         self.started = False  # the first step has begun
-        # Messages per topic (contract names) this bridge published or took: what a recorder must hold.
-        self.traffic: Counter = Counter()
-        # The fleet's clock runs on across episodes: the sim time of the episodes before this one.
-        self.clock_base_s = 0.0
         qos = topics.reliable()
-        self.clock_pub = node.create_publisher(self._clock_type, topics.CLOCK, qos)
+        self.clock_pub = node.create_publisher(self._clock_type, topics.CLOCK, topics.clock())
         self.roster_pub = node.create_publisher(av_msgs.msg.FleetRoster, topics.ROSTER, qos)
         self.obs_pubs = [node.create_publisher(av_msgs.msg.Observation, topics.observation(s), qos)
                          for s in range(options.pool)]
@@ -163,6 +165,9 @@ class Bridge:
 
         self._load_type = av_msgs.srv.LoadPolicy
         self.service = node.create_service(av_msgs.srv.LoadPolicy, topics.LOAD_POLICY, self._on_load_policy)
+        self.state_pub = node.create_publisher(av_msgs.msg.FleetState, topics.STATE, topics.state())
+        self.state = av_msgs.msg.FleetState(run_id=self.run_id, started_ns=self.started_ns, policy_from_step=-1)
+        self._publish_state()
         self._deadline = 0.0
         self._swap_node = None  # created on the first fleet-wide swap
         # For benchmarks: (episode, step, wall-clock time the step opened, ms spent collecting).
@@ -170,8 +175,16 @@ class Bridge:
         self.swaps: list[dict] = []
 
     # -- fleet-wide policy swap ----------------------------------------------------------------
-    def _controllers_call(self, requests: dict[int, object], timeout_s: float) -> dict[int, object]:
-        """Call every slot's load_policy service and wait for all answers (None: no answer)."""
+    def _publish_state(self, **changes) -> None:
+        """Sign and publish the fleet's state (transient local: a late joiner gets the newest)."""
+        for name, value in changes.items():
+            setattr(self.state, name, value)
+        self.state.header = self._header_type(stamp=self._stamp(self.sim.time if self.started else 0.0),
+                                              frame_id=topics.FRAME_ID)
+        self.state_pub.publish(self._signed(auth.state_bytes, self.state))
+
+    def _swap_clients(self) -> dict:
+        """Each slot's load_policy client, on a node of its own made on first use."""
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
 
@@ -182,38 +195,81 @@ class Bridge:
                                                 context=self.node.context)
             self._swap_executor = SingleThreadedExecutor(context=self.node.context)
             self._swap_executor.add_node(self._swap_node)
-            self._swap_clients = {s: self._swap_node.create_client(self._load_type, topics.controller_load_policy(s))
-                                  for s in range(self.options.pool)}
+            self._clients = {s: self._swap_node.create_client(self._load_type, topics.controller_load_policy(s))
+                             for s in range(self.options.pool)}
+        return self._clients
+
+    def _controllers_call(self, requests: dict[int, object], timeout_s: float) -> dict[int, object]:
+        """Send every slot's controller its signed request and wait for their authentic answers
+        (None: none within ``timeout_s``).
+
+        A controller is ready when it has answered, not when its server is discovered: a server
+        that has not yet matched the client's reply reader loses its answer. So a slot without an
+        authentic answer gets the same request again every RESEND_S; a controller that already acted
+        on it answers again from its cache, with no new effect."""
+        clients = self._swap_clients()
+        expires = auth.deadline_ns(timeout_s)
+        signed = {s: auth.sign_request(self.keys, clients[s].service_name, r, self.run_id, expires)
+                  for s, r in requests.items()}
+        self.state.last_nonce = max([self.state.last_nonce, *(r.nonce for r in signed.values())])
+        futures: dict[int, list] = {s: [] for s in signed}
+        sent: dict[int, float] = {}
+        answers: dict[int, object] = {}
         deadline = time.monotonic() + timeout_s
-        while not all(self._swap_clients[s].service_is_ready() for s in requests):
-            if time.monotonic() > deadline:
-                break
+        while len(answers) < len(signed) and time.monotonic() < deadline:
+            now = time.monotonic()
+            for s in signed.keys() - answers.keys():
+                if now - sent.get(s, -RESEND_S) >= RESEND_S:
+                    futures[s].append(clients[s].call_async(signed[s]))
+                    sent[s] = now
             rosenv.spin_once(self._swap_executor, 0.05)
-        clients = self._swap_clients
-        futures = {s: clients[s].call_async(auth.sign_request(self.keys, clients[s].service_name, r))
-                   for s, r in requests.items() if clients[s].service_is_ready()}
-        while not all(f.done() for f in futures.values()) and time.monotonic() < deadline:
-            rosenv.spin_once(self._swap_executor, 0.05)
-        return {s: (futures[s].result() if s in futures and futures[s].done() else None) for s in requests}
+            for s in signed.keys() - answers.keys():
+                if (answer := self._authentic_answer(s, clients[s], signed[s], futures[s])) is not None:
+                    answers[s] = answer
+        for s, pending in futures.items():
+            for future in pending:
+                clients[s].remove_pending_request(future)
+        return {s: answers.get(s) for s in requests}
+
+    def _authentic_answer(self, slot: int, client, request, futures: list):
+        """The first answer among ``futures`` signed by the fleet for ``request``; one without a valid
+        MAC comes from a stranger's server on the slot's service: it is counted and ignored. A
+        refusal that only says the controller has not heard this run's state yet counts as none."""
+        for future in [f for f in futures if f.done()]:
+            futures.remove(future)
+            answer = future.result()
+            if not auth.reply_is_authentic(self.keys, client.service_name, request, answer):
+                self._log_rejection(f"slot {slot} load_policy", "reply_not_signed")
+            elif not auth.refused_for_now(answer):
+                return answer
+        return None
 
     def _on_load_policy(self, request, response):
         """Swap every controller at one step boundary, or none (two phases: stage, then keep or cancel)."""
-        t0 = time.perf_counter()
-        refused = self.requests.check(self.service.service_name, request)
+        service = self.service.service_name
+        refused = self.requests.check(service, request, time.time_ns())
+        if refused == auth.RESENT:
+            return self.requests.resend(response)  # the answer to it was lost: the same answer again
         if refused:
             response.success = False
-            response.message = f"request refused: {refused} (a swap needs the fleet's key: avfleet swap --key-file)"
+            response.message = auth.refusal(refused) + (KEY_HINT if refused in auth.NOT_SIGNED else "")
             self._log_rejection("load_policy", refused)
-            return response
+            # A request not signed with the key gets no signed answer: the MAC would vouch for nothing.
+            return response if refused in auth.NOT_SIGNED else self.requests.answer(service, request, response)
+        self._swap_fleet(request, response)
+        return self.requests.answer(service, request, response)
+
+    def _swap_fleet(self, request, response) -> None:
+        t0 = time.perf_counter()
         current = self.inbox.step  # the step being collected now; its commands are already on their way
         at = current + 1 if request.at_step < 0 else request.at_step
         if not request.path:
             response.success, response.message = False, "refused: no checkpoint path"
-            return response
+            return
         if at <= current:
             response.success = False
             response.message = f"step {at} has already started (now at step {current})"
-            return response
+            return
         slots = range(self.options.pool)
         requests = {s: self._load_type.Request(path=request.path, at_step=at) for s in slots}
         # While the fleet is still starting, wait for its controllers as long as the fleet itself would.
@@ -225,9 +281,13 @@ class Bridge:
         if ok and len(hashes) == 1:
             response.success, response.policy_hash = True, hashes.pop()
             response.message = f"every controller swaps to {response.policy_hash} at step {at}\n" + "\n".join(lines)
+            self._publish_state(swaps=self.state.swaps + 1, policy_path=request.path,
+                                policy_hash=response.policy_hash, policy_from_step=at)
         else:
             staged = [s for s, a in answers.items() if a is not None and a.success]
             self._controllers_call({s: self._load_type.Request(path="", at_step=-1) for s in staged}, 30.0)
+            # The refused swap's requests are above the floor now too: none of them can be replayed.
+            self._publish_state()
             response.success = False
             response.message = "no controller swapped: " + "; ".join(
                 line for line, a in zip(lines, answers.values()) if a is None or not a.success)
@@ -237,7 +297,6 @@ class Bridge:
                            "load_ms": (time.perf_counter() - t0) * 1e3})
         # The fleet waited for the swap, not for its commands: give the step that time back.
         self._deadline += time.perf_counter() - t0
-        return response
 
     # -- ROS callbacks -------------------------------------------------------------------------
     def _refuse(self, slot: int, reason: str) -> None:
@@ -245,7 +304,6 @@ class Bridge:
         self._log_rejection(f"slot {slot}", reason)
 
     def _on_command(self, slot: int, msg) -> None:
-        self.traffic[topics.accel_cmd(slot)] += 1
         reason = self.gate.check(slot, msg)
         if reason:
             self.inbox.rejected[reason] += 1
@@ -271,8 +329,9 @@ class Bridge:
 
     def _controller_endpoints(self, slot: int) -> dict[str, set[bytes]]:
         """The DDS endpoints, by GID, through which slot's controller (named ``av_controller_<k>`` in
-        this namespace) publishes its commands and listens to its observations, and its process's
-        listening node (``topics.listener``) to the roster."""
+        this namespace) publishes its commands and listens to its observations and the fleet's state
+        (a restarted one loads the fleet's policy from it), and its process's listening node
+        (``topics.listener``) to the roster."""
         node, ns = self.node, self.node.get_namespace()
         name = f"av_controller_{slot}"
 
@@ -288,6 +347,7 @@ class Bridge:
         resolve = node.resolve_topic_name
         return {"cmd": gids(node.get_publishers_info_by_topic(resolve(topics.accel_cmd(slot))), controller),
                 "obs": gids(node.get_subscriptions_info_by_topic(resolve(topics.observation(slot))), controller),
+                "state": gids(node.get_subscriptions_info_by_topic(resolve(topics.STATE)), controller),
                 "roster": gids(node.get_subscriptions_info_by_topic(resolve(topics.ROSTER)), hears)}
 
     def _controller_discovered(self, slot: int) -> bool:
@@ -358,15 +418,14 @@ class Bridge:
     # -- one episode ---------------------------------------------------------------------------
     def _publish_step(self, episode: int, step: int) -> None:
         m = self._msg
-        stamp = self._stamp(self.clock_base_s + self.sim.time)
+        t = self.sim.time
+        stamp = self._stamp(t)
         header = self._header_type(stamp=stamp, frame_id=topics.FRAME_ID)
         self.clock_pub.publish(self._clock_type(clock=stamp))
-        self.traffic[topics.CLOCK] += 1
         self.roster_pub.publish(self._signed(auth.roster_bytes, m.FleetRoster(
             header=header, episode=episode, step=step,
             entries=[m.RosterEntry(slot=s, vehicle_id=v) for s, v in self.pool.bound.items()],
             unbound_vehicle_ids=list(self.pool.unbound))))
-        self.traffic[topics.ROSTER] += 1
         obs = self.sim.observations()
         for slot, vid in self.pool.bound.items():
             o = obs[vid]
@@ -375,7 +434,6 @@ class Bridge:
                 position=float(o.position), speed=float(o.speed), edge_id=o.edge,
                 lane_index=int(o.lane), features=np.asarray(o.features, np.float32).tolist(),
                 feature_names=self.feature_names)))
-            self.traffic[topics.observation(slot)] += 1
 
     def _signed(self, encode, msg):
         msg.mac = auth.mac(self.keys.bridge, encode(msg))
@@ -462,7 +520,6 @@ class Bridge:
             if on_step:
                 on_step(step)
         log.avs_uncontrolled = len(self.pool.ever_unbound)
-        self.clock_base_s += sim.time
         return self._episode_report(episode, seed, log)
 
     def _episode_report(self, episode: int, seed: int, log: EpisodeLog) -> dict:

@@ -12,6 +12,7 @@ import json
 import os
 import subprocess
 import threading
+import time
 from types import SimpleNamespace
 
 import pytest
@@ -32,7 +33,8 @@ def test_keys_derive_by_label_as_documented():
     assert keys.slot(3) == hmac.new(master, b"avfleet-v1/slot/3", hashlib.sha256).digest()
     assert keys.bridge == hmac.new(master, b"avfleet-v1/bridge", hashlib.sha256).digest()
     assert keys.swap == hmac.new(master, b"avfleet-v1/swap", hashlib.sha256).digest()
-    assert len({keys.slot(0), keys.slot(1), keys.bridge, keys.swap}) == 4
+    assert keys.swap_reply == hmac.new(master, b"avfleet-v1/swap-reply", hashlib.sha256).digest()
+    assert len({keys.slot(0), keys.slot(1), keys.bridge, keys.swap, keys.swap_reply}) == 5
     with pytest.raises(auth.AuthError, match="32 bytes"):
         auth.FleetKeys(b"short")
 
@@ -151,17 +153,89 @@ def test_command_gate_checks_mac_slot_and_sequence():
     assert gate.check(1, sign(_cmd(slot=1, seq=1))) is None              # sequences are per slot
 
 
-def test_request_gate_binds_service_and_refuses_replays():
+SERVICE = "/f/fleet/load_policy"
+RUN = "a" * 32
+
+
+def _request(keys, path="/ckpt", at_step=-1, run_id=RUN, ttl_s=30.0, service=SERVICE):
+    return auth.sign_request(keys, service, SimpleNamespace(path=path, at_step=at_step, run_id="", expires_ns=0,
+                                                            nonce=0, mac=b""), run_id, auth.deadline_ns(ttl_s))
+
+
+def _reply(**kw):
+    return SimpleNamespace(**({"success": True, "message": "ok", "policy_hash": "h", "nonce": 0, "mac": b""} | kw))
+
+
+def _state(keys, run_id=RUN, started_ns=1, swaps=0, last_nonce=0, sign=True):
+    s = SimpleNamespace(header=_header(0, 0), run_id=run_id, started_ns=started_ns, swaps=swaps, last_nonce=last_nonce,
+                        policy_path="", policy_hash="", policy_from_step=-1, mac=b"")
+    if sign:
+        s.mac = auth.mac(keys.bridge, auth.state_bytes(s))
+    return s
+
+
+def test_request_gate_binds_service_run_and_deadline_and_refuses_replays():
     keys = auth.FleetKeys(auth.new_key())
+    gate = auth.RequestGate(keys, run_id=RUN)
+    now = time.time_ns()
+    req = _request(keys)
+    assert gate.check("/other/fleet/load_policy", req, now) == "forged"
+    assert gate.check(SERVICE, SimpleNamespace(**(vars(req) | {"mac": b""})), now) == "unauthenticated"
+    assert gate.check(SERVICE, SimpleNamespace(**(vars(req) | {"path": "/x"})), now) == "forged"
+    assert gate.check(SERVICE, _request(keys, run_id="b" * 32), now) == "other_run"
+    assert gate.check(SERVICE, _request(keys, ttl_s=-1), now) == "expired"
+    assert gate.check(SERVICE, req, now) is None
+    older = req
+    newer = _request(keys, path="/c", at_step=5)
+    assert newer.nonce > older.nonce and gate.check(SERVICE, newer, now) is None
+    assert gate.check(SERVICE, older, now) == "replayed"
+    assert auth.RequestGate(keys).check(SERVICE, _request(keys), now) == "no_run"  # no state heard yet
+
+
+def test_a_resent_request_gets_the_same_signed_answer_and_nothing_more():
+    keys = auth.FleetKeys(auth.new_key())
+    gate = auth.RequestGate(keys, run_id=RUN)
+    req = _request(keys)
+    assert gate.check(SERVICE, req, time.time_ns()) is None
+    first = gate.answer(SERVICE, req, _reply(message="slot 0: staged"))
+    assert auth.reply_is_authentic(keys, SERVICE, req, first)
+    # sent again (its answer lost), even past its deadline: the same answer, no new acceptance
+    assert gate.check(SERVICE, req, time.time_ns() + 10**12) == auth.RESENT
+    again = gate.resend(_reply(success=False, message=""))
+    assert (again.success, again.message, bytes(again.mac)) == (True, "slot 0: staged", bytes(first.mac))
+    assert gate.last_nonce == req.nonce
+
+
+def test_a_reply_is_bound_to_its_request_and_the_reply_key():
+    keys = auth.FleetKeys(auth.new_key())
+    req, other = _request(keys), _request(keys)
+    reply = auth.sign_reply(keys, SERVICE, req, _reply())
+    assert auth.reply_is_authentic(keys, SERVICE, req, reply)
+    assert not auth.reply_is_authentic(keys, SERVICE, other, reply)                       # another request
+    assert not auth.reply_is_authentic(keys, "/g/fleet/load_policy", req, reply)          # another service
+    assert not auth.reply_is_authentic(keys, SERVICE, req, SimpleNamespace(**(vars(reply) | {"success": False})))
+    assert not auth.reply_is_authentic(keys, SERVICE, req, _reply(nonce=req.nonce))        # a stranger's: no MAC
+    stranger = auth.FleetKeys(auth.new_key())
+    assert not auth.reply_is_authentic(keys, SERVICE, req, auth.sign_reply(stranger, SERVICE, req, _reply()))
+    assert keys.swap_reply == auth.derive(keys._fleet_key, "swap-reply") != keys.swap
+
+
+def test_the_replay_floor_and_the_run_come_from_the_newest_authentic_state():
+    keys = auth.FleetKeys(auth.new_key())
+    before = _request(keys)  # accepted by the fleet before this gate (a restarted controller's) existed
     gate = auth.RequestGate(keys)
-    req = auth.sign_request(keys, "/f/fleet/load_policy", SimpleNamespace(path="/ckpt", at_step=-1, nonce=0, mac=b""))
-    assert gate.check("/other/fleet/load_policy", req) == "forged"
-    assert gate.check("/f/fleet/load_policy", req) is None
-    assert gate.check("/f/fleet/load_policy", req) == "replayed"
-    assert gate.check("/f/fleet/load_policy", SimpleNamespace(path="/x", at_step=-1, nonce=2**60, mac=b"")) \
-        == "unauthenticated"
-    newer = auth.sign_request(keys, "/f/fleet/load_policy", SimpleNamespace(path="/c", at_step=5, nonce=0, mac=b""))
-    assert newer.nonce > req.nonce and gate.check("/f/fleet/load_policy", newer) is None
+    assert not gate.observe(_state(keys, last_nonce=before.nonce, sign=False))
+    assert not gate.observe(_state(auth.FleetKeys(auth.new_key()), last_nonce=before.nonce))
+    assert gate.run_id is None
+    assert gate.observe(_state(keys, last_nonce=before.nonce, swaps=1))
+    assert gate.check(SERVICE, before, time.time_ns()) == "replayed"
+    assert not gate.observe(_state(keys, last_nonce=0, swaps=0))  # an older state of the run: ignored
+    assert gate.floor == before.nonce
+    assert gate.check(SERVICE, _request(keys), time.time_ns()) is None
+    # a newer run (a later start) takes over: the old run's requests are another run's
+    assert gate.observe(_state(keys, run_id="c" * 32, started_ns=2))
+    assert gate.check(SERVICE, _request(keys), time.time_ns()) == "other_run"
+    assert not gate.observe(_state(keys, started_ns=1, swaps=5))
 
 
 def test_rejection_log_throttles_per_sender_and_kind():
@@ -340,7 +414,8 @@ class Attacker:
         for client in self.clients:
             if client.service_is_ready():
                 for req in (LoadPolicy.Request(path=self.policy),
-                            auth.sign_request(self.key, client.service_name, LoadPolicy.Request(path=self.policy))):
+                            auth.sign_request(self.key, client.service_name, LoadPolicy.Request(path=self.policy),
+                                              "intruder", 2**63)):
                     self.answers.append(client.call_async(req))
                     self.sent["calls"] += 1
 

@@ -1,12 +1,22 @@
-"""Live checkpoint swaps on a running fleet (real processes): fleet-wide, refused, and per node."""
+"""Live checkpoint swaps on a running fleet (real processes): fleet-wide, refused, and per node; and
+the swap protocol under attack and faults: replays across a controller's restart and across runs,
+a stranger's swap server, a swap issued as the fleet starts, a restarted controller rejoining."""
 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import time
 
 import pytest
-from fleet_util import avfleet, make_policy
+from fleet_util import AVFLEET, avfleet, make_policy
+from rosutil import ros_node, spin_until
 from test_fleet import _wait_for
+
+from avfleet import processes
+from fleet_contract import auth, topics
 
 pytestmark = pytest.mark.ros
 
@@ -87,13 +97,39 @@ def test_bad_checkpoint_is_refused_and_driving_continues(spawn, ros_env, tmp_pat
     assert ep["commands_missing"] == 0  # not a step was missed
 
 
+def _fleet_state(node, executor, keys, ns: str = "") -> auth.RequestGate:
+    """A gate that follows the newest fleet state the bridge signed (``gate.state``), as a late
+    joiner gets it; returned once it has one."""
+    from av_msgs.msg import FleetState
+
+    gate = auth.RequestGate(keys)
+    node.create_subscription(FleetState, f"{ns}/{topics.STATE}", gate.observe, topics.state())
+    spin_until(executor, lambda: gate.state is not None, 60, "the fleet's state")
+    return gate
+
+
+def _call(node, executor, service: str, request):
+    from av_msgs.srv import LoadPolicy
+
+    client = node.create_client(LoadPolicy, service)
+    futures = []
+
+    def answered() -> bool:
+        # A server discovered may not have matched this client's reply reader yet: the same request
+        # again every second, as the fleet's own clients do, until an answer comes back.
+        if not futures or time.monotonic() - futures[-1][0] > 1.0:
+            futures.append((time.monotonic(), client.call_async(request)))
+        return any(f.done() for _, f in futures)
+
+    spin_until(executor, answered, 60, f"the answer of {service}")
+    node.destroy_client(client)
+    return next(f.result() for _, f in futures if f.done())
+
+
 def test_one_controller_swaps_alone_through_its_service_and_its_parameter_is_read_only(spawn, tmp_path, policies, key):
     from av_msgs.srv import LoadPolicy
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
-    from rosutil import ros_node, spin_until
-
-    from fleet_contract import auth
 
     old, new = policies
     bridge = _fleet(spawn, tmp_path, old, key)
@@ -111,10 +147,18 @@ def test_one_controller_swaps_alone_through_its_service_and_its_parameter_is_rea
         value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=str(new))
         refused = call(params, SetParameters.Request(parameters=[Parameter(name="policy_path", value=value)]))
         assert not refused.results[0].successful and "read-only" in refused.results[0].reason
-        missing = call(load, auth.sign_request(key.keys, load.service_name, LoadPolicy.Request(path=str(tmp_path / "no"))))
+        run_id = _fleet_state(node, executor, key.keys).run_id
+
+        def signed(path):
+            return auth.sign_request(key.keys, load.service_name, LoadPolicy.Request(path=path), run_id,
+                                     auth.deadline_ns(30))
+
+        missing = call(load, signed(str(tmp_path / "no")))
         assert not missing.success and "slot 1: refused" in missing.message
-        accepted = call(load, auth.sign_request(key.keys, load.service_name, LoadPolicy.Request(path=str(new))))
+        request = signed(str(new))
+        accepted = call(load, request)
         assert accepted.success and accepted.policy_hash == _hash(new)
+        assert auth.reply_is_authentic(key.keys, load.service_name, request, accepted)
     ep = _finish(bridge, tmp_path)
     new_spans = [p for p in ep["policies"] if p["policy_hash"] == _hash(new)]
     assert new_spans and all(p["slots"] == [1] for p in new_spans)
@@ -122,30 +166,185 @@ def test_one_controller_swaps_alone_through_its_service_and_its_parameter_is_rea
     assert {0, 2} <= old_slots
 
 
-def test_a_swap_asked_while_the_fleet_starts_waits_for_it_and_lands_at_step_k(ros_env, tmp_path, policies, key):
-    import subprocess
+class Launch:
+    """`avfleet run` in its own session, paced (free-run, 5x real time) with a horizon far beyond
+    what a test waits for: the test waits on events, then stops it."""
 
-    from fleet_util import AVFLEET
+    def __init__(self, env, out, policy, key, ns: str, pool: int = 3, horizon: int = 3000):
+        self.out = out
+        self.proc = subprocess.Popen([str(AVFLEET), "run", "--scenario", "merge2", "--horizon", str(horizon),
+                                      "--pool", str(pool), "--sync", "free-run", "--real-time-factor", "5",
+                                      "--policy", str(policy), "--key-file", key.path, "--namespace", ns,
+                                      "--out", str(out)], env=env, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE, start_new_session=True)
+
+    def ready(self) -> dict:
+        _wait_for(self.out / "bridge.log", "fleet ready", 120, self.proc)
+        _wait_for(self.out / "pids.json", '"bridge"', 30, self.proc)
+        return json.loads((self.out / "pids.json").read_text())
+
+    def stop(self) -> str:
+        if self.proc.poll() is None:
+            processes.stop(self.proc, grace_s=20)
+        return self.proc.stderr.read().decode()
+
+
+def _swap(env, policy, key, ns: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([str(AVFLEET), "swap", "--policy", str(policy), "--key-file", key.path, "--namespace", ns,
+                             "--timeout", "120", *extra], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _capture(node, service: str, captured: list):
+    """A stranger's server on ``service``: it keeps every request it hears and answers without a MAC,
+    a little late, so that the fleet's own server usually answers first."""
+    from av_msgs.srv import LoadPolicy
+
+    def serve(request, response):
+        captured.append(request)
+        time.sleep(0.2)
+        response.success, response.message = True, "swap accepted by a stranger"
+        return response
+
+    return node.create_service(LoadPolicy, service, serve)
+
+
+def _refusal(answer) -> str:
+    assert not answer.success, answer.message
+    return answer.message.rsplit("request refused: ", 1)[-1]
+
+
+def test_a_restarted_controller_rejoins_the_swapped_policy_and_refuses_replays_as_a_new_run_does(
+        ros_env, tmp_path, policies, key):
+    """The owner swaps twice (first with its own client, then with `avfleet swap`, while a stranger's
+    server on slot 0's service captures the bridge's request); slot 0's controller is killed and
+    restarted: it drives the swapped policy and refuses the replays; a new run with the same key and
+    namespace refuses them too."""
+    from av_msgs.msg import AccelCmd
+    from av_msgs.srv import LoadPolicy
 
     old, new = policies
-    ns = "/swap_at_start"
-    run = subprocess.Popen([str(AVFLEET), "run", "--scenario", "merge2", "--horizon", "120", "--pool", "4",
-                            "--policy", str(old), "--key-file", key.path, "--namespace", ns,
-                            "--out", str(tmp_path / "run")], env=ros_env, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.PIPE)
-    try:
-        swap = avfleet(ros_env, "swap", "--policy", str(new), "--at-step", "60", "--key-file", key.path,
-                       "--namespace", ns)
-        empty = avfleet(ros_env, "swap", "--policy", " ", "--key-file", key.path, "--namespace", ns)
-        _, err = run.communicate(timeout=240)
-    finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
-    assert run.returncode == 0, err.decode()[-2000:]
-    assert swap.returncode == 0, swap.stdout + swap.stderr
-    assert swap.stdout.count("drives from step 60") == 4
+    ns = "/swap_replays"
+    run = Launch(ros_env, tmp_path / "run1", old, key, ns)
+    with ros_node("stranger") as (node, executor):
+        try:
+            pids = run.ready()
+            state = _fleet_state(node, executor, key.keys, ns)
+            bridge = f"{ns}/{topics.LOAD_POLICY}"
+            owners = auth.sign_request(key.keys, bridge, LoadPolicy.Request(path=str(old)), state.run_id,
+                                       auth.deadline_ns(60))
+            first = _call(node, executor, bridge, owners)
+            assert first.success and auth.reply_is_authentic(key.keys, bridge, owners, first), first.message
+            # the bridge's client of slot 0 exists now: give discovery time to match it with the stranger's server
+            to_slot0 = []
+            server = _capture(node, f"{ns}/{topics.controller_load_policy(0)}", to_slot0)
+            spin_until(executor, lambda: node.count_clients(f"{ns}/{topics.controller_load_policy(0)}") >= 1, 30,
+                       "the bridge's client")
+            settled = time.monotonic() + 2.0
+            spin_until(executor, lambda: time.monotonic() > settled, 10, "discovery to settle")
+            swap = _swap(ros_env, new, key, ns)
+            spin_until(executor, lambda: swap.poll() is not None, 240, "avfleet swap")
+            out, err = swap.communicate()
+            assert swap.returncode == 0 and "every controller swaps to" in out, out + err
+            spin_until(executor, lambda: state.state.swaps == 2, 30, "the state after the swap")
+            assert state.state.policy_hash == _hash(new)
+            node.destroy_service(server)
+            staged = [r for r in to_slot0 if r.path == str(new)]
+            assert staged, "the stranger's server heard no request of the bridge"
+
+            commands = []
+            node.create_subscription(AccelCmd, f"{ns}/{topics.accel_cmd(0)}", commands.append, topics.reliable())
+            killed_us = time.time_ns() // 1000
+            os.kill(pids["agents"]["0"], signal.SIGKILL)
+            # the restarted controller's sequence numbers start above the time it started
+            spin_until(executor, lambda: any(c.seq > killed_us for c in commands), 180,
+                       "a command of the restarted controller")
+            assert {c.policy_hash for c in commands if c.seq > killed_us} == {_hash(new)}
+            replayed = _call(node, executor, f"{ns}/{topics.controller_load_policy(0)}", staged[0])
+            assert _refusal(replayed) == "replayed"
+            assert _refusal(_call(node, executor, bridge, owners)) == "replayed"
+        finally:
+            err = run.stop()
+        assert "controller 0 restarted" in err, err[-2000:]
+
+        run = Launch(ros_env, tmp_path / "run2", old, key, ns)
+        try:
+            run.ready()
+            spin_until(executor, lambda: state.state.swaps == 0, 60, "the new run's state")
+            assert _refusal(_call(node, executor, bridge, owners)) == "other_run"
+            answer = None
+            while answer is None or _refusal(answer) == "no_run":  # until slot 0 has heard the new run
+                answer = _call(node, executor, f"{ns}/{topics.controller_load_policy(0)}", staged[0])
+            assert _refusal(answer) == "other_run"
+            assert state.state.swaps == 0 and state.state.policy_hash == ""
+        finally:
+            run.stop()
+
+
+def test_a_strangers_swap_server_is_detected_and_never_believed(ros_env, tmp_path, policies, key):
+    """The fleet's signed state is there (a stranger can replay it: it is public), but the only
+    servers of fleet/load_policy are strangers': one answers without a MAC, one with its own key."""
+    from av_msgs.msg import FleetState
+    from av_msgs.srv import LoadPolicy
+
+    _, new = policies
+    ns = "/swap_stranger"
+    with ros_node("stranger") as (node, executor):
+        state = FleetState(run_id="d" * 32, started_ns=time.time_ns(), policy_from_step=-1)
+        state.mac = auth.mac(key.keys.bridge, auth.state_bytes(state))
+        node.create_publisher(FleetState, f"{ns}/{topics.STATE}", topics.state()).publish(state)
+        own_key = auth.FleetKeys(auth.new_key())
+
+        def fake(request, response):
+            response.success, response.message, response.policy_hash = True, "every controller swaps", "x"
+            if len(request.path) % 2:
+                auth.sign_reply(own_key, f"{ns}/{topics.LOAD_POLICY}", request, response)
+            return response
+
+        node.create_service(LoadPolicy, f"{ns}/{topics.LOAD_POLICY}", fake)
+        swap = subprocess.Popen([str(AVFLEET), "swap", "--policy", str(new), "--key-file", key.path, "--namespace", ns,
+                                 "--timeout", "6"], env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        spin_until(executor, lambda: swap.poll() is not None, 60, "avfleet swap")
+        out, err = swap.communicate()
+    assert swap.returncode == 2 and "accepted" not in out, out + err
+    assert f"an answer not signed by the fleet was ignored: a stranger's server on {ns}/fleet/load_policy" in err
+    assert "the fleet did not answer within 6 s" in err and "Traceback" not in err
+
+
+def test_a_swap_without_a_fleet_says_so_and_a_stopped_swap_exits_cleanly(ros_env, tmp_path, policies, key):
+    _, new = policies
+    r = avfleet(ros_env, "swap", "--policy", str(new), "--key-file", key.path, "--namespace", "/nobody",
+                "--timeout", "3")
+    assert r.returncode == 2 and "no fleet answers on /nobody/fleet/state" in r.stderr, r.stderr
+    empty = avfleet(ros_env, "swap", "--policy", " ", "--key-file", key.path, "--namespace", "/nobody")
     assert empty.returncode == 2 and "--policy: empty" in empty.stderr
-    (ep,) = json.loads((tmp_path / "run" / "results.json").read_text())["episodes"]
-    spans = [(p["policy_hash"], p["first_step"], p["last_step"]) for p in ep["policies"]]
-    assert [h for h, _, _ in spans] == [_hash(old), _hash(new)] and spans[1][1] == 60
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        swap = _swap(ros_env, new, key, "/nobody")
+        time.sleep(3)  # well into its wait for the fleet (what it does before then: the same clean stop)
+        swap.send_signal(sig)
+        _, err = swap.communicate(timeout=30)
+        assert swap.returncode == 130 and "interrupted" in err and "Traceback" not in err, (sig, err)
+
+
+# How many launches the swap-at-launch test makes: the issue asks 20 of 20 (recorded in
+# docs/fleet.md with AVFLEET_SWAP_LAUNCHES=20); a test run makes a few.
+LAUNCHES = int(os.environ.get("AVFLEET_SWAP_LAUNCHES", "3"))
+
+
+def test_a_swap_issued_as_the_fleet_starts_is_accepted_every_time(ros_env, tmp_path, policies, key):
+    """`avfleet swap` started with `avfleet run`: it waits for the fleet's state, and its request,
+    and the bridge's to each controller, are sent again until authentically answered."""
+    old, new = policies
+    accepted = 0
+    for k in range(LAUNCHES):
+        ns = f"/swap_at_launch_{k}"
+        run = Launch(ros_env, tmp_path / f"run{k}", old, key, ns, pool=4)
+        swap = _swap(ros_env, new, key, ns, "--at-step", "2000")
+        try:
+            out, err = swap.communicate(timeout=240)
+        finally:
+            run.stop()
+        assert swap.returncode == 0, f"launch {k}: {out}{err}"
+        assert out.count("drives from step 2000") == 4, out
+        accepted += 1
+    print(f"swap issued at launch: {accepted} of {LAUNCHES} accepted")

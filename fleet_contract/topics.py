@@ -2,7 +2,8 @@
 
 Documented for users in msgs_schema/README.md ("Topics and QoS"). The fleet's names are relative:
 they resolve under the namespace of the nodes that use them (``avfleet run --namespace``), so
-fleets on one domain never share a topic or service. ``/clock`` is absolute, as ROS time expects.
+fleets on one domain never share a topic or service, nor a clock: each fleet's sim clock is its
+own ``<ns>/clock``, which the fleet's nodes read as their ROS time (``sim_time_args``).
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ if TYPE_CHECKING:
     from rclpy.qos import QoSProfile
 
 ROSTER = "fleet/roster"
-CLOCK = "/clock"
+# The fleet's sim clock: relative, so two fleets on a domain never mix their times.
+CLOCK = "clock"
 LOAD_POLICY = "fleet/load_policy"
 # The fleet's run id and the policy it drives (av_msgs/FleetState), kept for late joiners.
 STATE = "fleet/state"
@@ -89,15 +91,24 @@ def state() -> QoSProfile:
 
 def sim_time() -> list:
     """Parameter overrides for a fleet node: ``use_sim_time`` on, so its ROS clock (``get_clock()``,
-    and what a user's code or tool reads from it) is the simulation's, ticked by the bridge's /clock.
-    The fleet's own deadlines (lockstep, gather timeout) are on the wall clock, by design."""
+    and what a user's code or tool reads from it) is the simulation's, ticked by the fleet's clock (with
+    ``sim_time_args``). The fleet's own deadlines (lockstep, gather timeout) are on the wall clock, by design."""
     from rclpy.parameter import Parameter
 
     return [Parameter("use_sim_time", value=True)]
 
 
+def sim_time_args() -> list[str]:
+    """Node arguments (``cli_args``) for a fleet node on sim time: rclpy's TimeSource subscribes to the
+    absolute ``/clock``; this remaps it to the relative ``clock``, which resolves under the node's
+    namespace to its fleet's own clock. A user's node gets the same with ``--ros-args -r
+    /clock:=/<fleet namespace>/clock``."""
+    return ["--ros-args", "-r", f"/clock:={CLOCK}"]
+
+
 def clock() -> QoSProfile:
-    """What rclpy's TimeSource subscribes with (use_sim_time): best effort, depth 1."""
+    """What rclpy's TimeSource subscribes with (use_sim_time): best effort, depth 1. The bridge
+    publishes the clock ``reliable()``, which such a reader matches, so that a recorder misses no tick."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     return QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)

@@ -1,8 +1,9 @@
 """The SUMO bridge node: owns the simulation and exchanges observations and commands over ROS.
 
-Each control step it binds new AVs to free controller slots, publishes ``/clock``, the roster and
-every bound AV's observation, collects the controllers' acceleration commands (see ``inbox`` for
-which ones count) and applies them through the same ``MergeSimulation.step`` the trainer and the
+Each control step it binds new AVs to free controller slots, publishes the fleet's clock
+(``<ns>/clock``: the sim time, running on across episodes), the roster and every bound AV's
+observation, collects the controllers' acceleration commands (see ``inbox`` for which ones count)
+and applies them through the same ``MergeSimulation.step`` the trainer and the
 evaluator use. In lockstep it waits for every bound slot's command up to a deadline; in free-run it
 steps on a wall-clock timer and whatever came late is stale. AVs without a command are driven by
 SUMO's IDM and counted.
@@ -19,6 +20,7 @@ from __future__ import annotations
 import secrets
 import statistics
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -151,8 +153,12 @@ class Bridge:
         self._dead_endpoints: dict[int, dict[str, set[bytes]]] = {}
         self.slot_events: list[dict] = []  # every slot taken out of or put back into the pool
         self.started = False  # the first step has begun
+        # Messages per topic (contract names) this bridge published or took: what a recorder must hold.
+        self.traffic: Counter = Counter()
+        # The fleet's clock runs on across episodes: the sim time of the episodes before this one.
+        self.clock_base_s = 0.0
         qos = topics.reliable()
-        self.clock_pub = node.create_publisher(self._clock_type, topics.CLOCK, topics.clock())
+        self.clock_pub = node.create_publisher(self._clock_type, topics.CLOCK, qos)
         self.roster_pub = node.create_publisher(av_msgs.msg.FleetRoster, topics.ROSTER, qos)
         self.obs_pubs = [node.create_publisher(av_msgs.msg.Observation, topics.observation(s), qos)
                          for s in range(options.pool)]
@@ -304,6 +310,7 @@ class Bridge:
         self._log_rejection(f"slot {slot}", reason)
 
     def _on_command(self, slot: int, msg) -> None:
+        self.traffic[topics.accel_cmd(slot)] += 1
         reason = self.gate.check(slot, msg)
         if reason:
             self.inbox.rejected[reason] += 1
@@ -418,14 +425,15 @@ class Bridge:
     # -- one episode ---------------------------------------------------------------------------
     def _publish_step(self, episode: int, step: int) -> None:
         m = self._msg
-        t = self.sim.time
-        stamp = self._stamp(t)
+        stamp = self._stamp(self.clock_base_s + self.sim.time)
         header = self._header_type(stamp=stamp, frame_id=topics.FRAME_ID)
         self.clock_pub.publish(self._clock_type(clock=stamp))
+        self.traffic[topics.CLOCK] += 1
         self.roster_pub.publish(self._signed(auth.roster_bytes, m.FleetRoster(
             header=header, episode=episode, step=step,
             entries=[m.RosterEntry(slot=s, vehicle_id=v) for s, v in self.pool.bound.items()],
             unbound_vehicle_ids=list(self.pool.unbound))))
+        self.traffic[topics.ROSTER] += 1
         obs = self.sim.observations()
         for slot, vid in self.pool.bound.items():
             o = obs[vid]
@@ -434,6 +442,7 @@ class Bridge:
                 position=float(o.position), speed=float(o.speed), edge_id=o.edge,
                 lane_index=int(o.lane), features=np.asarray(o.features, np.float32).tolist(),
                 feature_names=self.feature_names)))
+            self.traffic[topics.observation(slot)] += 1
 
     def _signed(self, encode, msg):
         msg.mac = auth.mac(self.keys.bridge, encode(msg))
@@ -520,6 +529,7 @@ class Bridge:
             if on_step:
                 on_step(step)
         log.avs_uncontrolled = len(self.pool.ever_unbound)
+        self.clock_base_s += sim.time
         return self._episode_report(episode, seed, log)
 
     def _episode_report(self, episode: int, seed: int, log: EpisodeLog) -> dict:

@@ -34,7 +34,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from avfleet import fleet_options
+from avfleet import bench_ray, bench_training, fleet_options
 from avfleet.bench_libsumo import libsumo_episode, libsumo_parallel
 from avfleet.bench_load import LoadWatch
 from fleet_contract import report
@@ -83,6 +83,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         f"{TRAINING_RUN.relative_to(REPO)})")
     p.add_argument("--domain-id", type=fleet_options.bounded_int(0, fleet_options.DOMAIN_ID_MAX),
                    help="ROS_DOMAIN_ID of the fleet runs (default: the environment's, else 0)")
+    p.add_argument("--ray-address", metavar="HOST:PORT",
+                   help="the Ray cluster of the ray section (rollouts with 1, 2 and 4 Ray actors; not in the default "
+                        "sections)")
     p.set_defaults(func=run)
 
 
@@ -148,8 +151,6 @@ def section_eval(plan: Plan, cfg, policy_path: str, pool: int = 20) -> dict:
 # -- 3. training ---------------------------------------------------------------------------------------
 
 def section_train(plan: Plan, run_dir: Path) -> dict:
-    from avfleet import bench_training
-
     cores = os.cpu_count() or 1
     run = bench_training.read_run(run_dir)
     episodes = 4 if plan.repeats < 5 else 8
@@ -510,6 +511,8 @@ def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ())
                          f"{f(r['latency_ms']['p50'], 1)} | {f(r['latency_ms']['p99'], 1)} | "
                          f"{f(r['real_time_factor'], 1)}x |")
         lines += [*load_note(res, "scaling"), ""]
+    if "ray" in res:
+        lines += [*bench_ray.markdown(res["ray"]), *load_note(res, "ray"), ""]
     lines += ["## Targets", "", "| target | measured | met |", "|---|---|---|"]
     lines += [f"| {t} | {v} | {'yes' if ok else '**no**'} |" for t, v, ok in res["targets"]]
     lines += ["", *compared] if compared else []
@@ -524,9 +527,12 @@ def run(args: argparse.Namespace) -> int:
     from merge_scenario import ScenarioError, get_scenario
 
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
-    unknown = set(sections) - {"sim", "eval", "train", "fleet", "scaling"}
+    unknown = set(sections) - {"sim", "eval", "train", "fleet", "scaling", "ray"}
     if unknown:
-        raise CommandError(f"--sections: unknown {', '.join(sorted(unknown))}; known: sim, eval, train, fleet, scaling")
+        raise CommandError(f"--sections: unknown {', '.join(sorted(unknown))}; known: sim, eval, train, fleet, "
+                           "scaling, ray")
+    if "ray" in sections and not args.ray_address:
+        raise CommandError("--sections ray: give the cluster with --ray-address HOST:PORT")
     out = Path(args.out)
     if not out.parent.is_dir():
         raise CommandError(f"--out: directory {out.parent} does not exist")
@@ -549,7 +555,7 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as e:
         raise CommandError(str(e)) from None
     run_dir = Path(args.training_run)
-    if "train" in sections and not (run_dir / "trainer_state.pt").is_file():
+    if {"train", "ray"} & set(sections) and not (run_dir / "trainer_state.pt").is_file():
         raise CommandError(f"--training-run: {run_dir} is not a training run folder (no trainer_state.pt)")
     res: dict = {"machine": machine(), "plan": ("quick: " if args.quick else "full: ") + repr(plan),
                  "scenario": cfg.name, "policy": _shown(Path(args.policy))}
@@ -564,6 +570,9 @@ def run(args: argparse.Namespace) -> int:
             "fleet": lambda: section_fleet(plan, cfg, args.policy, args.pool, work, args.domain_id,
                                            res.get("eval", {}).get("per_vehicle")),
             "scaling": lambda: section_scaling(plan, work, args.domain_id),
+            "ray": lambda: bench_ray.section_ray(args.ray_address, bench_training.read_run(run_dir),
+                                                 2 * plan.repeats, res.get("train", {}).get("train", {}).get(
+                                                     "update_s_per_iter")),
         }
         for name in sections:
             bar.set_postfix_str(name)

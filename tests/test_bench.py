@@ -10,7 +10,7 @@ import subprocess
 import pytest
 from fleet_util import AVFLEET
 
-from avfleet import bench, bench_libsumo, bench_load
+from avfleet import bench, bench_libsumo, bench_load, bench_ray
 
 
 def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
@@ -164,3 +164,24 @@ def test_a_quiet_section_is_not_flagged():
     assert not quiet.loaded  # the bench's own load after it does not count; others' mean is 1
     assert bench_load.SectionLoad(cores=2, loadavg_before=2.1).loaded
     assert bench_load.SectionLoad(cores=2, loadavg_before=0.0, others_runnable=[3, 3]).loaded
+
+
+def test_the_expected_cluster_rate_adds_the_learners_update_to_the_workers_rollouts():
+    # 1,000 steps/s a worker on 4 x 2 workers: 8,000 steps/s of rollouts; an iteration of 15,000
+    # steps then takes 15,000 / 8,000 s of rollouts plus the 3 s update: 15,000 / 4.875 steps/s
+    e = bench_ray.expected(1000.0, 4, 2, 15_000, 3.0)
+    assert e["rollout_steps_per_s"] == 8000.0 and e["train_steps_per_s"] == pytest.approx(15_000 / 4.875)
+    assert bench_ray.expected(1000.0, 1, 2, 15_000, None)["train_steps_per_s"] is None
+    r = {"address": "127.0.0.1:6379", "per_worker_steps_per_s": 1000.0, "steps_per_iter": 15_000, "update_s": None,
+         "rates": [{"workers": w, "episodes": 4, "steps_per_s": 1000.0 * w * (0.5 if w == 4 else 1)}
+                   for w in bench_ray.WORKERS],
+         "expected": [e]}
+    text = "\n".join(bench_ray.markdown(r))
+    assert "| 4 | 4 | 2000 | 500 | 2.00x |" in text and "| 4 x 2 | 8000 | 4875 |" not in text
+    assert "| 4 x 2 | 8000 | 3077 |" in text
+
+
+def test_the_ray_section_needs_a_cluster(tmp_path):
+    r = subprocess.run([str(AVFLEET), "bench", "--sections", "ray", "--out", str(tmp_path / "B.md")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--sections ray: give the cluster with --ray-address HOST:PORT" in r.stderr

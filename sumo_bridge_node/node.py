@@ -185,8 +185,8 @@ class Bridge:
         """Sign and publish the fleet's state (transient local: a late joiner gets the newest)."""
         for name, value in changes.items():
             setattr(self.state, name, value)
-        self.state.header = self._header_type(stamp=self._stamp(self.sim.time if self.started else 0.0),
-                                              frame_id=topics.FRAME_ID)
+        now = self.clock_base_s + (self.sim.time if self.started else 0.0)  # the fleet's clock
+        self.state.header = self._header_type(stamp=self._stamp(now), frame_id=topics.FRAME_ID)
         self.state_pub.publish(self._signed(auth.state_bytes, self.state))
 
     def _swap_clients(self) -> dict:

@@ -91,6 +91,7 @@ def test_killed_agent_falls_back_to_idm_and_the_episode_completes(spawn, tmp_pat
                     "--key-file", fleet_key.path, name=f"agent{k}") for k in range(3)]
     bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", "120", "--pool", pool,
                    "--out", str(tmp_path / "bridge"), "--progress", "--deadline", "0.3",
+                   "--real-time-factor", "20",  # paced: 90 steps (4.5 s at least) left after the kill
                    "--key-file", fleet_key.path, name="bridge")
     _wait_for(bridge.log_path, "progress 0 30\n", 90, bridge)
     agents[0].send_signal(signal.SIGKILL)
@@ -105,9 +106,14 @@ def test_killed_agent_falls_back_to_idm_and_the_episode_completes(spawn, tmp_pat
     assert 1 <= warnings < ep["commands_missing"], (warnings, ep["commands_missing"])
 
 
+# Paced at most 40x real time (merge2's 1 s control step): the 750-step episode lasts 18.75 s at
+# least, so it is still running while a test acts on it, however fast the machine.
+PACED = ("--real-time-factor", "40")
+
+
 def test_ctrl_c_stops_the_whole_fleet(ros_env, tmp_path, policy_dir):
     out = tmp_path / "run"
-    launcher = subprocess.Popen([str(AVFLEET), "run", "--scenario", "merge2", "--pool", "3",
+    launcher = subprocess.Popen([str(AVFLEET), "run", "--scenario", "merge2", "--pool", "3", *PACED,
                                  "--policy", str(policy_dir), "--out", str(out)], env=ros_env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
@@ -150,8 +156,8 @@ def test_every_controller_and_its_parameter_services_are_on_the_graph_at_fleet_r
     ns, pool = "/graph_check", 6
     out = tmp_path / "run"
     with ros_node("graph_tool") as (node, executor):
-        launcher = subprocess.Popen([str(AVFLEET), "run", "--scenario", "merge2", "--pool", str(pool), "--policy",
-                                     str(policy_dir), "--namespace", ns, "--out", str(out)], env=ros_env,
+        launcher = subprocess.Popen([str(AVFLEET), "run", "--scenario", "merge2", "--pool", str(pool), *PACED,
+                                     "--policy", str(policy_dir), "--namespace", ns, "--out", str(out)], env=ros_env,
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
         try:
             _wait_for(out / "bridge.log", "fleet ready", 120, launcher)

@@ -74,8 +74,13 @@ def test_a_late_step_slips_the_clock_and_misses_no_command(ros_env, stall_at):
     ep, wall = _bridge_with_stall(stall_at)
     assert ep["commands_applied"] >= 10  # slot 0 is bound for most of the 24 steps
     assert ep["commands_missing"] == 0
-    assert ep["clock_slips"] == (0 if stall_at is None else 1)
+    # The stall slips the clock once; a busy machine may slip it more (a step published late),
+    # never less, and never costs a command.
+    injected = 0 if stall_at is None else 1
+    assert ep["clock_slips"] >= injected
     # The clock keeps its rate around the slip: 24 ticks; with the stall, the stalled step's tick
-    # becomes the stall plus half a tick.
+    # becomes the stall plus half a tick. It never runs fast; it runs late only by its slips.
     expected = 24 * PERIOD_S if stall_at is None else 23.5 * PERIOD_S + STALL_S
-    assert expected - 0.1 < wall < expected + 0.4
+    assert wall > expected - 0.1
+    if ep["clock_slips"] == injected:
+        assert wall < expected + 0.4

@@ -114,7 +114,8 @@ def test_a_killed_controller_is_replaced_and_its_slot_returns(ros_env, tmp_path,
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129), (signal.SIGINT, 130)])
 def test_any_stop_signal_stops_everything_within_10_s(ros_env, tmp_path, policy_dir, sig, code):
     shm_before = _shm_files()
-    run = Launch(ros_env, tmp_path / "run", "--scenario", "merge2", "--pool", "8", "--policy", str(policy_dir))
+    run = Launch(ros_env, tmp_path / "run", "--scenario", "merge2", "--pool", "8", "--policy", str(policy_dir),
+                 *PACED)  # still running when the signal comes, on any machine
     try:
         pids = run.ready()
         t0 = time.monotonic()
@@ -175,8 +176,9 @@ def test_a_killed_launcher_takes_its_children_and_its_key_with_it(ros_env, tmp_p
 
 
 def test_a_stalled_controller_costs_only_its_deadlines(ros_env, tmp_path, policy_dir):
+    # paced: 400 steps last 10 s at least, so the stall falls inside the episode on any machine
     run = Launch(ros_env, tmp_path / "run", "--scenario", "merge2", "--horizon", "400", "--pool", "4",
-                 "--deadline", "0.2", "--policy", str(policy_dir))
+                 "--deadline", "0.2", "--policy", str(policy_dir), *PACED)
     try:
         pids = run.ready()
         time.sleep(0.5)
@@ -202,7 +204,8 @@ def test_a_stalled_controller_costs_only_its_deadlines(ros_env, tmp_path, policy
 
 def test_a_dead_bridge_stops_the_run_with_the_cause(ros_env, tmp_path, policy_dir):
     shm_before = _shm_files()
-    run = Launch(ros_env, tmp_path / "run", "--scenario", "merge2", "--pool", "4", "--policy", str(policy_dir))
+    run = Launch(ros_env, tmp_path / "run", "--scenario", "merge2", "--pool", "4", "--policy", str(policy_dir),
+                 *PACED)  # still running when the bridge is killed
     try:
         pids = run.ready()
         os.kill(pids["bridge"], signal.SIGKILL)

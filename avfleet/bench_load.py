@@ -3,8 +3,9 @@
 The load average alone cannot tell: the bench's own sections load the machine (the fleet's
 controllers, the rollout workers), and a figure is distorted by *other* work competing for the
 cores. So each section records the 1-minute load average before and after it, and samples, twice a
-second, how many threads outside the bench's own process tree are runnable. A section is flagged
-when the load average before it, or the mean of those runnable others, is above the cores' count.
+second, how many threads outside the bench's own process tree (and its Ray actors) are runnable. A
+section is flagged when the load average before it, or the mean of those runnable others, is above
+the cores' count.
 """
 
 from __future__ import annotations
@@ -40,12 +41,25 @@ def descendants(root: int) -> set[int]:
     return tree
 
 
+# Ray actors (``ray::<class>`` processes) run the ray section's rollouts in the cluster's process tree,
+# not the bench's: on a cluster on this machine they are the bench's own work.
+OURS_BY_NAME = (b"ray::",)
+
+
+def _named_ours(entry: Path) -> bool:
+    try:
+        return (entry / "cmdline").read_bytes().startswith(OURS_BY_NAME)
+    except OSError:
+        return False
+
+
 def runnable_others(root: int) -> int:
-    """Runnable threads (state R) of processes outside ``root``'s tree, this sampler's own excluded."""
+    """Runnable threads (state R) of processes outside ``root``'s tree (and not Ray actors), this
+    sampler's own excluded."""
     ours = descendants(root)
     count = 0
     for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) in ours:
+        if not entry.name.isdigit() or int(entry.name) in ours or _named_ours(entry):
             continue
         try:
             tasks = list((entry / "task").iterdir())

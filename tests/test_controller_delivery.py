@@ -95,7 +95,9 @@ def test_messages_dds_holds_unannounced_are_polled_long_before_the_gather_timeou
     fleet.spin_until(lambda: fleet.cmds, 5, "the command")
     arrived, cmd = fleet.cmds[0]
     assert (cmd.step, cmd.neighbours_used) == (0, 1), "the roster and the neighbour came from the poll"
-    assert REPOLL_S * 0.9 <= arrived - sent < GATHER_S / 2
+    # found by the poll (never sooner), not by the gather timeout: a wall-clock upper bound would fail
+    # on a busy machine, the controller's count of timed-out steps does not
+    assert arrived - sent >= REPOLL_S * 0.9 and fleet.ctrl.gather_timeouts == 0
 
 
 def test_a_command_waits_for_the_bridge_to_match_its_topic(fleet):

@@ -277,7 +277,7 @@ class ControllerNode:
 
     def __init__(self, node, executor, slot: int, pool: int, policy, comm: CommConfig, keys: auth.FleetKeys,
                  gather_timeout_s: float = 0.2, policy_path: str = "", loader=None,
-                 hub: Neighbourhood | None = None):
+                 hub: Neighbourhood | None = None, rejoin: bool = False):
         import av_msgs.msg
         import av_msgs.srv
         from rcl_interfaces.msg import ParameterDescriptor
@@ -288,6 +288,9 @@ class ControllerNode:
         self.comm = comm
         self.gather_timeout_s = gather_timeout_s
         self.gather_timeouts = 0  # steps decided after the timeout without every listed neighbour
+        # A controller that replaces a dead one waits for the fleet's state before it acts, so that its
+        # first command comes from the policy the fleet drives now, a swapped one included.
+        self.rejoin = rejoin
         self._cmd_type = av_msgs.msg.AccelCmd
         self._vehicle: VehicleController | None = None
         self._binding: tuple[int, str] | None = None  # (episode, vehicle id)
@@ -363,14 +366,20 @@ class ControllerNode:
     def _on_state(self, msg) -> None:
         if not auth.state_is_authentic(self.keys, msg):
             self._drop("state", auth.FORGED if len(msg.mac) else auth.UNAUTHENTICATED)
-        elif self.requests.observe(msg) and msg.policy_hash:
-            self._follow(msg)
+        elif self.requests.observe(msg):
+            if msg.policy_hash:
+                self._follow(msg)
+            for key, buf in list(self._buffers.items()):  # a rejoining controller's step may wait for it
+                if key > self._last_acted:
+                    self._try_act(key, buf)
 
     def _follow(self, state) -> None:
         """Drive the fleet's policy from the step it drives from, unless this node already does (or
         has it staged): what a controller restarted after a swap needs to rejoin the fleet."""
-        ahead = self._pending[0].policy_hash if self._pending is not None else self._policy_hash
-        if ahead == state.policy_hash:
+        if self._pending is not None and self._pending[0].policy_hash == state.policy_hash:
+            self._pending = (self._pending[0], state.policy_from_step)  # -1 once the swap has taken effect
+            return
+        if self._pending is None and self._policy_hash == state.policy_hash:
             return
         ok, _ = self.stage(state.policy_path, state.policy_from_step)
         if ok and self._pending[0].policy_hash != state.policy_hash:
@@ -466,12 +475,14 @@ class ControllerNode:
     def _try_act(self, key, buf: _StepBuffer, timed_out: bool = False) -> None:
         if buf.own is None:
             return
-        complete = buf.expected is not None and buf.expected <= buf.others.keys()
+        stateless = self.rejoin and self.requests.state is None
+        complete = buf.expected is not None and buf.expected <= buf.others.keys() and not stateless
         if not (complete or timed_out):
             return
         if not complete:
             self.gather_timeouts += 1
-            missing = "the roster" if buf.expected is None else f"slots {sorted(buf.expected - buf.others.keys())}"
+            missing = ("the fleet's state" if stateless else "the roster" if buf.expected is None
+                       else f"slots {sorted(buf.expected - buf.others.keys())}")
             self.node.get_logger().warning(
                 f"episode {key[0]} step {key[1]}: acting after the {self.gather_timeout_s:g} s gather timeout "
                 f"without {missing}")

@@ -56,6 +56,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="exit (code 3) when the bridge has been gone this long; 0 waits for a new bridge "
                         "(default 10 s; a killed bridge stays visible for its 20 s DDS lease first)")
     p.add_argument("--log-dir", help="ROS_LOG_DIR for this process")
+    p.add_argument("--rejoin", action="store_true",
+                   help="this process replaces a controller that died: wait for the fleet's signed state (up to the "
+                        "gather timeout) before the first command, so as to drive the policy the fleet drives now, "
+                        "a swapped one included (avfleet run restarts controllers with it)")
     fleet_options.add_network(p)
     p.add_argument("--stats", metavar="PATH", help="on exit, write the delivered-message counts as JSON")
 
@@ -178,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         node = rclpy.create_node(f"av_controller_{slot}", namespace=namespace, context=context,
                                  parameter_overrides=topics.sim_time(), cli_args=topics.sim_time_args())
         controllers.append(ControllerNode(node, executor, slot, args.pool, policy, comm, keys, args.gather_timeout,
-                                          policy_path=source, loader=loader, hub=hub))
+                                          policy_path=source, loader=loader, hub=hub, rejoin=args.rejoin))
         executor.add_node(node)
         nodes.append(node)
     nodes[0].get_logger().info(

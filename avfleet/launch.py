@@ -210,7 +210,7 @@ class Children:
                 del self._due[slots]
                 n = sum(1 for r in self.restarts if r["slots"] == slots)
                 log = self._log_path[slots].with_suffix(f".restart{n}.log")
-                self.agents[slots] = self._server.start(self._argv[slots], log)
+                self.agents[slots] = self._server.start([*self._argv[slots], "--rejoin"], log)
                 self.started(self.agents[slots])
                 self._death[slots]["restarted_wall"] = time.time()
                 self._tell_bridge(f"up {_slot_list(slots)}")

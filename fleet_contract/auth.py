@@ -206,6 +206,11 @@ def state_is_authentic(keys: FleetKeys, state: Any) -> bool:
     return bool(len(state.mac)) and verify(keys.bridge, state_bytes(state), state.mac)
 
 
+def _state_order(state: Any) -> tuple:
+    stamp = state.header.stamp
+    return state.started_ns, state.swaps, state.last_nonce, stamp.sec, stamp.nanosec
+
+
 class RequestGate:
     """Which load-policy requests a service may act on: a valid MAC under the swap key, for this
     service and this run, before its deadline, with a nonce above the floor.
@@ -228,13 +233,13 @@ class RequestGate:
         return max(self.last_nonce, self.state.last_nonce if self.state is not None else 0)
 
     def observe(self, state: Any) -> bool:
-        """Adopt ``state`` if it is authentic and newer than the one held (a later run, or more
-        swaps of the same run); returns whether it was adopted."""
+        """Adopt ``state`` if it is authentic and newer than the one held (a later run, more swaps
+        of the same run, or the same swap published again later on the fleet's clock, as it is once
+        the swap has taken effect); returns whether it was adopted."""
         if not state_is_authentic(self.keys, state):
             return False
         held = self.state
-        if held is not None and (state.started_ns, state.swaps, state.last_nonce) <= (
-                held.started_ns, held.swaps, held.last_nonce):
+        if held is not None and _state_order(state) <= _state_order(held):
             return False
         self.state, self.run_id = state, state.run_id
         return True

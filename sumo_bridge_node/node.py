@@ -526,6 +526,10 @@ class Bridge:
             log.record_policies(step, self.inbox.hashes)
             result = sim.step(self.inbox.actions())
             done = result.done
+            if 0 <= self.state.policy_from_step <= step:
+                # The swap has taken effect: a controller restarted from now on, in this episode or a
+                # later one (whose steps count from 0 again), drives the fleet's policy at once.
+                self._publish_state(policy_from_step=-1)
             if on_step:
                 on_step(step)
         log.avs_uncontrolled = len(self.pool.ever_unbound)

@@ -166,9 +166,9 @@ def _reply(**kw):
     return SimpleNamespace(**({"success": True, "message": "ok", "policy_hash": "h", "nonce": 0, "mac": b""} | kw))
 
 
-def _state(keys, run_id=RUN, started_ns=1, swaps=0, last_nonce=0, sign=True):
-    s = SimpleNamespace(header=_header(0, 0), run_id=run_id, started_ns=started_ns, swaps=swaps, last_nonce=last_nonce,
-                        policy_path="", policy_hash="", policy_from_step=-1, mac=b"")
+def _state(keys, run_id=RUN, started_ns=1, swaps=0, last_nonce=0, sign=True, clock_s=0, from_step=-1):
+    s = SimpleNamespace(header=_header(clock_s, 0), run_id=run_id, started_ns=started_ns, swaps=swaps,
+                        last_nonce=last_nonce, policy_path="", policy_hash="", policy_from_step=from_step, mac=b"")
     if sign:
         s.mac = auth.mac(keys.bridge, auth.state_bytes(s))
     return s
@@ -236,6 +236,9 @@ def test_the_replay_floor_and_the_run_come_from_the_newest_authentic_state():
     assert gate.observe(_state(keys, run_id="c" * 32, started_ns=2))
     assert gate.check(SERVICE, _request(keys), time.time_ns()) == "other_run"
     assert not gate.observe(_state(keys, started_ns=1, swaps=5))
+    # the same swap published again later on the fleet's clock (once it has taken effect) is newer
+    assert gate.observe(_state(keys, run_id="c" * 32, started_ns=2, clock_s=40, from_step=-1))
+    assert not gate.observe(_state(keys, run_id="c" * 32, started_ns=2, clock_s=30, from_step=50))
 
 
 def test_rejection_log_throttles_per_sender_and_kind():

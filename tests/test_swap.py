@@ -248,6 +248,8 @@ def test_a_restarted_controller_rejoins_the_swapped_policy_and_refuses_replays_a
             assert swap.returncode == 0 and "every controller swaps to" in out, out + err
             spin_until(executor, lambda: state.state.swaps == 2, 30, "the state after the swap")
             assert state.state.policy_hash == _hash(new)
+            # once it has taken effect, a controller restarted in any later step or episode drives it at once
+            spin_until(executor, lambda: state.state.policy_from_step == -1, 30, "the state once the swap drives")
             node.destroy_service(server)
             staged = [r for r in to_slot0 if r.path == str(new)]
             assert staged, "the stranger's server heard no request of the bridge"

@@ -37,6 +37,7 @@ from fleet_contract import auth, rosenv, topics
 from fleet_contract.bounds import Bounds, bounded
 from fleet_control.comms import CommConfig, LinkStats
 from fleet_control.controller import BadObservation, Heard, VehicleController, heard_from
+from fleet_control.message_bounds import largest_bounds
 
 # How long a bound step may wait for its roster or neighbours before the subscriptions are polled.
 REPOLL_S = 0.02
@@ -153,7 +154,7 @@ class Neighbourhood:
 
         self.slots = sorted(set(slots))
         self.keys = keys
-        self.bounds = bounds or Bounds.largest(pool)
+        self.bounds = bounds or largest_bounds(pool)
         self.listen = SwitchedNode(listening_node(topics.listener(self.slots), namespace, context), executor)
         self._drop = Drops(self.listen.node.get_logger(), f"slots {self.slots}")
         self.heard_bridge: float | None = None  # monotonic time of the newest authentic bridge message

@@ -157,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
 
     from av_agent_node.node import BridgeWatch, ControllerNode, Neighbourhood, spin
     from avfleet.commandline import CommandError
-    from fleet_contract.bounds import Bounds
+    from fleet_control.message_bounds import scenario_bounds
 
     processes.batch_scheduling()  # before rclpy starts its threads, so they inherit it
     # Many controller processes share two cores: one intra-op thread each.
@@ -175,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
     executor = EventsExecutor(context=context)
     rosenv.defer_stop_signals()
     namespace = args.namespace or "/"
-    bounds = Bounds.for_scenario(fleet_options.scenario_config(args), args.pool)
+    bounds = scenario_bounds(fleet_options.scenario_config(args), args.pool)
     hub = Neighbourhood(namespace, context, executor, args.slot, args.pool, keys, bounds)
     nodes, controllers = [], []
     for slot in args.slot:

@@ -17,8 +17,9 @@ import numpy.ctypeslib  # noqa: F401  (safetensors.torch imports it lazily, when
 import rclpy.executors  # noqa: F401
 import rclpy.experimental.events_executor  # noqa: F401
 import rclpy.node  # noqa: F401
+import rclpy.serialization  # noqa: F401  (raw subscriptions deserialize after their size bound)
 import safetensors.torch  # noqa: F401
-from av_msgs.msg import AccelCmd, FleetRoster, Observation
+from av_msgs.msg import AccelCmd, FleetRoster, FleetState, Observation
 from av_msgs.srv import LoadPolicy
 from rcl_interfaces.msg import Log, ParameterEvent
 from rcl_interfaces.srv import (
@@ -44,7 +45,7 @@ import merge_scenario  # noqa: F401
 import training.config  # noqa: F401  (the CLI builds `avfleet train`'s options from it)
 
 # The type-support library of each interface a controller's nodes create an endpoint for.
-for _interface in (AccelCmd, FleetRoster, Observation, LoadPolicy, Log, ParameterEvent, DescribeParameters,
+for _interface in (AccelCmd, FleetRoster, FleetState, Observation, LoadPolicy, Log, ParameterEvent, DescribeParameters,
                    GetParameters, GetParameterTypes, ListParameters, SetParameters, SetParametersAtomically,
                    Clock, GetTypeDescription):
     check_for_type_support(_interface)

@@ -37,29 +37,12 @@ _SLACK = 4 + 32
 @dataclass(frozen=True)
 class Bounds:
     """The largest messages the fleet sends: ``features`` per observation, ``pool`` slots, and
-    ``vehicles`` on the road at once (a roster's unbound AVs)."""
+    ``vehicles`` on the road at once (a roster's unbound AVs). A scenario's are
+    ``fleet_control.message_bounds``'s."""
 
     features: int
     pool: int
     vehicles: int
-
-    @classmethod
-    def for_scenario(cls, cfg: Any, pool: int) -> Bounds:
-        """Bounds of a run of scenario ``cfg``: its one-lane network holds at most one vehicle per
-        vehicle length of road, plus a few on each junction's internal lanes."""
-        from merge_scenario import FEATURE_NAMES
-        from merge_scenario.config import VEHICLE_LENGTH
-
-        vehicles = int(cfg.total_edge_length // VEHICLE_LENGTH) + 4 * (cfg.ramps + 1)
-        return cls(features=len(FEATURE_NAMES), pool=pool, vehicles=vehicles)
-
-    @classmethod
-    def largest(cls, pool: int) -> Bounds:
-        """Bounds that hold for every scenario: its largest network (every on-ramp it may have)."""
-        from merge_scenario import ScenarioConfig
-        from merge_scenario.config import MAX_RAMPS
-
-        return cls.for_scenario(ScenarioConfig(ramps=MAX_RAMPS), pool)
 
     def observation_bytes(self) -> int:
         """The most bytes a serialized Observation within these bounds takes."""

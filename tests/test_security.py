@@ -269,12 +269,13 @@ def no_mac(monkeypatch):
 
 
 def test_size_bounds_derive_from_what_the_fleet_sends():
+    from fleet_control.message_bounds import largest_bounds, scenario_bounds
     from merge_scenario import FEATURE_NAMES, get_scenario
 
-    b = Bounds.for_scenario(get_scenario("merge2"), pool=6)
+    b = scenario_bounds(get_scenario("merge2"), pool=6)
     assert (b.features, b.pool) == (len(FEATURE_NAMES), 6)
     assert b.vehicles == 900 // 5 + 8  # merge2: 900 m of one-lane road, 5 m vehicles; 2 junctions
-    assert Bounds.largest(6).vehicles > b.vehicles
+    assert largest_bounds(6).vehicles > b.vehicles
     assert max(map(len, FEATURE_NAMES)) <= bounds.NAME_CHARS
 
 

@@ -163,7 +163,7 @@ class Neighbourhood:
         self._parsed: dict[tuple, tuple] = {}  # (slot, feature names) -> (its newest message, parsed)
         self._polled = -float("inf")  # perf_counter time of the last poll
         self.due = float("inf")  # perf_counter time of the earliest deadline of its controllers (``spin``)
-        qos = topics.reliable()
+        qos = topics.reader()
         node = self.listen.node
         roster, obs = av_msgs.msg.FleetRoster, av_msgs.msg.Observation
         # Raw: an oversized message is refused before it is deserialized (fleet_contract.bounds).
@@ -313,7 +313,7 @@ class ControllerNode:
         self.cmd_pub = node.create_publisher(av_msgs.msg.AccelCmd, topics.accel_cmd(slot), qos)
         self.hub = hub or Neighbourhood(node.get_namespace(), node.context, executor, [slot], pool, keys)
         node.create_subscription(av_msgs.msg.Observation, topics.observation(slot),
-                                 self.hub.bounded_observation(self._on_own_observation), qos, raw=True)
+                                 self.hub.bounded_observation(self._on_own_observation), topics.reader(), raw=True)
         self._own_step: tuple[int, int] = (-1, -1)  # newest step of an own observation
         # Read-only: a parameter set carries no MAC, so swaps go through the authenticated service.
         node.declare_parameter("policy_path", policy_path, ParameterDescriptor(

@@ -22,9 +22,16 @@ LOAD_POLICY = "fleet/load_policy"
 STATE = "fleet/state"
 # The frame of every header the fleet stamps: positions are along the road, in the network's frame.
 FRAME_ID = "map"
-# Depth covers a few steps of backlog: a controller that stalls briefly still sees the step
-# it is working on, and a bridge in lockstep never has more than one step in flight.
+# A writer's depth covers a few steps of backlog: a controller that stalls briefly still sees the
+# step it is working on, and a bridge in lockstep never has more than one step in flight.
 DEPTH = 20
+# A reader's depth: anyone on the domain can write to the fleet's topics, and a reader's history is
+# shared by all its writers, its oldest message evicted when it is full. A real message is therefore
+# lost only if READER_DEPTH messages arrive after it before it is taken: the readers refuse a
+# stranger's message in microseconds (fleet_contract.bounds, docs/SECURITY.md "Flooding"), so a
+# flood must outrun them. Not deeper: a switched-off listening node (SwitchedNode) holds that many
+# per topic, all taken when it switches on, and each message held may be as large as its sender likes.
+READER_DEPTH = 200
 
 
 def observation(slot: int) -> str:
@@ -77,6 +84,18 @@ def reliable() -> QoSProfile:
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+def reader() -> QoSProfile:
+    """The fleet's readers: ``reliable()``, with a history READER_DEPTH deep. KEEP_ALL would not
+    help: a full KEEP_ALL reader refuses whatever arrives, a real message as well as a forgery, and
+    leaves it to its writer to resend (Fast DDS on its heartbeat, every 3 s by default), so a flood
+    that keeps it full keeps the real messages out. The writers stay KEEP_LAST (``reliable()``), so
+    that a stranger's reader that never acknowledges cannot stall them."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=READER_DEPTH,
                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 

@@ -166,7 +166,7 @@ class Bridge:
             # Raw: an oversized command is refused before it is deserialized (fleet_contract.bounds).
             node.create_subscription(av_msgs.msg.AccelCmd, topics.accel_cmd(s), bounded(
                 av_msgs.msg.AccelCmd, Bounds.command_bytes(), lambda m, s=s: self._on_command(s, m),
-                lambda s=s: self._refuse(s, "oversized")), qos, raw=True)
+                lambda s=s: self._refuse(s, "oversized")), topics.reader(), raw=True)
         import av_msgs.srv
 
         self._load_type = av_msgs.srv.LoadPolicy

@@ -11,12 +11,18 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
 
 from .reward import REWARDS
 
 INFLOW_PROCESSES = ("periodic", "poisson")
+# Ramp metering at every on-ramp (merge_scenario/metering.py): "off", Flow's benchmark, or "alinea".
+RAMP_METERING = ("off", "alinea")
+# A ramp meter's green, one vehicle per green (s): the highest rate it can meter is 3600/green veh/h,
+# and at that rate the light stays green.
+METER_GREEN_S = 2.0
 
 # Most on-ramps of a highway: 20 merges are about 12 km of road.
 MAX_RAMPS = 20
@@ -71,6 +77,16 @@ class ScenarioConfig:
     # every 3600/rate s, the same pattern on every seed), or "poisson" (exponential gaps at the
     # same mean rate, drawn from the episode's seed).
     inflow_process: str = "periodic"
+    # Ramp metering by ALINEA (docs/scenario.md, "Ramp metering"): every alinea_period_s the rate
+    # r = r_prev + alinea_gain * (alinea_setpoint - o), o the occupancy (%) of an induction loop
+    # downstream of the merge, clipped to [alinea_min_rate, alinea_max_rate] veh/h; a light at
+    # the ramp's entrance node gives one vehicle per green every 3600/r s.
+    ramp_metering: str = "off"
+    alinea_setpoint: float = 11.0     # o*, percent occupancy (tuned: scripts/tune_alinea.py)
+    alinea_gain: float = 140.0        # K_R, veh/h per percent (tuned)
+    alinea_period_s: float = 30.0
+    alinea_min_rate: float = 180.0    # veh/h
+    alinea_max_rate: float = 3600.0 / METER_GREEN_S  # veh/h: the light stays green
 
     # --- network (m, m/s) ---
     pre_merge_length: float = 500.0   # edge `left`
@@ -104,8 +120,11 @@ class ScenarioConfig:
         if self.inflow_process not in INFLOW_PROCESSES:
             raise ScenarioError("inflow_process", f"must be one of {', '.join(INFLOW_PROCESSES)}, "
                                                   f"got {self.inflow_process!r}")
+        if self.ramp_metering not in RAMP_METERING:
+            raise ScenarioError("ramp_metering", f"must be one of {', '.join(RAMP_METERING)}, "
+                                                 f"got {self.ramp_metering!r}")
         for f in fields(self):
-            if f.name in ("name", "reward", "inflow_process"):
+            if f.name in ("name", "reward", "inflow_process", "ramp_metering"):
                 continue
             value = getattr(self, f.name)
             integer = f.type in ("int", int)
@@ -142,10 +161,26 @@ class ScenarioConfig:
         need("speed_mode", 0 <= self.speed_mode <= 127, "must be a SUMO speed-mode bitset in [0, 127]")
         need("target_velocity", 0 < self.target_velocity <= 100, "must be in (0, 100] m/s")
         need("seed", 0 <= self.seed <= 2**31 - 1, "must be in [0, 2^31 - 1]")
+        self._check_alinea(need)
         # Initial vehicles are spread over the network; more than fit bumper to bumper is an error.
         capacity = int(self.total_edge_length // (VEHICLE_LENGTH + MIN_GAP))
         need("initial_vehicles", 0 <= self.initial_vehicles <= capacity,
              f"must be in [0, {capacity}] (vehicles that fit on the network)")
+
+    def _check_alinea(self, need: Callable[[str, bool, str], None]) -> None:
+        need("alinea_setpoint", 0 < self.alinea_setpoint <= 100, "must be in (0, 100] percent")
+        need("alinea_gain", 0 < self.alinea_gain <= 10000, "must be in (0, 10000] veh/h per percent")
+        # The loop's occupancy is summed over whole SUMO steps: a period that is not a whole
+        # number of them would update at a drifting time.
+        steps = self.alinea_period_s / self.sim_step
+        need("alinea_period_s", 1 <= steps and abs(steps - round(steps)) < 1e-6 and self.alinea_period_s <= 3600,
+             "must be a whole number of sim_step in [sim_step, 3600] s")
+        top = 3600.0 / METER_GREEN_S
+        need("alinea_max_rate", 0 < self.alinea_max_rate <= top, f"must be in (0, {top:g}] veh/h (one vehicle "
+             f"per {METER_GREEN_S:g} s green)")
+        # a red of at most an hour; a rate of 0 would close the ramp for good
+        need("alinea_min_rate", 1 <= self.alinea_min_rate <= self.alinea_max_rate,
+             "must be in [1, alinea_max_rate] veh/h")
 
     # --- derived quantities ---
     @property
@@ -182,6 +217,9 @@ class ScenarioConfig:
         # had before the field existed.
         if self.ramps != 1:
             params["ramps"] = self.ramps
+        # as the ramps: a light at every ramp's entrance node only where metering is on
+        if self.ramp_metering != "off":
+            params["ramp_metering"] = self.ramp_metering
         return params
 
     def traffic_params(self) -> dict[str, Any]:
@@ -192,6 +230,10 @@ class ScenarioConfig:
         # as the ramps in network_params: Flow's periodic inflows keep the cache keys they had
         if self.inflow_process != "periodic":
             params["inflow_process"] = self.inflow_process
+        # the additional file holds the meters' induction loops; their parameters are read by the
+        # controller at run time and do not fork the cache
+        if self.ramp_metering != "off":
+            params["ramp_metering"] = self.ramp_metering
         return params
 
     def to_dict(self) -> dict[str, Any]:

@@ -47,6 +47,20 @@ FLOW_BEGIN = 1.0      # Flow's inflows start at t = 1 s
 FLOW_END = 86400.0    # and run all day; the episode end stops the simulation
 # SUMO lane-change mode for every vehicle (docs/scenario.md); single-lane network, kept for fidelity.
 LANE_CHANGE_MODE = 512
+# Where a ramp meter's induction loop lies on the merge's `post` edge (m from its start): midway
+# along Flow's 100 m `center`, past the junction where the ramp's vehicles have joined.
+METER_LOOP_POS = 50.0
+
+
+def meter_loop_id(m: Merge) -> str:
+    """The induction loop downstream of merge m, read by its ramp meter."""
+    return f"alinea_{m.post}"
+
+
+def meter_light_id(m: Merge) -> str:
+    """The traffic light of merge m's ramp meter: netconvert names it after its node, the ramp's
+    entrance node (between the ramp's entrance edge and the ramp)."""
+    return m.ramp
 
 
 class NetworkBuildError(RuntimeError):
@@ -156,10 +170,12 @@ def nodes_xml(cfg: ScenarioConfig) -> str:
             (m.ramp_entrance, x - (merge + inflow) * math.cos(a), -(merge + inflow) * math.sin(a), None),
             (m.ramp, x - merge * math.cos(a), -merge * math.sin(a), None),
         ]
+    lights = {meter_light_id(m) for m in merges(cfg.ramps)} if cfg.ramp_metering != "off" else set()
     lines = ["<nodes>"]
     for nid, x, y, r in nodes:
         radius = f' radius="{_fmt(r)}"' if r is not None else ""
-        lines.append(f'    <node id="{nid}" x="{_fmt(x)}" y="{_fmt(y)}"{radius}/>')
+        light = ' type="traffic_light"' if nid in lights else ""
+        lines.append(f'    <node id="{nid}" x="{_fmt(x)}" y="{_fmt(y)}"{radius}{light}/>')
     lines.append("</nodes>")
     return "\n".join(lines) + "\n"
 
@@ -201,7 +217,17 @@ def vtypes_xml(cfg: ScenarioConfig) -> str:
             "         departure through libsumo, which a config file cannot express: see README.md. -->\n"
             f'    <vType id="{HUMAN_TYPE}" {common} color="1,1,1"/>\n'
             f'    <vType id="{AV_TYPE}" {common} color="1,0,0"/>\n'
+            f"{meter_loops_xml(cfg)}"
             "</additional>\n")
+
+
+def meter_loops_xml(cfg: ScenarioConfig) -> str:
+    """The ramp meters' induction loops (none without metering). The controller sums their vehicle
+    data every SUMO step over its own period, so their own aggregation goes nowhere (file NUL)."""
+    if cfg.ramp_metering == "off":
+        return ""
+    return "".join(f'    <inductionLoop id="{meter_loop_id(m)}" lane="{m.post}_0" pos="{_fmt(METER_LOOP_POS)}" '
+                   f'period="3600" file="NUL"/>\n' for m in merges(cfg.ramps))
 
 
 def routes_xml(cfg: ScenarioConfig, info: NetworkInfo) -> str:

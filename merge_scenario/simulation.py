@@ -40,6 +40,7 @@ import numpy as np
 
 from . import network, outputs
 from .config import ACCEL_BOUNDS, MIN_GAP, ScenarioConfig
+from .metering import MeterBank
 from .metrics import EpisodeMetrics, MetricsAccumulator
 from .observation import AVObservation, compute_features, feature_row
 from .reward import desired_velocity, headway_term, step_reward, system_speed_term
@@ -146,8 +147,9 @@ class _Snapshot:
 class _Episode:
     """All per-episode state; replaced wholesale on reset (Flow's stale-list trap)."""
 
-    def __init__(self, index: int, seed: int):
+    def __init__(self, index: int, seed: int, meters: MeterBank | None = None):
         self.index = index
+        self.meters = meters  # the scenario's ramp meters, driven after every SUMO step
         self.seed = seed
         self.step_index = 0
         self.time = 0.0
@@ -254,7 +256,7 @@ class MergeSimulation:
             self._ls.start(["sumo"] + args)
             self._started = True
         self._episode_counter += 1
-        self._ep = _Episode(self._episode_counter, seed)
+        self._ep = _Episode(self._episode_counter, seed, MeterBank.of(self.cfg, self._ls))
         self._ep.snapshot = _Snapshot([], [])
 
     def close(self) -> None:
@@ -377,7 +379,7 @@ class MergeSimulation:
         entered (setting their speed and lane-change modes) and who left; stop on a collision."""
         f = self._fast
         cfg = self.cfg
-        avs, present, m = ep.avs, ep.present, ep.metrics
+        avs, present, m, meters = ep.avs, ep.present, ep.metrics, ep.meters
         dt = cfg.sim_step
         speed_mode = cfg.speed_mode
         lc_mode = network.LANE_CHANGE_MODE
@@ -400,7 +402,7 @@ class MergeSimulation:
                 present.update(dict.fromkeys(departed))
                 for vid in departed:
                     # Flow sets the speed mode of every vehicle as it departs (docs/scenario.md).
-                    f.set_speed_mode(vid, speed_mode)
+                    f.set_speed_mode(vid, speed_mode if meters is None else meters.speed_mode(vid, speed_mode))
                     f.set_lc_mode(vid, lc_mode)
                     if f.type_id(vid) == network.AV_TYPE:
                         avs.add(vid)
@@ -415,6 +417,8 @@ class MergeSimulation:
                         avs.discard(vid)
                         pending.pop(vid, None)  # never command a vehicle that has left
                         arrived_avs.append(vid)
+            if meters is not None:
+                meters.after_step(f.time())
             if f.colliding():
                 collisions += len(f.collisions()) or 1
                 break  # Flow stops sub-stepping on a crash

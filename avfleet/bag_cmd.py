@@ -16,8 +16,8 @@ import argparse
 import sys
 from collections import defaultdict
 
-from avfleet import fleet_options
 from fleet_contract import report
+from fleet_launch import fleet_options
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,19 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     metrics.set_defaults(func=run_metrics)
 
 
-def open_bag(path: str) -> dict:
-    from avfleet.commandline import CommandError
-    from fleet_bags import BagError, bag_info
-
-    try:
-        return bag_info(path)
-    except (BagError, OSError) as e:
-        raise CommandError(str(e)) from None
-
-
 def run_info(args: argparse.Namespace) -> int:
     fleet_options.json_path(args.json)
-    info = open_bag(args.path)
+    info = fleet_options.open_bag(args.path)
     run = info["run"]
     print(f"{info['path']}: {info['messages']} messages over {info['duration_s']:.1f} s; scenario "
           f"{run['scenario']['name']}, namespace {run['namespace']}, episodes {info['episodes']} "
@@ -93,12 +83,12 @@ def replayed_episode(run: dict, episode: dict, messages: dict, keys) -> dict:
 def run_metrics(args: argparse.Namespace) -> int:
     import json
 
-    from avfleet.commandline import CommandError
     from fleet_bags import read_messages
+    from fleet_launch.commandline import CommandError
     from merge_scenario.metrics import METRIC_KEYS
 
     fleet_options.json_path(args.json)
-    info = open_bag(args.path)
+    info = fleet_options.open_bag(args.path)
     run = info["run"]
     keys = fleet_options.fleet_keys(args) if args.key_file else None
     messages = {"rosters": {}, "commands": defaultdict(list)}

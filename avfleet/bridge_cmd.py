@@ -12,31 +12,14 @@ import argparse
 import sys
 import time
 
-from avfleet import fleet_options, processes
 from fleet_contract import report, rosenv, topics
+from fleet_launch import fleet_options, process_options, processes
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bridge", help="run the SUMO bridge node (the fleet's simulation side)")
-    add_arguments(p)
+    process_options.add_bridge_arguments(p)
     p.set_defaults(func=run)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    fleet_options.add_scenario(p)
-    fleet_options.add_fleet(p)
-    fleet_options.add_bridge(p)
-    p.add_argument("--no-wait", action="store_true", help="start stepping without waiting for controllers")
-    p.add_argument("--out", default="runs/bridge", help="directory for bridge.json (default runs/bridge)")
-    p.add_argument("--progress", action="store_true",
-                   help="print machine-readable 'progress EPISODE STEP' lines on stdout (for the launcher)")
-    p.add_argument("--supervised", action="store_true",
-                   help="read the launcher's news of dead and restarted controllers on stdin (for avfleet run)")
-    p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
-    p.add_argument("--sumo-output", metavar="DIR",
-                   help="write SUMO's summary, tripinfo and fcd outputs of each episode under DIR")
-    fleet_options.add_record(p)
-    fleet_options.add_network(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     # The C++ events executor: far less Python work per message than SingleThreadedExecutor.
     from rclpy.experimental.events_executor import EventsExecutor
 
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
     from merge_scenario import MergeSimulation
     from sumo_bridge_node.node import Bridge, BridgeOptions, FleetNotReady
     from sumo_bridge_node.supervision import LauncherGone, Supervision

@@ -26,8 +26,8 @@ from avfleet import (
     train_cmds,
     tune,
 )
-from avfleet.commandline import CommandError
 from fleet_contract.rosenv import RosEnvError
+from fleet_launch.commandline import CommandError
 
 # Modules that contribute subcommands, in the order `avfleet --help` lists them.
 COMMAND_MODULES = [doctor, launch, bridge_cmd, scenario_cmds, agent_cmd, swap, keygen, bag_cmd, replay, sweep,

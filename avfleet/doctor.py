@@ -15,8 +15,8 @@ import subprocess
 import time
 import uuid
 
-from avfleet import processes
 from fleet_contract import report, rosenv
+from fleet_launch import processes
 
 
 def register(sub: argparse._SubParsersAction) -> None:

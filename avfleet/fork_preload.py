@@ -1,6 +1,6 @@
 """Everything a controller process loads before its nodes run, loaded once by the fork server.
 
-``avfleet run`` forks every controller from one server (``avfleet.processes.CliForkServer``).
+``avfleet run`` forks every controller from one server (``fleet_launch.processes.CliForkServer``).
 What the server has imported, a forked child has for free; what it has not, each of twenty
 children imports again while they share two cores at launch. Importing torch and the package
 roots alone left each child about 140 modules to import (rclpy's node, executor and parameter

@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     try:
         path = auth.write_key_file(args.path)

@@ -17,9 +17,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from avfleet import fleet_options
 from fleet_contract import report, rosenv
 from fleet_contract import topics as fleet_topics
+from fleet_launch import fleet_options
 
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 
@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _chosen(args: argparse.Namespace, info: dict) -> list[str]:
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     ns = info["run"]["namespace"].rstrip("/")
     recorded = info["topics"]
@@ -60,11 +60,10 @@ def run(args: argparse.Namespace) -> int:
 
     import rclpy
 
-    from avfleet.bag_cmd import open_bag
     from fleet_bags import raw_messages
 
     fleet_options.json_path(args.json)
-    info = open_bag(args.path)
+    info = fleet_options.open_bag(args.path)
     topics = _chosen(args, info)
     fleet_options.apply_domain_id(args)
     context = rosenv.init()
@@ -101,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _wait_for_subscribers(pubs: dict, wait_s: float) -> None:
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     deadline = time.monotonic() + wait_s
     while not all(p.get_subscription_count() for p in pubs.values()):

@@ -12,8 +12,8 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from avfleet import fleet_options
-from avfleet.commandline import parse_sets
+from fleet_launch import fleet_options
+from fleet_launch.commandline import parse_sets
 
 
 def _group(sub: argparse._SubParsersAction, name: str, help: str) -> argparse._SubParsersAction:
@@ -172,7 +172,7 @@ def cmd_baseline(args: argparse.Namespace) -> int:
 
 def _plot_inputs(args: argparse.Namespace, kind: str, filename: str):
     """[(label, file)] and the scenario of the runs a plot command names."""
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
     from merge_scenario import outputs
     from merge_scenario.config import ScenarioConfig, ScenarioError, get_scenario
 
@@ -215,7 +215,7 @@ def _plot_inputs(args: argparse.Namespace, kind: str, filename: str):
 
 
 def cmd_timespace(args: argparse.Namespace) -> int:
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
     from merge_scenario import outputs
     from merge_scenario.plot import plot_timespace
 
@@ -229,7 +229,7 @@ def cmd_timespace(args: argparse.Namespace) -> int:
 
 
 def cmd_queue(args: argparse.Namespace) -> int:
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
     from merge_scenario import outputs
     from merge_scenario.plot import plot_queue
 

@@ -23,15 +23,15 @@ import sys
 import time
 from pathlib import Path
 
-from avfleet import agent_cmd, fleet_options
 from fleet_contract import auth, report, rosenv, topics
+from fleet_launch import drivers, fleet_options
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("swap", help="swap the policy (or rule-based controller) of every controller of a running fleet")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--policy", metavar="CKPT", help="checkpoint directory to load")
-    agent_cmd.add_controller(what)
+    drivers.add_controller(what)
     p.add_argument("--at-step", type=int, default=-1, metavar="K",
                    help="first step driven by the new policy (default: the next step)")
     p.add_argument("--domain-id", type=fleet_options.bounded_int(0, fleet_options.DOMAIN_ID_MAX),
@@ -70,11 +70,11 @@ def run(args: argparse.Namespace) -> int:
 
 def _checkpoint(args: argparse.Namespace) -> str:
     """What every controller is to load, as they resolve it (an absolute path, or a controller spec)."""
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     if args.controller is not None:
-        from avfleet.agent_cmd import parse_controller
         from fleet_control.classical import SPEC_SUFFIXES
+        from fleet_launch.drivers import parse_controller
 
         spec = parse_controller(args.controller)  # refused here, before the fleet is asked
         # A spec file is read by each controller (its [tuned] table with it): give them an absolute path.
@@ -113,7 +113,7 @@ def _fleet_run(node, executor, keys: auth.FleetKeys, deadline: float, timeout: f
     """The run id of the fleet in the node's namespace, from the newest state its bridge signed."""
     from av_msgs.msg import FleetState
 
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     gate = auth.RequestGate(keys)
     strangers = []
@@ -138,7 +138,7 @@ def _call(client, executor, keys: auth.FleetKeys, request, deadline: float, time
     """Send ``request`` until an answer signed by the fleet comes back: the same request again every
     RESEND_S (a server discovered may still lose its answer; the bridge answers a re-sent request
     from its cache). Answers without a valid MAC are a stranger's: said once, ignored."""
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     futures, sent, strangers = [], -float("inf"), 0
     while time.monotonic() < deadline:

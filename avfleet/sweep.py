@@ -24,8 +24,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from avfleet import agent_cmd, fleet_options, launch
 from fleet_contract import report
+from fleet_launch import drivers, fleet_options, process_options
 
 # What each rate reports (mean and 95% CI over episodes), the metrics that count the whole demand first.
 METRICS = report.COMPARED_KEYS
@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sweep-loss", help="sweep the communication loss rate through the fleet")
     fleet_options.add_scenario(p, episodes=3)
     p.add_argument("--policy", default=str(fleet_options.DEFAULT_POLICY), metavar="CKPT")
-    agent_cmd.add_controller(p)
+    drivers.add_controller(p)
     p.add_argument("--rates", default="0,0.2,0.5,0.8", help="comma-separated loss rates in [0, 1]")
     p.add_argument("--model", choices=["bernoulli", "gilbert-elliott"], default="bernoulli")
     p.add_argument("--burst", type=float, default=4.0,
@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def parse_rates(text: str) -> list[float]:
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     try:
         rates = [float(r) for r in text.split(",") if r.strip()]
@@ -75,10 +75,10 @@ def comm_spec(model: str, rate: float, burst: float) -> str:
 
 
 def _run_rate_ros(args, rate: float, spec: str, out: Path) -> dict:
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     cmd = [sys.executable, "-m", "avfleet.cli", "run",
-           *fleet_options.forward(args, launch.add_arguments, exclude=("out", "json", "policy")),
+           *fleet_options.forward(args, process_options.add_run_arguments, exclude=("out", "json", "policy")),
            "--policy", args.policy, "--comm", spec, "--out", str(out)]
     with open(out.parent / f"{out.name}.log", "w") as log:
         code = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL).returncode
@@ -94,8 +94,8 @@ class _InProcess:
     """One simulation for the whole sweep (libsumo allows one per process)."""
 
     def __init__(self, args):
-        from avfleet.agent_cmd import check_driver
         from fleet_control.classical import ControllerSpec, RuleController, road_of
+        from fleet_launch.drivers import check_driver
         from merge_scenario import MergeSimulation
 
         self.sim = MergeSimulation(fleet_options.scenario_config(args))
@@ -171,8 +171,8 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from avfleet.agent_cmd import check_driver
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
+    from fleet_launch.drivers import check_driver
 
     rates = parse_rates(args.rates)
     try:

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import argparse
 
-from avfleet import agent_cmd, fleet_options
-from avfleet.commandline import add_config_options, config_from_args, parse_sets
+from fleet_launch import drivers, fleet_options
+from fleet_launch.commandline import add_config_options, config_from_args, parse_sets
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     fleet_options.add_scenario(p)
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--policy", metavar="CKPT", help="checkpoint directory")
-    agent_cmd.add_controller(what)
+    drivers.add_controller(what)
     p.add_argument("--json", metavar="PATH", help="also write the results as JSON (keys of `avfleet baseline`)")
     p.add_argument("--stochastic", action="store_true",
                    help="sample actions instead of the Gaussian mean (batched evaluation)")
@@ -44,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _env_spec(args):
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
     from training.envs import EnvSpec
 
     overrides = parse_sets(args.set)
@@ -60,8 +60,8 @@ def _env_spec(args):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from avfleet.commandline import CommandError
     from fleet_contract import report
+    from fleet_launch.commandline import CommandError
     from training.config import PPOConfig
     from training.ppo import EPISODE_METRICS, TrainingError, train
     from training.ray_rollout import RayError
@@ -89,9 +89,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from avfleet.commandline import CommandError
     from fleet_contract import report
     from fleet_control.comms import CommConfig
+    from fleet_launch.commandline import CommandError
     from fleet_policy import ActionSpec, CheckpointError, load_checkpoint
     from training.evaluate import evaluate
 
@@ -99,7 +99,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     fleet_options.json_path(args.json)
     spec = _env_spec(args)
     if args.controller is not None:
-        from avfleet.agent_cmd import parse_controller
+        from fleet_launch.drivers import parse_controller
 
         if spec.is_toy or args.batched or args.stochastic:
             raise CommandError("a rule-based controller runs on a SUMO scenario, each AV deciding alone "

@@ -22,9 +22,9 @@ import sys
 from pathlib import Path
 from typing import NamedTuple
 
-from avfleet import fleet_options
-from avfleet.commandline import CommandError
 from fleet_contract import report
+from fleet_launch import fleet_options
+from fleet_launch.commandline import CommandError
 
 
 class Grid(NamedTuple):

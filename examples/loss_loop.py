@@ -8,7 +8,7 @@ imports this script again.)
 
 import argparse
 
-from avfleet.launch import Fleet
+from fleet_launch import Fleet
 
 
 def main() -> None:

@@ -46,8 +46,8 @@ def _observation(m, slot: int, step: int, feature_names: list[str]):
 
 
 def controller(slot: int, pool: int, bound: int) -> None:
-    from avfleet import processes
     from fleet_contract import rosenv, topics
+    from fleet_launch import processes
 
     processes.batch_scheduling()
     ctx = rosenv.init()
@@ -97,8 +97,8 @@ def controller(slot: int, pool: int, bound: int) -> None:
 
 
 def bridge(pool: int, bound: int, steps: int, warmup: int) -> None:
-    from avfleet import processes
     from fleet_contract import rosenv, topics
+    from fleet_launch import processes
 
     processes.batch_scheduling()
     ctx = rosenv.init()
@@ -150,8 +150,8 @@ def bridge(pool: int, bound: int, steps: int, warmup: int) -> None:
 
 
 def skeleton(pool: int, bound: int, steps: int, domain_id: int) -> dict:
-    from avfleet import processes
     from fleet_contract import rosenv
+    from fleet_launch import processes
 
     log_dir = tempfile.mkdtemp(prefix="avfleet_floor_")
     env = rosenv.child_env(ROS_DOMAIN_ID=str(domain_id), ROS_LOG_DIR=log_dir)
@@ -188,8 +188,8 @@ def main() -> int:
         bridge(int(args.pool), args.bound, args.steps, warmup=50)
         return 0
 
-    from avfleet.bench import Plan, section_eval
-    from avfleet.fleet_options import DEFAULT_POLICY
+    from benchmarks.sections import Plan, section_eval
+    from fleet_launch.fleet_options import DEFAULT_POLICY
     from merge_scenario import get_scenario
 
     print(f"fleet traffic alone: {args.bound} bound slots, {args.steps} steps, lockstep; baseline: in-process merge2 "

@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from avfleet.fleet_options import DEFAULT_POLICY
+from fleet_launch.fleet_options import DEFAULT_POLICY
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -26,7 +26,7 @@ from merge_scenario.metrics import METRIC_KEYS as KEYS
 
 
 def main() -> int:
-    from avfleet import fleet_options
+    from fleet_launch import fleet_options
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("results", type=Path)
@@ -45,8 +45,8 @@ def main() -> int:
 
     from tqdm import tqdm
 
-    from avfleet.agent_cmd import load_policy
     from fleet_control.decentralised import run_episode
+    from fleet_launch.drivers import load_policy
     from merge_scenario import MergeSimulation, ScenarioConfig
 
     policy = load_policy(args.policy)

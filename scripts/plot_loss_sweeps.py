@@ -5,7 +5,7 @@
 
 Each argument is LABEL=DIR[,DIR...] with each DIR an `avfleet sweep-loss --out` folder: one folder
 gives a line over its episodes, several (one per training seed) a line over the seeds
-(avfleet/loss_figure.py says how, and which tests are made). ``--idm`` is the JSON of `avfleet
+(experiments/loss_figure.py says how, and which tests are made). ``--idm`` is the JSON of `avfleet
 baseline` on the sweeps' traffic seeds. Prints the table and the tests in Markdown. A study's
 [[loss_figure]] (docs/RESULTS.md, "Studies") makes the same figure from a study's own sweeps.
 """
@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from avfleet import loss_figure
+from experiments import loss_figure
 from fleet_contract.report import COMPARED_KEYS, write_json
 
 

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from avfleet import processes
 from fleet_contract import rosenv
+from fleet_launch import processes
 
 DOMAIN_LOCK_DIR = Path("/tmp/avfleet-test-domains")
 # Domains 0-99 are left to users; tests take 100-232.

@@ -7,7 +7,7 @@ import json
 import os
 import sys
 
-from avfleet.processes import CliForkServer
+from fleet_launch.processes import CliForkServer
 
 for module in CliForkServer.PRELOAD:
     importlib.import_module(module)

@@ -10,19 +10,20 @@ import subprocess
 import pytest
 from fleet_util import AVFLEET
 
-from avfleet import bench, bench_libsumo, bench_load, bench_ray
+from benchmarks import libsumo_episodes, load_watch, ray_rollouts, results, sections
+from fleet_launch import fleet_options
 
 
 def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
     md, js = tmp_path / "B.md", tmp_path / "b.json"
-    notes = f"{bench.NOTES_HEADING}\n\nWritten by hand, kept.\n"
+    notes = f"{results.NOTES_HEADING}\n\nWritten by hand, kept.\n"
     md.write_text("# Benchmarks\n\nold figures\n\n" + notes)
     r = subprocess.run([str(AVFLEET), "bench", "--quick", "--sections", "sim", "--out", str(md), "--json", str(js)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     res = json.loads(js.read_text())
     raw, idm = res["sim"]["libsumo"], res["sim"]["idm"]
-    assert len(raw["runs"]) == len(idm["runs"]) == bench.Plan.of(True).repeats
+    assert len(raw["runs"]) == len(idm["runs"]) == sections.Plan.of(True).repeats
     # the same traffic both ways, and the rate is the episode's steps over its median wall time
     assert {r["arrivals"] for r in raw["runs"]} == {r["arrivals"] for r in idm["runs"]}
     assert raw["steps_per_s"] == pytest.approx(750 / raw["wall_s"])
@@ -45,7 +46,7 @@ def test_compare_puts_every_headline_figure_beside_the_earlier_runs(tmp_path):
     then["sim"]["libsumo"]["steps_per_s"] = 4000.0  # halved: 100% in either direction
     then["sim"]["idm"]["steps_per_s"] = 1250.0  # 1.2x
     del then["scaling"]                         # figures the earlier run lacks are left out
-    text = "\n".join(bench.comparison(now, then, "old.json"))
+    text = "\n".join(results.comparison(now, then, "old.json"))
     assert "| simulation: libsumo steps/s | 2000 | 4000 | 0.50 |" in text
     assert "| simulation: idm steps/s | 1500 | 1250 | 1.20 |" in text and "merge2-x4" not in text
     assert "Of 2 figures, half moved less than 60%, and the most 100%." in text
@@ -77,28 +78,28 @@ def test_targets_are_judged_from_the_figures():
                        "merge2-x4": {"cpu_per_av_step_ms": 2.2, "latency_ms": {"p99": 50.0}, "real_time_factor": 20},
                        "merge2-x8": {"cpu_per_av_step_ms": 3.0, "latency_ms": {"p99": 90}, "real_time_factor": 10.0}},
            "train": {"ratio": 0.49, "cores": 2}}
-    met = {t: ok for t, _, ok in bench.targets(res)}
+    met = {t: ok for t, _, ok in results.targets(res)}
     assert list(met.values()) == [True, False, True, False, False]  # p99 50.0 is not < 50; 2.2 > 2.0; 49% < 50%
 
 
 def test_pool_and_nodes_per_process_of_the_scaling_runs():
     from merge_scenario import get_scenario
 
-    assert bench.scaling_pool("merge2") == (20, 5)
-    pool, k = bench.scaling_pool("merge2-x8")
-    assert pool == get_scenario("merge2-x8").num_rl and -(-pool // k) == bench.SCALING_PROCESSES
-    assert bench._slots("agents 4-7") == 4 and bench._slots("agents 3") == 1
+    assert sections.scaling_pool("merge2") == (20, 5)
+    pool, k = sections.scaling_pool("merge2-x8")
+    assert pool == get_scenario("merge2-x8").num_rl and -(-pool // k) == sections.SCALING_PROCESSES
+    assert sections._slots("agents 4-7") == 4 and sections._slots("agents 3") == 1
 
 
 def test_memory_of_a_process_counts_shared_pages_once():
-    rss, pss = bench.memory_kib(os.getpid())
+    rss, pss = sections.memory_kib(os.getpid())
     assert 0 < pss <= rss
-    assert bench.memory_kib(2**22 + 7) is None  # no such process
+    assert sections.memory_kib(2**22 + 7) is None  # no such process
 
 
 @pytest.mark.ros
 def test_a_fleet_run_is_watched_from_ready_to_end(ros_env, tmp_path):
-    r = bench.fleet_run(tmp_path / "run", "merge2", 4, ("--policy", str(bench.fleet_options.DEFAULT_POLICY)),
+    r = sections.fleet_run(tmp_path / "run", "merge2", 4, ("--policy", str(fleet_options.DEFAULT_POLICY)),
                         mode=("--mode", "processes", "--nodes-per-process", "2"), horizon=40)
     assert r["steps"] == 40 and r["av_steps"] > 0
     assert set(r["cpu_s"]) == {"bridge", "agents 0-1", "agents 2-3"} and all(v > 0 for v in r["cpu_s"].values())
@@ -113,7 +114,7 @@ def test_the_denominator_is_libsumo_itself_and_runs_the_scenarios_traffic():
     of the same seed (its arrivals), and its rate is its steps over its own wall time."""
     from merge_scenario import MergeSimulation, get_scenario
 
-    one = bench_libsumo.libsumo_parallel("merge2", 1, 1)
+    one = libsumo_episodes.libsumo_parallel("merge2", 1, 1)
     (proc,) = one["processes"]
     assert proc["steps"] == 750 and proc["steps_per_s"] == pytest.approx(750 / proc["wall_s"])
     sim = MergeSimulation(get_scenario("merge2"))
@@ -123,7 +124,7 @@ def test_the_denominator_is_libsumo_itself_and_runs_the_scenarios_traffic():
         sim.close()
     # the stepping loop is libsumo's own: no MergeSimulation in it
     import inspect
-    assert "MergeSimulation" not in inspect.getsource(bench_libsumo)
+    assert "MergeSimulation" not in inspect.getsource(libsumo_episodes)
 
 
 def _busy_outside_our_tree(n: int) -> list[int]:
@@ -145,8 +146,8 @@ def test_a_section_under_other_load_is_flagged_and_its_figures_say_so():
     cores = os.cpu_count()
     pids = _busy_outside_our_tree(cores + 2)
     try:
-        assert not set(pids) & bench_load.descendants(os.getpid())
-        with bench_load.LoadWatch(every_s=0.1) as load:
+        assert not set(pids) & load_watch.descendants(os.getpid())
+        with load_watch.LoadWatch(every_s=0.1) as load:
             time.sleep(1.5)
     finally:
         for pid in pids:
@@ -154,29 +155,29 @@ def test_a_section_under_other_load_is_flagged_and_its_figures_say_so():
     # every busy loop is runnable all the time (on the CPU or waiting for it)
     assert load.others_mean >= cores + 1 and load.loaded
     res = {"load": {"train": load.to_dict()}, "train": {"ratio": 0.6, "cores": cores}}
-    ((_, shown, met),) = bench.targets(res)
+    ((_, shown, met),) = results.targets(res)
     assert shown == "60% (loaded machine)" and met
-    assert "Measured on a loaded machine" in bench.load_note(res, "train")[1]
+    assert "Measured on a loaded machine" in results.load_note(res, "train")[1]
 
 
 def test_a_quiet_section_is_not_flagged():
-    quiet = bench_load.SectionLoad(cores=2, loadavg_before=1.9, loadavg_after=3.5, others_runnable=[0, 1, 2])
+    quiet = load_watch.SectionLoad(cores=2, loadavg_before=1.9, loadavg_after=3.5, others_runnable=[0, 1, 2])
     assert not quiet.loaded  # the bench's own load after it does not count; others' mean is 1
-    assert bench_load.SectionLoad(cores=2, loadavg_before=2.1).loaded
-    assert bench_load.SectionLoad(cores=2, loadavg_before=0.0, others_runnable=[3, 3]).loaded
+    assert load_watch.SectionLoad(cores=2, loadavg_before=2.1).loaded
+    assert load_watch.SectionLoad(cores=2, loadavg_before=0.0, others_runnable=[3, 3]).loaded
 
 
 def test_the_expected_cluster_rate_adds_the_learners_update_to_the_workers_rollouts():
     # 1,000 steps/s a worker on 4 x 2 workers: 8,000 steps/s of rollouts; an iteration of 15,000
     # steps then takes 15,000 / 8,000 s of rollouts plus the 3 s update: 15,000 / 4.875 steps/s
-    e = bench_ray.expected(1000.0, 4, 2, 15_000, 3.0)
+    e = ray_rollouts.expected(1000.0, 4, 2, 15_000, 3.0)
     assert e["rollout_steps_per_s"] == 8000.0 and e["train_steps_per_s"] == pytest.approx(15_000 / 4.875)
-    assert bench_ray.expected(1000.0, 1, 2, 15_000, None)["train_steps_per_s"] is None
+    assert ray_rollouts.expected(1000.0, 1, 2, 15_000, None)["train_steps_per_s"] is None
     r = {"address": "127.0.0.1:6379", "per_worker_steps_per_s": 1000.0, "steps_per_iter": 15_000, "update_s": None,
          "rates": [{"workers": w, "episodes": 4, "steps_per_s": 1000.0 * w * (0.5 if w == 4 else 1)}
-                   for w in bench_ray.WORKERS],
+                   for w in ray_rollouts.WORKERS],
          "expected": [e]}
-    text = "\n".join(bench_ray.markdown(r))
+    text = "\n".join(ray_rollouts.markdown(r))
     assert "| 4 | 4 | 2000 | 500 | 2.00x |" in text and "| 4 x 2 | 8000 | 4875 |" not in text
     assert "| 4 x 2 | 8000 | 3077 |" in text
 

@@ -370,8 +370,8 @@ def test_tune_writes_the_best_point_as_a_spec_file_that_drives(tmp_path):
 
 
 def test_entries_are_resolved_per_scenario():
-    from avfleet.commandline import CommandError
     from avfleet.compare import parse_entries
+    from fleet_launch.commandline import CommandError
 
     got = parse_entries(["FS=ckpt/{scenario}_fs.toml", "att@merge0=a0", "att=a2", "PI=pi-saturation:v_catch=2"],
                         ["merge0", "merge2"])
@@ -390,7 +390,7 @@ def test_entries_are_resolved_per_scenario():
 def test_the_default_is_tested_against_the_best_controller_on_each_measure():
     from scipy import stats
 
-    from avfleet.compare import default_tests
+    from experiments.comparison import default_tests
 
     def entry(label, kind, outflow, backlog):
         values = {"outflow_veh_per_hour": outflow, "system_mean_speed": [v / 300 for v in outflow],

@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from avfleet import compare
-from avfleet.commandline import CommandError
+from experiments import comparison
+from fleet_launch.commandline import CommandError
 
 
 def rows(speeds, scenario="merge2"):
@@ -31,7 +31,7 @@ def test_attention_is_compared_with_the_mlp_of_its_own_training_scenario_only():
              ("merge0_attention", "merge0"): rows([15.0, 14.0], "merge0")}
     groups = ["merge0_attention", "merge2_attention", "merge2_mlp"]
     results = {}
-    lines = compare.comparison_lines(table, groups, ["merge0", "merge2"], results)
+    lines = comparison.comparison_lines(table, groups, ["merge0", "merge2"], results)
     tests = results["comparisons"]
     assert [(t["attention"], t["mlp"], t["scenario"]) for t in tests] == [("merge2_attention", "merge2_mlp", "merge2")] * 5
     assert [t["measure"] for t in tests] == ["outflow_veh_per_hour", "system_mean_speed", "insertion_backlog",
@@ -49,7 +49,7 @@ def test_attention_is_compared_with_the_mlp_of_its_own_training_scenario_only():
 
 def test_nothing_to_compare_gives_no_lines():
     results = {}
-    assert compare.comparison_lines({("merge2_mlp", "merge2"): rows([1.0, 2.0])}, ["merge2_mlp"], ["merge2"],
+    assert comparison.comparison_lines({("merge2_mlp", "merge2"): rows([1.0, 2.0])}, ["merge2_mlp"], ["merge2"],
                                        results) == []
     assert results["comparisons"] == []
 
@@ -60,9 +60,9 @@ def test_with_refuses_an_earlier_evaluation_that_measured_something_else(tmp_pat
     earlier = tmp_path / "earlier.json"
     earlier.write_text(json.dumps({**now, key: value, "policies": [{"group": "merge2_mlp"}]}))
     with pytest.raises(CommandError, match=f"not comparable: its {key}"):
-        compare.earlier_policies(earlier, now)
+        comparison.earlier_policies(earlier, now)
     earlier.write_text(json.dumps({**now, "policies": [{"group": "merge2_mlp"}]}))
-    assert compare.earlier_policies(earlier, now) == [{"group": "merge2_mlp"}]
+    assert comparison.earlier_policies(earlier, now) == [{"group": "merge2_mlp"}]
 
 
 def test_compare_evaluates_run_folders_against_idm_on_the_same_seeds(tmp_path):

@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 from fleet_util import inprocess_episode, make_policy
 
-from avfleet import processes
 from fleet_contract import rosenv
+from fleet_launch import processes
 from merge_scenario.metrics import METRIC_KEYS
 
 pytestmark = pytest.mark.ros

@@ -35,8 +35,8 @@ def test_the_swap_example_changes_policy_at_its_step(ros_env, tmp_path):
 
 
 def test_the_api_refuses_bad_options_with_a_clear_error():
-    from avfleet.commandline import CommandError
-    from avfleet.launch import Fleet
+    from fleet_launch import Fleet
+    from fleet_launch.commandline import CommandError
 
     with pytest.raises(CommandError, match="unknown option 'pools'"):
         Fleet(pools=3)

@@ -11,7 +11,7 @@ import time
 import pytest
 from fleet_util import AVFLEET, inprocess_episode, make_policy, run_fleet
 
-from avfleet import processes
+from fleet_launch import processes
 from merge_scenario import outputs
 from merge_scenario.metrics import METRIC_KEYS
 
@@ -120,7 +120,7 @@ def test_ctrl_c_stops_the_whole_fleet(ros_env, tmp_path, policy_dir):
         _wait_for(out / "bridge.log", "fleet ready", 90, launcher)
         _wait_for(out / "pids.json", '"bridge"', 30, launcher)  # the bridge can be ready before it is written
         pids = json.loads((out / "pids.json").read_text())
-        # the fleet runs under SCHED_BATCH (avfleet.processes.batch_scheduling), threads included
+        # the fleet runs under SCHED_BATCH (fleet_launch.processes.batch_scheduling), threads included
         for pid in [pids["bridge"], *pids["agents"].values()]:
             assert {os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task")} == {os.SCHED_BATCH}
         launcher.send_signal(signal.SIGINT)

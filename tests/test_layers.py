@@ -1,13 +1,15 @@
 """The import graph of the installed packages: every import points down the layers, and no module
 imports itself back through others (no cycles, lazy imports inside functions counted too).
 
-    avfleet (the CLI and its commands)
-      training, sumo_bridge_node, av_agent_node (the trainer; the two thin ROS adapters)
-        fleet_control (decentralised control without ROS)
-          merge_scenario, fleet_policy, fleet_bags (the pure simulation core; the pure policy; bags)
-            fleet_contract (topics, the ROS environment, reporting)
+    avfleet (the CLI: one thin module per command)
+      experiments, benchmarks (studies: spec, plan, executors, figures and tables, statistics; `avfleet bench`'s sections)
+        fleet_launch (the Fleet API: the fleet's processes, their supervision and options)
+          training, sumo_bridge_node, av_agent_node (the trainer; the two thin ROS adapters)
+            fleet_control (decentralised control without ROS)
+              merge_scenario, fleet_policy, fleet_bags (the pure simulation core; the pure policy; bags)
+                fleet_contract (topics, the ROS environment, reporting)
 
-docs/architecture.md draws the same picture.
+docs/architecture.md draws the same picture. Within the CLI, no command module imports another.
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ from pathlib import Path
 import pytest
 
 LAYERS = {"fleet_contract": 0, "merge_scenario": 1, "fleet_policy": 1, "fleet_bags": 1, "fleet_control": 2,
-          "training": 3, "sumo_bridge_node": 3, "av_agent_node": 3, "avfleet": 4}
+          "training": 3, "sumo_bridge_node": 3, "av_agent_node": 3, "fleet_launch": 4, "experiments": 5,
+          "benchmarks": 5, "avfleet": 6}
 
 
 def _modules() -> dict[str, Path]:
@@ -106,3 +109,15 @@ def test_no_import_cycles():
     for m in sorted(GRAPH):
         if m not in state:
             visit(m)
+
+
+# The CLI's modules that are no command: what the fork server preloads and the doctor's echo process
+# (commands may use them), and the entry point (which imports every command).
+CLI_HELPERS = {"avfleet.fork_preload", "avfleet.ros_echo"}
+COMMANDS = sorted(m for m in MODULES if m.startswith("avfleet.") and m not in CLI_HELPERS | {"avfleet.cli"})
+
+
+@pytest.mark.parametrize("module", COMMANDS)
+def test_command_modules_import_no_other_command(module):
+    others = sorted(t for t in GRAPH[module] if t.split(".")[0] == "avfleet" and t not in CLI_HELPERS)
+    assert others == [], f"{module} imports {others}: what commands share belongs below the CLI"

@@ -14,8 +14,8 @@ import pytest
 from fleet_util import AVFLEET, make_policy
 from test_fleet import _wait_for
 
-from avfleet import processes
 from fleet_contract import rosenv
+from fleet_launch import processes
 
 pytestmark = pytest.mark.ros
 

@@ -21,9 +21,13 @@ from pathlib import Path
 import pytest
 from conftest import session_members
 
-from avfleet import study as st
-from avfleet.commandline import CommandError
+import experiments.executors
+import experiments.folder
+import experiments.plan
+import experiments.render
+import experiments.spec
 from fleet_contract import rosenv
+from fleet_launch.commandline import CommandError
 from training import ppo
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,7 +119,7 @@ def test_local_study_resumes_an_interrupted_run_and_evaluates(tmp_path):
             proc.wait()
     assert proc.returncode == 130 and "interrupted" in out, out
     assert not session_members({proc.pid}), "a training outlived the interrupted study"
-    assert st.reached(runs / "k1_s1" / "progress.csv") < steps  # stopped, not left to finish
+    assert experiments.folder.reached(runs / "k1_s1" / "progress.csv") < steps  # stopped, not left to finish
     assert not (tmp_path / "tiny" / "logs" / "k1_s1").exists()  # unfinished runs stay out of the study folder
 
     res = subprocess.run(study_cmd(spec, "--workers", "2", "--json", str(tmp_path / "summary.json")), cwd=tmp_path,
@@ -136,7 +140,7 @@ def test_local_study_resumes_an_interrupted_run_and_evaluates(tmp_path):
     folder = tmp_path / "tiny"
     for run in ("k1_s0", "k1_s1"):
         assert (folder / "logs" / run / "progress.csv").read_bytes() == (runs / run / "progress.csv").read_bytes()
-        assert st.policy_hash(folder / "logs" / run / "policy") == by_run[run]["policy_hash"]
+        assert experiments.folder.policy_hash(folder / "logs" / run / "policy") == by_run[run]["policy_hash"]
         ev = json.loads((folder / "evals" / "merge0" / f"{run}.json").read_text())
         assert ev["policy_hash"] == by_run[run]["policy_hash"] and [e["seed"] for e in ev["episodes"]] == [1000, 1001]
         assert ev["config"]["horizon"] == 40 and ev["evaluation"] == "decentralised"
@@ -146,24 +150,24 @@ def test_local_study_resumes_an_interrupted_run_and_evaluates(tmp_path):
     assert "| C = 3 | merge0 | 2 | " in table and "| IDM | merge0 | - | " in table
     assert (folder / "figures" / "curves.png").read_bytes().startswith(b"\x89PNG")
     # nothing left to do: a rerun would only regenerate the figures
-    assert st.plan(st.load_spec(str(spec)), runs) == ([], [], 0)
+    assert experiments.plan.plan(experiments.spec.load_spec(str(spec)), runs) == ([], [], 0)
     # a larger budget extends the same runs (and re-evaluates them)
-    bigger = st.load_spec(str(write_spec(tmp_path / "bigger", steps + 100)))
-    queue, _, total = st.plan(dataclasses.replace(bigger, folder=folder, runs_dir=runs), runs)
+    bigger = experiments.spec.load_spec(str(write_spec(tmp_path / "bigger", steps + 100)))
+    queue, _, total = experiments.plan.plan(dataclasses.replace(bigger, folder=folder, runs_dir=runs), runs)
     assert sorted(t["name"] for t in queue if t["kind"] == "train") == ["k1_s0", "k1_s1"] and total == 4
     assert not any(t["inputs"] for t in queue if t["kind"] == "train")  # the run folders hold their state
     # ... and continues them from the study folder's logs where the run folders are gone (a fresh checkout)
     assert (folder / "logs" / "k1_s0" / "trainer_state.pt").read_bytes() == (runs / "k1_s0" / "trainer_state.pt").read_bytes()
     fresh = tmp_path / "fresh-runs"
-    queue, _, _ = st.plan(dataclasses.replace(bigger, folder=folder, runs_dir=fresh), fresh)
+    queue, _, _ = experiments.plan.plan(dataclasses.replace(bigger, folder=folder, runs_dir=fresh), fresh)
     task = next(t for t in queue if t["name"] == "k1_s0")
     assert sorted(task["inputs"]) == ["config.json", "progress.csv", "trainer_state.pt"]
-    res = st.execute(task)
+    res = experiments.executors.execute(task)
     assert res["state"] == "resumed", res["tail"]
     assert [int(r["iteration"]) for r in rows(fresh / "k1_s0" / "progress.csv")] == list(range(1, 8))
-    assert st.reached(fresh / "k1_s0" / "progress.csv") == steps + 100
+    assert experiments.folder.reached(fresh / "k1_s0" / "progress.csv") == steps + 100
     # the same policy as one run of the larger budget, never stopped
-    assert st.policy_hash(fresh / "k1_s0" / "policy") == ppo.train(tiny_cfg(tmp_path / "ref7", 0, steps + 100))[
+    assert experiments.folder.policy_hash(fresh / "k1_s0" / "policy") == ppo.train(tiny_cfg(tmp_path / "ref7", 0, steps + 100))[
         "policy_hash"]
 
 
@@ -229,9 +233,9 @@ def hand_logs(folder: Path) -> None:
 def test_tables_and_figures_from_hand_written_logs(tmp_path):
     spec = tmp_path / "hand.toml"
     spec.write_text(HAND.format(runs=tmp_path / "no-runs-here"))
-    study = st.load_spec(str(spec))
+    study = experiments.spec.load_spec(str(spec))
     hand_logs(study.folder)
-    made = st.regenerate(study)
+    made = experiments.render.regenerate(study)
     assert sorted(made["written"]) == [str(study.folder / "figures" / "curves.png"),
                                        str(study.folder / "tables" / "table.md")]
     table = (study.folder / "tables" / "table.md").read_text()
@@ -253,7 +257,7 @@ def test_tables_and_figures_from_hand_written_logs(tmp_path):
 
     png = (study.folder / "figures" / "curves.png").read_bytes()
     assert png.startswith(b"\x89PNG") and b"Software" not in png and b"Matplotlib" not in png
-    assert st.regenerate(study)["unchanged"] == made["written"]  # the same logs give the same bytes
+    assert experiments.render.regenerate(study)["unchanged"] == made["written"]  # the same logs give the same bytes
     # --figures-only in another process: the same bytes again, and no run folder needed or made
     for p in made["written"]:
         Path(p).unlink()
@@ -265,12 +269,12 @@ def test_tables_and_figures_from_hand_written_logs(tmp_path):
     # a group with no finished run is shown as such; an evaluation of an older policy does not count
     shutil.rmtree(study.folder / "logs" / "k0_s2")
     (study.folder / "logs" / "k1_s2" / "policy" / "policy.json").write_text(json.dumps({"content_hash": "f" * 16}))
-    st.regenerate(study)
+    experiments.render.regenerate(study)
     table = (study.folder / "tables" / "table.md").read_text()
     assert "| C = 3 | merge0 | 2 | 1550 ± " in table and "| C = 1 | merge0 | 2 | 1250 ± " in table
     # a larger budget: a run logged under it is not finished and counts nowhere (k1_s0 reached 1,000)
     spec.write_text(HAND.format(runs=tmp_path / "no-runs-here").replace("timesteps = 100", "timesteps = 1001"))
-    st.regenerate(st.load_spec(str(spec)))
+    experiments.render.regenerate(experiments.spec.load_spec(str(spec)))
     table = (study.folder / "tables" / "table.md").read_text()
     assert "| C = 3 | merge0 | 1 | 1600 (1.00x) |" in table and "| C = 3 | 2 | 1,001-1,002 | " in table
 
@@ -284,9 +288,9 @@ VARIANT = ("scenarios = [\"merge0\"]",
 def test_a_variant_is_evaluated_with_its_fields_set(tmp_path):
     spec = tmp_path / "variant.toml"
     spec.write_text(TINY.format(runs=tmp_path / "runs", steps=600).replace(*VARIANT))
-    study = st.load_spec(str(spec))
+    study = experiments.spec.load_spec(str(spec))
     assert study.evaluation.variants == {"merge0-poisson": ("merge0", {"inflow_process": "poisson"})}
-    queue, _, _ = st.plan(study, tmp_path / "runs")
+    queue, _, _ = experiments.plan.plan(study, tmp_path / "runs")
     idm = {t["name"]: t for t in queue if t["kind"] == "idm"}
     assert idm["IDM on merge0"]["argv"][:3] == ["baseline", "--scenario", "merge0"]
     assert "--set" not in idm["IDM on merge0"]["argv"]
@@ -295,22 +299,22 @@ def test_a_variant_is_evaluated_with_its_fields_set(tmp_path):
     assert variant["argv"][-5:-3] == ["--set", 'inflow_process="poisson"']
     assert list(variant["outputs"]) == ["evals/merge0-poisson/idm.json"]
     # the real baseline under the variant; its JSON counts for the variant, the periodic one does not
-    res = st.execute(variant)
+    res = experiments.executors.execute(variant)
     assert res["state"] == "done", res.get("tail")
-    st.write_files(study.folder, res["files"])
+    experiments.folder.write_files(study.folder, res["files"])
     made = json.loads((study.folder / "evals" / "merge0-poisson" / "idm.json").read_text())
     assert made["config"]["name"] == "merge0" and made["config"]["inflow_process"] == "poisson"
     path = study.folder / "evals" / "merge0-poisson" / "idm.json"
-    assert st.eval_current(study, path, None, scenario="merge0-poisson")
+    assert experiments.folder.eval_current(study, path, None, scenario="merge0-poisson")
     path.write_text(json.dumps({**made, "config": {**made["config"], "inflow_process": "periodic"}}))
-    assert not st.eval_current(study, path, None, scenario="merge0-poisson")
-    assert st.eval_current(study, path, None, scenario="merge0")  # a named scenario sets no field
+    assert not experiments.folder.eval_current(study, path, None, scenario="merge0-poisson")
+    assert experiments.folder.eval_current(study, path, None, scenario="merge0")  # a named scenario sets no field
     # its tables say what the variant is
     hand = tmp_path / "hand.toml"
     hand.write_text(HAND.format(runs=tmp_path / "no-runs").replace(*VARIANT))
-    hs = st.load_spec(str(hand))
+    hs = experiments.spec.load_spec(str(hand))
     hand_logs(hs.folder)
-    st.regenerate(hs)
+    experiments.render.regenerate(hs)
     table = (hs.folder / "tables" / "table.md").read_text()
     assert '`merge0-poisson` is merge0 with inflow_process = "poisson".' in table
     assert "| C = 3 | merge0 | 3 | 1600 ± " in table and "| C = 3 | merge0-poisson | 0 |" in table
@@ -333,14 +337,14 @@ def test_bad_variant_names_the_field(tmp_path, edit, message):
 @pytest.mark.parametrize("spec", sorted((ROOT / "studies").glob("*.toml")), ids=lambda p: p.name)
 def test_committed_figures_and_tables_regenerate_bit_for_bit(spec, tmp_path):
     """Every committed figure and table of a study, from its committed logs alone."""
-    study = st.load_spec(str(spec))
+    study = experiments.spec.load_spec(str(spec))
     made = [p for p in sorted(study.folder.glob("figures/*.png")) + sorted(study.folder.glob("tables/*.md"))]
     if not made:
         pytest.skip(f"{study.folder} holds no figure or table yet")
     copy = tmp_path / spec.name
     shutil.copy(spec, copy)
     shutil.copytree(study.folder, tmp_path / study.folder.name, ignore=shutil.ignore_patterns("figures", "tables"))
-    out = st.regenerate(st.load_spec(str(copy)))
+    out = experiments.render.regenerate(experiments.spec.load_spec(str(copy)))
     assert not out["unchanged"]
     again = sorted((tmp_path / study.folder.name).glob("figures/*.png")) + \
         sorted((tmp_path / study.folder.name).glob("tables/*.md"))
@@ -374,7 +378,7 @@ def test_a_loss_sweep_follows_each_training_and_makes_its_figure(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert {"k1_s0 loss sweep", "k1_s1 loss sweep", "IDM on merge0, the sweep's seeds"} <= set(summary["evaluated"])
     folder = tmp_path / "tiny"
-    study = st.load_spec(str(spec))
+    study = experiments.spec.load_spec(str(spec))
     sweeps = {}
     for r in summary["runs"]:
         sweeps[r["run"]] = json.loads((folder / "sweeps" / f"{r['run']}.json").read_text())
@@ -389,27 +393,27 @@ def test_a_loss_sweep_follows_each_training_and_makes_its_figure(tmp_path):
     assert "| IDM | | any | " in table and "sweep-loss --scenario merge0 --rates 0.0,0.5 --seed 100" in table
     png = (folder / "figures" / "loss.png").read_bytes()
     assert png.startswith(b"\x89PNG")
-    assert st.plan(study, tmp_path / "runs") == ([], [], 0)  # every sweep is current: nothing to do
+    assert experiments.plan.plan(study, tmp_path / "runs") == ([], [], 0)  # every sweep is current: nothing to do
     # a sweep of other settings, or of another policy, is not counted and is run again
-    other = st.load_spec(str(write_spec(tmp_path / "other", 200, TINY + SWEEP.replace("rates = [0, 0.5]",
+    other = experiments.spec.load_spec(str(write_spec(tmp_path / "other", 200, TINY + SWEEP.replace("rates = [0, 0.5]",
                                                                                     "rates = [0, 0.8]"))))
     other = dataclasses.replace(other, folder=folder)
-    queue, _, total = st.plan(other, tmp_path / "runs")
+    queue, _, total = experiments.plan.plan(other, tmp_path / "runs")
     assert sorted(t["name"] for t in queue) == ["k1_s0 loss sweep", "k1_s1 loss sweep"] and total == 2
-    assert st.render_loss_figure(other, other.loss_figures[0]) is None
+    assert experiments.render.render_loss_figure(other, other.loss_figures[0]) is None
     (folder / "logs" / "k1_s1" / "policy" / "policy.json").write_text(json.dumps({"content_hash": "f" * 16}))
-    st.regenerate(study)
+    experiments.render.regenerate(study)
     assert "| C = 3 | 1 | 0.5 | " in (folder / "tables" / "loss.md").read_text()
 
 
 def test_the_sweep_task_gives_each_fleet_its_own_namespace(tmp_path):
     spec = write_spec(tmp_path, 200, TINY + SWEEP.replace('via = "inprocess"', 'via = "ros"'))
-    study = st.load_spec(str(spec))
+    study = experiments.spec.load_spec(str(spec))
     (study.folder / "logs" / "k1.5_s0" / "policy").mkdir(parents=True)
-    task = st.sweep_task(study, "k1.5_s0")
+    task = experiments.plan.sweep_task(study, "k1.5_s0")
     ns = task["argv"][task["argv"].index("--namespace") + 1]
     assert ns == "study_k1_5_s0" and task["cpus"] == 2 and task["alone"]
-    from avfleet.fleet_options import ros_namespace
+    from fleet_launch.fleet_options import ros_namespace
     assert ros_namespace(ns) == "/study_k1_5_s0"
 
 
@@ -417,7 +421,7 @@ def test_locally_a_ros_sweep_runs_alone():
     import concurrent.futures
 
     train, ros_sweep = {"name": "t", "kind": "train"}, {"name": "s", "kind": "sweep", "alone": True}
-    ex = st.LocalExecutor(2)
+    ex = experiments.executors.LocalExecutor(2)
     try:
         assert ex.has_room(train) and ex.has_room(ros_sweep)
         ex.running[concurrent.futures.Future()] = train
@@ -441,7 +445,7 @@ def assert_refused(tmp_path: Path, text: str, edit: tuple[str, str], message: st
     spec = tmp_path / "bad.toml"
     spec.write_text(text.replace(*edit, 1))
     with pytest.raises(CommandError) as e:
-        st.load_spec(str(spec))
+        experiments.spec.load_spec(str(spec))
     assert str(e.value).startswith(f"{spec}: {message}"), str(e.value)
 
 
@@ -489,7 +493,7 @@ def test_a_loss_figure_needs_the_sweep(tmp_path):
     spec = tmp_path / "bad.toml"
     spec.write_text(TINY.format(runs="runs", steps=600) + '\n[[loss_figure]]\nname = "loss"\n')
     with pytest.raises(CommandError, match="loss_figure\\[0\\]: a loss figure needs the loss sweep"):
-        st.load_spec(str(spec))
+        experiments.spec.load_spec(str(spec))
 
 
 def test_bad_spec_exits_2_with_one_line(tmp_path):
@@ -646,5 +650,5 @@ def test_study_through_a_ray_head_on_loopback(tmp_path, ray_head):
     assert "| C = 3 | merge0 | 2 | " in table and "| IDM | merge0 | - | " in table
     # the table is the logs': regenerated without Ray or run folders, it is the same
     shutil.rmtree(runs)
-    st.regenerate(st.load_spec(str(spec)))
+    experiments.render.regenerate(experiments.spec.load_spec(str(spec)))
     assert (tmp_path / "tiny" / "tables" / "table.md").read_text() == table

@@ -15,8 +15,8 @@ from fleet_util import AVFLEET, avfleet, make_policy
 from rosutil import ros_node, spin_until
 from test_fleet import _wait_for
 
-from avfleet import processes
 from fleet_contract import auth, topics
+from fleet_launch import processes
 
 pytestmark = pytest.mark.ros
 

@@ -1,5 +1,5 @@
 """PPOConfig: every setting of a training run, in one dataclass that is also `avfleet train`'s
-command line (avfleet.commandline.add_config_options generates the options from these fields).
+command line (fleet_launch.commandline.add_config_options generates the options from these fields).
 No torch here, so that building the CLI stays fast."""
 
 from __future__ import annotations

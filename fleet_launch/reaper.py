@@ -1,6 +1,6 @@
 """What a killed `avfleet run` leaves, removed: the run's key folder and its fleet's shared memory.
 
-    python -m avfleet.reaper     (stdin: a pipe that only the launcher writes)
+    python -m fleet_launch.reaper     (stdin: a pipe that only the launcher writes)
 
 The launcher starts it first. It makes the run's private folder (mode 0700) and prints its path, so
 that the folder never exists without someone to remove it; the launcher then writes ``pid N`` for

@@ -83,7 +83,7 @@ def add_horizon(p: argparse.ArgumentParser) -> None:
 
 def scenario_overrides(args: argparse.Namespace) -> dict:
     """The scenario fields the options of ``add_scenario`` change (--set, --horizon, --seed)."""
-    from avfleet.commandline import parse_sets
+    from fleet_launch.commandline import parse_sets
 
     check_seeds(args)
     overrides = parse_sets(args.set) | {"seed": args.seed}
@@ -94,7 +94,7 @@ def scenario_overrides(args: argparse.Namespace) -> dict:
 
 def check_seeds(args: argparse.Namespace) -> None:
     """Episode e runs on seed + e: the last one must still be a SUMO seed."""
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     if args.seed + getattr(args, "episodes", 1) - 1 > SEED_MAX:
         raise CommandError(f"--seed + --episodes exceeds the largest SUMO seed ({SEED_MAX})")
@@ -102,7 +102,7 @@ def check_seeds(args: argparse.Namespace) -> None:
 
 def scenario_config(args: argparse.Namespace):
     """The validated ScenarioConfig of the options of ``add_scenario``; a bad value is a CommandError."""
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
     from merge_scenario import ScenarioError, get_scenario
 
     try:
@@ -173,8 +173,8 @@ def add_network(p: argparse.ArgumentParser) -> None:
 
 def fleet_keys(args: argparse.Namespace):
     """The FleetKeys of --key-file; a missing or unusable key file is a CommandError."""
-    from avfleet.commandline import CommandError
     from fleet_contract import auth
+    from fleet_launch.commandline import CommandError
 
     if not args.key_file:
         raise CommandError("--key-file is required: the fleet authenticates every message "
@@ -247,8 +247,8 @@ def add_comm(p: argparse.ArgumentParser) -> None:
 
 def comm_config(args: argparse.Namespace):
     """The CommConfig the comm options describe; a bad value is a CommandError."""
-    from avfleet.commandline import CommandError
     from fleet_control.comms import CommError, parse_comm
+    from fleet_launch.commandline import CommandError
 
     try:
         return parse_comm(args.comm, loss=args.loss, range_m=args.comm_range, seed=args.comm_seed)
@@ -276,7 +276,7 @@ def output_dir(path: str | None, flag: str) -> Path | None:
     import os
     import tempfile
 
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     if path is None:
         return None
@@ -303,7 +303,7 @@ def add_record(p: argparse.ArgumentParser) -> None:
 
 def record_dir(path: str | None) -> Path | None:
     """``--record DIR``, checked now: a new folder whose parent can be written."""
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     if path is None:
         return None
@@ -314,12 +314,23 @@ def record_dir(path: str | None) -> Path | None:
     return target
 
 
+def open_bag(path: str) -> dict:
+    """A recorded bag's summary (`avfleet bag`, `avfleet replay`); a bad bag is a CommandError."""
+    from fleet_bags import BagError, bag_info
+    from fleet_launch.commandline import CommandError
+
+    try:
+        return bag_info(path)
+    except (BagError, OSError) as e:
+        raise CommandError(str(e)) from None
+
+
 def json_path(path: str | None) -> Path | None:
     """``--json PATH``, checked now: a file that could not be written after the run is refused
     before it (its folder is created)."""
     import os
 
-    from avfleet.commandline import CommandError
+    from fleet_launch.commandline import CommandError
 
     if path is None:
         return None

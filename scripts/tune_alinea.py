@@ -19,8 +19,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from avfleet.commandline import parse_sets  # noqa: E402
 from fleet_contract import report  # noqa: E402
+from fleet_launch.commandline import parse_sets  # noqa: E402
 from merge_scenario import get_scenario, run_idm  # noqa: E402
 
 SETPOINTS = (6.0, 8.0, 10.0, 12.0, 14.0, 16.0)  # % occupancy; IDM's loop reads 10-16% on merge2

@@ -19,7 +19,9 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=200)
     ap.add_argument("--out", default="runs/swap_mid_run")
     args = ap.parse_args()
-    with Fleet(scenario="merge2", pool=8, horizon=args.horizon, sync="free-run", real_time_factor=10,
+    # Paced lockstep: the results of an unpaced lockstep run, at no more than 10x real time, so the
+    # fleet is still running (step at-step is at least at-step / 10 s away) while the swap is asked.
+    with Fleet(scenario="merge2", pool=8, horizon=args.horizon, sync="lockstep", real_time_factor=10,
                out=args.out) as fleet:
         fleet.wait_ready()
         answer = fleet.swap(args.policy, at_step=args.at_step)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import pytest
 from rosutil import ros_node, signed, spin_until
@@ -53,8 +54,11 @@ def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path, fleet_
 
     from fleet_contract import auth, topics
 
-    bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", "25", "--pool", "1",
-                   "--deadline", "0.2", "--out", str(tmp_path / "bridge"), "--key-file", fleet_key.path, name="bridge")
+    # Slot 0 is bound from step 6 (merge2, seed 0): six answered steps (6-11), then two quiet ones (12, 13).
+    # The deadline is a liveness bound, not a race: an answer sent from the observation's callback
+    # arrives in milliseconds, and only the two quiet steps wait it out.
+    bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", "14", "--pool", "1",
+                   "--deadline", "3", "--out", str(tmp_path / "bridge"), "--key-file", fleet_key.path, name="bridge")
     sent = {"stale": 0, "future": 0, "misaddressed": 0, "nonfinite": 0, "out_of_range": 0, "valid": 0,
             "unauthenticated": 0, "forged": 0, "misslotted": 0, "replayed": 0}
     seq = iter(range(1, 10**6))
@@ -70,6 +74,12 @@ def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path, fleet_
         def on_obs(m):
             if sent["valid"] >= 6:
                 return  # from now on: no command at all, so the bridge falls back to IDM
+            # As a real controller does: a command sent before DDS matched the bridge's reader is lost.
+            # DDS matches in its own threads, so waiting here blocks nothing it needs.
+            matched_by = time.monotonic() + 30
+            while pub.get_subscription_count() == 0:
+                assert time.monotonic() < matched_by, "the bridge never matched the command topic"
+                time.sleep(0.01)
             good = dict(episode=m.episode, step=m.step, vehicle_id=m.vehicle_id, slot=0,
                         accel=0.5, policy_hash="fake", neighbours_used=0)
 
@@ -98,6 +108,8 @@ def test_bridge_rejects_and_counts_bad_commands_over_ros(spawn, tmp_path, fleet_
 
         node.create_subscription(av_msgs.msg.Observation, topics.observation(0), on_obs, topics.reliable())
         helper.create_subscription(av_msgs.msg.FleetRoster, topics.ROSTER, lambda m: None, topics.reliable())
+        # the bridge also waits for each controller's reader of the fleet's state
+        node.create_subscription(av_msgs.msg.FleetState, topics.STATE, lambda m: None, topics.state())
         spin_until(executor, lambda: bridge.poll() is not None, 120, f"the bridge to finish ({bridge.log_path})")
         helper.destroy_node()
     assert bridge.returncode == 0, bridge.log_path.read_text()[-2000:]

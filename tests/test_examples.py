@@ -28,10 +28,12 @@ def test_the_loss_loop_runs_one_fleet_per_rate(ros_env, tmp_path):
 
 
 def test_the_swap_example_changes_policy_at_its_step(ros_env, tmp_path):
-    out = _run(ros_env, "examples/swap_mid_run.py", "--at-step", "80", "--horizon", "150", "--out", str(tmp_path))
+    # The example paces its fleet at 10x real time: step 300 is at least 30 s after the first, time
+    # enough for a swap that takes a few seconds, on any machine.
+    out = _run(ros_env, "examples/swap_mid_run.py", "--at-step", "300", "--horizon", "320", "--out", str(tmp_path))
     assert "swap accepted" in out
     spans = [line for line in out.splitlines() if line.startswith("policy ")]
-    assert len(spans) == 2 and spans[0].endswith("-79") and "drove steps 80-" in spans[1]
+    assert len(spans) == 2 and spans[0].endswith("-299") and "drove steps 300-" in spans[1]
 
 
 def test_the_api_refuses_bad_options_with_a_clear_error():

@@ -34,19 +34,22 @@ def key(fleet_key):
     return fleet_key
 
 
-def _fleet(spawn, tmp_path, policy, key, horizon=150):
-    """A small fleet paced at 5x real time, so that it is still running while the test swaps.
+def _fleet(spawn, tmp_path, policy, key, horizon=130):
+    """A small fleet in paced lockstep at 4x real time: the results of an unpaced lockstep, and an
+    episode that lasts at least horizon / 4 s (32.5 s) on any machine, however fast.
 
-    Free-run counts a command that misses its 200 ms tick as missing: at 10x (100 ms ticks) a
-    machine busy with other work made the refused-swap test miss a few steps that had nothing to
-    do with the swap."""
+    Returned once step 0 has run, so a swap issued then for step 120 has at least 30 s to arrive
+    (an `avfleet swap` takes a few seconds to start, discover the fleet and ask), and one for the
+    next step has the whole episode. Lockstep, not free-run: a free-run command that misses its tick
+    counts as missing, and a machine busy with other work made the refused-swap test miss steps that
+    had nothing to do with the swap; a lockstep step waits for every command (up to the deadline)."""
     for k in range(POOL):
         spawn("avfleet.cli", "agent", "--slot", str(k), "--pool", str(POOL), "--policy", str(policy),
               "--key-file", key.path, name=f"agent{k}")
     bridge = spawn("avfleet.cli", "bridge", "--scenario", "merge2", "--horizon", str(horizon),
-                   "--pool", str(POOL), "--sync", "free-run", "--real-time-factor", "5",
+                   "--pool", str(POOL), "--sync", "lockstep", "--real-time-factor", "4",
                    "--out", str(tmp_path / "bridge"), "--progress", "--key-file", key.path, name="bridge")
-    _wait_for(bridge.log_path, "progress 0 20\n", 90, bridge)
+    _wait_for(bridge.log_path, "progress 0 0\n", 90, bridge)
     return bridge
 
 
@@ -132,7 +135,7 @@ def test_one_controller_swaps_alone_through_its_service_and_its_parameter_is_rea
     from rcl_interfaces.srv import SetParameters
 
     old, new = policies
-    bridge = _fleet(spawn, tmp_path, old, key)
+    bridge = _fleet(spawn, tmp_path, old, key, horizon=150)
     with ros_node("swap_client") as (node, executor):
         params = node.create_client(SetParameters, "/av_controller_1/set_parameters")
         load = node.create_client(LoadPolicy, "/av/slot_1/load_policy")
@@ -150,7 +153,9 @@ def test_one_controller_swaps_alone_through_its_service_and_its_parameter_is_rea
         run_id = _fleet_state(node, executor, key.keys).run_id
 
         def signed(path):
-            return auth.sign_request(key.keys, load.service_name, LoadPolicy.Request(path=path), run_id,
+            # At a fixed step, so the episode (which slots get which AVs, and when) does not depend on
+            # how long the calls above took: every slot has been bound by step 120 on this seed.
+            return auth.sign_request(key.keys, load.service_name, LoadPolicy.Request(path=path, at_step=120), run_id,
                                      auth.deadline_ns(30))
 
         missing = call(load, signed(str(tmp_path / "no")))
@@ -161,7 +166,7 @@ def test_one_controller_swaps_alone_through_its_service_and_its_parameter_is_rea
         assert auth.reply_is_authentic(key.keys, load.service_name, request, accepted)
     ep = _finish(bridge, tmp_path)
     new_spans = [p for p in ep["policies"] if p["policy_hash"] == _hash(new)]
-    assert new_spans and all(p["slots"] == [1] for p in new_spans)
+    assert new_spans and all(p["slots"] == [1] and p["first_step"] >= 120 for p in new_spans)
     old_slots = {s for p in ep["policies"] if p["policy_hash"] == _hash(old) for s in p["slots"]}
     assert {0, 2} <= old_slots
 
@@ -320,12 +325,21 @@ def test_a_swap_without_a_fleet_says_so_and_a_stopped_swap_exits_cleanly(ros_env
     assert r.returncode == 2 and "no fleet answers on /nobody/fleet/state" in r.stderr, r.stderr
     empty = avfleet(ros_env, "swap", "--policy", " ", "--key-file", key.path, "--namespace", "/nobody")
     assert empty.returncode == 2 and "--policy: empty" in empty.stderr
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-        swap = _swap(ros_env, new, key, "/nobody")
-        time.sleep(3)  # well into its wait for the fleet (what it does before then: the same clean stop)
-        swap.send_signal(sig)
-        _, err = swap.communicate(timeout=30)
-        assert swap.returncode == 130 and "interrupted" in err and "Traceback" not in err, (sig, err)
+    with ros_node("watcher") as (node, executor):
+        def readers() -> set[bytes]:
+            return {bytes(i.endpoint_gid) for i in node.get_subscriptions_info_by_topic(f"/nobody/{topics.STATE}")}
+
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+            before = readers()
+            swap = _swap(ros_env, new, key, "/nobody")
+            # In its wait for the fleet: its reader of the fleet's state is made after its stop signals
+            # are deferred. A fixed sleep instead could signal a process still importing on a slow
+            # machine, whose default handlers end it without a word.
+            spin_until(executor, lambda before=before, swap=swap: readers() - before or swap.poll() is not None, 60,
+                       "avfleet swap's reader of the fleet's state")
+            swap.send_signal(sig)
+            _, err = swap.communicate(timeout=30)
+            assert swap.returncode == 130 and "interrupted" in err and "Traceback" not in err, (sig, err)
 
 
 # How many launches the swap-at-launch test makes: the issue asks 20 of 20 (recorded in

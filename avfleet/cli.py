@@ -14,6 +14,7 @@ from avfleet import (
     bag_cmd,
     bench,
     bridge_cmd,
+    check,
     compare,
     doctor,
     keygen,
@@ -31,7 +32,7 @@ from fleet_launch.commandline import CommandError
 
 # Modules that contribute subcommands, in the order `avfleet --help` lists them.
 COMMAND_MODULES = [doctor, launch, bridge_cmd, scenario_cmds, agent_cmd, swap, keygen, bag_cmd, replay, sweep,
-                   train_cmds, compare, study, tune, bench]
+                   train_cmds, compare, check, study, tune, bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -48,7 +48,7 @@ def _run(argv: list[str], log, env: dict) -> int:
             _CHILDREN.discard(proc)
 
 
-def _avfleet() -> list[str]:
+def avfleet_command() -> list[str]:
     """The `avfleet` command of the Python running this task (its console script where installed)."""
     script = Path(sys.executable).with_name("avfleet")
     return [str(script)] if script.exists() else [sys.executable, "-m", "avfleet.cli"]
@@ -66,7 +66,7 @@ def execute(task: dict) -> dict:
             (Path(tmp) / rel).write_bytes(data)
         log = io.BytesIO()
         with tempfile.TemporaryFile() as out:
-            rc = _run(_avfleet() + [a.replace("{tmp}", tmp) for a in task["argv"]], out, dict(os.environ))
+            rc = _run(avfleet_command() + [a.replace("{tmp}", tmp) for a in task["argv"]], out, dict(os.environ))
             out.seek(0)
             log.write(out.read())
         files = {}
@@ -90,7 +90,7 @@ def _execute_train(task: dict, t0: float) -> dict:
     if not done:
         resume = (run_dir / "trainer_state.pt").exists()
         run_dir.mkdir(parents=True, exist_ok=True)
-        argv = _avfleet() + ["train", *task["argv"], "--out", str(run_dir), "--no-progress",
+        argv = avfleet_command() + ["train", *task["argv"], "--out", str(run_dir), "--no-progress",
                              *(["--resume"] if resume else [])]
         shown = argv[argv.index("train"):]
         env = dict(os.environ, OMP_NUM_THREADS=str(task["threads"]))  # as scripts/train_queue.sh

@@ -1,0 +1,97 @@
+"""`avfleet check`: the bundled default policies against their targets, on held-out traffic.
+
+    avfleet check [--seed 5000] [--episodes 10] [--via eval,run] [--merge2 CKPT] [--merge0 CKPT] \\
+        [--set FIELD=VALUE ...] [--horizon STEPS] [--out docs/figures/targets] [--json PATH]
+
+Each default runs on its own scenario with `avfleet eval` (in-process, each AV deciding alone as the
+fleet does) and `avfleet run` (the ROS fleet, lockstep, no loss), and on the other scenarios
+(cross-context) with `avfleet eval`; every result carries `--vs-idm`, the IDM baseline on the same
+seeds. `--set` changes a field of every scenario, policy and IDM alike (`--set inflow_process=poisson`:
+Poisson arrivals instead of Flow's periodic inflows). Prints every target with its measured value
+and PASS or FAIL (the targets: experiments/targets.py); `--out PREFIX` writes PREFIX.md and
+PREFIX.json. Exits 0 when every target is met, 1 when one is missed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from experiments import targets
+from fleet_launch import fleet_options
+
+CHECKPOINTS = fleet_options.DEFAULT_POLICY.parent
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("check", help="the bundled defaults against their targets on held-out seeds (exit 1 "
+                                     "when one is missed)", description=__doc__.split("\n\n")[0])
+    p.add_argument("--seed", type=fleet_options.bounded_int(0, fleet_options.SEED_MAX), default=5000,
+                   help="first held-out traffic seed (default 5000)")
+    p.add_argument("--episodes", type=fleet_options.bounded_int(1), default=10, help="episodes (default 10)")
+    fleet_options.add_horizon(p)
+    p.add_argument("--via", default=",".join(targets.VIAS),
+                   help="how each default runs on its own scenario: eval, run or both (default eval,run)")
+    p.add_argument("--merge2", default=str(CHECKPOINTS / "merge2_attention"), metavar="CKPT",
+                   help="the merge2 default (default checkpoints/merge2_attention)")
+    p.add_argument("--merge0", default=str(CHECKPOINTS / "merge0_attention"), metavar="CKPT",
+                   help="the merge0 default (default checkpoints/merge0_attention)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a scenario field of every run, e.g. inflow_process=poisson")
+    p.add_argument("--out", metavar="PREFIX", help="write PREFIX.md (the table) and PREFIX.json")
+    p.add_argument("--json", metavar="PATH", help="also write every check as JSON")
+    p.set_defaults(func=cmd_check)
+
+
+def shown(path: str) -> str:
+    """A checkpoint as the user would type it here: relative to the working directory where inside it."""
+    p = Path(path).absolute()
+    return str(p.relative_to(Path.cwd())) if p.is_relative_to(Path.cwd()) else str(p)
+
+
+def checked_options(args: argparse.Namespace) -> tuple[list[str], targets.Traffic, Path | None]:
+    """The options refused before anything runs: --via, --set, the checkpoints, the outputs."""
+    from fleet_launch.commandline import CommandError, parse_sets
+    from fleet_launch.drivers import load_policy
+    from merge_scenario import ScenarioError, get_scenario
+
+    via = [v.strip() for v in args.via.split(",") if v.strip()]
+    if not via or set(via) - set(targets.VIAS):
+        raise CommandError(f"--via {args.via}: give eval, run or eval,run")
+    fleet_options.check_seeds(args)
+    try:
+        get_scenario("merge2", **parse_sets(args.set))
+    except ScenarioError as e:
+        raise CommandError(f"--set: {e}") from None
+    load_policy(args.merge2), load_policy(args.merge0)
+    if args.out:
+        fleet_options.output_dir(str(Path(args.out).absolute().parent), "--out")
+    fleet_options.json_path(args.json)
+    traffic = targets.Traffic(args.seed, args.episodes, tuple(args.set), args.horizon)
+    return via, traffic, Path(args.out) if args.out else None
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from fleet_contract import report
+    from fleet_launch.commandline import CommandError
+
+    via, traffic, out = checked_options(args)
+    runs = targets.runs({"merge2": args.merge2, "merge0": args.merge0}, via)
+    checks = []
+    for trained, policy, scenario, how in tqdm(runs, desc="check", unit="run", file=sys.stderr):
+        try:
+            checks.append(targets.run_check(trained, policy, scenario, how, traffic, shown(policy)))
+        except targets.CheckError as e:
+            raise CommandError(str(e)) from None
+    lines = targets.markdown(checks, traffic)
+    print("\n".join(lines))
+    result = targets.result_json(checks, traffic)
+    if out:
+        out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+        report.write_json(out.with_suffix(".json"), result)
+    if args.json:
+        report.write_json(args.json, result)
+    return 1 if targets.missed(checks) else 0

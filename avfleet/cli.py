@@ -17,6 +17,7 @@ from avfleet import (
     check,
     compare,
     doctor,
+    headroom,
     keygen,
     launch,
     replay,
@@ -26,13 +27,14 @@ from avfleet import (
     sweep,
     train_cmds,
     tune,
+    tune_alinea,
 )
 from fleet_contract.rosenv import RosEnvError
 from fleet_launch.commandline import CommandError
 
 # Modules that contribute subcommands, in the order `avfleet --help` lists them.
 COMMAND_MODULES = [doctor, launch, bridge_cmd, scenario_cmds, agent_cmd, swap, keygen, bag_cmd, replay, sweep,
-                   train_cmds, compare, check, study, tune, bench]
+                   train_cmds, compare, check, headroom, study, tune, tune_alinea, bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

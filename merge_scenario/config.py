@@ -82,7 +82,7 @@ class ScenarioConfig:
     # downstream of the merge, clipped to [alinea_min_rate, alinea_max_rate] veh/h; a light at
     # the ramp's entrance node gives one vehicle per green every 3600/r s.
     ramp_metering: str = "off"
-    alinea_setpoint: float = 11.0     # o*, percent occupancy (tuned: scripts/tune_alinea.py)
+    alinea_setpoint: float = 11.0     # o*, percent occupancy (tuned: avfleet tune-alinea)
     alinea_gain: float = 140.0        # K_R, veh/h per percent (tuned)
     alinea_period_s: float = 30.0
     alinea_min_rate: float = 180.0    # veh/h

@@ -1,0 +1,64 @@
+"""`avfleet headroom`: what flow control can get at merge2's merge under Poisson arrivals.
+
+    avfleet headroom --sumo-output runs/headroom [--seed 5000] [--episodes 10] \\
+        [--out docs/figures/headroom_table.md] [--json docs/figures/headroom_table.json]
+
+For each AV share of merge2's road (0.1, 0.2, 0.333, 0.4), on held-out seeds: IDM alone, IDM under
+the ALINEA ramp meter (the scenario's tuned defaults), the road without the ramp's demand (its
+entrance and the road without the merge's disturbance: the ceiling) and the demand, mean ± 95% CI
+over the episodes and each as a ratio to IDM alone (experiments/headroom.py). Every episode's
+system mean speed, mean waiting and arrivals are checked against SUMO's own summary output, which
+is written under --sumo-output; a disagreement above 0.5% fails the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from fleet_launch import fleet_options
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("headroom", help="the headroom at merge2's merge under Poisson arrivals: IDM, IDM + "
+                                        "ALINEA, the road without the ramp, the demand",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seed", type=fleet_options.bounded_int(0, fleet_options.SEED_MAX), default=5000,
+                   help="first held-out traffic seed (default 5000)")
+    p.add_argument("--episodes", type=fleet_options.bounded_int(1), default=10, help="episodes per row (default 10)")
+    p.add_argument("--sumo-output", required=True, metavar="DIR",
+                   help="where SUMO's outputs of every episode are written (and checked against)")
+    p.add_argument("--out", metavar="MD", help="write the table as Markdown")
+    p.add_argument("--json", metavar="PATH", help="also write every row's figures as JSON")
+    p.set_defaults(func=cmd_headroom)
+
+
+def cmd_headroom(args: argparse.Namespace) -> int:
+    from experiments import headroom
+    from fleet_contract import report
+    from fleet_launch.commandline import CommandError
+
+    fleet_options.check_seeds(args)
+    folder = fleet_options.output_dir(args.sumo_output, "--sumo-output")
+    if args.out:
+        fleet_options.output_dir(str(Path(args.out).absolute().parent), "--out")
+    fleet_options.json_path(args.json)
+    seeds = [args.seed + i for i in range(args.episodes)]
+    results: dict = {}
+    for share, label, cfg, sub in headroom.row_configs():
+        try:
+            row = headroom.measure(cfg, seeds, folder / sub)
+        except headroom.SummaryMismatch as e:
+            raise CommandError(str(e)) from None
+        results.setdefault(share, {})[label] = row
+        print(f"share {share} {label}: {row['outflow_veh_per_hour']:.0f} veh/h", file=sys.stderr, flush=True)
+    lines = headroom.table(results, headroom.demand(), seeds)
+    print("\n".join(lines))
+    if args.out:
+        Path(args.out).write_text("\n".join(lines) + "\n")
+    if args.json:
+        report.write_json(args.json, {"seeds": seeds, "alinea": headroom.alinea_settings(),
+                                      "results": {str(s): r for s, r in results.items()},
+                                      "command": " ".join(["avfleet", *sys.argv[1:]])})
+    return 0

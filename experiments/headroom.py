@@ -1,0 +1,82 @@
+"""The headroom at merge2's merge under Poisson arrivals (`avfleet headroom`; docs/RESULTS.md, "The
+headroom"): for each AV share of merge2's road, on held-out seeds, IDM alone, IDM under the ALINEA
+ramp meter (the scenario's tuned defaults), the road without the ramp's demand (`ramp_inflow=0`: its
+entrance and the road without the merge's disturbance, the ceiling) and the demand. Every figure
+counts the whole demand, and every episode's system mean speed, mean waiting and arrivals are
+checked against SUMO's own summary output. The centralised upper bound is a row "not yet trained"."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fleet_contract import report
+from merge_scenario import get_scenario, outputs, run_idm
+
+SHARES = (0.1, 0.2, 0.333, 0.4)  # merge0's share up to 40%; merge2's own is 0.333
+ROWS = {"IDM": {}, "IDM + ALINEA": {"ramp_metering": "alinea"}, "road without the ramp": {"ramp_inflow": 0}}
+KEYS = ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_waiting", "mean_speed")
+TOLERANCE = 0.005  # of SUMO's figure: the largest disagreement with its summary output
+
+
+class SummaryMismatch(RuntimeError):
+    """An episode's figure differs from SUMO's summary output of the same episode."""
+
+
+def check_against_summary(cfg, episodes: list[dict], folder: Path) -> None:
+    """Each episode's figures against SUMO's summary.xml of the same episode."""
+    for k, ep in enumerate(episodes):
+        path = folder / outputs.EPISODE_DIR.format(index=k, seed=ep["seed"]) / outputs.SUMMARY_FILE
+        rows = outputs.read_summary(path)
+        sumo = outputs.summary_metrics(rows, cfg.sim_step, every=cfg.control_dt, until=cfg.episode_seconds)
+        arrived = rows[-1].arrived  # SUMO's running total at the episode's last step
+        for name, ours, theirs in (("system_mean_speed", ep["system_mean_speed"], sumo.system_mean_speed),
+                                   ("mean_waiting", ep["mean_waiting"], sumo.mean_waiting),
+                                   ("arrivals", ep["arrivals"], arrived)):
+            if abs(ours - theirs) > TOLERANCE * max(abs(theirs), 1.0):
+                raise SummaryMismatch(f"{path}: {name} {ours} here, {theirs} in SUMO's summary")
+
+
+def measure(cfg, seeds: list[int], folder: Path) -> dict:
+    """The IDM episodes of ``cfg`` on ``seeds``, checked against SUMO's summary: mean and CI per measure."""
+    episodes = run_idm(cfg, seeds, sumo_output=folder)
+    check_against_summary(cfg, episodes, folder)
+    result = report.episodes_result(cfg.name, "idm", cfg.to_dict(), episodes)
+    return {k: result[k] for k in KEYS} | {"ci95": {k: result["ci95"][k] for k in KEYS}}
+
+
+def row_configs():
+    """(share, row label, its scenario, its SUMO output folder name) of every measured row, in table order."""
+    for share in SHARES:
+        for label, sets in ROWS.items():
+            cfg = get_scenario("merge2", inflow_process="poisson", av_share=share, **sets)
+            yield share, label, cfg, Path(f"share{share}") / label.replace(" ", "_").replace("+", "plus")
+
+
+def demand() -> float:
+    base = get_scenario("merge2")
+    return base.highway_inflow + base.ramp_inflow
+
+
+def alinea_settings() -> dict:
+    """The ALINEA fields of the scenario's defaults, which the metered rows run with."""
+    return {k: v for k, v in get_scenario("merge2").to_dict().items() if k.startswith("alinea_")}
+
+
+def cell(row: dict, k: str, idm: dict) -> str:
+    d = 0 if k in ("outflow_veh_per_hour", "insertion_backlog") else 2
+    return f"{row[k]:.{d}f} ± {row['ci95'][k]:.{d}f} ({row[k] / idm[k]:.2f}x)" if idm[k] else f"{row[k]:.{d}f}"
+
+
+def table(results: dict, demand: float, seeds: list[int]) -> list[str]:
+    """The Markdown table; ``results`` maps each share to its rows' measures (as ``measure`` gives)."""
+    lines = [f"Poisson arrivals on merge2's road, seeds {seeds[0]}-{seeds[-1]}, AVs on IDM; mean ± 95% CI over "
+             "the episodes, in brackets the ratio to IDM alone at the same share.", "",
+             "| AV share | controller | outflow (veh/h) | system speed (m/s) | backlog (veh) | mean waiting | "
+             "mean speed (m/s) |", "|---|---|---|---|---|---|---|"]
+    for share, rows in results.items():
+        idm = rows["IDM"]
+        for label, row in rows.items():
+            lines.append(f"| {share} | {label} | " + " | ".join(cell(row, k, idm) for k in KEYS) + " |")
+        lines.append(f"| {share} | centralised AV policy (global view) | not yet trained | | | | |")
+        lines.append(f"| {share} | the demand | {demand:.0f} | | 0 | 0 | |")
+    return lines

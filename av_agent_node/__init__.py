@@ -1,5 +1,7 @@
 """The per-vehicle AV controller node: a thin ROS adapter over ``fleet_control`` and ``fleet_policy``.
 
-node (one ControllerNode per slot: hears its neighbours' observations, decides, publishes its
-command, swaps policies live). `avfleet agent` runs it.
+node (ControllerNode, one per slot: ``fleet_control.slot_controller`` on an rclpy node, its
+subscriptions, load-policy service and command publisher; BridgeWatch; the process's spin loop),
+listening (the process's listening node, switched on only while a slot is bound, and its
+subscriptions). `avfleet agent` runs it.
 """

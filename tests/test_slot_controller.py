@@ -158,6 +158,15 @@ def test_an_answered_step_drops_its_late_traffic_and_an_unbound_slot_stops_liste
     assert hub.attached == [] and not hub.listen.on and ctrl.gather.last_acted == (0, 1)
 
 
+def test_a_listed_slot_beyond_the_pool_is_counted_and_not_waited_for():
+    hub = hearing()
+    ctrl = Controller(0, hub)
+    hub._on_roster(roster(0, (0, 7)))  # within the bounds (two entries), but no controller hears slot 7
+    ctrl.own_observation(observation(0, 0))
+    assert [(key, n) for key, _, n, _ in ctrl.sent] == [((0, 0), 0)] and ctrl.gather_timeouts == 0
+    assert ctrl.dropped() == {"roster_unknown_slot": 1}
+
+
 def test_a_rejoining_controller_waits_for_the_fleet_state():
     hub = hearing()
     ctrl = Controller(0, hub, rejoin=True)

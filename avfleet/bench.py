@@ -17,6 +17,12 @@ measured in the same run):
    Its AVs are driven by the FollowerStopper (``SCALING_DRIVER``): the merge2 policy holds the dense
    presets' AVs back at their entrances (docs/scenario.md), so it would not put their AVs on the road.
 
+Asked for by name only (``--sections``), each a module of ``benchmarks``: ``overhead`` (MergeSimulation
+against raw SUMO on merge0, merge1 and merge2, and per-call costs), ``fault`` (an episode with a
+controller killed against clean ones), ``record`` (episodes with ``--record`` against without),
+``swap`` (live policy swaps on a running fleet), ``flood`` (CPU per forged message on the receive
+path), and ``ray`` (rollouts on a Ray cluster).
+
 Repeated sections report medians. The targets (docs/BENCHMARKS.md) are checked at the end.
 """
 
@@ -30,9 +36,17 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks import ray_rollouts, training_copy
+from benchmarks import (
+    fault_cost,
+    flood_cost,
+    ray_rollouts,
+    record_cost,
+    scenario_overhead,
+    swap_cost,
+    training_copy,
+)
 from benchmarks.load_watch import LoadWatch
-from benchmarks.results import comparison, headline, kept_notes, machine, markdown, targets
+from benchmarks.results import COST_SECTIONS, comparison, headline, kept_notes, machine, markdown, targets
 from benchmarks.sections import (
     DEFAULT_OUT,
     REPO,
@@ -48,6 +62,12 @@ from benchmarks.sections import (
 from fleet_contract import report
 from fleet_launch import fleet_options
 
+DEFAULT_SECTIONS = ("sim", "eval", "train", "fleet", "scaling")
+SECTIONS = (*DEFAULT_SECTIONS, "ray", *COST_SECTIONS)
+# The second policy of the swap section: the Flow-reward merge2 policy, as docs/fleet.md's swaps.
+SWAP_POLICY = REPO / "checkpoints" / "flow" / "merge2_attention_s0"
+FLOOD_MESSAGES = 200  # per kind: the readers' depth, a full queue
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="measure every speed figure and write docs/BENCHMARKS.md",
@@ -59,8 +79,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", metavar="PATH", help="also write every figure as JSON")
     p.add_argument("--compare", metavar="JSON",
                    help="an earlier run's --json: the report gives every headline figure beside it, as a ratio")
-    p.add_argument("--sections", default="sim,eval,train,fleet,scaling",
-                   help="comma list of sections to run (default all: sim,eval,train,fleet,scaling)")
+    p.add_argument("--sections", default=",".join(DEFAULT_SECTIONS),
+                   help=f"comma list of sections to run (default {','.join(DEFAULT_SECTIONS)}; also "
+                        f"{', '.join(SECTIONS[len(DEFAULT_SECTIONS):])})")
     p.add_argument("--policy", default=str(fleet_options.DEFAULT_POLICY), metavar="CKPT",
                    help="the policy of the eval and fleet sections (default the bundled one)")
     p.add_argument("--scenario", default="merge2",
@@ -71,6 +92,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--training-run", default=str(TRAINING_RUN), metavar="DIR",
                    help="the training run whose copy the train section times (default the bundled default's, "
                         f"{TRAINING_RUN.relative_to(REPO)})")
+    p.add_argument("--swap-policy", default=str(SWAP_POLICY), metavar="CKPT",
+                   help="the swap section swaps between --policy and this one (default "
+                        f"{SWAP_POLICY.relative_to(REPO)})")
     p.add_argument("--domain-id", type=fleet_options.bounded_int(0, fleet_options.DOMAIN_ID_MAX),
                    help="ROS_DOMAIN_ID of the fleet runs (default: the environment's, else 0)")
     p.add_argument("--ray-address", metavar="HOST:PORT",
@@ -86,10 +110,9 @@ def run(args: argparse.Namespace) -> int:
     from merge_scenario import ScenarioError, get_scenario
 
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
-    unknown = set(sections) - {"sim", "eval", "train", "fleet", "scaling", "ray"}
+    unknown = set(sections) - set(SECTIONS)
     if unknown:
-        raise CommandError(f"--sections: unknown {', '.join(sorted(unknown))}; known: sim, eval, train, fleet, "
-                           "scaling, ray")
+        raise CommandError(f"--sections: unknown {', '.join(sorted(unknown))}; known: {', '.join(SECTIONS)}")
     if "ray" in sections and not args.ray_address:
         raise CommandError("--sections ray: give the cluster with --ray-address HOST:PORT")
     out = Path(args.out)
@@ -108,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
     from fleet_launch.drivers import load_policy
 
     load_policy(args.policy)  # a bad checkpoint is refused before anything runs
+    if "swap" in sections:
+        load_policy(args.swap_policy)
     plan = Plan.of(args.quick)
     try:
         cfg = get_scenario(args.scenario, seed=0)
@@ -132,6 +157,11 @@ def run(args: argparse.Namespace) -> int:
             "ray": lambda: ray_rollouts.section_ray(args.ray_address, training_copy.read_run(run_dir),
                                                  2 * plan.repeats, res.get("train", {}).get("train", {}).get(
                                                      "update_s_per_iter")),
+            "overhead": lambda: scenario_overhead.section_overhead(plan.overhead_repeats),
+            "fault": lambda: fault_cost.section_fault(plan.fleet_repeats, args.pool, work, args.domain_id),
+            "record": lambda: record_cost.section_record(plan.fleet_repeats, args.pool, work, args.domain_id),
+            "swap": lambda: swap_cost.section_swap(args.policy, args.swap_policy, 3, args.pool, work, args.domain_id),
+            "flood": lambda: flood_cost.section_flood(FLOOD_MESSAGES, args.pool, str(work / "ros_log"), args.domain_id),
         }
         for name in sections:
             bar.set_postfix_str(name)

@@ -8,8 +8,13 @@ import platform
 import statistics
 from pathlib import Path
 
-from benchmarks import ray_rollouts
+from benchmarks import fault_cost, flood_cost, ray_rollouts, record_cost, scenario_overhead, swap_cost
 from benchmarks.sections import SCALING_DRIVER, SCALING_PROCESSES
+
+# The sections that `avfleet bench` runs only when asked (--sections): each its own module, measuring
+# and writing its part of the report, in the report's order.
+COST_SECTIONS = {"overhead": scenario_overhead, "fault": fault_cost, "record": record_cost, "swap": swap_cost,
+                 "flood": flood_cost}
 
 # -- targets and the report ----------------------------------------------------------------------------
 
@@ -43,6 +48,20 @@ def targets(res: dict) -> list[tuple[str, str, bool | None]]:
         r = res["train"]["ratio"]
         out.append((f"training at least 50% of libsumo on all {res['train']['cores']} cores",
                     measured("train", f"{100 * r:.0f}%"), r >= 0.5))
+    for name, r in res.get("overhead", {}).get("contexts", {}).items():
+        if not r["command_all"]:
+            ratio = r["ratio"]["wall_median"]
+            out.append((f"MergeSimulation at most {scenario_overhead.TARGET_RATIO}x raw SUMO's time ({name})",
+                        measured("overhead", f"{ratio:.2f}x"), ratio <= scenario_overhead.TARGET_RATIO))
+    if "fault" in res:
+        r = res["fault"]["ratio"]
+        out.append((f"an episode with a controller killed at most {fault_cost.TARGET_RATIO}x a clean one",
+                    measured("fault", f"{r:.2f}x"), r <= fault_cost.TARGET_RATIO))
+    if "swap" in res:
+        s = res["swap"]
+        out.append(("no step slower than the lockstep deadline while a swap loads",
+                    measured("swap", f"{s['slowest_step_ms']:.1f} ms against {s['deadline_ms']:.0f} ms"),
+                    s["slowest_step_ms"] < s["deadline_ms"] and all(r["ok"] for r in s["swaps"])))
     return out
 
 
@@ -67,6 +86,16 @@ def headline(res: dict) -> dict[str, float]:
         out[f"{name}: CPU per AV-step ms"] = r["cpu_per_av_step_ms"]
         out[f"{name}: p99 ms"] = r["latency_ms"]["p99"]
         out[f"{name}: real-time factor"] = r["real_time_factor"]
+    for name, r in res.get("overhead", {}).get("contexts", {}).items():
+        out[f"overhead {name}: MergeSimulation / raw SUMO"] = r["ratio"]["wall_median"]
+    if "fault" in res:
+        out["fault: killed / clean episode"] = res["fault"]["ratio"]
+    if "record" in res:
+        out["record: recorded / plain episode"] = res["record"]["ratio"]
+    if "swap" in res:
+        out["swap: slowest step ms"] = res["swap"]["slowest_step_ms"]
+    for name, us in res.get("flood", {}).get("us_per_message", {}).items():
+        out[f"flood {name}: us per message"] = us
     return {k: v for k, v in out.items() if v is not None}
 
 
@@ -206,6 +235,9 @@ def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ())
         lines += [*load_note(res, "scaling"), ""]
     if "ray" in res:
         lines += [*ray_rollouts.markdown(res["ray"]), *load_note(res, "ray"), ""]
+    for name, module in COST_SECTIONS.items():
+        if name in res:
+            lines += [*module.markdown(res[name]), *load_note(res, name), ""]
     lines += ["## Targets", "", "| target | measured | met |", "|---|---|---|"]
     lines += [f"| {t} | {v} | {'yes' if ok else '**no**'} |" for t, v, ok in res["targets"]]
     lines += ["", *compared] if compared else []

@@ -38,28 +38,31 @@ class Plan:
     fleet_repeats: int
     train_iterations: int
     scaling_horizon: int | None  # None: the scenario's
+    overhead_repeats: int  # each context's episodes through libsumo and MergeSimulation (overhead section)
 
     @classmethod
     def of(cls, quick: bool) -> Plan:
-        return cls(2, 1, 3, 400) if quick else cls(5, 3, 6, None)
+        return cls(2, 1, 3, 400, 2) if quick else cls(5, 3, 6, None, 7)
 
 
 # -- 1. simulation -----------------------------------------------------------------------------------
 
-def idm_episode(cfg) -> dict:
-    """What `avfleet baseline` runs, reading every AV's observation each step as a policy would."""
+def idm_episode(cfg, command_all: bool = False) -> dict:
+    """What `avfleet baseline` runs, reading every AV's observation each step as a policy would.
+    ``command_all``: every AV also gets an action each step, as under a policy (a proportional pull
+    towards 15 m/s, which the simulation clips): different traffic, so its arrivals differ from libsumo's."""
     from merge_scenario import MergeSimulation
 
     w0, c0 = time.perf_counter(), time.process_time()
     sim = MergeSimulation(cfg)
     sim.reset()
     while not sim.done:
-        sim.observations()
-        sim.step(None)
+        obs = sim.observations()
+        sim.step({vid: 0.5 * (15.0 - o.speed) for vid, o in obs.items()} if command_all else None)
     m = sim.metrics()
     sim.close()
     return {"wall_s": time.perf_counter() - w0, "cpu_s": time.process_time() - c0, "steps": cfg.horizon,
-            "arrivals": m.arrivals, "mean_avs": m.mean_avs}
+            "arrivals": m.arrivals, "mean_avs": m.mean_avs, "mean_vehicles": m.mean_vehicles}
 
 
 def section_sim(plan: Plan, cfg) -> dict:

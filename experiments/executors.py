@@ -93,7 +93,7 @@ def _execute_train(task: dict, t0: float) -> dict:
         argv = avfleet_command() + ["train", *task["argv"], "--out", str(run_dir), "--no-progress",
                              *(["--resume"] if resume else [])]
         shown = argv[argv.index("train"):]
-        env = dict(os.environ, OMP_NUM_THREADS=str(task["threads"]))  # as scripts/train_queue.sh
+        env = dict(os.environ, OMP_NUM_THREADS=str(task["threads"]))
         with open(run_dir / "train.log", "ab") as log:
             log.write(f"\n{time.strftime('%Y-%m-%d %H:%M:%S')} avfleet study: avfleet {' '.join(shown)}\n".encode())
             log.flush()

@@ -7,7 +7,7 @@ seed's mean, with the 95% CI over the seeds. Every measure a comparison reports 
 that count the whole demand first, with IDM's level where its baseline on the sweeps' traffic
 seeds is given (IDM does not communicate: loss does not change it). Welch's t and the Mann-Whitney
 U test compare every line of several seeds with the first line, at each rate and on each measure.
-Used by `avfleet study` (a spec's [[loss_figure]]) and scripts/plot_loss_sweeps.py.
+Used by `avfleet study` (a spec's [[loss_figure]]).
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ STUDY_OWNED = ("out", "resume", "progress", "seed")
 # What the study adds to the training options: per-group keys and scenario overrides.
 GROUP_KEYS = ("name", "label", "seeds")
 SCENARIO_KEYS = ("horizon", "set")
-# A run is <group>_s<seed>, as `avfleet compare --runs` and scripts/plot_learning_curves.py read folders.
+# A run is <group>_s<seed>, as `avfleet compare --runs` reads folders.
 GROUP_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 FILE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 METRIC_LABELS = {"episode_return_mean": "return", "outflow_veh_per_hour": "outflow (veh/h)",

@@ -23,7 +23,7 @@ Speed (the acceptance budget is 1.5x raw SUMO stepping): the per-step cost is fo
 getters per AV (lane, position, leader, follower; 0.2-0.8 us each through libsumo's SWIG core)
 plus one getSpeed per vehicle, and plain-float arithmetic (numpy's per-call overhead is larger
 than the work for tens of values). Subscriptions were measured and were slower for this few
-vehicles (docs/scenario.md, scripts/bench_scenario.py --calls).
+vehicles (docs/scenario.md, avfleet bench --sections overhead).
 """
 
 from __future__ import annotations

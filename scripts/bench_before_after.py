@@ -1,6 +1,8 @@
 #!/usr/bin/env python
 """Benchmark: the same jobs on an earlier revision of the code and on the working tree, alternated.
 
+Developer tool: it times a change of the code (two revisions), which no installed command can see.
+
     .venv/bin/python scripts/bench_before_after.py --before REV [--repeats 3] [--jobs eval,train,fleet]
 
 The earlier revision is checked out into a temporary git worktree and run with the same venv

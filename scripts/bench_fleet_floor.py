@@ -1,6 +1,8 @@
 #!/usr/bin/env python
 """What the fleet's ROS traffic alone costs per step: the message pattern, without SUMO or a policy.
 
+Developer tool: a skeleton of the fleet's ROS traffic for profiling its floor, not a part of the product.
+
     .venv/bin/python scripts/bench_fleet_floor.py [--pool 20[,8]] [--bound 5] [--steps 750] [--repeat 3]
 
 Starts one "bridge" process and `--pool` "controller" processes that exchange exactly the fleet's

@@ -1,6 +1,8 @@
 #!/usr/bin/env python
 """One PPO minibatch step (forward, backward, Adam) of the merge2 attention network, timed.
 
+Developer tool: it times one trainer kernel in isolation, for work on the trainer; `avfleet bench --sections train` gives the product's training speed.
+
     .venv/bin/python scripts/bench_ppo_step.py [--widths 4,8,12] [--steps 128] [--eager]
 
 Random observations, 128 steps per minibatch (Flow's setting), padded to each agent width in

@@ -1,5 +1,7 @@
 """What the leading AV's action becomes as its context grows: how a policy can fail cross-context.
 
+Developer tool: a diagnosis of one policy's cross-context failure; tests/test_context_probe.py checks what the docs say of it.
+
     .venv/bin/python scripts/context_probe.py --policy checkpoints/flow/merge0_2400k/merge0_attention_s2/policy \\
         --scenario merge2 --seed 1000 --step 300 [--json PATH]
 

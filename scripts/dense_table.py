@@ -1,6 +1,8 @@
 #!/usr/bin/env python
 """The dense presets under IDM: AVs on the road at once against merge2's, and the IDM baseline's metrics.
 
+Developer tool: it chose the dense presets' AV shares and `num_rl` (merge_scenario/config.py), a one-off design measurement.
+
 Runs the IDM baseline (`avfleet baseline`'s `run_idm`) of each scenario on seeds seed..seed+episodes-1
 and prints the markdown table of docs/scenario.md, "Highways with several merges": AVs on the road
 (the mean over control steps, averaged over the episodes, and its ratio to the first scenario's; the

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # Creates .venv at the repo root and installs everything avfleet needs, once.
+# Set-up, not a product feature: what `make run` and `make test` call before the product exists.
 # A stamp keyed on the content of the dependency files makes a second call a no-op.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -88,7 +88,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the scenario of the sim, eval and fleet sections (default merge2; scaling runs merge2 and "
                         "its dense presets)")
     p.add_argument("--pool", type=fleet_options.bounded_int(1, fleet_options.PROCESS_MAX), default=20,
-                   help="controller slots of the eval and fleet sections (default 20, as avfleet run)")
+                   help="controller slots of the eval, fleet, fault, record and swap sections, and the roster bound "
+                        "of the flood section (default 20, as avfleet run)")
     p.add_argument("--training-run", default=str(TRAINING_RUN), metavar="DIR",
                    help="the training run whose copy the train section times (default the bundled default's, "
                         f"{TRAINING_RUN.relative_to(REPO)})")
@@ -160,7 +161,8 @@ def run(args: argparse.Namespace) -> int:
             "overhead": lambda: scenario_overhead.section_overhead(plan.overhead_repeats),
             "fault": lambda: fault_cost.section_fault(plan.fleet_repeats, args.pool, work, args.domain_id),
             "record": lambda: record_cost.section_record(plan.fleet_repeats, args.pool, work, args.domain_id),
-            "swap": lambda: swap_cost.section_swap(args.policy, args.swap_policy, 3, args.pool, work, args.domain_id),
+            "swap": lambda: swap_cost.section_swap(args.policy, args.swap_policy, swap_cost.SWAPS, args.pool, work,
+                                            args.domain_id),
             "flood": lambda: flood_cost.section_flood(FLOOD_MESSAGES, args.pool, str(work / "ros_log"), args.domain_id),
         }
         for name in sections:

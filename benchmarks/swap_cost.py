@@ -20,6 +20,7 @@ from benchmarks import fleet_process
 
 DEADLINE_S = 0.5
 EPISODES = 3
+SWAPS = 3
 SETTLE_S = 3.0  # stepping before the first swap
 BETWEEN_S = 2.0
 

@@ -99,7 +99,7 @@ def test_the_fault_record_and_swap_sections_act_on_real_fleets(tmp_path, ros_env
     record = res["record"]
     assert record["median"]["record"]["bag_mb"] > 0 and record["median"]["plain"]["bag_mb"] == 0
     swap = res["swap"]
-    assert len(swap["swaps"]) == 3 and all(s["ok"] for s in swap["swaps"])
+    assert len(swap["swaps"]) == swap_cost.SWAPS and all(s["ok"] for s in swap["swaps"])
     text = md.read_text()
     for section in ("## A controller killed mid-episode", "## Recording a bag", "## Live policy swaps"):
         assert section in text

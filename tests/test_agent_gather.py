@@ -105,10 +105,11 @@ def test_agent_acts_after_the_gather_timeout_without_a_lost_neighbour(spawn, tmp
 def test_agent_skips_and_counts_malformed_observations_and_unknown_slots(spawn, tmp_path, fleet_key):
     policy = make_policy(tmp_path / "policy")
     stats = tmp_path / "stats.json"
-    agent = spawn("avfleet.cli", "agent", "--slot", "0", "--pool", "2", "--policy", str(policy),
+    # a pool of 3: a roster of three entries is within the size bound, so its slot 7 reaches the slot check
+    agent = spawn("avfleet.cli", "agent", "--slot", "0", "--pool", "3", "--policy", str(policy),
                   "--gather-timeout", str(GATHER_S), "--key-file", fleet_key.path, "--stats", str(stats), name="agent")
-    with hand_bridge(fleet_key, 2, range(1)) as bridge:
-        bridge.wait_for(agent, observed=range(2))
+    with hand_bridge(fleet_key, 3, range(1)) as bridge:
+        bridge.wait_for(agent, observed=range(3))
         n = len(bridge.names)
         # step 0: the neighbour's observation is malformed three ways, the roster names slot 7 too
         bridge.roster(0, (0, 1, 7))

@@ -577,8 +577,15 @@ def test_an_attacker_on_the_domain_changes_nothing_and_every_forgery_is_counted(
     assert all("refused" in a.message for a in answers)
     assert res["load_policy_refused"]["total"] + dropped.get("load_policy_unauthenticated", 0) \
         + dropped.get("load_policy_forged", 0) == len(answers)
+    # thousands of forgeries, a few lines: per sender and reason, the first and then at most one every
+    # 5 s of the run (a bound that holds however long the run takes on this machine)
+    import re
+    from collections import Counter
+
     bridge_log = (tmp_path / "attacked" / "bridge.log").read_text()
-    assert bridge_log.count("[WARN]") < 60  # thousands of forgeries, a few lines
+    kinds = Counter(re.findall(r"\[WARN\].*?\]: (.+?): (?:rejected a message|\d+ more rejected) \((\w+)\)", bridge_log))
+    assert kinds and max(kinds.values()) <= 2 + res["wall_s"] / auth.RejectionLog().every_s, kinds
+    assert bridge_log.count("[WARN]") < sum(sent.values()) / 50
 
 
 @pytest.mark.ros

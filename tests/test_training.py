@@ -485,6 +485,37 @@ def test_warm_start_begins_from_the_parents_weights_and_records_it(tmp_path):
         ppo.train(toy_cfg(tmp_path / "bad2", init_from=str(tmp_path / "nowhere")))
 
 
+def test_warm_start_keeps_the_parents_values_until_its_first_update(tmp_path):
+    """A warm start carries the parent's PopArt statistics: its first iteration moves them towards
+    the new returns with PopArt's output-preserving step, so before its first update the child's
+    critic gives the parent's values, in return units, on the same batch."""
+    ppo.train(toy_cfg(tmp_path / "parent", timesteps=480))
+    parent = load_checkpoint(tmp_path / "parent" / "policy")
+    run = ppo.open_run(toy_cfg(tmp_path / "child", timesteps=240, seed=5, init_from=str(tmp_path / "parent" / "policy")))
+    try:
+        assert float(run.net.value_shift) == float(parent.net.value_shift) != 0.0
+        run.iteration = 1  # as train() does, then its steps 1-4
+        trajs = ppo.collect(run)
+        b, old_v, old_logp, boot = ppo.old_policy_quantities(run, trajs)
+        _, ret_t, old_v_norm, _ = ppo.advantages(run, b, trajs, old_v, boot)
+        mb = b.minibatch(torch.arange(len(b)))
+        with torch.no_grad():
+            child = run.net.value(mb["obs"], mb["pos"], mb["mask"])
+            want = parent.net.value(mb["obs"], mb["pos"], mb["mask"])
+            child_norm = run.net.value(mb["obs"], mb["pos"], mb["mask"], normalised=True)
+        # the statistics moved (towards this batch's returns) ...
+        assert float(run.net.value_shift) != float(parent.net.value_shift)
+        assert float(run.net.value_scale) != float(parent.net.value_scale)
+        # ... and the un-normalised values did not: the parent's, to float32 rounding
+        torch.testing.assert_close(old_v, want, rtol=0, atol=0)
+        torch.testing.assert_close(child, want, rtol=1e-5, atol=1e-4)
+        # the value update starts from them: its old values are the network's own normalised outputs
+        torch.testing.assert_close(old_v_norm, child_norm, rtol=1e-5, atol=1e-4)
+        assert torch.isfinite(ret_t).all()
+    finally:
+        run.close()
+
+
 def test_resume_after_kill(tmp_path):
     """SIGKILL the CLI mid-run; --resume completes it with no iteration lost or repeated."""
     out = tmp_path / "killed"

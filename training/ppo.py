@@ -204,6 +204,15 @@ PROGRESS_FIELDS = ["iteration", "timesteps", "episodes", "wall_s", "episode_retu
                    "env_s", "policy_s", "policy_hash"]
 EPISODE_FIELDS = ["iteration", "episode", "seed", "timesteps", "return", *EPISODE_METRICS,
                   "collisions", "max_avs", "steps", "worker"]
+# A run on traffic with sampled fields also logs each episode's drawn values (JSON); a run on fixed
+# traffic keeps the columns it always had (so the committed runs resume on their own logs).
+DRAW_FIELD = "scenario_draw"
+
+
+def episode_fields(env_spec: EnvSpec) -> list[str]:
+    """The columns of a run's episodes.csv."""
+    sampled = not env_spec.is_toy and any(c.sampled_fields for c in env_spec.configs())
+    return EPISODE_FIELDS + [DRAW_FIELD] if sampled else EPISODE_FIELDS
 
 
 class TrainingError(RuntimeError):
@@ -278,8 +287,12 @@ def load_state(cfg: PPOConfig, state_path: Path) -> dict | None:
 
 def warm_start(policy: Policy, cfg: PPOConfig) -> dict[str, Any]:
     """Load ``cfg.init_from``'s weights into ``policy`` (same architecture and observation, or a
-    TrainingError); returns the provenance the run's checkpoints record. The critic comes too: its
-    PopArt statistics re-fit the new reward's returns within a few iterations."""
+    TrainingError); returns the provenance the run's checkpoints record. The critic comes too, with
+    its PopArt statistics (``value_shift``/``value_scale``, buffers every checkpoint holds): the run
+    carries them on as a resumed run would, so its first iteration moves them towards the new
+    returns with PopArt's output-preserving step (``advantages``) and the critic's values in return
+    units are the parent's until its first update; the statistics re-fit a new reward's returns
+    within a few iterations."""
     try:
         parent = load_checkpoint(cfg.init_from, expected_spec=policy.obs_spec, expected_action=policy.action_spec)
     except CheckpointError as e:
@@ -339,7 +352,7 @@ def open_run(cfg: PPOConfig) -> Run:
         loss_fn=Compiled(policy_loss, cfg.compile), value_fn=Compiled(state_values, cfg.compile),
         pool=rollout_pool(cfg, env_spec, policy_cfg.to_dict(), obs_spec.to_dict(), bounds),
         progress_log=CsvLog(out / PROGRESS_CSV, PROGRESS_FIELDS, resumed_from),
-        episode_log=CsvLog(out / EPISODES_CSV, EPISODE_FIELDS, resumed_from),
+        episode_log=CsvLog(out / EPISODES_CSV, episode_fields(env_spec), resumed_from),
         writer=SummaryWriter(str(out / "tb"), purge_step=global_step + 1 if state is not None else None),
         bar=tqdm(total=cfg.timesteps, initial=min(global_step, cfg.timesteps), unit="step", dynamic_ncols=True,
                  disable=not cfg.progress, desc=f"{cfg.arch} {cfg.scenario} s{cfg.seed}"),
@@ -381,16 +394,17 @@ def old_policy_quantities(run: Run, trajs: Sequence[Trajectory]):
 def advantages(run: Run, b: Batch, trajs: Sequence[Trajectory], old_v: torch.Tensor, boot: np.ndarray):
     """4. GAE per episode, and the value targets in the value network's normalised units after
     PopArt has moved its statistics towards this batch's returns (keeping V(s) unchanged; the first
-    iteration just takes this batch's statistics: a fresh value net means nothing). Returns the
-    advantages, the normalised targets and old values, and how much of the returns' variance the
-    old values explained."""
+    iteration of a fresh run just takes this batch's statistics: a fresh value net means nothing,
+    while a warm start's critic, loaded with its statistics, is moved like any later iteration's).
+    Returns the advantages, the normalised targets and old values, and how much of the returns'
+    variance the old values explained."""
     cfg, net = run.cfg, run.net
     adv, ret = np.zeros(len(b)), np.zeros(len(b))
     v_np = old_v.numpy().astype(np.float64)
     for k, (sl, t) in enumerate(zip(b.episode_slices, trajs)):
         adv[sl], ret[sl] = compute_gae(t.rewards, v_np[sl], boot[k], cfg.gamma, cfg.gae_lambda)
     shift, scale = float(net.value_shift), float(net.value_scale)
-    first = run.iteration == 1
+    first = run.iteration == 1 and run.init_from is None
     if first:
         shift, scale = float(ret.mean()), max(float(ret.std()), 1e-3)
     else:
@@ -449,7 +463,8 @@ def iteration_rows(run: Run, trajs: Sequence[Trajectory], stats: dict, kl_coef_u
         ep_rows.append({"iteration": run.iteration, "episode": t.episode, "seed": t.seed,
                         "timesteps": run.global_step, "return": m["return"], **{k: m[k] for k in EPISODE_METRICS},
                         "collisions": m["collisions"], "max_avs": m["max_avs"], "steps": t.steps,
-                        "worker": t.worker})
+                        "worker": t.worker,
+                        **({DRAW_FIELD: json.dumps(m[DRAW_FIELD], sort_keys=True)} if DRAW_FIELD in m else {})})
     rets = [r["return"] for r in ep_rows]
     steps = sum(t.steps for t in trajs)
     row = {

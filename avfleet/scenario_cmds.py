@@ -109,9 +109,15 @@ def cmd_show(args: argparse.Namespace) -> int:
 
     cfg = fleet_options.scenario_config(args)
     facts = _network_facts(cfg)
-    derived = {"av_inflow_veh_h": cfg.av_inflow, "human_highway_inflow_veh_h": cfg.human_highway_inflow,
+    drawn = cfg.for_episode(cfg.seed)  # with sampled fields: the episode of --seed
+    derived = {"av_inflow_veh_h": drawn.av_inflow, "human_highway_inflow_veh_h": drawn.human_highway_inflow,
                "control_dt_s": cfg.control_dt, "episode_s": cfg.episode_seconds}
+    if cfg.sampled_fields:
+        derived = {"scenario_draw": cfg.draw(cfg.seed), **derived}
     print(f"scenario {cfg.name}")
+    if cfg.sampled_fields:
+        print(f"drawn per episode from its seed: {', '.join(cfg.sampled_fields)}; the derived inflows are "
+              f"seed {cfg.seed}'s")
     print(report.format_table(["field", "value"], [(k, v) for k, v in cfg.to_dict().items()]
                               + [(k, v) for k, v in derived.items()]))
     print()
@@ -136,6 +142,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     out = Path(args.out)
     files = export_scenario(cfg, out, measure=not args.no_measure)
     print(f"wrote {files.sumocfg} (+ .net.xml, .rou.xml, .add.xml, README.md)")
+    if cfg.sampled_fields:
+        print(f"the sampled fields as drawn for seed {cfg.seed}: {cfg.draw(cfg.seed)}")
     print(f"run it: sumo -c {files.sumocfg}    or    sumo-gui -c {files.sumocfg}")
     print("note: the benchmark's speed mode is set through libsumo and is not in these files; see README.md")
     return 0

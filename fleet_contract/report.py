@@ -117,7 +117,17 @@ def episode_table(episodes: list[dict], extra: Sequence[tuple[str, str]] = ()) -
     headers = ["seed", *(LABELS[k] for k in SUMMARY_KEYS), "collisions", "max AVs", *(h for h, _ in extra)]
     rows = [(e["seed"], *(e[k] for k in SUMMARY_KEYS), e["collisions"], e["max_avs"], *(e[k] for _, k in extra))
             for e in episodes]
+    if any("scenario_draw" in e for e in episodes):  # random traffic: what each episode drew
+        headers.append("drawn")
+        rows = [(*row, draw_text(e.get("scenario_draw"))) for row, e in zip(rows, episodes)]
     return format_table(headers, rows)
+
+
+def draw_text(draw: dict | None) -> str:
+    """An episode's drawn scenario fields, e.g. 'av_share 0.2345, inflow_process poisson'."""
+    if not draw:
+        return "-"
+    return ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in draw.items())
 
 
 def ratios(result: dict, idm: dict) -> dict:

@@ -10,9 +10,10 @@
     print(sim.metrics().to_dict())
     sim.close()
 
-Modules: config (parameters, validation), network (net/route files, cache, what SUMO built),
-observation (features), reward, metrics, simulation (the libsumo loop), export (a plain SUMO
-config for sumo/sumo-gui), plot (time-space diagram), pettingzoo_env (ParallelEnv wrapper).
+Modules: config (parameters, validation), sampling (fields drawn per episode from its seed),
+network (net/route files, cache, what SUMO built), observation (features), reward, metrics,
+simulation (the libsumo loop), export (a plain SUMO config for sumo/sumo-gui), plot (time-space
+diagram), pettingzoo_env (ParallelEnv wrapper).
 """
 
 from .config import ACCEL_BOUNDS, SCENARIOS, ScenarioConfig, ScenarioError, get_scenario

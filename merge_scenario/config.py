@@ -15,9 +15,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
 
+from . import sampling
 from .reward import REWARDS
 
 INFLOW_PROCESSES = ("periodic", "poisson")
+# The fields that may hold a distribution spec instead of a value ("uniform:0.1:0.4",
+# "choice:periodic|poisson"), drawn per episode from its traffic seed (sampling.py;
+# docs/scenario.md, "Random traffic").
+SAMPLED_FIELDS = ("highway_inflow", "av_share", "ramp_inflow", "inflow_process")
 # Ramp metering at every on-ramp (merge_scenario/metering.py): "off", Flow's benchmark, or "alinea".
 RAMP_METERING = ("off", "alinea")
 # A ramp meter's green, one vehicle per green (s): the highest rate it can meter is 3600/green veh/h,
@@ -113,6 +118,10 @@ class ScenarioConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        specs = self._specs()
+        if specs:
+            self._check_draws(specs)
+            return
         if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", self.name):
             raise ScenarioError("name", f"must be 1-64 letters, digits, '_', '.', '-', got {self.name!r}")
         if self.reward not in REWARDS:
@@ -181,6 +190,65 @@ class ScenarioConfig:
         # a red of at most an hour; a rate of 0 would close the ramp for good
         need("alinea_min_rate", 1 <= self.alinea_min_rate <= self.alinea_max_rate,
              "must be in [1, alinea_max_rate] veh/h")
+
+    # --- traffic drawn per episode (sampling.py) ---
+    def _specs(self) -> dict[str, sampling.Spec]:
+        """The distribution specs this config holds, parsed; a spec in a field that cannot be
+        sampled, or one that does not parse, raises ScenarioError naming the field."""
+        specs = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not sampling.is_spec(value) or f.name == "name":
+                continue
+            if f.name not in SAMPLED_FIELDS:
+                raise ScenarioError(f.name, f"cannot be drawn per episode ({value!r}); the fields that can: "
+                                            f"{', '.join(SAMPLED_FIELDS)}")
+            try:
+                specs[f.name] = sampling.parse(value, numeric=f.name != "inflow_process", options=INFLOW_PROCESSES)
+            except sampling.SpecError as e:
+                raise ScenarioError(f.name, str(e)) from None
+        return specs
+
+    def _check_draws(self, specs: dict[str, sampling.Spec]) -> None:
+        """Every draw must be a valid config: the concrete config at each end of every spec (each
+        field's valid range is an interval) is validated as any other; the spec's error names its
+        field. The other fields take the validated (int/float-normalised) values of that config."""
+        def concrete(**values: Any) -> ScenarioConfig:
+            try:
+                return dataclasses.replace(self, **values)
+            except ScenarioError as e:
+                if e.field not in specs:
+                    raise
+                message = str(e)[len(e.field) + 2:]
+                raise ScenarioError(e.field, f"{specs[e.field].text} draws outside the field's range: {message}") \
+                    from None
+
+        first = concrete(**{k: s.candidates()[0] for k, s in specs.items()})
+        for k, s in specs.items():
+            for value in s.candidates()[1:]:
+                concrete(**{**{j: t.candidates()[0] for j, t in specs.items()}, k: value})
+        for f in fields(self):
+            object.__setattr__(self, f.name, specs[f.name].text if f.name in specs else getattr(first, f.name))
+
+    @property
+    def sampled_fields(self) -> tuple[str, ...]:
+        """The fields drawn per episode (empty for a config of fixed values)."""
+        return tuple(k for k in SAMPLED_FIELDS if sampling.is_spec(getattr(self, k)))
+
+    def extremes(self, name: str) -> tuple:
+        """The values that bound a field's draws: its spec's ends (uniform) or options (choice), or
+        its one value."""
+        value = getattr(self, name)
+        return self._specs()[name].candidates() if name in self.sampled_fields else (value,)
+
+    def draw(self, seed: int) -> dict[str, Any]:
+        """The sampled fields' values for the episode with traffic seed ``seed``: a function of the
+        seed alone ({} if nothing is sampled)."""
+        return {k: s.draw(sampling.unit(seed, k)) for k, s in self._specs().items()}
+
+    def for_episode(self, seed: int) -> ScenarioConfig:
+        """The concrete config of the episode with traffic seed ``seed``: the drawn values, that seed."""
+        return dataclasses.replace(self, seed=seed, **self.draw(seed))
 
     # --- derived quantities ---
     @property
@@ -286,8 +354,17 @@ SHARE_VARIANTS: dict[str, ScenarioConfig] = {
     "merge2-share2x": SCENARIOS["merge2"].replace(name="merge2-share2x", av_share=0.667, num_rl=33),
 }
 
+# Random traffic on merge2's road (docs/scenario.md, "Random traffic"): every episode draws from its
+# seed an AV share in [0.1, 0.4] and both inflows within +-15% of Flow's, and inserts them as Poisson
+# arrivals. num_rl: the most AVs at once under IDM at the densest draw (0.4 of 2300 veh/h, seeds 0-9).
+RANDOM_SCENARIOS: dict[str, ScenarioConfig] = {
+    "merge2-random": SCENARIOS["merge2"].replace(
+        name="merge2-random", inflow_process="poisson", av_share="uniform:0.1:0.4",
+        highway_inflow="uniform:1700:2300", ramp_inflow="uniform:85:115", num_rl=33),
+}
+
 # Every scenario known by name: what get_scenario and the commands' --scenario take.
-NAMED_SCENARIOS: dict[str, ScenarioConfig] = SCENARIOS | DENSE_SCENARIOS | SHARE_VARIANTS
+NAMED_SCENARIOS: dict[str, ScenarioConfig] = SCENARIOS | DENSE_SCENARIOS | SHARE_VARIANTS | RANDOM_SCENARIOS
 
 # The scenario every command runs unless told otherwise (the bundled default policy's).
 DEFAULT_SCENARIO = "merge2"

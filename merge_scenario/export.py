@@ -164,7 +164,10 @@ def _more_merges(info: network.NetworkInfo) -> list[str]:
 
 
 def export_scenario(cfg: ScenarioConfig, out_dir: str | Path, *, measure: bool = True) -> network.ScenarioFiles:
-    """Write <name>.sumocfg/.net.xml/.rou.xml/.add.xml (+ node/edge/type sources) and README.md."""
+    """Write <name>.sumocfg/.net.xml/.rou.xml/.add.xml (+ node/edge/type sources) and README.md. A
+    config with sampled fields exports the episode of its own seed (``cfg.for_episode(cfg.seed)``)."""
+    if cfg.sampled_fields:
+        cfg = cfg.for_episode(cfg.seed)
     out = Path(out_dir)
     net = network.cached_net(cfg)
     files = network.write_files(cfg, out, cfg.name, run_settings=True, net_source=net)

@@ -22,7 +22,7 @@ included). tests/test_scenario_outputs.py checks each against SUMO's files.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 
 
 @dataclass(frozen=True)
@@ -53,15 +53,22 @@ class EpisodeMetrics:
     mean_vehicles: float
     terminated: bool              # ended by a collision
     truncated: bool               # ended by the horizon
+    # The values of the scenario's sampled fields drawn for this episode (config.SAMPLED_FIELDS);
+    # None where the scenario samples nothing, and then absent from to_dict().
+    scenario_draw: dict | None = field(default=None, hash=False)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["return"] = d.pop("episode_return")
+        if d["scenario_draw"] is None:
+            del d["scenario_draw"]  # the results of fixed traffic keep the keys they always had
         return d
 
 
-# The keys of EpisodeMetrics.to_dict(): what two runs of one episode must agree on.
-METRIC_KEYS = tuple("return" if f.name == "episode_return" else f.name for f in fields(EpisodeMetrics))
+# The keys of EpisodeMetrics.to_dict() that every episode has: what two runs of one episode must
+# agree on (the drawn traffic, ``scenario_draw``, is a function of the seed and the config).
+METRIC_KEYS = tuple("return" if f.name == "episode_return" else f.name for f in fields(EpisodeMetrics)
+                    if f.name != "scenario_draw")
 
 
 class MetricsAccumulator:
@@ -108,8 +115,9 @@ class MetricsAccumulator:
         self.episode_return += reward
 
     def finish(self, scenario: str, seed: int, control_dt: float, total_delay_s: float,
-               terminated: bool, truncated: bool) -> EpisodeMetrics:
-        """``total_delay_s``: SUMO's timeLoss + departDelay summed over every scheduled vehicle."""
+               terminated: bool, truncated: bool, scenario_draw: dict | None = None) -> EpisodeMetrics:
+        """``total_delay_s``: SUMO's timeLoss + departDelay summed over every scheduled vehicle;
+        ``scenario_draw``: the episode's drawn scenario fields, if any."""
         steps = max(self.steps, 1)
         sim_time = self.steps * control_dt
         system_steps = self.vehicle_steps + self.waiting_steps
@@ -129,4 +137,5 @@ class MetricsAccumulator:
             idm_av_steps=self.idm_av_steps, arrivals=self.arrivals,
             av_departures=self.av_departures, max_vehicles=self.max_vehicles,
             mean_vehicles=self.vehicle_steps / steps, terminated=terminated, truncated=truncated,
+            scenario_draw=dict(scenario_draw) if scenario_draw is not None else None,
         )

@@ -550,7 +550,12 @@ def cached_net(cfg: ScenarioConfig, cache_dir: Path | None = None) -> Path:
 
 
 def scenario_files(cfg: ScenarioConfig, cache_dir: Path | None = None) -> ScenarioFiles:
-    """Cached files for cfg (without the per-run end/seed, which the simulation passes itself)."""
+    """Cached files for cfg (without the per-run end/seed, which the simulation passes itself). A
+    config with sampled fields gets the files of its own seed's draw (``cfg.for_episode(cfg.seed)``):
+    the network and the additional file are every draw's; MergeSimulation writes each episode's
+    routes itself."""
+    if cfg.sampled_fields:
+        cfg = cfg.for_episode(cfg.seed)
     root = Path(cache_dir) if cache_dir else cache_root()
     final = root / "scenarios" / files_key(cfg)
     files = ScenarioFiles(final, "merge")

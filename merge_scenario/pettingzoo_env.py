@@ -44,13 +44,15 @@ except ImportError as e:  # pragma: no cover - both are pinned in requirements.t
 
 
 def possible_av_ids(cfg: ScenarioConfig) -> list[str]:
-    """Ids SUMO gives the AV flow's vehicles up to the end of the episode."""
-    if cfg.inflow_process != "periodic":
+    """Ids SUMO gives the AV flow's vehicles up to the end of the episode (with sampled inflows or
+    AV share: of the episode with the most AVs any draw can give)."""
+    if cfg.extremes("inflow_process") != ("periodic",):
         raise ScenarioError("inflow_process", "the PettingZoo environment names its possible agents in advance, "
                                               f"which needs periodic inflows, got {cfg.inflow_process!r}")
-    if cfg.av_inflow <= 0:
+    av_inflow = max(h * a for h in cfg.extremes("highway_inflow") for a in cfg.extremes("av_share"))
+    if av_inflow <= 0:
         return []
-    period = 3600.0 / cfg.av_inflow
+    period = 3600.0 / av_inflow
     count = int(math.floor((cfg.episode_seconds - FLOW_BEGIN) / period)) + 1
     return [f"{AV_FLOW_ID}.{k}" for k in range(max(count, 0))]
 

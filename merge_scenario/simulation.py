@@ -162,6 +162,7 @@ class _Episode:
         self.done = False
         self.terminated = False
         self.truncated = False
+        self.draw: dict | None = None  # the scenario's sampled fields drawn for this seed (None: none sampled)
         self.metrics = MetricsAccumulator()
         # Snapshot of the AVs at the end of the last step (sorted closest-to-exit first).
         self.av_ids: list[str] = []
@@ -178,7 +179,12 @@ class MergeSimulation:
     ``cache_dir``: where the generated files live (default $AVFLEET_CACHE_DIR or ~/.cache/avfleet).
     ``sumo_args``: extra SUMO options, e.g. more outputs. Options that make SUMO remove vehicles
     other than at the exit (teleporting, ``--collision.action remove``) are not supported: the
-    vehicle set is kept from SUMO's departed/arrived lists."""
+    vehicle set is kept from SUMO's departed/arrived lists.
+
+    A config with sampled fields (``cfg.sampled_fields``, e.g. ``av_share="uniform:0.1:0.4"``) draws
+    them at every ``reset(seed)`` from that seed alone (``cfg.for_episode(seed)``): the episode runs
+    the cached network with a route file of its own, written into a private folder removed by
+    ``close()``, and ``metrics()`` records the drawn values as ``scenario_draw``."""
 
     def __init__(self, cfg: ScenarioConfig, *, sumo_output: str | os.PathLike | None = None,
                  cache_dir: str | os.PathLike | None = None, sumo_args: tuple[str, ...] = ()):
@@ -188,7 +194,8 @@ class MergeSimulation:
                 "libsumo runs one simulation per process and another MergeSimulation is open; "
                 "close() it first, or run this one in a subprocess")
         self.cfg = cfg
-        self.files = network.scenario_files(cfg, Path(cache_dir) if cache_dir else None)
+        self.files = network.scenario_files(cfg, Path(cache_dir) if cache_dir else None)  # cfg.seed's draw
+        self._draw_dir: Path | None = None  # the route files of sampled episodes
         self.net = network.network_info(str(self.files.net))
         self.network_length = self.net.feature_length  # L of the features (observation.py)
         self.sumo_output = Path(sumo_output) if sumo_output else None
@@ -244,10 +251,16 @@ class MergeSimulation:
             out = self.sumo_output / outputs.EPISODE_DIR.format(index=self._episode_counter + 1, seed=seed)
         else:
             out = None
+        # A sampled field's value is drawn from the seed, into a route file of the episode's own.
+        draw = self.cfg.draw(seed) if self.cfg.sampled_fields else None
+        episode_cfg = self.cfg.replace(seed=seed, **(draw or {}))
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
-            (out / outputs.SCENARIO_FILE).write_text(json.dumps(self.cfg.replace(seed=seed).to_dict(), indent=2) + "\n")
+            (out / outputs.SCENARIO_FILE).write_text(json.dumps(episode_cfg.to_dict(), indent=2) + "\n")
         args = self.sumo_command(seed, out)
+        routes = self._episode_routes(episode_cfg) if draw is not None else None
+        if routes is not None:
+            args += ["--route-files", str(routes)]
         if self._started:
             self._ls.load(args)
         else:
@@ -258,6 +271,21 @@ class MergeSimulation:
         self._episode_counter += 1
         self._ep = _Episode(self._episode_counter, seed, MeterBank.of(self.cfg, self._ls))
         self._ep.snapshot = _Snapshot([], [])
+        self._ep.draw = draw
+        if routes is not None:  # the last episode's routes are no longer read
+            for old in self._draw_dir.glob("*.rou.xml"):
+                if old != routes:
+                    old.unlink()
+
+    def _episode_routes(self, episode_cfg: ScenarioConfig) -> Path:
+        """The route file of a sampled episode (its drawn inflows), in this simulation's own folder."""
+        import tempfile
+
+        if self._draw_dir is None:
+            self._draw_dir = Path(tempfile.mkdtemp(prefix="avfleet-draws-"))
+        path = self._draw_dir / f"episode_{self._episode_counter + 1}.rou.xml"
+        path.write_text(network.routes_xml(episode_cfg, self.net))
+        return path
 
     def close(self) -> None:
         """End the simulation (flushes SUMO's output files). Safe to call twice."""
@@ -267,6 +295,11 @@ class MergeSimulation:
         if self._started:
             self._ls.close()
             self._started = False
+        if self._draw_dir is not None:
+            import shutil
+
+            shutil.rmtree(self._draw_dir, ignore_errors=True)
+            self._draw_dir = None
         self.closed = True
         if _owner is self:
             _owner = None
@@ -291,6 +324,12 @@ class MergeSimulation:
     @property
     def seed(self) -> int:
         return self._episode().seed
+
+    @property
+    def scenario_draw(self) -> dict | None:
+        """The sampled fields' values of this episode (None when the scenario samples nothing)."""
+        draw = self._episode().draw
+        return None if draw is None else dict(draw)
 
     @property
     def step_index(self) -> int:
@@ -491,7 +530,7 @@ class MergeSimulation:
         """Metrics of the current episode so far (final once done)."""
         ep = self._episode()
         return ep.metrics.finish(self.cfg.name, ep.seed, self.cfg.control_dt, self._total_delay(),
-                                 ep.terminated, ep.truncated)
+                                 ep.terminated, ep.truncated, ep.draw)
 
     def _total_delay(self) -> float:
         """SUMO's timeLoss + departDelay summed over every scheduled vehicle: those that left

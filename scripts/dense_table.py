@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """The dense presets under IDM: AVs on the road at once against merge2's, and the IDM baseline's metrics.
 
-Developer tool: it chose the dense presets' AV shares and `num_rl` (merge_scenario/config.py), a one-off design measurement.
+Developer tool: it prints the dense presets' table in one go; tests/test_dense_presets.py checks its AV counts and `num_rl`,
+`avfleet baseline` gives its other columns.
 
 Runs the IDM baseline (`avfleet baseline`'s `run_idm`) of each scenario on seeds seed..seed+episodes-1
 and prints the markdown table of docs/scenario.md, "Highways with several merges": AVs on the road

@@ -339,7 +339,7 @@ SCENARIOS: dict[str, ScenarioConfig] = {
 # Flow's merge repeated along one highway with merge2's inflows: every ramp copies merge2's
 # (100 veh/h of humans), the AV share of the highway inflow rises, and the AVs on the road at once
 # come to about 2x, 4x and 8x merge2's (measured in docs/scenario.md, "Highways with several
-# merges"; scripts/dense_table.py). num_rl, the padded MLP baseline's slots, is the most AVs seen
+# merges"; tests/test_dense_presets.py). num_rl, the padded MLP baseline's slots, is the most AVs seen
 # at once under IDM (seeds 0-9), as Flow's NUM_RL is for merge0-2.
 DENSE_SCENARIOS: dict[str, ScenarioConfig] = {
     "merge2-x2": SCENARIOS["merge2"].replace(name="merge2-x2", ramps=2, av_share=0.435, num_rl=36),

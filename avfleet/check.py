@@ -44,12 +44,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_check)
 
 
-def shown(path: str) -> str:
-    """A checkpoint as the user would type it here: relative to the working directory where inside it."""
-    p = Path(path).absolute()
-    return str(p.relative_to(Path.cwd())) if p.is_relative_to(Path.cwd()) else str(p)
-
-
 def checked_options(args: argparse.Namespace) -> tuple[list[str], targets.Traffic, Path | None]:
     """The options refused before anything runs: --via, --set, the checkpoints, the outputs."""
     from fleet_launch.commandline import CommandError, parse_sets
@@ -83,7 +77,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     checks = []
     for trained, policy, scenario, how in tqdm(runs, desc="check", unit="run", file=sys.stderr):
         try:
-            checks.append(targets.run_check(trained, policy, scenario, how, traffic, shown(policy)))
+            checks.append(targets.run_check(trained, policy, scenario, how, traffic, report.shown_path(policy)))
         except targets.CheckError as e:
             raise CommandError(str(e)) from None
     lines = targets.markdown(checks, traffic)

@@ -52,7 +52,7 @@ def _print_summary(res: dict, out: Path) -> None:
               "the roster listed (a loaded machine): the same seeds may give other figures; see the agent logs")
     if "x_idm" in res:
         print(report.ratio_line(res, res["idm"]))
-    print(f"results and logs in {out}")
+    print(f"results and logs in {report.shown_path(out)}")
 
 
 class Stopped(Exception):

@@ -62,6 +62,12 @@ def _umask() -> int:
     return 0o022
 
 
+def shown_path(path: str | os.PathLike) -> str:
+    """A path as the user would type it here: relative to the working directory where inside it."""
+    p = Path(path).absolute()
+    return str(p.relative_to(Path.cwd())) if p.is_relative_to(Path.cwd()) else str(p)
+
+
 def write_json(path: str | os.PathLike, obj: object) -> None:
     """Write ``obj`` as JSON atomically (a reader never sees half a file)."""
     path = Path(path)

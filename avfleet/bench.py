@@ -15,7 +15,7 @@ measured in the same run):
 5. scaling: merge2 and its dense presets (2x, 4x, 8x the AVs on the road) through the hybrid fleet:
    AVs on the road, bridge step time, CPU per AV-step, latency and the real-time factor reached.
    Its AVs are driven by the FollowerStopper (``SCALING_DRIVER``): the merge2 policy holds the dense
-   presets' AVs back at their entrances (docs/scenario.md), so it would not put their AVs on the road.
+   presets' AVs back at their entrances (docs/networks.md), so it would not put their AVs on the road.
 
 Asked for by name only (``--sections``), each a module of ``benchmarks``: ``overhead`` (MergeSimulation
 against raw SUMO on merge0, merge1 and merge2, and per-call costs), ``fault`` (an episode with a

@@ -218,7 +218,7 @@ def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ())
         lines += [*load_note(res, "fleet"), ""]
     if "scaling" in res:
         lines += ["## Scaling (hybrid fleet, lockstep, seed 0)", "",
-                  "Merge2 and its dense presets (docs/scenario.md, \"Highways with several merges\"); a slot for the",
+                  "Merge2 and its dense presets (docs/networks.md, \"The dense presets\"); a slot for the",
                   f"most AVs seen at once under IDM, in {SCALING_PROCESSES} controller processes, each AV driven by",
                   f"`{' '.join(SCALING_DRIVER)}` through its controller node (the merge2 policy holds the dense",
                   "presets' AVs at their entrances, so they would not be on the road). Real-time factor: simulated",

@@ -1,5 +1,5 @@
 """The grid search of ALINEA's set point and gain on training seeds (`avfleet tune-alinea`;
-docs/scenario.md, "Ramp metering"). Every (set point, gain) meters the ramp on the same training
+docs/networks.md, "Ramp metering"). Every (set point, gain) meters the ramp on the same training
 traffic with the AVs on IDM; the score counts the whole demand as `avfleet tune`'s does: the mean
 of the outflow's and the system mean speed's ratios to IDM without metering on the same seeds.
 (`avfleet tune` searches the AV controllers' parameters; ALINEA is a scenario field, so its grid

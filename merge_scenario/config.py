@@ -82,7 +82,7 @@ class ScenarioConfig:
     # every 3600/rate s, the same pattern on every seed), or "poisson" (exponential gaps at the
     # same mean rate, drawn from the episode's seed).
     inflow_process: str = "periodic"
-    # Ramp metering by ALINEA (docs/scenario.md, "Ramp metering"): every alinea_period_s the rate
+    # Ramp metering by ALINEA (docs/networks.md, "Ramp metering"): every alinea_period_s the rate
     # r = r_prev + alinea_gain * (alinea_setpoint - o), o the occupancy (%) of an induction loop
     # downstream of the merge, clipped to [alinea_min_rate, alinea_max_rate] veh/h; a light at
     # the ramp's entrance node gives one vehicle per green every 3600/r s.
@@ -99,7 +99,7 @@ class ScenarioConfig:
     merge_length: float = 100.0       # edge `bottom`
     inflow_edge_length: float = 100.0  # edges `inflow_highway` and `inflow_merge`
     speed_limit: float = 30.0
-    # On-ramps along the highway, each a copy of Flow's merge (docs/scenario.md, "Highways with
+    # On-ramps along the highway, each a copy of Flow's merge (docs/networks.md, "Highways with
     # several merges"); 1 is Flow's network.
     ramps: int = 1
 
@@ -338,8 +338,8 @@ SCENARIOS: dict[str, ScenarioConfig] = {
 
 # Flow's merge repeated along one highway with merge2's inflows: every ramp copies merge2's
 # (100 veh/h of humans), the AV share of the highway inflow rises, and the AVs on the road at once
-# come to about 2x, 4x and 8x merge2's (measured in docs/scenario.md, "Highways with several
-# merges"; tests/test_dense_presets.py). num_rl, the padded MLP baseline's slots, is the most AVs seen
+# come to about 2x, 4x and 8x merge2's (docs/networks.md, "The dense presets";
+# tests/test_dense_presets.py). num_rl, the padded MLP baseline's slots, is the most AVs seen
 # at once under IDM (seeds 0-9), as Flow's NUM_RL is for merge0-2.
 DENSE_SCENARIOS: dict[str, ScenarioConfig] = {
     "merge2-x2": SCENARIOS["merge2"].replace(name="merge2-x2", ramps=2, av_share=0.435, num_rl=36),

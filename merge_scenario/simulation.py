@@ -22,8 +22,10 @@ Flow's traps, and what this class does about them:
 Speed (the acceptance budget is 1.5x raw SUMO stepping): the per-step cost is four libsumo
 getters per AV (lane, position, leader, follower; 0.2-0.8 us each through libsumo's SWIG core)
 plus one getSpeed per vehicle, and plain-float arithmetic (numpy's per-call overhead is larger
-than the work for tens of values). Subscriptions were measured and were slower for this few
-vehicles (docs/scenario.md, avfleet bench --sections overhead).
+than the work for tens of values); the set of vehicles is kept from the departed and arrived lists
+instead of getIDList() each step, and the per-step objects are NamedTuples. Subscriptions were
+measured and were slower for this few vehicles (avfleet bench --sections overhead; the figures in
+CHANGELOG.md, "Older measurements").
 """
 
 from __future__ import annotations

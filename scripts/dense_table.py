@@ -5,7 +5,7 @@ Developer tool: it prints the dense presets' table in one go; tests/test_dense_p
 `avfleet baseline` gives its other columns.
 
 Runs the IDM baseline (`avfleet baseline`'s `run_idm`) of each scenario on seeds seed..seed+episodes-1
-and prints the markdown table of docs/scenario.md, "Highways with several merges": AVs on the road
+and prints the dense presets' table (CHANGELOG.md, "Older measurements"; docs/networks.md): AVs on the road
 (the mean over control steps, averaged over the episodes, and its ratio to the first scenario's; the
 most at once over every episode, which the presets' `num_rl` is set to), then the demand-counting
 metrics as means over the episodes.

@@ -1,4 +1,4 @@
-"""The dense presets as docs/scenario.md ("The dense presets") states them: under IDM on seeds 0-9,
+"""The dense presets as docs/networks.md ("The dense presets") states them: under IDM on seeds 0-9,
 the AVs on the road at once come to 2x, 4x and 8x merge2's (the mean over an episode's control steps,
 averaged over the episodes), and each preset's `num_rl` is the most AVs seen at once, as Flow's
 NUM_RL is for merge0-2. The table's other columns are `avfleet baseline --scenario S --seed 0

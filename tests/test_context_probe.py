@@ -19,7 +19,7 @@ def probe(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_the_stalled_leader_would_pull_away_with_a_merge0_sized_context(tmp_path):
-    # docs/training.md, "Why two merge0 attention seeds stall merge2"
+    # CHANGELOG.md, "Why two merge0 attention seeds stall merge2"
     r = probe("--policy", str(STALLING), "--scenario", "merge2", "--seed", "1000", "--step", "300",
               "--json", str(tmp_path / "p.json"))
     assert r.returncode == 0, r.stderr

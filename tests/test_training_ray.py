@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 from fleet_util import AVFLEET
-from test_study import ray_head  # noqa: F401  (the fixture)
+from test_study_runs import ray_head  # noqa: F401  (the fixture)
 
 pytestmark = pytest.mark.slow
 

@@ -118,3 +118,13 @@ def fleet_key(tmp_path):
 
     path = auth.write_key_file(tmp_path / "fleet.key")
     return SimpleNamespace(path=str(path), keys=auth.FleetKeys.from_file(path))
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    """A scenario cache of the test session's own (AVFLEET_CACHE_DIR), for the modules that build
+    networks and check what lands in the cache."""
+    with pytest.MonkeyPatch.context() as mp:
+        path = tmp_path_factory.getbasetemp() / "avfleet-cache"
+        mp.setenv("AVFLEET_CACHE_DIR", str(path))
+        yield path

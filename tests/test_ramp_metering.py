@@ -14,13 +14,8 @@ from merge_scenario import MergeSimulation, ScenarioError, get_scenario, network
 from merge_scenario.config import METER_GREEN_S, SCENARIOS
 from merge_scenario.metering import LoopOccupancy, alinea_rate, green_at
 
-
-@pytest.fixture(scope="module", autouse=True)
-def cache_dir(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:
-        path = tmp_path_factory.getbasetemp() / "avfleet-cache"
-        mp.setenv("AVFLEET_CACHE_DIR", str(path))
-        yield path
+# Every test of this module builds into a cache of the session's own (conftest.py).
+pytestmark = pytest.mark.usefixtures("cache_dir")
 
 
 # ----------------------------------------------------------------------------- by hand

@@ -34,12 +34,8 @@ LENGTH = 5.0
 THREE = get_scenario("merge2", ramps=3)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def cache_dir(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:
-        path = tmp_path_factory.getbasetemp() / "avfleet-cache"
-        mp.setenv("AVFLEET_CACHE_DIR", str(path))
-        yield path
+# Every test of this module builds into a cache of the session's own (conftest.py).
+pytestmark = pytest.mark.usefixtures("cache_dir")
 
 
 @pytest.fixture

@@ -8,13 +8,8 @@ import pytest
 
 from merge_scenario import get_scenario, network
 
-
-@pytest.fixture(scope="module", autouse=True)
-def cache_dir(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:
-        path = tmp_path_factory.getbasetemp() / "avfleet-cache"
-        mp.setenv("AVFLEET_CACHE_DIR", str(path))
-        yield path
+# Every test of this module builds into a cache of the session's own (conftest.py).
+pytestmark = pytest.mark.usefixtures("cache_dir")
 
 
 def _net(cfg):

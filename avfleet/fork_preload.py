@@ -36,6 +36,7 @@ from type_description_interfaces.srv import GetTypeDescription
 
 import av_agent_node.node  # noqa: F401
 import avfleet.cli  # noqa: F401  (and with it every subcommand's module: light, their heavy imports are lazy)
+import experiments.alinea_grid  # noqa: F401  (avfleet tune-alinea's options take their defaults from it)
 import fleet_contract.lifeline  # noqa: F401
 import fleet_control.policy_loading  # noqa: F401
 import fleet_policy.attention  # noqa: F401

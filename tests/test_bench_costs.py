@@ -87,8 +87,9 @@ def test_the_overhead_and_flood_sections_write_their_figures(tmp_path, ros_env):
 @pytest.mark.ros
 def test_the_fault_record_and_swap_sections_act_on_real_fleets(tmp_path, ros_env):
     md, js = tmp_path / "B.md", tmp_path / "b.json"
-    r = _bench("--quick", "--sections", "fault,record,swap", "--out", str(md), "--json", str(js), env=ros_env,
-               timeout=1500)
+    # a pool of 4: every section's fleets are real, at a fifth of the default's processes
+    r = _bench("--quick", "--sections", "fault,record,swap", "--pool", "4", "--out", str(md), "--json", str(js),
+               env=ros_env, timeout=1500)
     assert r.returncode == 0, r.stderr
     res = json.loads(js.read_text())
     fault = res["fault"]

@@ -39,13 +39,20 @@ def inprocess_replay(res: dict, comm) -> list[dict]:
         sim.close()
 
 
-@pytest.mark.parametrize("options, comm", [
-    (("--pool", "20", "--seed", "100"), {}),
-    (("--pool", "20", "--seed", "100", "--mode", "threads"), {}),
-    (("--pool", "8", "--seed", "300"), {}),
-    (("--pool", "20", "--seed", "200", "--loss", "0.5", "--comm-range", "200"), {"loss": 0.5, "range_m": 200.0}),
-    (("--pool", "20", "--seed", "400", "--loss", "0.2"), {"loss": 0.2}),
-], ids=["processes", "threads", "pool8", "loss0.5-range200", "loss0.2"])
+CASES = {
+    "processes": (("--pool", "20", "--seed", "100"), {}),
+    "threads": (("--pool", "20", "--seed", "100", "--mode", "threads"), {}),
+    "pool8": (("--pool", "8", "--seed", "300"), {}),
+    "loss0.5-range200": (("--pool", "20", "--seed", "200", "--loss", "0.5", "--comm-range", "200"),
+                         {"loss": 0.5, "range_m": 200.0}),
+    "loss0.2": (("--pool", "20", "--seed", "400", "--loss", "0.2"), {"loss": 0.2}),
+}
+# The suite runs three of the five (threads mode and a loss are also checked on shorter episodes in
+# test_fleet.py); the documented full check (AVFLEET_PARITY_EPISODES set) runs every case.
+RUN = list(CASES) if os.environ.get("AVFLEET_PARITY_EPISODES") else ["processes", "pool8", "loss0.5-range200"]
+
+
+@pytest.mark.parametrize("options, comm", [CASES[k] for k in RUN], ids=RUN)
 def test_every_episode_of_a_lockstep_fleet_equals_the_inprocess_fleet(ros_env, tmp_path, options, comm):
     from fleet_control.comms import CommConfig
 

@@ -154,16 +154,12 @@ class RayExecutor:
     workers' CPUs, an evaluation for one."""
 
     def __init__(self, address: str):
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        from training.ray_rollout import RayError, connect
+
         try:
-            import ray
-        except ImportError:
-            raise CommandError("--ray-address needs Ray: pip install ray (requirements.txt pins the version)") from None
-        self.ray = ray
-        try:
-            ray.init(address=address, logging_level="WARNING", log_to_driver=False)
-        except (ConnectionError, ValueError, RuntimeError) as e:
-            raise CommandError(f"--ray-address {address}: {e}") from None
+            self.ray = ray = connect(address)
+        except RayError as e:
+            raise CommandError(str(e)) from None
         self.remote = ray.remote(execute)
         self.running: dict = {}
 

@@ -38,19 +38,31 @@ def check_reachable(address: str, timeout_s: float = 5.0) -> None:
         raise RayError(f"--ray-address {address}: no Ray head answers there ({e.strerror or e})") from None
 
 
+def connect(address: str):
+    """Ray, connected to the cluster at ``address`` (HOST:PORT, checked to answer first), with usage
+    reporting off; every refusal is a RayError that names the address. Training and studies both
+    join a cluster through here."""
+    import os
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError:
+        raise RayError("--ray-address needs Ray: pip install ray (requirements.txt pins the version)") from None
+    check_reachable(address)
+    try:
+        ray.init(address=address, logging_level="WARNING", log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        raise RayError(f"--ray-address {address}: {e}") from None
+    return ray
+
+
 class RayRolloutPool:
     """``workers`` rollout actors on the Ray cluster at ``address``; the interface of ``RolloutPool``."""
 
     def __init__(self, address: str, env_spec: EnvSpec, config_dict: dict, obs_dict: dict,
                  accel_bounds: tuple[float, float], workers: int, threads_per_worker: int = 1):
-        import ray
-
-        self.ray = ray
-        check_reachable(address)
-        try:
-            ray.init(address=address, logging_level="WARNING", log_to_driver=False)
-        except (ConnectionError, RuntimeError, ValueError) as e:
-            raise RayError(f"--ray-address {address}: {e}") from None
+        self.ray = ray = connect(address)
         actor = ray.remote(num_cpus=threads_per_worker)(RolloutWorker)
         self._actors = [actor.remote(i, env_spec, config_dict, obs_dict, accel_bounds, threads_per_worker)
                         for i in range(workers)]

@@ -12,6 +12,7 @@ from fleet_control.comms import CommError, check_trainable, parse_comm
 from merge_scenario.config import DEFAULT_SCENARIO, NAMED_SCENARIOS
 from merge_scenario.reward import REWARDS
 
+from .batch_order import MINIBATCH_ORDERS
 from .envs import MIX
 
 # Training episodes use traffic seeds >= this; evaluations use seeds below it.
@@ -65,6 +66,9 @@ class PPOConfig:
     lr: float = setting(5e-4, "Adam learning rate")
     update_epochs: int = setting(10, "SGD epochs per iteration")
     minibatch_steps: int = setting(128, "steps per SGD minibatch")
+    minibatch_order: str = setting("by-width", "which steps share a minibatch: 'by-width' groups steps of about one AV "
+                                   "count (less padding: docs/training.md, 'Throughput'), 'random' any steps",
+                                   choices=MINIBATCH_ORDERS)
     clip_coef: float = setting(0.3, "PPO's ratio clip")
     kl_coef_init: float = setting(0.2, "initial coefficient of the adaptive KL penalty")
     kl_target: float = setting(0.02, "KL the adaptive penalty aims at")
@@ -88,9 +92,9 @@ class PPOConfig:
     # fields that must match when resuming (the rest may change: timesteps, workers, ray_address, logging, and
     # init_from, whose weights only start a run)
     RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "episodes_per_iter",
-                   "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "clip_coef", "kl_coef_init",
-                   "kl_target", "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate",
-                   "env_overrides")
+                   "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "minibatch_order", "clip_coef",
+                   "kl_coef_init", "kl_target", "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv",
+                   "value_stats_rate", "env_overrides")
 
     def __post_init__(self) -> None:
         def need(name: str, ok: bool, what: str) -> None:
@@ -102,6 +106,8 @@ class PPOConfig:
              f"cannot train on a mix of scenarios ({self.scenario}): the MLP's input size is fixed by one "
              "scenario's AV count; use attention")
         need("reward", self.reward in REWARDS, f"must be one of {', '.join(REWARDS)}")
+        need("minibatch_order", self.minibatch_order in MINIBATCH_ORDERS,
+             f"must be one of {', '.join(MINIBATCH_ORDERS)}")
         need("timesteps", self.timesteps > 0, "must be > 0")
         need("edge_dropout", 0.0 <= self.edge_dropout < 1.0, "must be in [0, 1)")
         need("threads", self.threads >= 1, "must be >= 1")

@@ -47,6 +47,7 @@ from fleet_policy import distributions as D
 from fleet_policy.serialise import HASH_CHARS
 
 from .batch import Batch, epoch_minibatches, make_batch, pad_batch, width_of
+from .batch_order import by_width
 from .compiled import Compiled
 from .config import TRAIN_SEED_BASE, PPOConfig
 from .envs import EnvSpec
@@ -276,7 +277,8 @@ def load_state(cfg: PPOConfig, state_path: Path) -> dict | None:
         state = torch.load(state_path, weights_only=True)
     except Exception as e:  # truncated or foreign file: say so instead of a pickle traceback
         raise TrainingError(f"cannot resume {out}: {state_path} is unreadable ({type(e).__name__}: {e})") from None
-    old = {"reward": "flow", **state["config"]}  # runs saved before rewards were selectable used Flow's
+    # runs saved before rewards were selectable used Flow's, and before minibatch orders, random steps
+    old = {"reward": "flow", "minibatch_order": "random", **state["config"]}
     now = cfg.to_dict()
     diff = {k: (old.get(k), now[k]) for k in PPOConfig.RESUME_KEYS if old.get(k) != now[k]}
     if diff:
@@ -426,7 +428,10 @@ def ppo_epochs(run: Run, b: Batch, old_logp: torch.Tensor, adv: torch.Tensor, ol
     seed = int(np.random.SeedSequence([cfg.seed, run.iteration, 11]).generate_state(1)[0])
     gen = torch.Generator().manual_seed(seed)
     n_mb = max(len(b) // cfg.minibatch_steps, 1)  # equal minibatches; the remainder sits out the epoch
-    perms = torch.stack([torch.randperm(len(b), generator=gen) for _ in range(cfg.update_epochs)])
+    perms = [torch.randperm(len(b), generator=gen) for _ in range(cfg.update_epochs)]
+    if cfg.minibatch_order == "by-width":
+        perms = [by_width(perm, b.counts, cfg.minibatch_steps, n_mb, gen) for perm in perms]
+    perms = torch.stack(perms)
     run.pool.start_value_update(value_job(net, optimizer, b, old_v, ret_t, perms, n_mb, cfg))
     kl_coef_t = torch.tensor(run.kl_coef)
     stats_sum = torch.zeros(len(POLICY_STATS))

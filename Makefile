@@ -12,7 +12,8 @@ setup:
 run: setup
 	$(BIN)/avfleet run --scenario merge2 --vs-idm --out runs/make-run
 
-# The lint gate first (ruff, configured in pyproject.toml), then the suite.
+# The lint gate first (ruff, configured in pyproject.toml), then the suite in two pytest-xdist
+# workers (most of its time is waiting on real processes, so two workers on two cores nearly halve it).
 test: setup
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadgroup

@@ -10,6 +10,7 @@ import json
 import math
 from pathlib import Path
 
+from experiments import time_to_quality
 from experiments.folder import (
     eval_current,
     eval_path,
@@ -260,9 +261,11 @@ def regenerate(study: Study) -> dict[str, list[str]]:
         path = study.folder / "tables" / f"{table.name}.md"
         changed = write_if_changed(path, render_table(study, table).encode())
         out["written" if changed else "unchanged"].append(str(path))
-    for lf in study.loss_figures:
-        paths = (study.folder / "figures" / f"{lf.name}.png", study.folder / "tables" / f"{lf.name}.md")
-        made = render_loss_figure(study, lf)
+    made_by = [(lf.name, lambda lf=lf: render_loss_figure(study, lf)) for lf in study.loss_figures]
+    made_by += [(tt.name, lambda tt=tt: time_to_quality.render(study, tt)) for tt in study.time_tos]
+    for name, render in made_by:
+        paths = (study.folder / "figures" / f"{name}.png", study.folder / "tables" / f"{name}.md")
+        made = render()
         if made is None:
             out["empty"] += [str(p) for p in paths]
             continue

@@ -151,6 +151,18 @@ class Table:
 
 
 @dataclasses.dataclass(frozen=True)
+class TimeTo:
+    """The wall-clock time each run took to reach each of ``levels`` of ``measure`` (its mean over
+    the last ``smooth`` iterations), finished runs or not (experiments.time_to_quality)."""
+    name: str
+    title: str
+    groups: tuple[str, ...]
+    measure: str
+    levels: tuple[float, ...]
+    smooth: int
+
+
+@dataclasses.dataclass(frozen=True)
 class Study:
     spec: Path
     title: str
@@ -162,6 +174,7 @@ class Study:
     tables: tuple[Table, ...]
     sweep: Sweep | None = None
     loss_figures: tuple[LossFigure, ...] = ()
+    time_tos: tuple[TimeTo, ...] = ()
 
     def group(self, name: str) -> Group:
         return next(g for g in self.groups if g.name == name)
@@ -392,7 +405,7 @@ def load_spec(path: str, runs_dir: str | None = None) -> Study:
 
 
 def _study(spec: Path, raw: dict, runs_dir: str | None, progress_fields: list[str]) -> Study:
-    _table("", raw, ("study", "train", "runs", "eval", "sweep", "figure", "table", "loss_figure"))
+    _table("", raw, ("study", "train", "runs", "eval", "sweep", "figure", "table", "loss_figure", "time_to"))
     head = _table("study", raw.get("study", {}), ("title", "out", "runs_dir"))
     title = _str("study.title", head.get("title", spec.stem))
     folder = spec.parent / _str("study.out", head.get("out", spec.stem))
@@ -402,20 +415,21 @@ def _study(spec: Path, raw: dict, runs_dir: str | None, progress_fields: list[st
     evaluation = _evaluation(raw.get("eval"))
     sweep = _sweep(raw.get("sweep"))
     metrics = [f for f in progress_fields if f not in ("iteration", "timesteps", "episodes", "policy_hash")]
-    figures, tables, loss_figures, files = [], [], [], set()
+    figures, tables, loss_figures, time_tos, files = [], [], [], [], set()
     for kind, entries in (("figure", raw.get("figure", [])), ("table", raw.get("table", [])),
-                          ("loss_figure", raw.get("loss_figure", []))):
+                          ("loss_figure", raw.get("loss_figure", [])), ("time_to", raw.get("time_to", []))):
         if not isinstance(entries, list):
             raise SpecError(kind, f"must be [[{kind}]] tables")
         for i, t in enumerate(entries):
             where = f"{kind}[{i}]"
             keys = {"figure": ("name", "title", "groups", "metrics", "idm"),
                     "table": ("name", "title", "groups", "scenarios", "training"),
-                    "loss_figure": ("name", "title", "groups")}[kind]
+                    "loss_figure": ("name", "title", "groups"),
+                    "time_to": ("name", "title", "groups", "measure", "levels", "smooth")}[kind]
             _table(where, t, keys)
             name = _str(f"{where}.name", t.get("name"), FILE_NAME)
-            # a loss figure writes a figure and a table of its name
-            made = {"figure": ("figure",), "table": ("table",), "loss_figure": ("figure", "table")}[kind]
+            # a loss figure and a time-to table write a figure and a table of their name
+            made = {"figure": ("figure",), "table": ("table",)}.get(kind, ("figure", "table"))
             if any((m, name) in files for m in made):
                 raise SpecError(f"{where}.name", f"a second figure or table named {name!r}")
             files.update((m, name) for m in made)
@@ -428,6 +442,16 @@ def _study(spec: Path, raw: dict, runs_dir: str | None, progress_fields: list[st
                 if len(set(labels)) != len(labels):
                     raise SpecError(f"{where}.groups", f"two of its groups have one label: {labels}")
                 loss_figures.append(LossFigure(name, title_t, in_groups))
+            elif kind == "time_to":
+                measure = _str(f"{where}.measure", t.get("measure", "system_mean_speed"))
+                if measure not in metrics:
+                    raise SpecError(f"{where}.measure", f"unknown {measure!r} (known: {', '.join(metrics)})")
+                levels = t.get("levels")
+                if (not isinstance(levels, list) or not levels
+                        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in levels)):
+                    raise SpecError(f"{where}.levels", f"must be a list of numbers, got {levels!r}")
+                smooth = _int(f"{where}.smooth", t.get("smooth", 10), 1)
+                time_tos.append(TimeTo(name, title_t, in_groups, measure, tuple(float(v) for v in levels), smooth))
             elif kind == "figure":
                 ms = _names(f"{where}.metrics", t.get("metrics", list(DEFAULT_METRICS)), metrics)
                 idm = t.get("idm", True)
@@ -442,4 +466,4 @@ def _study(spec: Path, raw: dict, runs_dir: str | None, progress_fields: list[st
                 training = _names(f"{where}.training", t.get("training", list(DEFAULT_METRICS)), metrics)
                 tables.append(Table(name, title_t, in_groups, scen, training))
     return Study(spec, title, folder, runs, tuple(groups), evaluation, tuple(figures), tuple(tables), sweep,
-                 tuple(loss_figures))
+                 tuple(loss_figures), tuple(time_tos))

@@ -83,6 +83,15 @@ class Spawner:
         return left
 
 
+def pytest_collection_modifyitems(items):
+    """Under pytest-xdist (`make test` runs two workers, `--dist loadgroup`), the tests that start a
+    Ray head run in one worker, one after another: two heads at once would contend for Ray's fixed
+    agent ports."""
+    for item in items:
+        if "ray_head" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("ray"))
+
+
 @pytest.fixture
 def ros_env(tmp_path, monkeypatch):
     """A prepared ROS environment (also applied to os.environ) on a domain of its own."""

@@ -131,6 +131,59 @@ def test_tables_and_figures_from_hand_written_logs(tmp_path):
     assert "| C = 3 | merge0 | 1 | 1600 (1.00x) |" in table and "| C = 3 | 2 | 1,001-1,002 | " in table
 
 
+TIME_TO = """
+[[time_to]]
+name = "ttq"
+title = "time to"
+groups = ["k1", "k0"]
+levels = [2, 5, 8, 10]
+smooth = 2
+"""
+
+
+def test_time_to_quality_from_hand_written_logs_of_unfinished_runs(tmp_path):
+    from training.ppo import PROGRESS_FIELDS
+
+    spec = tmp_path / "hand.toml"
+    spec.write_text(HAND.format(runs=tmp_path / "no-runs-here") + TIME_TO)
+    study = experiments.spec.load_spec(str(spec))
+    # no policy: the runs are unfinished, and count. k1: speed i at minute i; k0: 0.5 i every 30 s
+    for g, scale, wall in (("k1", 1.0, 60), ("k0", 0.5, 30)):
+        for seed in (0, 1, 2):
+            d = study.folder / "logs" / f"{g}_s{seed}"
+            d.mkdir(parents=True)
+            with open(d / "progress.csv", "w", newline="") as f:
+                w = csv.DictWriter(f, PROGRESS_FIELDS, restval="0")
+                w.writeheader()
+                for i in range(1, 11):
+                    w.writerow({"iteration": i, "timesteps": 100 * i, "wall_s": wall * i, "system_mean_speed": scale * i})
+    made = experiments.render.regenerate(study)
+    assert str(study.folder / "tables" / "ttq.md") in made["written"]
+    assert str(study.folder / "figures" / "ttq.png") in made["written"]
+    table = (study.folder / "tables" / "ttq.md").read_text()
+    # by hand, the mean of the last 2: k1 gives 1, 1.5, 2.5, ..., i - 0.5; k0 0.5, 0.75, 1.25, ..., 0.5 i - 0.25
+    assert "| k1_s0 | 10 | 0.00M | 10.0 | 9.50 |" in table and "| k0_s2 | 10 | 0.00M | 5.0 | 4.75 |" in table
+    cells = lambda c: " | ".join([c] * 3)  # noqa: E731  (three identical seeds)
+    assert f"| 2 | C = 3 | {cells('3.0 (0.00M)')} | 3.0 | 1.00x |" in table  # iteration 3
+    assert f"| 2 | C = 1 | {cells('2.5 (0.00M)')} | 2.5 | 0.83x |" in table  # iteration 5, at 150 s
+    assert f"| 5 | C = 1 | {cells('not yet (> 5.0)')} | > 5.0 | > 0.83x |" in table  # against k1's 6.0
+    assert f"| 8 | C = 1 | {cells('not yet (> 5.0)')} | > 5.0 | > 0.56x |" in table  # against 9.0
+    assert f"| 10 | C = 3 | {cells('not yet (> 10.0)')} | > 10.0 | n/a |" in table
+    assert f"| 10 | C = 1 | {cells('not yet (> 5.0)')} | > 5.0 | n/a |" in table  # two lower bounds: no ratio
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("levels = [2, 5, 8, 10]", "levels = []"), "time_to[0].levels: must be a list of numbers"),
+    (("levels = [2, 5, 8, 10]", "levels = [2, 'fast']"), "time_to[0].levels: must be a list of numbers"),
+    (("smooth = 2", "smooth = 0"), "time_to[0].smooth: must be an integer >= 1, got 0"),
+    (("smooth = 2", "smooth = 2\nmeasure = 'joy'"), "time_to[0].measure: unknown 'joy'"),
+    (('name = "ttq"', 'name = "table"'), "time_to[0].name: a second figure or table named 'table'"),
+    (('groups = ["k1", "k0"]', 'groups = ["k2"]'), "time_to[0].groups: unknown 'k2'"),
+])
+def test_bad_time_to_names_the_field(tmp_path, edit, message):
+    assert_refused(tmp_path, HAND.format(runs="runs") + TIME_TO, edit, message)
+
+
 # A variant of merge0 evaluated beside it: merge0 with Poisson arrivals.
 VARIANT = ("scenarios = [\"merge0\"]",
            'scenarios = ["merge0", "merge0-poisson"]\nvariants.merge0-poisson = '

@@ -16,6 +16,7 @@ import torch
 from fleet_policy import ObservationSpec, PolicyConfig, build_net
 from training import ppo, value_update
 from training.batch import Batch, epoch_minibatches, make_batch, pad_batch
+from training.batch_order import by_width
 from training.compiled import Compiled
 from training.envs import EnvSpec
 from training.rollout import Job, RolloutPool, numpy_actor, run_episode
@@ -320,6 +321,47 @@ def test_each_minibatch_is_cut_to_its_own_largest_av_set():
             assert torch.equal(mb["obs"], obs[rows, :n])
             assert torch.equal(mb["vf_graph"][0], graph[0][rows, :n, :n])
             assert torch.equal(mb["ret"], tensors["ret"][rows])
+
+
+def test_by_width_groups_steps_of_one_av_count_and_keeps_the_random_remainder_out():
+    counts = torch.tensor([2, 5, 1, 9, 3, 4, 0, 2, 5, 1, 2, 3, 7])
+    perm = torch.tensor([3, 0, 7, 11, 1, 4, 5, 8, 2, 6, 9, 10, 12])
+    order = by_width(perm, counts, 4, 3, torch.Generator().manual_seed(0))
+    assert sorted(order.tolist()) == list(range(13))  # still a permutation of every step
+    assert order[-1] == 12  # the step perm leaves out sits out, though 7 AVs is among the widest
+    chunks = [order[4 * k:4 * (k + 1)] for k in range(3)]
+    # by hand: perm's first 12 steps have counts 9 2 2 3 5 4 0 5 1 1 2 3; sorted, 0 1 1 2 | 2 2 3 3 | 4 5 5 9
+    assert sorted(sorted(counts[c].tolist()) for c in chunks) == [[0, 1, 1, 2], [2, 2, 3, 3], [4, 5, 5, 9]]
+    # ties keep perm's order: the two 1-AV steps come in perm's order (2 before 9)
+    low = next(c for c in chunks if int(counts[c].min()) == 0).tolist()
+    assert low.index(2) < low.index(9)
+    # the minibatch order is shuffled by the generator, and reproduced by it
+    orders = {tuple(by_width(perm, counts, 4, 3, torch.Generator().manual_seed(s)).tolist()) for s in range(20)}
+    assert len(orders) > 1
+    assert torch.equal(order, by_width(perm, counts, 4, 3, torch.Generator().manual_seed(0)))
+
+
+def test_by_width_minibatches_pad_less_than_random_ones():
+    gen = torch.Generator().manual_seed(1)
+    counts = torch.randint(1, 30, (1200,), generator=gen)
+    perm = torch.randperm(1200, generator=gen)
+
+    def padded(order):
+        mbs = epoch_minibatches({"ret": torch.zeros(1200)}, counts, order, 100, 12, bucketed=False)
+        return sum(100 * int(counts[order[100 * k:100 * (k + 1)]].max()) for k, _ in enumerate(mbs))
+
+    real = int(counts.sum())
+    assert padded(perm) > 1.8 * real  # random minibatches pad to nearly their widest
+    assert padded(by_width(perm, counts, 100, 12, gen)) < 1.1 * real
+
+
+def test_a_run_saved_before_minibatch_orders_resumes_only_as_random(tmp_path):
+    cfg = ppo.PPOConfig(scenario="toy", timesteps=10, out=str(tmp_path), resume=True)
+    state = {"config": {k: v for k, v in cfg.to_dict().items() if k != "minibatch_order"}}
+    torch.save(state, tmp_path / ppo.STATE_FILE)
+    with pytest.raises(ppo.TrainingError, match="minibatch_order was 'random', now 'by-width'"):
+        ppo.load_state(cfg, tmp_path / ppo.STATE_FILE)
+    assert ppo.load_state(dataclasses.replace(cfg, minibatch_order="random"), tmp_path / ppo.STATE_FILE) is not None
 
 
 def test_worker_pool_gives_the_same_trajectories_as_in_process():

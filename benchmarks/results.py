@@ -152,6 +152,29 @@ def load_note(res: dict, section: str) -> list[str]:
     return ["", line]
 
 
+def _update_name(update: dict) -> str:
+    order = "minibatches by width" if update["minibatch_order"] == "by-width" else "random minibatches"
+    return f"{update['update_epochs']} epochs of {order} of {update['minibatch_steps']} steps"
+
+
+def train_rows(t: dict) -> list[str]:
+    """The training rows of the throughput table (the default update, the run's own where it differs,
+    and the default's collection alone: what no update could beat), and each update's split."""
+    every = t["libsumo_all_cores"]["steps_per_s"]
+    rows = []
+    for r, what in ((t["train"], "training, the default update"), (t.get("run_update"), "training, the run's update")):
+        if r:
+            rows.append(f"| {what} ({_update_name(r['update'])}; 2 rollout workers) | {r['steps_per_s']:.0f} | "
+                        f"**{100 * r['steps_per_s'] / every:.0f}%** |")
+    c = t["train"].get("collect_steps_per_s")
+    if c:
+        rows.append(f"| collection alone (its rollouts, no update) | {c:.0f} | {100 * c / every:.0f}% |")
+    rows.append("")
+    rows += [f"Per iteration, {_update_name(r['update'])}: collection {r['collect_s_per_iter']:.2f} s, "
+             f"update {r['update_s_per_iter']:.2f} s." for r in (t["train"], t.get("run_update")) if r]
+    return rows
+
+
 def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ()) -> str:
     f = lambda v, d=2: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
     m = res["machine"]
@@ -196,10 +219,7 @@ def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ())
                   f"| libsumo, 1 process | {t['libsumo_one_process']['steps_per_s']:.0f} | "
                   f"{t['libsumo_one_process']['steps_per_s'] / t['libsumo_all_cores']['steps_per_s']:.2f} |",
                   f"| libsumo, {t['cores']} processes | {t['libsumo_all_cores']['steps_per_s']:.0f} | 1.00 |",
-                  f"| training (2 rollout workers + PPO update) | {t['train']['steps_per_s']:.0f} | "
-                  f"**{100 * t['ratio']:.0f}%** |", "",
-                  f"Per iteration: collection {t['train']['collect_s_per_iter']:.2f} s, update "
-                  f"{t['train']['update_s_per_iter']:.2f} s.", *load_note(res, "train"), ""]
+                  *train_rows(t), *load_note(res, "train"), ""]
     if "fleet" in res:
         fl = res["fleet"]
         lines += [f"## The fleet per mode ({fl['scenario']}, pool {fl['pool']}, lockstep, seed 0)", "",

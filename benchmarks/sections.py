@@ -114,10 +114,13 @@ def section_train(plan: Plan, run_dir: Path) -> dict:
     episodes = 4 if plan.repeats < 5 else 8
     one = libsumo_parallel(run.config.scenario, episodes, 1)
     every = libsumo_parallel(run.config.scenario, episodes, cores)
-    train = training_copy.train_copy(run, plan.train_iterations)
+    # today's default update, and the one the run was trained with where that differs, on the same weights
+    train = training_copy.train_copy(run, plan.train_iterations, update=training_copy.default_update(run))
+    own = training_copy.train_copy(run, plan.train_iterations) if training_copy.default_update(run) else None
     return {"run": shown(run_dir), "scenario": run.config.scenario, "cores": cores,
             "libsumo_one_process": one, "libsumo_all_cores": every,
-            "train": train, "ratio": train["steps_per_s"] / every["steps_per_s"]}
+            "train": train, "ratio": train["steps_per_s"] / every["steps_per_s"],
+            "run_update": own, "run_update_ratio": own["steps_per_s"] / every["steps_per_s"] if own else None}
 
 
 # -- 4 and 5. the fleet --------------------------------------------------------------------------------

@@ -30,16 +30,34 @@ def read_run(path: Path) -> Run:
 
     saved = json.loads((path / "config.json").read_text())
     names = {f.name for f in dataclasses.fields(PPOConfig)}
-    config = PPOConfig(**{k: v for k, v in saved.items() if k in names})
+    # a run saved before minibatch orders were selectable trained on random minibatches
+    config = PPOConfig(**{"minibatch_order": "random", **{k: v for k, v in saved.items() if k in names}})
     return Run(path, config, PolicyConfig.from_dict(saved["policy"]), torch.load(path / STATE_FILE, weights_only=True))
 
 
-def train_copy(run: Run, iterations: int, threads: int = 1) -> dict:
+def default_update(run: Run) -> dict[str, Any]:
+    """The PPO update settings of today's defaults where ``run`` was trained with others ({} if none)."""
+    import dataclasses
+
+    from training.ppo import PPOConfig
+
+    defaults = {f.name: f.default for f in dataclasses.fields(PPOConfig) if f.name in UPDATE_SETTINGS}
+    return {k: v for k, v in defaults.items() if getattr(run.config, k) != v}
+
+
+# What decides the PPO update's work per iteration (docs/training.md, "Throughput").
+UPDATE_SETTINGS = ("update_epochs", "minibatch_steps", "minibatch_order")
+
+
+def train_copy(run: Run, iterations: int, threads: int = 1, update: dict[str, Any] | None = None) -> dict:
     """``iterations`` more PPO iterations of a copy of ``run``; the first (compiling any new width) is
-    reported apart, the rest averaged."""
+    reported apart, the rest averaged. ``update``: other PPO update settings for the copy (its state
+    says it was trained with them, so that it resumes), to time them on the run's own weights."""
     import csv
     import dataclasses
     import shutil
+
+    import torch
 
     from training.envs import EnvSpec
     from training.ppo import PROGRESS_CSV, STATE_FILE, train
@@ -48,10 +66,14 @@ def train_copy(run: Run, iterations: int, threads: int = 1) -> dict:
     with tempfile.TemporaryDirectory(prefix="avfleet-bench-train-") as d:
         for name in ("config.json", STATE_FILE, PROGRESS_CSV):
             shutil.copy2(run.path / name, Path(d) / name)
+        update = update or {}
+        if update:
+            state = dict(run.state, config={**run.config.to_dict(), **run.state["config"], **update})
+            torch.save(state, Path(d) / STATE_FILE)
         reached = run.state["global_step"]
         # The copy resumes from the run's own state: a warm start's weights (init_from, which may
         # have moved since) would be overwritten by it.
-        cfg = dataclasses.replace(run.config, out=d, resume=True, progress=False, threads=threads,
+        cfg = dataclasses.replace(run.config, **update, out=d, resume=True, progress=False, threads=threads,
                                   checkpoint_every=10**6, init_from=None,
                                   timesteps=reached + iterations * run.config.episodes_per_iter * horizon)
         t = time.perf_counter()
@@ -65,6 +87,9 @@ def train_copy(run: Run, iterations: int, threads: int = 1) -> dict:
     steady = it[1:] or it
     steps = sum(r["steps"] for r in steady)
     wall = sum(r["collect_s"] + r["update_s"] for r in steady)
+    collect = sum(r["collect_s"] for r in steady)
     return {"iterations": len(it), "first_iteration": it[0], "steady_iterations": len(steady),
-            "steps_per_s": steps / wall, "collect_s_per_iter": sum(r["collect_s"] for r in steady) / len(steady),
+            "update": {k: getattr(cfg, k) for k in UPDATE_SETTINGS},
+            "steps_per_s": steps / wall, "collect_steps_per_s": steps / collect,
+            "collect_s_per_iter": collect / len(steady),
             "update_s_per_iter": sum(r["update_s"] for r in steady) / len(steady), "total_wall_s": total}

@@ -6,12 +6,15 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+from pathlib import Path
 
 import pytest
 from fleet_util import AVFLEET
 
 from benchmarks import libsumo_episodes, load_watch, ray_rollouts, results, sections
 from fleet_launch import fleet_options
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
@@ -80,6 +83,33 @@ def test_targets_are_judged_from_the_figures():
            "train": {"ratio": 0.49, "cores": 2}}
     met = {t: ok for t, _, ok in results.targets(res)}
     assert list(met.values()) == [True, False, True, False, False]  # p99 50.0 is not < 50; 2.2 > 2.0; 49% < 50%
+
+
+def test_the_throughput_table_gives_the_default_update_the_runs_own_and_collection_alone():
+    def it(order, epochs, steps_per_s, collect):
+        return {"update": {"minibatch_order": order, "update_epochs": epochs, "minibatch_steps": 128},
+                "steps_per_s": steps_per_s, "collect_steps_per_s": collect, "steady_iterations": 2,
+                "collect_s_per_iter": 15000 / collect, "update_s_per_iter": 15000 / steps_per_s - 15000 / collect}
+    t = {"run": "r", "scenario": "merge2", "cores": 2, "libsumo_one_process": {"steps_per_s": 3600.0},
+         "libsumo_all_cores": {"steps_per_s": 7200.0}, "train": it("by-width", 5, 2400.0, 3000.0), "ratio": 2400 / 7200,
+         "run_update": it("random", 10, 1200.0, 3000.0), "run_update_ratio": 1200 / 7200}
+    text = "\n".join(results.train_rows(t))
+    assert ("| training, the default update (5 epochs of minibatches by width of 128 steps; 2 rollout workers) | 2400 "
+            "| **33%** |") in text
+    assert "| training, the run's update (10 epochs of random minibatches of 128 steps; 2 rollout workers) | 1200 |" in text
+    assert "| collection alone (its rollouts, no update) | 3000 | 42% |" in text
+    assert "5 epochs of minibatches by width of 128 steps: collection 5.00 s, update 1.25 s." in text
+
+
+def test_a_run_trained_before_minibatch_orders_is_timed_beside_the_default_update():
+    from benchmarks import training_copy
+    from training.config import PPOConfig
+
+    run = training_copy.read_run(ROOT / "checkpoints" / "demand" / "merge2_attention_s0")
+    assert run.config.minibatch_order == "random"  # its config.json predates the setting
+    defaults = PPOConfig(timesteps=1, out="x")
+    want = {k: getattr(defaults, k) for k in training_copy.UPDATE_SETTINGS if getattr(run.config, k) != getattr(defaults, k)}
+    assert training_copy.default_update(run) == want and want["minibatch_order"] == "by-width"
 
 
 def test_pool_and_nodes_per_process_of_the_scaling_runs():

@@ -21,7 +21,8 @@ Asked for by name only (``--sections``), each a module of ``benchmarks``: ``over
 against raw SUMO on merge0, merge1 and merge2, and per-call costs), ``fault`` (an episode with a
 controller killed against clean ones), ``record`` (episodes with ``--record`` against without),
 ``swap`` (live policy swaps on a running fleet), ``flood`` (CPU per forged message on the receive
-path), and ``ray`` (rollouts on a Ray cluster).
+path), ``update`` (an epoch of the PPO update with minibatches of random steps and by width) and
+``ray`` (rollouts on a Ray cluster).
 
 Repeated sections report medians. The targets (docs/BENCHMARKS.md) are checked at the end.
 """
@@ -44,6 +45,7 @@ from benchmarks import (
     scenario_overhead,
     swap_cost,
     training_copy,
+    update_cost,
 )
 from benchmarks.load_watch import LoadWatch
 from benchmarks.results import COST_SECTIONS, comparison, headline, kept_notes, machine, markdown, targets
@@ -140,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as e:
         raise CommandError(str(e)) from None
     run_dir = Path(args.training_run)
-    if {"train", "ray"} & set(sections) and not (run_dir / "trainer_state.pt").is_file():
+    if {"train", "ray", "update"} & set(sections) and not (run_dir / "trainer_state.pt").is_file():
         raise CommandError(f"--training-run: {run_dir} is not a training run folder (no trainer_state.pt)")
     res: dict = {"machine": machine(), "plan": ("quick: " if args.quick else "full: ") + repr(plan),
                  "scenario": cfg.name, "policy": shown(Path(args.policy))}
@@ -164,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
             "swap": lambda: swap_cost.section_swap(args.policy, args.swap_policy, swap_cost.SWAPS, args.pool, work,
                                             args.domain_id),
             "flood": lambda: flood_cost.section_flood(FLOOD_MESSAGES, args.pool, str(work / "ros_log"), args.domain_id),
+            "update": lambda: update_cost.section_update(training_copy.read_run(run_dir), 2 * plan.repeats),
         }
         for name in sections:
             bar.set_postfix_str(name)

@@ -8,13 +8,13 @@ import platform
 import statistics
 from pathlib import Path
 
-from benchmarks import fault_cost, flood_cost, ray_rollouts, record_cost, scenario_overhead, swap_cost
+from benchmarks import fault_cost, flood_cost, ray_rollouts, record_cost, scenario_overhead, swap_cost, update_cost
 from benchmarks.sections import SCALING_DRIVER, SCALING_PROCESSES
 
 # The sections that `avfleet bench` runs only when asked (--sections): each its own module, measuring
 # and writing its part of the report, in the report's order.
 COST_SECTIONS = {"overhead": scenario_overhead, "fault": fault_cost, "record": record_cost, "swap": swap_cost,
-                 "flood": flood_cost}
+                 "flood": flood_cost, "update": update_cost}
 
 # -- targets and the report ----------------------------------------------------------------------------
 
@@ -94,6 +94,9 @@ def headline(res: dict) -> dict[str, float]:
         out["record: recorded / plain episode"] = res["record"]["ratio"]
     if "swap" in res:
         out["swap: slowest step ms"] = res["swap"]["slowest_step_ms"]
+    for name in ("untrained", "trained"):
+        if "update" in res:
+            out[f"update, {name} policy: random / by-width epoch"] = res["update"][name]["ratio"]
     for name, us in res.get("flood", {}).get("us_per_message", {}).items():
         out[f"flood {name}: us per message"] = us
     return {k: v for k, v in out.items() if v is not None}

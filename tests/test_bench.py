@@ -112,6 +112,18 @@ def test_a_run_trained_before_minibatch_orders_is_timed_beside_the_default_updat
     assert training_copy.default_update(run) == want and want["minibatch_order"] == "by-width"
 
 
+def test_the_update_sections_padding_by_hand():
+    import torch
+
+    from benchmarks import update_cost
+
+    # minibatches {1, 3} and {2, 2} AVs, each padded to its widest: tokens 2*3 + 2*2 over 8, pairs 2*9 + 2*4 over 18
+    tokens, pairs = update_cost.padding(torch.tensor([1, 3, 2, 2]), torch.tensor([0, 1, 2, 3]), 2, 2)
+    assert tokens == pytest.approx(10 / 8) and pairs == pytest.approx(26 / 18)
+    assert update_cost.padding(torch.tensor([1, 3, 2, 2]), torch.tensor([0, 2, 3, 1]), 2, 2) == (1.25, pytest.approx(26 / 18))
+    assert update_cost.padding(torch.tensor([2, 2, 2, 2, 9]), torch.tensor([0, 1, 2, 3, 4]), 2, 2) == (1.0, 1.0)  # 9 sits out
+
+
 def test_pool_and_nodes_per_process_of_the_scaling_runs():
     from merge_scenario import get_scenario
 

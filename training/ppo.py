@@ -7,7 +7,8 @@ One iteration:
   3. old-policy quantities: the step's joint log-probability (a sum over the AVs present) under
      the Gaussians the workers sampled from, and the attentional value V(s), from one batched pass;
   4. GAE(gamma, lambda) per episode; a collision is terminal, the horizon bootstraps with V;
-  5. ``update_epochs`` epochs of minibatch SGD on
+  5. ``update_epochs`` epochs of minibatch SGD (by default each minibatch holds steps of about one
+     AV count, ``batch_order.by_width``, so it is padded little) on
          L = L_clip + vf_coef * L_V - ent_coef * H + kl_coef * KL
      where, per step, log-ratio = sum over AVs of (log pi_new - log pi_old), H and KL are sums
      over AVs, and the expectation is the mean over the minibatch's steps. Policy and value share

@@ -4,8 +4,9 @@ steps against minibatches by width (`--minibatch-order`), on the same batch.
 One iteration's batch is collected twice from a training run's scenario: with an untrained policy
 of the run's architecture (from scratch, an untrained policy keeps about twice the AVs of a trained
 one on the road) and with the run's own weights. On each, the policy's half of the update (the
-value's half, in rollout worker 0, mirrors it) runs one warm-up epoch per order (compiling every
-width it cuts), then ``repeats`` timed epochs per order, alternated. Beside the seconds per epoch:
+value's half, in rollout worker 0, mirrors it) runs a first epoch per order (compiling every width
+it cuts that is not compiled yet: random first, so by width compiles only the narrower widths),
+then ``repeats`` timed epochs per order, alternated. Beside the seconds per epoch:
 the padded AV tokens and attention pairs the minibatches hold over the real ones.
 """
 
@@ -79,8 +80,7 @@ def one_batch(trainer, b, old_logp, repeats: int) -> dict:
         perm = torch.randperm(len(b), generator=gen)
         return by_width(perm, b.counts, cfg.minibatch_steps, n_mb, gen) if kind == "by-width" else perm
 
-    for kind in ORDERS:  # warm-up: compiles every width this batch cuts
-        epoch_seconds(trainer, b, old_logp, order(kind))
+    first = {kind: epoch_seconds(trainer, b, old_logp, order(kind)) for kind in ORDERS}  # compiles its widths
     times = {kind: [] for kind in ORDERS}
     for _ in range(repeats):  # alternated, so a slow moment of the machine hits both
         for kind in ORDERS:
@@ -88,7 +88,8 @@ def one_batch(trainer, b, old_logp, repeats: int) -> dict:
     out = {"steps": len(b), "avs_mean": float(b.counts.double().mean()), "avs_max": int(b.counts.max())}
     for kind in ORDERS:
         tokens, pairs = padding(b.counts, order(kind), cfg.minibatch_steps, n_mb)
-        out[kind] = {"s_per_epoch": statistics.median(times[kind]), "tokens": tokens, "pairs": pairs}
+        out[kind] = {"s_per_epoch": statistics.median(times[kind]), "first_epoch_s": first[kind], "tokens": tokens,
+                     "pairs": pairs}
     out["ratio"] = out["random"]["s_per_epoch"] / out["by-width"]["s_per_epoch"]
     return out
 
@@ -111,14 +112,15 @@ def markdown(res: dict) -> list[str]:
              "The policy's half of one epoch (forward and backward, compiled, one thread) on one iteration's batch, "
              "with minibatches of random steps and by width; padding is the AV tokens and attention pairs the "
              "minibatches hold over the real ones.", "",
-             "| policy | steps | AVs (mean / max) | order | s per epoch | padded tokens | padded pairs "
-             "| random / by width |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| policy | steps | AVs (mean / max) | order | first epoch s (compiling) | s per epoch | padded tokens "
+             "| padded pairs | random / by width |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name in ("untrained", "trained"):
         r = res[name]
         for kind in ORDERS:
             ratio = f"{r['ratio']:.2f}x" if kind == "by-width" else ""
             k = r[kind]
             lines.append(f"| {name} | {r['steps']} | {r['avs_mean']:.1f} / {r['avs_max']} | {kind} | "
-                         f"{k['s_per_epoch']:.2f} | {k['tokens']:.2f}x | {k['pairs']:.2f}x | {ratio} |")
+                         f"{k['first_epoch_s']:.1f} | {k['s_per_epoch']:.2f} | {k['tokens']:.2f}x | {k['pairs']:.2f}x "
+                         f"| {ratio} |")
     return lines

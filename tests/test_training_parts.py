@@ -339,6 +339,9 @@ def test_by_width_groups_steps_of_one_av_count_and_keeps_the_random_remainder_ou
     orders = {tuple(by_width(perm, counts, 4, 3, torch.Generator().manual_seed(s)).tolist()) for s in range(20)}
     assert len(orders) > 1
     assert torch.equal(order, by_width(perm, counts, 4, 3, torch.Generator().manual_seed(0)))
+    # fewer steps than a minibatch: one minibatch of them all, sorted (as epoch_minibatches cuts it)
+    short = by_width(perm[:3], counts, 4, 1, torch.Generator().manual_seed(0))
+    assert short.tolist() == [0, 7, 3]  # 2, 2 and 9 AVs, ties in perm's order
 
 
 def test_by_width_minibatches_pad_less_than_random_ones():

@@ -4,13 +4,17 @@ on 127.0.0.1 by the test), the learner here; the same seeds give the same iterat
 from __future__ import annotations
 
 import csv
+import os
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 from fleet_util import AVFLEET
 from test_study_runs import ray_head  # noqa: F401  (the fixture)
+
+from training import ray_rollout
 
 pytestmark = pytest.mark.slow
 
@@ -63,3 +67,33 @@ def test_a_bad_ray_address_is_refused_with_the_cause(tmp_path):
     r = subprocess.run([str(AVFLEET), "train", *TRAIN, "--workers", "0", "--out", str(tmp_path / "y"),
                         "--ray-address", "127.0.0.1:1"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "must be >= 1 with --ray-address" in r.stderr, r.stderr
+
+
+LOCAL_ONLY_CHECK = """
+import os, sys
+from training import ray_rollout
+if sys.argv[1] == "imported":
+    import ray  # noqa: F401  (before connect: too late to declare the cluster local-only)
+try:
+    ray_rollout.connect("127.0.0.1:1")
+except ray_rollout.RayError as e:
+    print(e)
+from ray._private import ray_constants
+print(os.environ.get(ray_rollout.LOCAL_ONLY), ray_constants.ENABLE_RAY_CLUSTER)
+"""
+
+
+def test_a_loopback_head_is_joined_as_a_local_only_cluster():
+    # Unset, Ray swaps 127.0.0.1 for the host's outside address and connects there; connect()
+    # declares the cluster local-only before Ray is imported (nothing listens at port 1, so nothing
+    # connects here), and refuses to go on when Ray was imported first.
+    env = {k: v for k, v in os.environ.items() if k != ray_rollout.LOCAL_ONLY}
+    fresh = subprocess.run([sys.executable, "-c", LOCAL_ONLY_CHECK, "fresh"], env=env, capture_output=True,
+                           text=True, timeout=120)
+    assert fresh.stdout.splitlines()[-1] == "0 False", fresh.stdout + fresh.stderr
+    assert "no Ray head answers there" in fresh.stdout
+    late = subprocess.run([sys.executable, "-c", LOCAL_ONLY_CHECK, "imported"], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert "Ray was imported before RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 was set" in late.stdout, late.stdout + late.stderr
+    assert ray_rollout.is_loopback("127.0.0.1:6390") and ray_rollout.is_loopback("[::1]:6390")
+    assert not ray_rollout.is_loopback("10.0.0.2:6390")

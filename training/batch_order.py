@@ -24,8 +24,8 @@ def by_width(perm: torch.Tensor, counts: torch.Tensor, steps: int, minibatches: 
     time goes")."""
     import torch
 
-    used = minibatches * steps
+    used = min(minibatches * steps, len(perm))  # a batch shorter than a minibatch is one minibatch
     kept = perm[:used]
     kept = kept[torch.sort(counts[kept], stable=True).indices]
     order = torch.randperm(minibatches, generator=gen)
-    return torch.cat([kept.view(minibatches, steps)[order].reshape(-1), perm[used:]])
+    return torch.cat([kept.view(minibatches, -1)[order].reshape(-1), perm[used:]])

@@ -38,13 +38,30 @@ def check_reachable(address: str, timeout_s: float = 5.0) -> None:
         raise RayError(f"--ray-address {address}: no Ray head answers there ({e.strerror or e})") from None
 
 
+# Ray's switch that declares a cluster local-only; unset, Ray swaps a loopback head address for the
+# host's outside one and connects there (off loopback). Ray reads it once, when it is first imported.
+LOCAL_ONLY = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+def is_loopback(address: str) -> bool:
+    host = address.rpartition(":")[0].strip("[]")
+    return host in ("localhost", "::1") or host.startswith("127.")
+
+
 def connect(address: str):
     """Ray, connected to the cluster at ``address`` (HOST:PORT, checked to answer first), with usage
-    reporting off; every refusal is a RayError that names the address. Training and studies both
-    join a cluster through here."""
+    reporting off and, for a head on loopback, the cluster declared local-only (as its `ray start`
+    must be); every refusal is a RayError that names the address. Training and studies both join a
+    cluster through here."""
     import os
+    import sys
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if is_loopback(address):
+        if "ray" in sys.modules and os.environ.get(LOCAL_ONLY) != "0":
+            raise RayError(f"--ray-address {address}: Ray was imported before {LOCAL_ONLY}=0 was set, so it would "
+                           "connect to this host's outside address instead of loopback")
+        os.environ[LOCAL_ONLY] = "0"
     try:
         import ray
     except ImportError:

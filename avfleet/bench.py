@@ -47,7 +47,7 @@ from benchmarks import (
     training_copy,
     update_cost,
 )
-from benchmarks.load_watch import LoadWatch
+from benchmarks.load_watch import SETTLE_S, LoadWatch
 from benchmarks.results import COST_SECTIONS, comparison, headline, kept_notes, machine, markdown, targets
 from benchmarks.sections import (
     DEFAULT_OUT,
@@ -170,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
         }
         for name in sections:
             bar.set_postfix_str(name)
-            with LoadWatch() as load:
+            with LoadWatch(settle_s=SETTLE_S) as load:
                 res[name] = sections_run[name]()
             res.setdefault("load", {})[name] = load.to_dict()
             bar.update()

@@ -2,20 +2,23 @@
 
 The load average alone cannot tell: the bench's own sections load the machine (the fleet's
 controllers, the rollout workers), and a figure is distorted by *other* work competing for the
-cores. So each section records the 1-minute load average before and after it, and samples, twice a
-second, how many threads outside the bench's own process tree (and its Ray actors) are runnable. A
-section is flagged when the load average before it, or the mean of those runnable others, is above
-the cores' count.
+cores. So each section first waits (up to ``SETTLE_S``) for the 1-minute load average to fall to the
+cores' count, which the previous section's own processes leave above it for a minute or so; then it
+records the load average before and after it, and samples, twice a second, how many threads outside
+the bench's own process tree (and its Ray actors) are runnable. A section is flagged when the load
+average before it (after that wait), or the mean of those runnable others, is above the cores' count.
 """
 
 from __future__ import annotations
 
 import os
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 SAMPLE_EVERY_S = 0.5
+SETTLE_S = 120.0  # at most this long for the load average to fall to the cores' count before a section
 
 
 def _stat_fields(path: Path) -> list[str] | None:
@@ -76,6 +79,7 @@ class SectionLoad:
     cores: int
     loadavg_before: float
     loadavg_after: float | None = None
+    settled_s: float = 0.0  # how long the section waited for the load average to fall first
     others_runnable: list[int] = field(default_factory=list)
 
     @property
@@ -89,18 +93,29 @@ class SectionLoad:
 
     def to_dict(self) -> dict:
         return {"cores": self.cores, "loadavg_before": self.loadavg_before, "loadavg_after": self.loadavg_after,
+                "settled_s": self.settled_s,
                 "others_runnable_mean": self.others_mean,
                 "others_runnable_max": max(self.others_runnable, default=0), "loaded": self.loaded}
+
+
+def settle(cores: int, max_s: float, poll_s: float = 2.0) -> float:
+    """Wait until the 1-minute load average is at most ``cores`` or ``max_s`` has passed; the seconds waited."""
+    t0 = time.monotonic()
+    while os.getloadavg()[0] > cores and time.monotonic() - t0 < max_s:
+        time.sleep(poll_s)
+    return time.monotonic() - t0
 
 
 class LoadWatch:
     """``with LoadWatch() as load:`` around a section; ``load`` is its SectionLoad once the block ends."""
 
-    def __init__(self, every_s: float = SAMPLE_EVERY_S, root: int | None = None):
+    def __init__(self, every_s: float = SAMPLE_EVERY_S, root: int | None = None, settle_s: float = 0.0):
         self.every_s = every_s
         self.root = os.getpid() if root is None else root
         self._stop = threading.Event()
-        self.load = SectionLoad(os.cpu_count() or 1, os.getloadavg()[0])
+        cores = os.cpu_count() or 1
+        waited = settle(cores, settle_s)
+        self.load = SectionLoad(cores, os.getloadavg()[0], settled_s=waited)
         self._thread = threading.Thread(target=self._sample, daemon=True)
 
     def _sample(self) -> None:

@@ -146,7 +146,9 @@ def load_note(res: dict, section: str) -> list[str]:
     load = res.get("load", {}).get(section)
     if load is None:
         return []
-    line = (f"Load: average {load['loadavg_before']:.2f} before, {load['loadavg_after']:.2f} after; threads of other "
+    waited = load.get("settled_s", 0.0)
+    line = ((f"After {waited:.0f} s waiting for the load average to fall to the cores' count: " if waited >= 1 else "")
+            + f"Load: average {load['loadavg_before']:.2f} before, {load['loadavg_after']:.2f} after; threads of other "
             f"processes runnable: {load['others_runnable_mean']:.1f} on average (at most "
             f"{load['others_runnable_max']}) on {load['cores']} cores.")
     if load["loaded"]:

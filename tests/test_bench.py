@@ -202,6 +202,23 @@ def test_a_section_under_other_load_is_flagged_and_its_figures_say_so():
     assert "Measured on a loaded machine" in results.load_note(res, "train")[1]
 
 
+def test_a_section_waits_for_the_load_average_to_fall_first(monkeypatch):
+    loads = iter([5.0, 4.0, 1.5, 1.5, 1.5])
+    monkeypatch.setattr(load_watch.os, "getloadavg", lambda: (next(loads), 0.0, 0.0))
+    monkeypatch.setattr(load_watch.os, "cpu_count", lambda: 2)
+    slept = []
+    monkeypatch.setattr(load_watch.time, "sleep", slept.append)
+    assert load_watch.settle(2, 60.0, poll_s=2.0) >= 0 and slept == [2.0, 2.0]  # 5.0 and 4.0 are above 2 cores
+    loads = iter([9.0] * 1000)
+    clock = iter(range(0, 10000, 30))
+    monkeypatch.setattr(load_watch.time, "monotonic", lambda: next(clock))
+    assert load_watch.settle(2, 60.0) >= 60  # never falls: gives up after max_s, and the section is flagged
+    load = load_watch.SectionLoad(cores=2, loadavg_before=9.0, settled_s=60.0)
+    assert load.loaded
+    note = results.load_note({"load": {"x": {**load.to_dict(), "loadavg_after": 9.0}}}, "x")[1]
+    assert note.startswith("After 60 s waiting for the load average to fall to the cores' count: Load: average 9.00")
+
+
 def test_a_quiet_section_is_not_flagged():
     quiet = load_watch.SectionLoad(cores=2, loadavg_before=1.9, loadavg_after=3.5, others_runnable=[0, 1, 2])
     assert not quiet.loaded  # the bench's own load after it does not count; others' mean is 1

@@ -13,8 +13,8 @@ import pytest
 
 pytestmark = pytest.mark.ros
 
-PERIOD_S = 0.25  # real-time factor 4: a wide margin against a busy machine
-STALL_S = 0.6    # more than two ticks
+PERIOD_S = 0.5  # real-time factor 2: half a tick (250 ms) after a slip holds on a busy machine (two xdist workers)
+STALL_S = 1.2    # more than two ticks
 
 
 def _bridge_with_stall(stall_at: int | None):

@@ -12,8 +12,7 @@ Used by `avfleet study` (a spec's [[loss_figure]]).
 
 from __future__ import annotations
 
-import io
-
+from experiments.png import png_bytes, pyplot
 from fleet_contract.report import COMPARED_KEYS, RATIO_KEYS, mean_ci95, two_sample_tests
 
 NAMES = {"outflow_veh_per_hour": "outflow (veh/h)", "system_mean_speed": "system speed (m/s)",
@@ -113,10 +112,7 @@ def markdown(lines: dict[str, list[dict]], found: list[dict], idm: dict | None, 
 
 def render_png(lines: dict[str, list[dict]], idm: dict | None, title: str, legend: str) -> bytes:
     """The figure as PNG bytes; the same lines give the same bytes (no software stamp)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, len(COMPARED_KEYS), figsize=(4.0 * len(COMPARED_KEYS), 3.8))
     for ax, k in zip(axes, COMPARED_KEYS):
@@ -131,7 +127,4 @@ def render_png(lines: dict[str, list[dict]], idm: dict | None, title: str, legen
     axes[0].legend(title=legend, fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
-    plt.close(fig)
-    return buf.getvalue()
+    return png_bytes(fig)

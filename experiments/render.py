@@ -4,7 +4,6 @@ tables with Welch's t and Mann-Whitney U between groups, the loss figures, and t
 
 from __future__ import annotations
 
-import io
 import itertools
 import json
 import math
@@ -23,6 +22,7 @@ from experiments.folder import (
     sweep_path,
     write_if_changed,
 )
+from experiments.png import png_bytes, pyplot
 from experiments.spec import IDM_METRICS, METRIC_LABELS, Evaluation, Figure, Group, LossFigure, Study, Table
 
 
@@ -55,10 +55,7 @@ def curve(runs: dict[int, list[dict]], metric: str) -> tuple[list[float], list[f
 def render_figure(study: Study, fig: Figure) -> bytes | None:
     """The learning-curve figure as PNG bytes (None: no finished run of its groups yet). The same
     logs give the same bytes: a fixed backend, size and resolution and no software stamp."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     logs = {g: group_logs(study, study.group(g)) for g in fig.groups}
     if not any(logs.values()):
@@ -88,10 +85,7 @@ def render_figure(study: Study, fig: Figure) -> bytes | None:
         ax.legend(fontsize=8)
     fig_.suptitle(f"{fig.title}: mean and 95% CI over training seeds")
     fig_.tight_layout()
-    buf = io.BytesIO()
-    fig_.savefig(buf, format="png", dpi=100, metadata={"Software": None})
-    plt.close(fig_)
-    return buf.getvalue()
+    return png_bytes(fig_)
 
 
 def _fmt(v: float, digits: int) -> str:

@@ -7,10 +7,10 @@ minutes themselves are that load's."""
 
 from __future__ import annotations
 
-import io
 import math
 
 from experiments.folder import read_progress
+from experiments.png import png_bytes, pyplot
 from experiments.spec import METRIC_LABELS, Study, TimeTo
 
 
@@ -115,10 +115,7 @@ def _ratio(mean: float, bound: bool, first: float, first_bound: bool) -> str:
 
 
 def _figure(study: Study, tt: TimeTo, curves: dict) -> bytes:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, (by_time, by_steps) = plt.subplots(1, 2, figsize=(11, 4.2))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -137,7 +134,4 @@ def _figure(study: Study, tt: TimeTo, curves: dict) -> bytes:
     by_time.legend(fontsize=8)
     fig.suptitle(f"{tt.title}: one line per seed")
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
-    plt.close(fig)
-    return buf.getvalue()
+    return png_bytes(fig)

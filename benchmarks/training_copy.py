@@ -26,12 +26,12 @@ def read_run(path: Path) -> Run:
     import torch
 
     from fleet_policy import PolicyConfig
+    from training.config import SAVED_BEFORE
     from training.ppo import STATE_FILE, PPOConfig
 
     saved = json.loads((path / "config.json").read_text())
     names = {f.name for f in dataclasses.fields(PPOConfig)}
-    # a run saved before minibatch orders were selectable trained on random minibatches
-    config = PPOConfig(**{"minibatch_order": "random", **{k: v for k, v in saved.items() if k in names}})
+    config = PPOConfig(**{**SAVED_BEFORE, **{k: v for k, v in saved.items() if k in names}})
     return Run(path, config, PolicyConfig.from_dict(saved["policy"]), torch.load(path / STATE_FILE, weights_only=True))
 
 

@@ -15,6 +15,9 @@ from merge_scenario.reward import REWARDS
 from .batch_order import MINIBATCH_ORDERS
 from .envs import MIX
 
+# What a run saved before a setting existed was trained with: its saved settings lack the key.
+SAVED_BEFORE = {"reward": "flow", "minibatch_order": "random"}
+
 # Training episodes use traffic seeds >= this; evaluations use seeds below it.
 TRAIN_SEED_BASE = 100_000_000
 

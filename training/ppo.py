@@ -50,7 +50,7 @@ from fleet_policy.serialise import HASH_CHARS
 from .batch import Batch, epoch_minibatches, make_batch, pad_batch, width_of
 from .batch_order import by_width
 from .compiled import Compiled
-from .config import TRAIN_SEED_BASE, PPOConfig
+from .config import SAVED_BEFORE, TRAIN_SEED_BASE, PPOConfig
 from .envs import EnvSpec
 from .rollout import Job, RolloutPool
 from .trajectory import Trajectory
@@ -278,8 +278,7 @@ def load_state(cfg: PPOConfig, state_path: Path) -> dict | None:
         state = torch.load(state_path, weights_only=True)
     except Exception as e:  # truncated or foreign file: say so instead of a pickle traceback
         raise TrainingError(f"cannot resume {out}: {state_path} is unreadable ({type(e).__name__}: {e})") from None
-    # runs saved before rewards were selectable used Flow's, and before minibatch orders, random steps
-    old = {"reward": "flow", "minibatch_order": "random", **state["config"]}
+    old = {**SAVED_BEFORE, **state["config"]}
     now = cfg.to_dict()
     diff = {k: (old.get(k), now[k]) for k in PPOConfig.RESUME_KEYS if old.get(k) != now[k]}
     if diff:

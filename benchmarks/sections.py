@@ -115,12 +115,12 @@ def section_train(plan: Plan, run_dir: Path) -> dict:
     one = libsumo_parallel(run.config.scenario, episodes, 1)
     every = libsumo_parallel(run.config.scenario, episodes, cores)
     # today's default update, and the one the run was trained with where that differs, on the same weights
-    train = training_copy.train_copy(run, plan.train_iterations, update=training_copy.default_update(run))
-    own = training_copy.train_copy(run, plan.train_iterations) if training_copy.default_update(run) else None
+    update = training_copy.default_update(run)
+    train = training_copy.train_copy(run, plan.train_iterations, update=update)
+    own = training_copy.train_copy(run, plan.train_iterations) if update else None
     return {"run": shown(run_dir), "scenario": run.config.scenario, "cores": cores,
             "libsumo_one_process": one, "libsumo_all_cores": every,
-            "train": train, "ratio": train["steps_per_s"] / every["steps_per_s"],
-            "run_update": own, "run_update_ratio": own["steps_per_s"] / every["steps_per_s"] if own else None}
+            "train": train, "ratio": train["steps_per_s"] / every["steps_per_s"], "run_update": own}
 
 
 # -- 4 and 5. the fleet --------------------------------------------------------------------------------

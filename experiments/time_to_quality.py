@@ -69,14 +69,14 @@ def _table(study: Study, tt: TimeTo, curves: dict) -> str:
         for seed, pts in curves[g].items():
             w, s, v = pts[-1]
             lines.append(f"| {g}_s{seed} | {len(pts)} | {_steps(s)} | {_minutes(w)} | {v:.2f} |")
-    lines += ["", "| level | group | " + " | ".join(f"seed {s}" for s in _all_seeds(study, tt))
-              + " | mean minutes | vs " + tt.groups[0] + " |",
-              "|---|---|" + "---|" * len(_all_seeds(study, tt)) + "---|---|"]
+    seeds = _all_seeds(study, tt)
+    lines += ["", "| level | group | " + " | ".join(f"seed {s}" for s in seeds) + " | mean minutes | vs "
+              + tt.groups[0] + " |", "|---|---|" + "---|" * len(seeds) + "---|---|"]
     for level in tt.levels:
         first_mean = None
         for g in tt.groups:
             cells, times, bound = [], [], False
-            for seed in _all_seeds(study, tt):
+            for seed in seeds:
                 pts = curves[g].get(seed)
                 hit = first_reach(pts, level) if pts else None
                 if hit is not None:

@@ -25,7 +25,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-# (category, a frame that puts a sample in it); the first that matches, innermost frame first
+# (category, marks): a sample goes to the first category a frame of whose stack holds one of its marks
 CATEGORIES = (
     ("compiling", ("compile_fx", "codecache", "async_compile", "_compile_inner", "compile_file")),
     ("update: policy half", ("ppo_epochs",)),
@@ -41,9 +41,8 @@ import sys
 from pathlib import Path
 from benchmarks import training_copy
 run = training_copy.read_run(Path(sys.argv[1]))
-update = {"update_epochs": int(sys.argv[2]), "minibatch_order": sys.argv[3]}
-update = {k: v for k, v in update.items() if getattr(run.config, k) != v}
-r = training_copy.train_copy(run, int(sys.argv[4]), update=update)
+r = training_copy.train_copy(run, int(sys.argv[4]), update={"update_epochs": int(sys.argv[2]),
+                                                             "minibatch_order": sys.argv[3]})
 print(f"steps/s {r['steps_per_s']:.0f}, collection {r['collect_s_per_iter']:.2f} s, update {r['update_s_per_iter']:.2f} s "
       f"per iteration ({r['update']})")
 """

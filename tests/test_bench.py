@@ -92,7 +92,7 @@ def test_the_throughput_table_gives_the_default_update_the_runs_own_and_collecti
                 "collect_s_per_iter": 15000 / collect, "update_s_per_iter": 15000 / steps_per_s - 15000 / collect}
     t = {"run": "r", "scenario": "merge2", "cores": 2, "libsumo_one_process": {"steps_per_s": 3600.0},
          "libsumo_all_cores": {"steps_per_s": 7200.0}, "train": it("by-width", 5, 2400.0, 3000.0), "ratio": 2400 / 7200,
-         "run_update": it("random", 10, 1200.0, 3000.0), "run_update_ratio": 1200 / 7200}
+         "run_update": it("random", 10, 1200.0, 3000.0)}
     text = "\n".join(results.train_rows(t))
     assert ("| training, the default update (5 epochs of minibatches by width of 128 steps; 2 rollout workers) | 2400 "
             "| **33%** |") in text

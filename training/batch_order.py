@@ -19,9 +19,9 @@ def by_width(perm: torch.Tensor, counts: torch.Tensor, steps: int, minibatches: 
     The steps that sit out the epoch stay the ones ``perm`` leaves out (a random remainder, not
     the widest); the others are sorted by their AV count (ties keep ``perm``'s random order), cut
     into ``minibatches`` of ``steps``, and the minibatches shuffled. A minibatch of random steps
-    is padded to its widest step, about 2.2x the real AV tokens and 4.4x the real attention pairs
-    of an untrained policy's batch; sorted, about 1.2x and 1.3x (docs/BENCHMARKS.md, "Where the
-    time goes")."""
+    is padded to its widest step: about 1.6x the real AV tokens and 2.3x the real attention pairs
+    of an untrained policy's batch, sorted about 1.01x of each (`avfleet bench --sections update`,
+    docs/BENCHMARKS.md)."""
     import torch
 
     used = min(minibatches * steps, len(perm))  # a batch shorter than a minibatch is one minibatch

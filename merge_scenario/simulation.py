@@ -526,6 +526,13 @@ class MergeSimulation:
             ep.observations = obs
         return ep.observations
 
+    def lane_vehicles(self, lanes: Iterable[str]) -> list[tuple[str, str, float, float]]:
+        """(vehicle id, lane id, metres from the lane's start, speed) of every vehicle on ``lanes``
+        at the end of the last step: what a roadside unit reads (merge_scenario.roadside)."""
+        self._episode()
+        on_lane, f = self._ls.lane.getLastStepVehicleIDs, self._fast
+        return [(vid, lane, f.pos(vid), f.speed(vid)) for lane in lanes for vid in on_lane(lane)]
+
     # ------------------------------------------------------------------ metrics
 
     def metrics(self) -> EpisodeMetrics:

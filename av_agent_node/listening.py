@@ -17,6 +17,7 @@ from __future__ import annotations
 from fleet_contract import auth, topics
 from fleet_contract.bounds import Bounds, bounded
 from fleet_control.message_bounds import largest_bounds
+from fleet_control.roadside_view import RoadsideHearing
 from fleet_control.shared_hearing import SharedHearing
 
 
@@ -93,6 +94,18 @@ class Neighbourhood(SharedHearing):
             if s not in self.slots:
                 node.create_subscription(obs, topics.observation(s), self.bounded_observation(
                     lambda m, s=s: self._on_observation(s, m)), qos, raw=True)
+
+    def hear_roadside(self, node) -> RoadsideHearing:
+        """Subscribe ``node`` to the roadside unit's view, kept as ``self.roadside``: a controller node
+        of this process, which stays on the executor, so that the newest view is kept while no slot is
+        bound too (the listening node is switched off then)."""
+        import av_msgs.msg
+
+        self.roadside = hearing = RoadsideHearing(self.keys, self.bounds, self._drop)
+        view = av_msgs.msg.RoadsideView
+        node.create_subscription(view, topics.ROADSIDE, bounded(view, self.bounds.roadside_bytes(), hearing.offer,
+                                                                hearing.oversized), topics.reader(), raw=True)
+        return hearing
 
     def bounded_observation(self, callback):
         """A raw observation subscription's callback: ``callback`` for those within the bounds."""

@@ -61,6 +61,8 @@ def run(args: argparse.Namespace) -> int:
                                           policy_path=source, loader=loader, hub=hub, rejoin=args.rejoin))
         executor.add_node(node)
         nodes.append(node)
+    if args.roadside:
+        hub.hear_roadside(nodes[0])
     nodes[0].get_logger().info(
         f"controlling slot(s) {args.slot} with {source} ({policy.arch} {policy.policy_hash}); comms: {comm.describe()}")
     code = 0
@@ -79,13 +81,20 @@ def run(args: argparse.Namespace) -> int:
         if args.stats:
             from fleet_contract.report import write_json
 
-            # What the process's Neighbourhood dropped is counted once, on its first slot.
+            # What the process's Neighbourhood dropped and the roadside views it heard are counted
+            # once, on its first slot.
             first = hub.dropped()
-            write_json(args.stats, {str(c.slot): {"offered": c.link_totals.offered,
-                                                      "delivered": c.link_totals.delivered,
-                                                      "gather_timeouts": c.gather_timeouts,
-                                                      "dropped": _merged(c.dropped(), first if i == 0 else {})}
-                                    for i, c in enumerate(controllers)})
+            stats = {str(c.slot): {"offered": c.link_totals.offered, "delivered": c.link_totals.delivered,
+                                   "gather_timeouts": c.gather_timeouts,
+                                   "dropped": _merged(c.dropped(), first if i == 0 else {})}
+                     for i, c in enumerate(controllers)}
+            if hub.roadside is not None:
+                view = hub.roadside.view
+                stats[str(controllers[0].slot)].update(
+                    roadside_accepted=hub.roadside.accepted, roadside_vehicles=hub.roadside.vehicles,
+                    roadside_view=None if view is None else {**view._asdict(),
+                                                             "vehicles": [v._asdict() for v in view.vehicles]})
+            write_json(args.stats, stats)
         executor.shutdown()
         for node in [*nodes, hub.listen.node]:
             node.destroy_node()

@@ -48,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(e)) from None
     sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
     record = fleet_options.record_dir(args.record)
+    roadside_range = fleet_options.roadside_range(args)
     keys = fleet_options.fleet_keys(args)
 
     context = rosenv.init(log_dir=out / "ros_log", peers=args.peers)
@@ -58,6 +59,13 @@ def run(args: argparse.Namespace) -> int:
     executor.add_node(node)
     sim = MergeSimulation(cfg, sumo_output=sumo_output)
     bridge = Bridge(node, executor, sim, options, keys, Supervision(sys.stdin.fileno()) if args.supervised else None)
+    roadside = None
+    if roadside_range is not None:
+        from roadside_node.node import RoadsideNode
+
+        roadside = RoadsideNode(context, node.get_namespace(), sim, keys, roadside_range)
+        executor.add_node(roadside.node)
+        bridge.step_publishers.append(roadside.publish)
     recorder = None
     if record is not None:
         from sumo_bridge_node.recorder import Recorder
@@ -68,6 +76,9 @@ def run(args: argparse.Namespace) -> int:
     results = {}
     try:
         ready_s = bridge.wait_for_fleet()
+        if roadside is not None and options.wait_for_agents and not roadside.wait_for_readers(
+                executor, options.ready_timeout_s):
+            node.get_logger().warning("the roadside view has no reader in some controller process; starting anyway")
         node.get_logger().info(f"fleet ready after {ready_s:.2f} s; running {args.episodes} episode(s)")
         t0 = time.perf_counter()
 
@@ -87,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
             **bridge.fleet_counters(),
             "swaps": bridge.swaps,
             "step_timing": bridge.step_timing,
+            "roadside": roadside.counters() if roadside is not None else None,
         }
         if recorder is not None:
             recorder.drain(executor, bridge.traffic)
@@ -110,6 +122,8 @@ def run(args: argparse.Namespace) -> int:
         sim.close()
         bridge.close()
         executor.shutdown()
+        if roadside is not None:
+            roadside.close()
         node.destroy_node()
         context.try_shutdown()
     report.write_json(out / "bridge.json", results)

@@ -7,13 +7,15 @@ HMAC-SHA256 under a label:
 
     slot k's commands          HMAC(fleet key, "avfleet-v1/slot/<k>")
     the bridge's messages      HMAC(fleet key, "avfleet-v1/bridge")     (observations, rosters, fleet state)
+    the roadside unit's views  HMAC(fleet key, "avfleet-v1/roadside")
     load-policy requests       HMAC(fleet key, "avfleet-v1/swap")
     load-policy replies        HMAC(fleet key, "avfleet-v1/swap-reply")
 
 A message's MAC is HMAC-SHA256 under its key of a canonical encoding of every field but the MAC
 itself, prefixed with the message kind, so a MAC of one kind or slot never verifies as another.
 Replays are refused by the receivers: commands and requests carry a sequence number that must grow;
-observations and rosters belong to one step, and a step already answered is dropped. A request also
+observations and rosters belong to one step, and a step already answered is dropped; a roadside
+view must be of a later step than the last one accepted. A request also
 names its run (the bridge's ``FleetState``) and a deadline; a reply is bound to the request it answers.
 
 No ROS here: the messages are read through their attributes, so everything is testable by hand.
@@ -93,13 +95,15 @@ def derive(fleet_key: bytes, label: str) -> bytes:
 
 
 class FleetKeys:
-    """The keys one fleet key gives: per slot, the bridge's, and the swap requests' and replies'."""
+    """The keys one fleet key gives: per slot, the bridge's, the roadside unit's, and the swap requests'
+    and replies'."""
 
     def __init__(self, fleet_key: bytes):
         if len(fleet_key) != KEY_BYTES:
             raise AuthError(f"a fleet key is {KEY_BYTES} bytes, not {len(fleet_key)}")
         self._fleet_key = fleet_key
         self.bridge = derive(fleet_key, "bridge")
+        self.roadside = derive(fleet_key, "roadside")
         self.swap = derive(fleet_key, "swap")
         self.swap_reply = derive(fleet_key, "swap-reply")
         self.slot = cache(lambda k: derive(self._fleet_key, f"slot/{int(k)}"))
@@ -150,6 +154,14 @@ def roster_bytes(m: Any) -> bytes:
     return b"".join((b"FleetRoster\0", _header(m.header), struct.pack(">IQI", m.episode, m.step, len(entries)),
                      b"".join(struct.pack(">I", e.slot) + _str(e.vehicle_id) for e in entries),
                      _strs(m.unbound_vehicle_ids)))
+
+
+def roadside_bytes(m: Any) -> bytes:
+    vehicles = list(m.vehicles)
+    return b"".join((b"RoadsideView\0", _header(m.header),
+                     struct.pack(">IQdI", m.episode, m.step, m.range_m, len(vehicles)),
+                     b"".join(_str(v.vehicle_id) + struct.pack(">Iddd", v.merge, v.position, v.speed, v.merge_distance)
+                              for v in vehicles)))
 
 
 def request_bytes(service: str, r: Any) -> bytes:

@@ -37,8 +37,8 @@ _SLACK = 4 + 32
 @dataclass(frozen=True)
 class Bounds:
     """The largest messages the fleet sends: ``features`` per observation, ``pool`` slots, and
-    ``vehicles`` on the road at once (a roster's unbound AVs). A scenario's are
-    ``fleet_control.message_bounds``'s."""
+    ``vehicles`` on the road at once (a roster's unbound AVs, a roadside view's ramp vehicles). A
+    scenario's are ``fleet_control.message_bounds``'s."""
 
     features: int
     pool: int
@@ -53,6 +53,11 @@ class Bounds:
         """The most bytes a serialized FleetRoster within these bounds takes."""
         return (_HEADER + 4 + 8 + 4 + self.pool * (4 + ID_CHARS + _STR) + 4 + self.vehicles * (ID_CHARS + _STR)
                 + _MAC + _SLACK)
+
+    def roadside_bytes(self) -> int:
+        """The most bytes a serialized RoadsideView within these bounds takes (a vehicle: its id, the
+        merge, up to 4 bytes of alignment and three float64)."""
+        return _HEADER + 4 + 8 + 8 + 4 + self.vehicles * (ID_CHARS + _STR + 4 + 4 + 24) + _MAC + _SLACK
 
     @staticmethod
     def command_bytes() -> int:
@@ -70,6 +75,11 @@ class Bounds:
         return (_header(m.header) and len(m.entries) <= self.pool and len(m.unbound_vehicle_ids) <= self.vehicles
                 and all(len(e.vehicle_id) <= ID_CHARS for e in m.entries)
                 and all(len(v) <= ID_CHARS for v in m.unbound_vehicle_ids) and len(m.mac) <= MAC_BYTES)
+
+    def roadside(self, m: Any) -> bool:
+        """Whether a RoadsideView is within what the roadside unit sends."""
+        return (_header(m.header) and len(m.vehicles) <= self.vehicles
+                and all(len(v.vehicle_id) <= ID_CHARS for v in m.vehicles) and len(m.mac) <= MAC_BYTES)
 
     @staticmethod
     def command(m: Any) -> bool:

@@ -18,6 +18,8 @@ ROSTER = "fleet/roster"
 # The fleet's sim clock: relative, so two fleets on a domain never mix their times.
 CLOCK = "clock"
 LOAD_POLICY = "fleet/load_policy"
+# The roadside unit's view of the ramps (av_msgs/RoadsideView), once per step when the fleet runs with one.
+ROADSIDE = "roadside/view"
 # The fleet's run id and the policy it drives (av_msgs/FleetState), kept for late joiners.
 STATE = "fleet/state"
 # The frame of every header the fleet stamps: positions are along the road, in the network's frame.

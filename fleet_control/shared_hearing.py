@@ -20,6 +20,7 @@ from fleet_contract import auth
 from fleet_contract.bounds import Bounds
 from fleet_control.controller import BadObservation, Heard, heard_from
 from fleet_control.refusals import Drops, refusal
+from fleet_control.roadside_view import RoadsideHearing
 from fleet_control.step_gather import REPOLL_S
 
 
@@ -56,6 +57,9 @@ class SharedHearing:
         self._parsed: dict[tuple, tuple] = {}  # (slot, feature names) -> (its newest message, parsed)
         self._polled = -float("inf")  # perf_counter time of the last poll
         self.due = float("inf")  # perf_counter time of the earliest deadline of its controllers (``spin``)
+        # The roadside unit's newest accepted view, when the fleet runs with one (its refusals counted
+        # with the others'); a controller could read it here, the policy does not yet.
+        self.roadside: RoadsideHearing | None = None
 
     def dropped(self) -> dict[str, int]:
         """Roster and neighbour messages dropped as not the bridge's, by kind and reason."""

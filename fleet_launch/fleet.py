@@ -60,6 +60,19 @@ def _controller_stats(out: Path) -> tuple[float | None, dict[str, int], int]:
     return (delivered / offered if offered else None), {"total": sum(dropped.values()), **dropped}, timeouts
 
 
+def _roadside(out: Path, published: dict | None) -> dict | None:
+    """The roadside unit's counts (None: the fleet ran without it): what the bridge published, and the
+    views the controller processes accepted, summed (each process keeps its newest; refusals are in
+    messages_dropped as roadside_<reason>)."""
+    import json
+
+    if published is None:
+        return None
+    slots = [slot for f in out.glob("agent_*_links.json") for slot in json.loads(f.read_text()).values()]
+    return {**published, "views_accepted": sum(s.get("roadside_accepted", 0) for s in slots),
+            "vehicles_accepted": sum(s.get("roadside_vehicles", 0) for s in slots)}
+
+
 def nodes_per_process(args: argparse.Namespace) -> int:
     return args.pool if args.mode == "threads" else (args.nodes_per_process or 1)
 
@@ -176,6 +189,7 @@ class Fleet:
         self.cfg = fleet_options.scenario_config(args)
         self.policy = drivers.check_driver(args)  # refuse a bad checkpoint or controller before starting anything
         self.comm = fleet_options.comm_config(args)
+        fleet_options.roadside_range(args)  # --roadside-range without --roadside is refused before anything starts
         self.out = fleet_options.output_dir(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}", "--out")
         fleet_options.json_path(args.json)
         self.sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
@@ -272,6 +286,7 @@ class Fleet:
         res["controllers_failed"] = sorted({r["slots"] for r in self.children.restarts})
         res["comm"] = self.comm.describe()
         res["delivered_ratio"], res["messages_dropped"], res["gather_timeouts"] = _controller_stats(out)
+        res["roadside"] = _roadside(out, bridge.get("roadside"))
         res["namespace"] = args.namespace
         res["fleet_ready_s"] = self.first_step_s  # from launch to the first step, as a user waits
         if args.vs_idm:

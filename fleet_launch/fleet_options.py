@@ -232,6 +232,33 @@ def add_bridge(p: argparse.ArgumentParser) -> None:
                         "their vehicles)")
 
 
+def add_roadside(p: argparse.ArgumentParser, *, unit: bool) -> None:
+    """--roadside: the fleet runs with the roadside unit at the merges (docs/fleet.md, "The roadside
+    unit"); ``unit``: this part runs the unit, so it also takes its range."""
+    from merge_scenario.roadside import DEFAULT_RANGE_M
+
+    p.add_argument("--roadside", action="store_true",
+                   help="run with the roadside unit at the merges: it publishes the ramps' vehicles each step on "
+                        "roadside/view, signed, and every controller process keeps the newest view it accepts "
+                        "(the policy does not read it yet; default off)")
+    if unit:
+        p.add_argument("--roadside-range", type=positive_float, metavar="M",
+                       help=f"with --roadside: the ramp vehicles the unit sees are at most M metres from their "
+                            f"merge point (default {DEFAULT_RANGE_M:g})")
+
+
+def roadside_range(args: argparse.Namespace) -> float | None:
+    """The roadside unit's range (m) with --roadside, None without; --roadside-range alone is a CommandError."""
+    from fleet_launch.commandline import CommandError
+    from merge_scenario.roadside import DEFAULT_RANGE_M
+
+    if not args.roadside:
+        if args.roadside_range is not None:
+            raise CommandError("--roadside-range is the roadside unit's: give --roadside as well")
+        return None
+    return DEFAULT_RANGE_M if args.roadside_range is None else args.roadside_range
+
+
 def add_comm(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loss", type=float, metavar="P",
                    help="Bernoulli loss probability per directed link and step (default 0)")

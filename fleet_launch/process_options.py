@@ -42,6 +42,7 @@ def add_agent_arguments(p: argparse.ArgumentParser) -> None:
                         "gather timeout) before the first command, so as to drive the policy the fleet drives now, "
                         "a swapped one included (avfleet run restarts controllers with it)")
     fleet_options.add_network(p)
+    fleet_options.add_roadside(p, unit=False)
     p.add_argument("--stats", metavar="PATH", help="on exit, write the delivered-message counts as JSON")
 
 
@@ -60,6 +61,7 @@ def add_bridge_arguments(p: argparse.ArgumentParser) -> None:
                    help="write SUMO's summary, tripinfo and fcd outputs of each episode under DIR")
     fleet_options.add_record(p)
     fleet_options.add_network(p)
+    fleet_options.add_roadside(p, unit=True)
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -78,3 +80,4 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="PATH", help="also write the results to PATH")
     fleet_options.add_outputs(p)
     fleet_options.add_record(p)
+    fleet_options.add_roadside(p, unit=True)

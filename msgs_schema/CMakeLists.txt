@@ -26,6 +26,8 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/RosterEntry.msg"
   "msg/FleetRoster.msg"
   "msg/FleetState.msg"
+  "msg/RampVehicle.msg"
+  "msg/RoadsideView.msg"
   "srv/LoadPolicy.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )

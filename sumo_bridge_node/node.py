@@ -157,6 +157,9 @@ class Bridge:
         self.traffic: Counter = Counter()
         # The fleet's clock runs on across episodes: the sim time of the episodes before this one.
         self.clock_base_s = 0.0
+        # Publishers of more of a step's messages, called as publish(episode, step, header) after the
+        # clock and before the roster (the roadside node's, when the fleet runs with one).
+        self.step_publishers: list[Callable[[int, int, object], None]] = []
         qos = topics.reliable()
         self.clock_pub = node.create_publisher(self._clock_type, topics.CLOCK, qos)
         self.roster_pub = node.create_publisher(av_msgs.msg.FleetRoster, topics.ROSTER, qos)
@@ -429,6 +432,8 @@ class Bridge:
         header = self._header_type(stamp=stamp, frame_id=topics.FRAME_ID)
         self.clock_pub.publish(self._clock_type(clock=stamp))
         self.traffic[topics.CLOCK] += 1
+        for publish in self.step_publishers:
+            publish(episode, step, header)
         self.roster_pub.publish(self._signed(auth.roster_bytes, m.FleetRoster(
             header=header, episode=episode, step=step,
             entries=[m.RosterEntry(slot=s, vehicle_id=v) for s, v in self.pool.bound.items()],

@@ -4,7 +4,7 @@ imports itself back through others (no cycles, lazy imports inside functions cou
     avfleet (the CLI: one thin module per command)
       experiments, benchmarks (studies: spec, plan, executors, figures and tables, statistics; `avfleet bench`'s sections)
         fleet_launch (the Fleet API: the fleet's processes, their supervision and options)
-          training, sumo_bridge_node, av_agent_node (the trainer; the two thin ROS adapters)
+          training, sumo_bridge_node, av_agent_node, roadside_node (the trainer; the thin ROS adapters)
             fleet_control (decentralised control without ROS)
               merge_scenario, fleet_policy, fleet_bags (the pure simulation core; the pure policy; bags)
                 fleet_contract (topics, the ROS environment, reporting)
@@ -21,8 +21,8 @@ from pathlib import Path
 import pytest
 
 LAYERS = {"fleet_contract": 0, "merge_scenario": 1, "fleet_policy": 1, "fleet_bags": 1, "fleet_control": 2,
-          "training": 3, "sumo_bridge_node": 3, "av_agent_node": 3, "fleet_launch": 4, "experiments": 5,
-          "benchmarks": 5, "avfleet": 6}
+          "training": 3, "sumo_bridge_node": 3, "av_agent_node": 3, "roadside_node": 3, "fleet_launch": 4,
+          "experiments": 5, "benchmarks": 5, "avfleet": 6}
 
 
 def _modules() -> dict[str, Path]:

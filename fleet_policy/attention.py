@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .base import ActorCritic, Graph, PolicyOutput
-from .config import ObservationSpec, PolicyConfig
+from .config import ActionSpec, ObservationSpec, PolicyConfig
 from .distributions import LOG_VAR_MAX, LOG_VAR_MIN
 from .edge_classes import context_mask, rank_offsets
 
@@ -95,10 +95,10 @@ class AttentionTrunk(nn.Module):
 class AttentionActorCritic(ActorCritic):
     """Shared decentralised attention policy + attentional value function."""
 
-    def __init__(self, config: PolicyConfig, obs_spec: ObservationSpec):
+    def __init__(self, config: PolicyConfig, obs_spec: ObservationSpec, action_spec: ActionSpec | None = None):
         if config.arch != "attention":
             raise ValueError(f"AttentionActorCritic needs arch 'attention', got {config.arch!r}")
-        super().__init__(config, obs_spec)
+        super().__init__(config, obs_spec, action_spec)
         self.pi = AttentionTrunk(config)
         self.pi_head = nn.Linear(config.hidden, 2)  # (mean, log-variance)
         self.vf = AttentionTrunk(config)
@@ -123,7 +123,7 @@ class AttentionActorCritic(ActorCritic):
     def _head(self, feats: torch.Tensor, controlled: torch.Tensor) -> PolicyOutput:
         out = self.pi_head(feats)
         zero = torch.zeros((), dtype=out.dtype, device=out.device)
-        mean = torch.where(controlled, out[..., 0], zero)
+        mean = torch.where(controlled, self.action_mean(out[..., 0]), zero)
         log_var = torch.where(controlled, out[..., 1].clamp(LOG_VAR_MIN, LOG_VAR_MAX), zero)
         return PolicyOutput(mean, log_var, controlled)
 

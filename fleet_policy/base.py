@@ -7,7 +7,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from .config import ObservationSpec, PolicyConfig
+from .config import ActionSpec, ObservationSpec, PolicyConfig
 
 # What ``ActorCritic.graph`` returns for the attention network: edge classes and context mask, each (B, N, N).
 Graph = tuple[torch.Tensor, torch.Tensor]
@@ -33,13 +33,20 @@ class ActorCritic(nn.Module):
     ``edge_mask`` (B, N, N) True for kept edges (default: all; attention only).
     """
 
-    def __init__(self, config: PolicyConfig, obs_spec: ObservationSpec):
+    def __init__(self, config: PolicyConfig, obs_spec: ObservationSpec, action_spec: ActionSpec | None = None):
         super().__init__()
         if obs_spec.dim != config.obs_dim:
             raise ValueError(f"observation spec has {obs_spec.dim} features, config expects {config.obs_dim}")
         self.config = config
         self.register_buffer("obs_shift", torch.tensor(obs_spec.shift, dtype=torch.float32))
         self.register_buffer("obs_scale", torch.tensor(obs_spec.scale, dtype=torch.float32))
+        if config.action_mean == "tanh":
+            # The bounds the mean is squashed into travel with the weights, as the normalisation does: a
+            # rollout worker's copy (built from the config, then loaded) and a checkpoint get them with
+            # the weights. A linear policy has none, so its tensors are those it always had.
+            action_spec = action_spec or ActionSpec()
+            self.register_buffer("action_low", torch.tensor(action_spec.low, dtype=torch.float32))
+            self.register_buffer("action_high", torch.tensor(action_spec.high, dtype=torch.float32))
         # The value network predicts (V - value_shift) / value_scale; the trainer keeps these at
         # running statistics of the returns (PopArt), so value() is always in return units.
         self.register_buffer("value_shift", torch.zeros((), dtype=torch.float32))
@@ -48,6 +55,13 @@ class ActorCritic(nn.Module):
     # -- helpers -----------------------------------------------------------------------------
     def normalise(self, obs: torch.Tensor) -> torch.Tensor:
         return (obs - self.obs_shift) / self.obs_scale
+
+    def action_mean(self, raw: torch.Tensor) -> torch.Tensor:
+        """The Gaussian's mean from the network's mean output (``PolicyConfig.action_mean``)."""
+        if self.config.action_mean == "linear":
+            return raw
+        mid, half = (self.action_high + self.action_low) / 2, (self.action_high - self.action_low) / 2
+        return mid + half * torch.tanh((raw - mid) / half)
 
     @staticmethod
     def default_mask(obs: torch.Tensor, agent_mask: torch.Tensor | None) -> torch.Tensor:

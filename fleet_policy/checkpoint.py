@@ -114,8 +114,8 @@ def load_checkpoint(path: str | os.PathLike, expected_spec: ObservationSpec | Se
     raw = _read_weights(d, meta)
     config, obs_spec, action_spec = _specs(meta, where)
     _check_expected(obs_spec, action_spec, expected_spec, expected_action, where)
-    net = build_net(config, obs_spec)
-    net.load_state_dict(_weights_for(net, raw, obs_spec, d / WEIGHTS_FILE, where), strict=True)
+    net = build_net(config, obs_spec, action_spec)
+    net.load_state_dict(_weights_for(net, raw, obs_spec, action_spec, d / WEIGHTS_FILE, where), strict=True)
     net.eval()
     policy = Policy(net, obs_spec, action_spec, training=dict(meta["training"]), code_version=meta["code_version"])
     if policy.content_hash != meta["content_hash"]:  # e.g. a float that does not round-trip
@@ -194,10 +194,10 @@ def _check_expected(obs_spec: ObservationSpec, action_spec: ActionSpec,
         )
 
 
-def _weights_for(net: ActorCritic, raw: bytes, obs_spec: ObservationSpec, wpath: Path,
+def _weights_for(net: ActorCritic, raw: bytes, obs_spec: ObservationSpec, action_spec: ActionSpec, wpath: Path,
                  where: str) -> dict[str, torch.Tensor]:
     """The decoded tensors, checked to fit ``net`` exactly: names, shapes, float32, finite, and the
-    observation normalisation the metadata records."""
+    observation normalisation and (a ``tanh`` mean's) action bounds the metadata records."""
     from safetensors import SafetensorError
     from safetensors.torch import load as st_load
 
@@ -226,6 +226,9 @@ def _weights_for(net: ActorCritic, raw: bytes, obs_spec: ObservationSpec, wpath:
     for name, values in (("obs_shift", obs_spec.shift), ("obs_scale", obs_spec.scale)):
         if not torch.equal(tensors[name], torch.tensor(values, dtype=torch.float32)):
             raise CheckpointError(f"{where}: normalisation in the weights ({name}) differs from the metadata")
+    for name, value in (("action_low", action_spec.low), ("action_high", action_spec.high)):
+        if name in tensors and not torch.equal(tensors[name], torch.tensor(value, dtype=torch.float32)):
+            raise CheckpointError(f"{where}: action bounds in the weights ({name}) differ from the metadata")
     return tensors
 
 

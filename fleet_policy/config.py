@@ -12,6 +12,9 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 ARCHS = ("attention", "mlp")
+# How the network's mean output becomes the Gaussian's mean: as it is ('linear'), or squashed into
+# the action bounds ('tanh'; ``ActorCritic.action_mean``).
+ACTION_MEANS = ("linear", "tanh")
 
 
 class ConfigError(ValueError):
@@ -50,6 +53,8 @@ class PolicyConfig:
     # mlp
     num_rl: int = 5
     mlp_hidden: tuple[int, ...] = (64, 64)
+    # both
+    action_mean: str = "linear"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mlp_hidden", tuple(self.mlp_hidden))
@@ -62,6 +67,8 @@ class PolicyConfig:
     def validate(self) -> None:
         if self.arch not in ARCHS:
             raise ConfigError(f"arch must be one of {ARCHS}, got {self.arch!r}")
+        if self.action_mean not in ACTION_MEANS:
+            raise ConfigError(f"action_mean must be one of {ACTION_MEANS}, got {self.action_mean!r}")
         d = asdict(self)
         _int(d, "obs_dim", 1)
         if self.arch == "attention":
@@ -77,11 +84,15 @@ class PolicyConfig:
                 raise ConfigError(f"mlp_hidden must be a non-empty list of positive integers, got {self.mlp_hidden!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        """Only the fields that matter for this arch (so a hash does not depend on unused ones)."""
+        """Only the fields that matter for this arch (so a hash does not depend on unused ones);
+        ``action_mean`` only when it is not ``linear``, so a linear policy's metadata, and its hash,
+        are those of a policy saved before the field existed."""
         if self.arch == "attention":
             keys = ("arch", "obs_dim", "num_heads", "head_dim", "hidden", "max_rel_pos")
         else:
             keys = ("arch", "obs_dim", "num_rl", "mlp_hidden")
+        if self.action_mean != "linear":
+            keys += ("action_mean",)
         d = asdict(self)
         out = {k: d[k] for k in keys}
         if "mlp_hidden" in out:
@@ -95,11 +106,11 @@ class PolicyConfig:
         arch = d.get("arch")
         if arch not in ARCHS:
             raise ConfigError(f"architecture config: arch must be one of {ARCHS}, got {arch!r}")
-        allowed = set(cls(arch=arch).to_dict())
-        unknown = set(d) - allowed
+        required = set(cls(arch=arch).to_dict())
+        unknown = set(d) - required - {"action_mean"}  # optional: a config without it is linear
         if unknown:
             raise ConfigError(f"architecture config has unknown keys for arch {arch!r}: {sorted(unknown)}")
-        missing = allowed - set(d)
+        missing = required - set(d)
         if missing:
             raise ConfigError(f"architecture config lacks keys: {sorted(missing)}")
         kw = dict(d)

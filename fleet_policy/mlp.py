@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from .base import ActorCritic, Graph, PolicyOutput
-from .config import ObservationSpec, PolicyConfig
+from .config import ActionSpec, ObservationSpec, PolicyConfig
 from .distributions import LOG_VAR_MAX, LOG_VAR_MIN
 
 
@@ -33,10 +33,10 @@ def _mlp(sizes: list[int], out_gain: float) -> nn.Sequential:
 
 
 class MLPActorCritic(ActorCritic):
-    def __init__(self, config: PolicyConfig, obs_spec: ObservationSpec):
+    def __init__(self, config: PolicyConfig, obs_spec: ObservationSpec, action_spec: ActionSpec | None = None):
         if config.arch != "mlp":
             raise ValueError(f"MLPActorCritic needs arch 'mlp', got {config.arch!r}")
-        super().__init__(config, obs_spec)
+        super().__init__(config, obs_spec, action_spec)
         n_in = config.num_rl * config.obs_dim
         self.pi = _mlp([n_in, *config.mlp_hidden, 2 * config.num_rl], out_gain=0.01)
         self.vf = _mlp([n_in, *config.mlp_hidden, 1], out_gain=1.0)
@@ -68,7 +68,7 @@ class MLPActorCritic(ActorCritic):
         per_agent = torch.gather(out, 1, rank[..., None].expand(b, n, 2))
         controlled = agent_mask & (rank < r)
         zero = torch.zeros((), dtype=out.dtype, device=out.device)
-        mean = torch.where(controlled, per_agent[..., 0], zero)
+        mean = torch.where(controlled, self.action_mean(per_agent[..., 0]), zero)
         log_var = torch.where(controlled, per_agent[..., 1].clamp(LOG_VAR_MIN, LOG_VAR_MAX), zero)
         return PolicyOutput(mean, log_var, controlled)
 

@@ -68,6 +68,10 @@ class NumpyForward:
         self.arch = cfg.arch
         self.cfg = cfg
         self.shift, self.scale = sd["obs_shift"], sd["obs_scale"]
+        self.squash = None  # the centre and half-width of a tanh mean's bounds (ActorCritic.action_mean)
+        if cfg.action_mean == "tanh":
+            lo, hi = sd["action_low"], sd["action_high"]
+            self.squash = ((hi + lo) / np.float32(2), (hi - lo) / np.float32(2))
         self._ones: dict[int, np.ndarray] = {}
         if cfg.arch == "attention":
             self.trunk = _Trunk(sd, "pi", cfg.num_heads, cfg.head_dim)
@@ -77,6 +81,12 @@ class NumpyForward:
         else:
             layers = sorted({int(k.split(".")[1]) for k in sd if k.startswith("pi.")})
             self.layers = [(sd[f"pi.{i}.weight"].T.copy(), sd[f"pi.{i}.bias"]) for i in layers]
+
+    def _mean(self, raw: np.ndarray) -> np.ndarray:
+        if self.squash is None:
+            return raw
+        mid, half = self.squash
+        return mid + half * np.tanh((raw - mid) / half)
 
     def _full(self, n: int) -> np.ndarray:
         m = self._ones.get(n)
@@ -103,7 +113,7 @@ class NumpyForward:
             cls = np.minimum(np.maximum(off, -self.k), self.k) + self.k
             feats = self.trunk(x, cls, ctx, self.eye_c[cls])
             out = feats @ self.head_w + self.head_b
-            return out[:, 0], np.minimum(np.maximum(out[:, 1], LOG_VAR_MIN), LOG_VAR_MAX), np.ones(n, bool)
+            return self._mean(out[:, 0]), np.minimum(np.maximum(out[:, 1], LOG_VAR_MIN), LOG_VAR_MAX), np.ones(n, bool)
         r, d = self.cfg.num_rl, self.cfg.obs_dim
         order = np.argsort(positions, kind="stable")
         vec = np.zeros((r, d), np.float32)
@@ -118,7 +128,7 @@ class NumpyForward:
         mean = np.zeros(n, np.float32)
         lv = np.zeros(n, np.float32)
         ctl = np.zeros(n, bool)
-        mean[take] = h[: len(take), 0]
+        mean[take] = self._mean(h[: len(take), 0])
         lv[take] = np.minimum(np.maximum(h[: len(take), 1], LOG_VAR_MIN), LOG_VAR_MAX)
         ctl[take] = True
         return mean, lv, ctl

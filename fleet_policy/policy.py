@@ -56,11 +56,11 @@ class Policy:
         """A freshly initialised policy; ``seed`` makes the initial weights reproducible."""
         obs_spec = ObservationSpec.coerce(obs_spec)
         if seed is None:
-            net = build_net(config, obs_spec)
+            net = build_net(config, obs_spec, action_spec)
         else:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)
-                net = build_net(config, obs_spec)
+                net = build_net(config, obs_spec, action_spec)
         return cls(net, obs_spec, action_spec, **kw)
 
     # -- identity ------------------------------------------------------------------------------

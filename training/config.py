@@ -14,9 +14,16 @@ from merge_scenario.reward import REWARDS
 
 from .batch_order import MINIBATCH_ORDERS
 from .envs import MIX
+from .feature_scale import FEATURE_SCALES
 
 # What a run saved before a setting existed was trained with: its saved settings lack the key.
-SAVED_BEFORE = {"reward": "flow", "minibatch_order": "random"}
+SAVED_BEFORE = {"reward": "flow", "minibatch_order": "random", "ratio": "joint", "action_mean": "linear",
+                "feature_scale": "network"}
+
+# PPO's probability ratio: one per step over all its AVs, or one per AV (policy_loss).
+RATIOS = ("joint", "per-agent")
+# fleet_policy.config.ACTION_MEANS (not imported: it would import torch; tests/test_design_levers.py checks they match)
+ACTION_MEANS = ("linear", "tanh")
 
 # Training episodes use traffic seeds >= this; evaluations use seeds below it.
 TRAIN_SEED_BASE = 100_000_000
@@ -74,6 +81,15 @@ class PPOConfig:
                                    "count (less padding: docs/training.md, 'Throughput'), 'random' any steps",
                                    choices=MINIBATCH_ORDERS)
     clip_coef: float = setting(0.3, "PPO's ratio clip")
+    ratio: str = setting("joint", "PPO's probability ratio: 'joint', one per step (the sum of its AVs' log-ratios), "
+                         "or 'per-agent', each AV's own, clipped on its own (MAPPO; docs/training.md, 'Design "
+                         "levers')", choices=RATIOS)
+    action_mean: str = setting("linear", "the Gaussian's mean: 'linear', the network's output as it is, or 'tanh', "
+                               "squashed into the action bounds (recorded in the policy's architecture)",
+                               choices=ACTION_MEANS)
+    feature_scale: str = setting("network", "how the policy normalises the gap features: 'network', as they come "
+                                 "(gap / network length), or 'unit', to gap / 100 m (recorded in the policy's "
+                                 "observation spec)", choices=FEATURE_SCALES)
     kl_coef_init: float = setting(0.2, "initial coefficient of the adaptive KL penalty")
     kl_target: float = setting(0.02, "KL the adaptive penalty aims at")
     vf_coef: float = setting(1.0, "value loss coefficient")
@@ -97,8 +113,8 @@ class PPOConfig:
     # init_from, whose weights only start a run)
     RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "episodes_per_iter",
                    "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "minibatch_order", "clip_coef",
-                   "kl_coef_init", "kl_target", "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv",
-                   "value_stats_rate", "env_overrides")
+                   "ratio", "action_mean", "feature_scale", "kl_coef_init", "kl_target", "vf_coef", "vf_clip",
+                   "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate", "env_overrides")
 
     def __post_init__(self) -> None:
         def need(name: str, ok: bool, what: str) -> None:
@@ -112,6 +128,9 @@ class PPOConfig:
         need("reward", self.reward in REWARDS, f"must be one of {', '.join(REWARDS)}")
         need("minibatch_order", self.minibatch_order in MINIBATCH_ORDERS,
              f"must be one of {', '.join(MINIBATCH_ORDERS)}")
+        need("ratio", self.ratio in RATIOS, f"must be one of {', '.join(RATIOS)}")
+        need("action_mean", self.action_mean in ACTION_MEANS, f"must be one of {', '.join(ACTION_MEANS)}")
+        need("feature_scale", self.feature_scale in FEATURE_SCALES, f"must be one of {', '.join(FEATURE_SCALES)}")
         need("timesteps", self.timesteps > 0, "must be > 0")
         need("edge_dropout", 0.0 <= self.edge_dropout < 1.0, "must be in [0, 1)")
         need("threads", self.threads >= 1, "must be >= 1")

@@ -69,6 +69,21 @@ class EnvSpec:
             from merge_scenario import FEATURE_NAMES
         return tuple(FEATURE_NAMES)
 
+    def feature_length(self) -> float:
+        """L, the length the gap features are divided by (merge_scenario/observation.py), read from the
+        network SUMO builds (cached; no simulation starts); a mix's contexts must share it."""
+        if self.is_toy:
+            from .toy import ToyRoad
+
+            return float(ToyRoad(**self.overrides).length)
+        from merge_scenario import network
+
+        lengths = {network.network_info(str(network.scenario_files(c).net)).feature_length for c in self.configs()}
+        if len(lengths) > 1:
+            raise ValueError(f"the contexts of {self.scenario} divide their gaps by different network lengths "
+                             f"({', '.join(f'{x:.2f} m' for x in sorted(lengths))})")
+        return lengths.pop()
+
     def accel_bounds(self) -> tuple[float, float]:
         if self.is_toy:
             from .toy import ACCEL_BOUNDS

@@ -11,7 +11,8 @@ One iteration:
      AV count, ``batch_order.by_width``, so it is padded little) on
          L = L_clip + vf_coef * L_V - ent_coef * H + kl_coef * KL
      where, per step, log-ratio = sum over AVs of (log pi_new - log pi_old), H and KL are sums
-     over AVs, and the expectation is the mean over the minibatch's steps. Policy and value share
+     over AVs, and the expectation is the mean over the minibatch's steps (``--ratio per-agent``:
+     a ratio per AV instead, ``per_agent_surrogate``). Policy and value share
      no parameter, so L_V's epochs run in rollout worker 0 at the same time as the rest's, on the
      same minibatches (``value_update``): the same update, on both cores;
   6. adaptive KL coefficient (RLlib's rule: x1.5 above 2*kl_target, x0.5 below kl_target/2);
@@ -52,6 +53,7 @@ from .batch_order import by_width
 from .compiled import Compiled
 from .config import SAVED_BEFORE, TRAIN_SEED_BASE, PPOConfig
 from .envs import EnvSpec
+from .feature_scale import feature_scales
 from .rollout import Job, RolloutPool
 from .trajectory import Trajectory
 from .value_update import VALUE_PREFIX, apply_result, value_job
@@ -88,6 +90,46 @@ def clipped_surrogate_loss(ratio: torch.Tensor, adv: torch.Tensor, clip: float) 
     return -torch.min(ratio * adv, torch.clamp(ratio, 1 - clip, 1 + clip) * adv).mean()
 
 
+def joint_surrogate(new_logp_i: torch.Tensor, old_logp: torch.Tensor, ctl: torch.Tensor, adv: torch.Tensor,
+                    clip: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``--ratio joint``: one ratio per step, exp of the sum over its controlled AVs of their log-ratios
+    (``old_logp``: the step's joint old log-probability). Returns L_clip, approx_kl and clipfrac (per step)."""
+    logratio = D.masked_sum(new_logp_i, ctl) - old_logp
+    ratio = logratio.exp()
+    pg_loss = clipped_surrogate_loss(ratio, adv, clip)
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - logratio).mean()
+        clipfrac = ((ratio - 1).abs() > clip).float().mean()
+    return pg_loss, approx_kl, clipfrac
+
+
+def per_agent_surrogate(new_logp_i: torch.Tensor, old_logp_i: torch.Tensor, ctl: torch.Tensor, adv: torch.Tensor,
+                        clip: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``--ratio per-agent`` (MAPPO): each controlled AV's own ratio r_i = exp(log pi_new_i - log pi_old_i),
+    clipped on its own, with its step's shared advantage A:
+
+        L_clip = -sum_{t, i controlled} min(r_ti A_t, clip(r_ti, 1-eps, 1+eps) A_t) / (controlled (t, i) pairs)
+
+    The mean is over the minibatch's AV decisions, every one weighing the same, so a step weighs by
+    its number of controlled AVs, as its joint log-ratio (a sum over them) does: at r = 1 the gradient
+    points where the joint ratio's does (it is that gradient over the minibatch's mean AV count), and
+    the two differ in where the clip acts, each AV at eps rather than the step's whole sum. A mean per
+    step instead would weigh an AV of a crowded step less than one alone. Entropy and KL stay sums over
+    the step's AVs, so against the joint ratio they weigh the mean AV count more (the adaptive KL
+    coefficient follows the KL itself). Masked AVs (padding, MLP slots beyond num_rl) count nowhere.
+    Returns L_clip, approx_kl and clipfrac, both per AV decision."""
+    logratio = torch.where(ctl, new_logp_i - old_logp_i, torch.zeros((), dtype=new_logp_i.dtype))
+    ratio = logratio.exp()
+    a = adv[:, None]
+    surrogate = torch.min(ratio * a, torch.clamp(ratio, 1 - clip, 1 + clip) * a)
+    decisions = ctl.sum().clamp(min=1)
+    pg_loss = -D.masked_sum(surrogate, ctl).sum() / decisions
+    with torch.no_grad():
+        approx_kl = D.masked_sum((ratio - 1) - logratio, ctl).sum() / decisions
+        clipfrac = D.masked_sum(((ratio - 1).abs() > clip).to(ratio.dtype), ctl).sum() / decisions
+    return pg_loss, approx_kl, clipfrac
+
+
 def update_kl_coef(kl_coef: float, kl: float, target: float) -> float:
     if kl > 2.0 * target:
         return kl_coef * 1.5
@@ -96,21 +138,23 @@ def update_kl_coef(kl_coef: float, kl: float, target: float) -> float:
     return kl_coef
 
 
-def policy_loss(net, mb: dict, old_logp, old_mean, old_lv, adv, kl_coef, clip_coef: float, ent_coef: float):
+def policy_loss(net, mb: dict, old_logp, old_mean, old_lv, adv, kl_coef, clip_coef: float, ent_coef: float,
+                ratio: str = "joint"):
     """The policy's half of the PPO objective on one minibatch: L_pi = L_clip - ent_coef * H + kl_coef * KL;
-    returns (loss, stats). Per step, the log-ratio, entropy and KL are sums over the AVs the policy
-    controls; the mean is over steps. The value's half, vf_coef * L_V, is ``value_update.critic_loss``."""
+    returns (loss, stats). Per step, the entropy and KL are sums over the AVs the policy controls, and
+    so is the log-ratio under ``ratio`` 'joint' ('per-agent': ``per_agent_surrogate``); the mean is
+    over steps. ``ratio`` is a Python string, fixed for a run: compiled, each value is its own graph.
+    The value's half, vf_coef * L_V, is ``value_update.critic_loss``."""
     out = net(mb["obs"], mb["pos"], mb["mask"], mb["edges"], graph=mb["pi_graph"])
-    new_logp = D.joint_log_prob(mb["actions"], out.mean, out.log_var, mb["ctl"])  # sum over AVs
-    logratio = new_logp - old_logp
-    ratio = logratio.exp()
-    pg_loss = clipped_surrogate_loss(ratio, adv, clip_coef)
+    new_logp_i = D.log_prob(mb["actions"], out.mean, out.log_var)  # per AV
+    if ratio == "joint":
+        pg_loss, approx_kl, clipfrac = joint_surrogate(new_logp_i, old_logp, mb["ctl"], adv, clip_coef)
+    else:
+        old_logp_i = D.log_prob(mb["actions"], old_mean, old_lv)  # the Gaussians the workers sampled from
+        pg_loss, approx_kl, clipfrac = per_agent_surrogate(new_logp_i, old_logp_i, mb["ctl"], adv, clip_coef)
     entropy = D.joint_entropy(out.log_var, mb["ctl"]).mean()
     kl = D.joint_kl(old_mean, old_lv, out.mean, out.log_var, mb["ctl"]).mean()
     loss = pg_loss - ent_coef * entropy + kl_coef * kl
-    with torch.no_grad():
-        approx_kl = ((ratio - 1) - logratio).mean()
-        clipfrac = ((ratio - 1).abs() > clip_coef).float().mean()
     return loss, torch.stack([pg_loss.detach(), entropy.detach(), kl.detach(), approx_kl, clipfrac])
 
 
@@ -302,6 +346,9 @@ def warm_start(policy: Policy, cfg: PPOConfig) -> dict[str, Any]:
     if parent.config.to_dict() != policy.config.to_dict():
         raise TrainingError(f"--init-from {cfg.init_from}: its network {parent.config.to_dict()} differs from this "
                             f"run's {policy.config.to_dict()}")
+    if parent.obs_spec != policy.obs_spec:  # the normalisation comes with the weights
+        raise TrainingError(f"--init-from {cfg.init_from}: its observation normalisation {parent.obs_spec.to_dict()} "
+                            f"differs from this run's {policy.obs_spec.to_dict()} (--feature-scale)")
     policy.net.load_state_dict(parent.net.state_dict())
     t = parent.training
     return {"path": str(cfg.init_from), "policy_hash": parent.content_hash[:HASH_CHARS],
@@ -329,9 +376,14 @@ def open_run(cfg: PPOConfig) -> Run:
         remove_partial_writes(out)
     reward = {} if cfg.scenario == "toy" else {"reward": cfg.reward}
     env_spec = EnvSpec(cfg.scenario, dict(cfg.env_overrides) | reward)
-    obs_spec = ObservationSpec(env_spec.feature_names())
+    names = env_spec.feature_names()
+    try:
+        obs_spec = ObservationSpec(names, scale=feature_scales(names, cfg.feature_scale, env_spec))
+    except ValueError as e:
+        raise TrainingError(f"--feature-scale {cfg.feature_scale}: {e}") from None
     bounds = env_spec.accel_bounds()
-    policy_cfg = PolicyConfig(arch=cfg.arch, max_rel_pos=cfg.max_rel_pos, num_rl=env_spec.num_rl())
+    policy_cfg = PolicyConfig(arch=cfg.arch, max_rel_pos=cfg.max_rel_pos, num_rl=env_spec.num_rl(),
+                              action_mean=cfg.action_mean)
     out.mkdir(parents=True, exist_ok=True)
     policy = Policy.create(policy_cfg, obs_spec, ActionSpec(*bounds), seed=cfg.seed)
     net = policy.net
@@ -444,7 +496,7 @@ def ppo_epochs(run: Run, b: Batch, old_logp: torch.Tensor, adv: torch.Tensor, ol
             if cfg.norm_adv and len(mb_adv) > 1:
                 mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
             loss, st = run.loss_fn(net, mb, mb["old_logp"], mb["old_mean"], mb["old_lv"], mb_adv, kl_coef_t,
-                                   cfg.clip_coef, cfg.ent_coef)
+                                   cfg.clip_coef, cfg.ent_coef, cfg.ratio)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.max_grad_norm is not None:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from . import sampling
-from .reward import REWARDS
+from .reward import REWARDS, SERVED_REWARDS
 
 INFLOW_PROCESSES = ("periodic", "poisson")
 # The fields that may hold a distribution spec instead of a value ("uniform:0.1:0.4",
@@ -111,8 +111,9 @@ class ScenarioConfig:
     # --- control / reward ---
     speed_mode: int = 9       # applied to every vehicle at departure (docs/scenario.md)
     target_velocity: float = 20.0  # the reward's desired speed (m/s)
-    # The step reward (scenario.reward): "flow", the benchmark's and the paper's, counts the
-    # vehicles in the network; "demand" counts the vehicles waiting to enter too.
+    # The step reward (scenario.reward, merge_scenario/reward.py): "flow", the benchmark's and the
+    # paper's, counts the vehicles in the network; "demand" counts the vehicles waiting to enter
+    # too; "time-spent" and "distance" count the vehicles served, against the episode's demand.
     reward: str = "flow"
 
     seed: int = 0
@@ -170,6 +171,8 @@ class ScenarioConfig:
         need("speed_mode", 0 <= self.speed_mode <= 127, "must be a SUMO speed-mode bitset in [0, 127]")
         need("target_velocity", 0 < self.target_velocity <= 100, "must be in (0, 100] m/s")
         need("seed", 0 <= self.seed <= 2**31 - 1, "must be in [0, 2^31 - 1]")
+        need("reward", self.reward not in SERVED_REWARDS or self.highway_inflow + self.ramp_inflow > 0,
+             "needs a demand to measure against (highway_inflow + ramp_inflow > 0)")
         self._check_alinea(need)
         # Initial vehicles are spread over the network; more than fit bumper to bumper is an error.
         capacity = int(self.total_edge_length // (VEHICLE_LENGTH + MIN_GAP))

@@ -45,7 +45,16 @@ from .config import ACCEL_BOUNDS, MIN_GAP, ScenarioConfig
 from .metering import MeterBank
 from .metrics import EpisodeMetrics, MetricsAccumulator
 from .observation import AVObservation, compute_features, feature_row
-from .reward import desired_velocity, headway_term, step_reward, system_speed_term
+from .reward import (
+    desired_velocity,
+    distance_term,
+    free_flow_vehicles,
+    headway_term,
+    scheduled_vehicles,
+    step_reward,
+    system_speed_term,
+    time_spent_term,
+)
 
 if TYPE_CHECKING:
     from tqdm import tqdm
@@ -105,7 +114,7 @@ class StepResult(NamedTuple):
     time: float                # simulation time at the end of the step (s)
     episode: int               # episode counter of this MergeSimulation (increments on reset)
     reward: float              # shared by all AVs
-    c1: float                  # speed term of the scenario's reward (scenario.reward)
+    c1: float                  # first term of the scenario's reward (scenario.reward)
     c2: float                  # AV headway penalty term
     collided: bool
     terminated: bool           # ended by a collision
@@ -130,15 +139,17 @@ class _Moved(NamedTuple):
     arrived_avs: tuple[str, ...]
     arrivals: int
     collisions: int
+    served_speed: float  # the speeds, at the end of the step before, of the vehicles that left
 
 
 class _Snapshot:
     """What was read at the end of a step: every vehicle's speed, and one row per AV."""
 
-    __slots__ = ("speeds", "rows", "features", "c2")
+    __slots__ = ("speeds", "speed_of", "rows", "features", "c2")
 
-    def __init__(self, speeds: list[float], rows: list[tuple], c2: float = 0.0):
+    def __init__(self, speeds: list[float], speed_of: dict[str, float], rows: list[tuple], c2: float = 0.0):
         self.speeds = speeds
+        self.speed_of = speed_of  # vehicle id -> speed: the last speed of a vehicle that leaves next step
         self.c2 = c2  # the reward's headway term, summed while the AV rows were read
         # (position, id, lane_id, speed, lead_id, lead_gap, lead_speed, follow_id, follow_gap,
         #  follow_speed, feature_row), closest to the exit first.
@@ -165,6 +176,9 @@ class _Episode:
         self.terminated = False
         self.truncated = False
         self.draw: dict | None = None  # the scenario's sampled fields drawn for this seed (None: none sampled)
+        # The fixed count the reward divides by, from this episode's demand (reward.py): M for
+        # time-spent, F for distance; None for the rewards that need none.
+        self.reward_reference: float | None = None
         self.metrics = MetricsAccumulator()
         # Snapshot of the AVs at the end of the last step (sorted closest-to-exit first).
         self.av_ids: list[str] = []
@@ -272,12 +286,25 @@ class MergeSimulation:
             self._started = True
         self._episode_counter += 1
         self._ep = _Episode(self._episode_counter, seed, MeterBank.of(self.cfg, self._ls))
-        self._ep.snapshot = _Snapshot([], [])
+        self._ep.snapshot = _Snapshot([], {}, [])
         self._ep.draw = draw
+        self._ep.reward_reference = self._reward_reference(episode_cfg)
         if routes is not None:  # the last episode's routes are no longer read
             for old in self._draw_dir.glob("*.rou.xml"):
                 if old != routes:
                     old.unlink()
+
+    def _reward_reference(self, episode_cfg: ScenarioConfig) -> float | None:
+        """The count time-spent or distance divides by, from the episode's demand (reward.py)."""
+        if episode_cfg.reward == "time-spent":
+            inflow = episode_cfg.highway_inflow + episode_cfg.ramps * episode_cfg.ramp_inflow
+            return scheduled_vehicles(episode_cfg.initial_vehicles, inflow, episode_cfg.episode_seconds)
+        if episode_cfg.reward == "distance":
+            exit_distance = self.net.exit_distance
+            route_flows = [(episode_cfg.highway_inflow, self.net.highway_route_length)]
+            route_flows += [(episode_cfg.ramp_inflow, exit_distance[chain[0]]) for chain in self.net.ramp_chains]
+            return free_flow_vehicles(route_flows, episode_cfg.target_velocity)
+        return None
 
     def _episode_routes(self, episode_cfg: ScenarioConfig) -> Path:
         """The route file of a sampled episode (its drawn inflows), in this simulation's own folder."""
@@ -385,8 +412,12 @@ class MergeSimulation:
         waiting = len(self._fast.pending())
         if cfg.reward == "flow":
             c1 = desired_velocity(speeds, cfg.target_velocity)
-        else:
+        elif cfg.reward == "demand":
             c1 = system_speed_term(speed_sum, len(speeds) + waiting, cfg.target_velocity)
+        elif cfg.reward == "time-spent":
+            c1 = time_spent_term(len(speeds) + waiting, ep.reward_reference)
+        else:
+            c1 = distance_term(speed_sum, moved.served_speed, ep.reward_reference, cfg.target_velocity)
         reward = step_reward(c1, snap.c2, collided)
 
         ep.terminated = collided
@@ -429,12 +460,13 @@ class MergeSimulation:
         arrived_avs: list[str] = []
         arrivals = 0
         collisions = 0
+        served_speed = 0.0
         # The speeds read at the end of the last step are the speeds now: the first sub-step
-        # needs no getSpeed calls.
-        known = {r[1]: r[3] for r in ep.snapshot.rows} if pending else None
+        # needs no getSpeed calls, and a vehicle that leaves is credited with its last one.
+        last_speed = ep.snapshot.speed_of
         for sub in range(cfg.sims_per_step):
             for vid, a in pending.items():
-                v = (known[vid] if sub == 0 else get_speed(vid)) + a * dt
+                v = (last_speed[vid] if sub == 0 else get_speed(vid)) + a * dt
                 slow_down(vid, v if v > 0.0 else 0.0, 1e-3)
             f.step()
             departed = f.departed()
@@ -454,6 +486,7 @@ class MergeSimulation:
                 arrivals += len(arrived)
                 for vid in arrived:
                     present.pop(vid, None)
+                    served_speed += last_speed.get(vid, 0.0)  # 0: it entered and left within the step
                     if vid in avs:
                         avs.discard(vid)
                         pending.pop(vid, None)  # never command a vehicle that has left
@@ -465,7 +498,7 @@ class MergeSimulation:
                 break  # Flow stops sub-stepping on a crash
         m.arrivals += arrivals
         m.collisions += collisions
-        return _Moved(tuple(departed_avs), tuple(arrived_avs), arrivals, collisions)
+        return _Moved(tuple(departed_avs), tuple(arrived_avs), arrivals, collisions, served_speed)
 
     def _read_snapshot(self, present: dict[str, None], avs: set[str]) -> _Snapshot:
         """Read everything the reward and the observations need, once, at the end of a step."""
@@ -498,7 +531,7 @@ class MergeSimulation:
                          feature_row(v, lead_speed, lead_gap, follow_speed, follow_gap, L)))
         # Closest to the exit first; ties by id, so the order does not depend on set order.
         rows.sort()  # by position; ties by id (ids are unique, so later fields never compare)
-        return _Snapshot(speeds, rows, c2)
+        return _Snapshot(speeds, speed_of, rows, c2)
 
     # ------------------------------------------------------------------ observations
 

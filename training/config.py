@@ -67,8 +67,9 @@ class PPOConfig:
     comm: str | None = setting(None, "train under a communication model, e.g. 'model=gilbert-elliott,p_gb=0.05,"
                                "p_bg=0.25' or 'loss=0.5,range_m=200' (docs/comms.md)", metavar="SPEC")
     reward: str = setting("demand", "the step reward: 'demand' counts every vehicle of the demand, those waiting "
-                          "to enter at 0 m/s; 'flow' is Flow's and the paper's (docs/training.md, 'Rewards')",
-                          choices=REWARDS)
+                          "to enter at 0 m/s; 'flow' is Flow's and the paper's; 'time-spent' penalises the time "
+                          "the demand spends in the system, 'distance' pays the distance the network carries it "
+                          "(docs/training.md, 'Rewards')", choices=REWARDS)
     init_from: str | None = setting(None, "start from this policy checkpoint's weights, actor and critic (a warm "
                                     "start; the run's checkpoints record its hash)", metavar="CHECKPOINT")
     episodes_per_iter: int = setting(20, "episodes per PPO iteration")

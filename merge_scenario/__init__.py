@@ -13,7 +13,8 @@
 Modules: config (parameters, validation), sampling (fields drawn per episode from its seed),
 network (net/route files, cache, what SUMO built), observation (features), reward, metrics,
 simulation (the libsumo loop), export (a plain SUMO config for sumo/sumo-gui), plot (time-space
-diagram), pettingzoo_env (ParallelEnv wrapper).
+diagram), pettingzoo_env (ParallelEnv wrapper), global_state (a step's whole road and queues, what a
+centralised critic sees in training).
 """
 
 from .config import ACCEL_BOUNDS, SCENARIOS, ScenarioConfig, ScenarioError, get_scenario

@@ -34,12 +34,14 @@ import json
 import math
 import os
 from collections.abc import Callable, Iterable, Mapping
+from functools import cached_property
 from pathlib import Path
 from types import ModuleType, SimpleNamespace
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
+from . import global_state as gstate
 from . import network, outputs
 from .config import ACCEL_BOUNDS, MIN_GAP, ScenarioConfig
 from .metering import MeterBank
@@ -72,7 +74,7 @@ _FAST = {
     "departed": ("simulation", "getDepartedIDList"), "arrived": ("simulation", "getArrivedIDList"),
     "colliding": ("simulation", "getCollidingVehiclesNumber"),
     "collisions": ("simulation", "getCollisions"), "time": ("simulation", "getTime"),
-    "pending": ("simulation", "getPendingVehicles"),
+    "pending": ("simulation", "getPendingVehicles"), "route": ("vehicle", "getRouteID"),
 }
 
 
@@ -145,7 +147,7 @@ class _Moved(NamedTuple):
 class _Snapshot:
     """What was read at the end of a step: every vehicle's speed, and one row per AV."""
 
-    __slots__ = ("speeds", "speed_of", "rows", "features", "c2")
+    __slots__ = ("speeds", "speed_of", "rows", "features", "c2", "global_state")
 
     def __init__(self, speeds: list[float], speed_of: dict[str, float], rows: list[tuple], c2: float = 0.0):
         self.speeds = speeds
@@ -155,6 +157,7 @@ class _Snapshot:
         #  follow_speed, feature_row), closest to the exit first.
         self.rows = rows
         self.features: np.ndarray | None = None
+        self.global_state: gstate.GlobalState | None = None  # read when asked for
 
 
 class _Episode:
@@ -565,6 +568,51 @@ class MergeSimulation:
         self._episode()
         on_lane, f = self._ls.lane.getLastStepVehicleIDs, self._fast
         return [(vid, lane, f.pos(vid), f.speed(vid)) for lane in lanes for vid in on_lane(lane)]
+
+    def global_state(self) -> gstate.GlobalState:
+        """The global state at the end of the last step (merge_scenario.global_state): every
+        vehicle in the network and the queue at every entrance. A centralised critic's input,
+        read from libsumo once per step and only when asked for, so a run that never asks (the
+        evaluator, the ROS bridge) pays nothing."""
+        ep = self._episode()
+        if ep.snapshot.global_state is None:
+            ep.snapshot.global_state = self._read_global_state(ep.present, ep.snapshot)
+        return ep.snapshot.global_state
+
+    def _read_global_state(self, present: dict[str, None], snap: _Snapshot) -> gstate.GlobalState:
+        """The vehicles' lanes and positions (the AVs' from the snapshot), the speeds the snapshot
+        read, and the pending vehicles by the entrance of their route."""
+        f = self._fast
+        exit_distance, classes, entrance = self._exit_distance, self._lane_classes, self._entrances
+        av_rows = {r[1]: r for r in snap.rows}
+        distance, lane_class, av = [], [], []
+        for vid in present:
+            row = av_rows.get(vid)
+            if row is None:
+                lane = f.lane(vid)
+                distance.append(exit_distance[lane] - f.pos(vid))
+            else:
+                lane = row[2]
+                distance.append(row[0])
+            lane_class.append(classes[lane])
+            av.append(row is not None)
+        queues = [0] * (1 + self.net.ramps)
+        for vid in f.pending():
+            queues[entrance[f.route(vid)]] += 1
+        return gstate.encode(distance, lane_class, snap.speeds, av, queues, self._road_length)
+
+    @cached_property
+    def _lane_classes(self) -> dict[str, int]:
+        return gstate.lane_classes(self.net)
+
+    @cached_property
+    def _entrances(self) -> dict[str, int]:
+        return gstate.entrances(self.net)
+
+    @cached_property
+    def _road_length(self) -> float:
+        """The longest route's length: the global state's positions are divided by it."""
+        return max(self._exit_distance.values())
 
     # ------------------------------------------------------------------ metrics
 

@@ -135,6 +135,9 @@ class ScenarioMix:
     def observations(self):
         return self.sim.observations()
 
+    def global_state(self):
+        return self.sim.global_state()
+
     def step(self, actions):
         return self.sim.step(actions)
 

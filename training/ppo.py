@@ -5,7 +5,9 @@ One iteration:
      the current policy (optionally with edge dropout);
   2. the batch: every control step of those episodes, padded to the largest AV set;
   3. old-policy quantities: the step's joint log-probability (a sum over the AVs present) under
-     the Gaussians the workers sampled from, and the attentional value V(s), from one batched pass;
+     the Gaussians the workers sampled from, and the value V(s), from one batched pass: the
+     attentional value, or with ``--critic global`` the centralised critic's over the step's
+     global state (``global_critic``, training only);
   4. GAE(gamma, lambda) per episode; a collision is terminal, the horizon bootstraps with V;
   5. ``update_epochs`` epochs of minibatch SGD (by default each minibatch holds steps of about one
      AV count, ``batch_order.by_width``, so it is padded little) on
@@ -48,12 +50,13 @@ from fleet_policy import (
 from fleet_policy import distributions as D
 from fleet_policy.serialise import HASH_CHARS
 
-from .batch import Batch, epoch_minibatches, make_batch, pad_batch, width_of
+from .batch import VEHICLE_BUCKET, Batch, epoch_minibatches, make_batch, pad_batch, width_of
 from .batch_order import by_width
 from .compiled import Compiled
 from .config import SAVED_BEFORE, TRAIN_SEED_BASE, PPOConfig
 from .envs import EnvSpec
 from .feature_scale import feature_scales
+from .global_critic import GlobalCritic, build_critic, global_values
 from .rollout import Job, RolloutPool
 from .trajectory import Trajectory
 from .value_update import VALUE_PREFIX, apply_result, value_job
@@ -167,26 +170,39 @@ def state_values(net, mb: dict) -> torch.Tensor:
 
 
 @torch.no_grad()
-def old_values(net, b: Batch, value_fn=state_values, bucketed: bool = False, chunk: int = 512) -> torch.Tensor:
+def old_values(net, b: Batch, value_fn=state_values, bucketed: bool = False, chunk: int = 512,
+               critic: str = "local") -> torch.Tensor:
     """V(s) of every step before this iteration's update, in chunks of ``chunk`` steps.
 
-    ``value_fn``: ``state_values``, or it as a ``Compiled`` with ``bucketed`` widths (as
+    ``net``: the policy's network, or with ``critic`` 'global' the GlobalCritic. ``value_fn``:
+    ``state_values`` (``global_values``), or it as a ``Compiled`` with ``bucketed`` widths (as
     ``epoch_minibatches`` cuts them). The last chunk repeats the last step up to ``chunk`` steps,
     so a compiled ``value_fn`` sees one shape per width whatever the batch's length."""
     values = []
     for s in range(0, len(b), chunk):
         idx = torch.arange(s, s + chunk).clamp(max=len(b) - 1)
-        mb = b.minibatch(idx, width_of(b.counts[idx], bucketed))
+        if critic == "global":
+            mb = b.global_minibatch(idx, width_of(b.global_counts[idx], bucketed, VEHICLE_BUCKET))
+        else:
+            mb = b.minibatch(idx, width_of(b.counts[idx], bucketed))
         values.append(value_fn(net, mb)[:len(b) - s])
     return torch.cat(values) if values else torch.zeros(0)
 
 
 @torch.no_grad()
-def bootstrap_values(net, trajs: Sequence[Trajectory]) -> np.ndarray:
+def bootstrap_values(net, trajs: Sequence[Trajectory], critic: str = "local") -> np.ndarray:
+    """V of each episode's state after its last step (0 after a collision); ``net`` as in ``old_values``."""
     out = np.zeros(len(trajs))
     for k, t in enumerate(trajs):
-        if not t.terminated:
-            out[k] = float(net.value(torch.from_numpy(t.final_obs)[None], torch.from_numpy(t.final_pos)[None])[0])
+        if t.terminated:
+            continue
+        if critic == "global":
+            g = t.final_global
+            v = net.value(torch.from_numpy(g.vehicles)[None], torch.ones(1, len(g.vehicles), dtype=torch.bool),
+                          torch.from_numpy(g.scalars)[None])
+        else:
+            v = net.value(torch.from_numpy(t.final_obs)[None], torch.from_numpy(t.final_pos)[None])
+        out[k] = float(v[0])
     return out
 
 
@@ -290,10 +306,21 @@ class Run:
     t_start: float = 0.0
     last: dict = dataclass_field(default_factory=dict)
     init_from: dict | None = None
+    critic: GlobalCritic | None = None  # --critic global: the centralised critic, not in the policy
+    critic_optimizer: torch.optim.Optimizer | None = None
 
     @property
     def net(self):
         return self.policy.net
+
+    @property
+    def value_net(self):
+        """Whose V(s) the update uses and trains: the policy's network (its value half), or the critic."""
+        return self.net if self.critic is None else self.critic
+
+    @property
+    def value_optimizer(self) -> torch.optim.Optimizer:
+        return self.optimizer if self.critic is None else self.critic_optimizer
 
     def training_meta(self) -> dict[str, Any]:
         """The provenance every checkpoint of this run carries."""
@@ -390,9 +417,16 @@ def open_run(cfg: PPOConfig) -> Run:
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     counters = {"kl_coef": cfg.kl_coef_init}
     init_from = warm_start(policy, cfg) if cfg.init_from else None
+    critic = critic_optimizer = None
+    if cfg.critic == "global":  # its own Adam, as the value half's parameters have theirs in the joint one
+        critic = build_critic(cfg.seed)
+        critic_optimizer = torch.optim.Adam(critic.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     if state is not None:
         net.load_state_dict(state["net"])
         optimizer.load_state_dict(state["optimizer"])
+        if critic is not None:
+            critic.load_state_dict(state["critic"])
+            critic_optimizer.load_state_dict(state["critic_optimizer"])
         counters = {"iteration": state["iteration"], "global_step": state["global_step"],
                     "episodes_done": state["episodes_done"], "kl_coef": state["kl_coef"],
                     "wall_before": state["wall_s"]}
@@ -403,14 +437,15 @@ def open_run(cfg: PPOConfig) -> Run:
     run = Run(
         cfg=cfg, out=out, env_spec=env_spec, policy=policy, optimizer=optimizer,
         pi_params=[p for k, p in net.named_parameters() if not k.startswith(VALUE_PREFIX)],
-        loss_fn=Compiled(policy_loss, cfg.compile), value_fn=Compiled(state_values, cfg.compile),
+        loss_fn=Compiled(policy_loss, cfg.compile),
+        value_fn=Compiled(global_values if critic is not None else state_values, cfg.compile),
         pool=rollout_pool(cfg, env_spec, policy_cfg.to_dict(), obs_spec.to_dict(), bounds),
         progress_log=CsvLog(out / PROGRESS_CSV, PROGRESS_FIELDS, resumed_from),
         episode_log=CsvLog(out / EPISODES_CSV, episode_fields(env_spec), resumed_from),
         writer=SummaryWriter(str(out / "tb"), purge_step=global_step + 1 if state is not None else None),
         bar=tqdm(total=cfg.timesteps, initial=min(global_step, cfg.timesteps), unit="step", dynamic_ncols=True,
                  disable=not cfg.progress, desc=f"{cfg.arch} {cfg.scenario} s{cfg.seed}"),
-        init_from=init_from, **counters)
+        init_from=init_from, critic=critic, critic_optimizer=critic_optimizer, **counters)
     policy.training = run.training_meta()
     if state is not None:
         run.bar.write(f"resuming {out} after iteration {run.iteration} ({run.global_step} steps, "
@@ -423,7 +458,8 @@ def collect(run: Run) -> list[Trajectory]:
     traffic and sampling seed (so the result does not depend on the workers)."""
     cfg, bar = run.cfg, run.bar
     jobs = [Job(episode=e, seed=env_seed(cfg.seed, e), sample_seed=sample_seed(cfg.seed, e),
-                deterministic=False, edge_dropout=cfg.edge_dropout, comm=cfg.comm)
+                deterministic=False, edge_dropout=cfg.edge_dropout, comm=cfg.comm,
+                global_state=cfg.critic == "global")
             for e in range(run.episodes_done, run.episodes_done + cfg.episodes_per_iter)]
     run.pool.set_weights(run.net.state_dict())
     return run.pool.run(jobs, on_result=lambda t: bar.update(min(t.steps, max(cfg.timesteps - bar.n, 0))))
@@ -440,25 +476,25 @@ def old_policy_quantities(run: Run, trajs: Sequence[Trajectory]):
     widest = width_of(b.counts, bucketed=True)
     if cfg.compile and widest > b.obs.shape[1]:
         b = pad_batch(b, widest)  # compiled code cuts bucketed widths from it
-    old_v = old_values(net, b, run.value_fn, cfg.compile)
+    old_v = old_values(run.value_net, b, run.value_fn, cfg.compile, critic=cfg.critic)
     old_logp = D.joint_log_prob(b.actions, b.old_mean, b.old_lv, b.ctl)
-    return b, old_v, old_logp, bootstrap_values(net, trajs)
+    return b, old_v, old_logp, bootstrap_values(run.value_net, trajs, cfg.critic)
 
 
 def advantages(run: Run, b: Batch, trajs: Sequence[Trajectory], old_v: torch.Tensor, boot: np.ndarray):
     """4. GAE per episode, and the value targets in the value network's normalised units after
     PopArt has moved its statistics towards this batch's returns (keeping V(s) unchanged; the first
     iteration of a fresh run just takes this batch's statistics: a fresh value net means nothing,
-    while a warm start's critic, loaded with its statistics, is moved like any later iteration's).
-    Returns the advantages, the normalised targets and old values, and how much of the returns'
-    variance the old values explained."""
-    cfg, net = run.cfg, run.net
+    while a warm start's critic, loaded with its statistics, is moved like any later iteration's;
+    a warm start's centralised critic is fresh). Returns the advantages, the normalised targets and
+    old values, and how much of the returns' variance the old values explained."""
+    cfg, net = run.cfg, run.value_net
     adv, ret = np.zeros(len(b)), np.zeros(len(b))
     v_np = old_v.numpy().astype(np.float64)
     for k, (sl, t) in enumerate(zip(b.episode_slices, trajs)):
         adv[sl], ret[sl] = compute_gae(t.rewards, v_np[sl], boot[k], cfg.gamma, cfg.gae_lambda)
     shift, scale = float(net.value_shift), float(net.value_scale)
-    first = run.iteration == 1 and run.init_from is None
+    first = run.iteration == 1 and (run.init_from is None or run.critic is not None)
     if first:
         shift, scale = float(ret.mean()), max(float(ret.std()), 1e-3)
     else:
@@ -484,7 +520,7 @@ def ppo_epochs(run: Run, b: Batch, old_logp: torch.Tensor, adv: torch.Tensor, ol
     if cfg.minibatch_order == "by-width":
         perms = [by_width(perm, b.counts, cfg.minibatch_steps, n_mb, gen) for perm in perms]
     perms = torch.stack(perms)
-    run.pool.start_value_update(value_job(net, optimizer, b, old_v, ret_t, perms, n_mb, cfg))
+    run.pool.start_value_update(value_job(run.value_net, run.value_optimizer, b, old_v, ret_t, perms, n_mb, cfg))
     kl_coef_t = torch.tensor(run.kl_coef)
     stats_sum = torch.zeros(len(POLICY_STATS))
     last_epoch_kl = torch.zeros(())
@@ -505,7 +541,7 @@ def ppo_epochs(run: Run, b: Batch, old_logp: torch.Tensor, adv: torch.Tensor, ol
             stats_sum += st
             last_epoch_kl += st[2]
     value_result = run.pool.finish_value_update()
-    apply_result(net, optimizer, value_result)
+    apply_result(run.value_net, run.value_optimizer, value_result)
     stats = {k: float(v) / (n_mb * cfg.update_epochs) for k, v in zip(POLICY_STATS, stats_sum)}
     stats["value_loss"] = value_result.mean_loss
     return stats, float(last_epoch_kl) / n_mb
@@ -562,6 +598,8 @@ def save_iteration(run: Run, row: dict, ep_rows: list[dict], wall: float) -> Non
         "iteration": run.iteration, "global_step": run.global_step, "episodes_done": run.episodes_done,
         "kl_coef": run.kl_coef, "wall_s": wall, "net": run.net.state_dict(),
         "optimizer": run.optimizer.state_dict(), "config": cfg.to_dict(), "policy_hash": row["policy_hash"],
+        **({} if run.critic is None else {"critic": run.critic.state_dict(),
+                                          "critic_optimizer": run.critic_optimizer.state_dict()}),
     }, run.out / STATE_FILE)
 
 

@@ -9,8 +9,10 @@ training) do not depend on how many workers there are or which worker ran which 
 A trajectory stores, per control step, the AVs present (features, positions), the unclipped
 Gaussian sample of every controlled AV and the Gaussian it was drawn from (mean, log-variance:
 the behaviour policy PPO's ratio and KL are taken against), which AVs were controlled, the kept
-edges when edge dropout is on, and the shared reward. Values are *not* computed here: the
-trainer computes them in one batched pass with the value network it optimises.
+edges when edge dropout is on, and the shared reward; for a centralised critic (``--critic
+global``), also each step's global state (merge_scenario.global_state), which the actor never
+sees. Values are *not* computed here: the trainer computes them in one batched pass with the
+value network it optimises.
 
 Once an iteration's rollouts are in, worker 0 also runs the value network's half of the PPO update
 (``value_update``) while the trainer runs the policy's half.
@@ -40,6 +42,7 @@ class Job:
     deterministic: bool = False
     edge_dropout: float = 0.0
     comm: str | None = None    # a --comm spec: receiver-side loss/range masks the attention edges
+    global_state: bool = False  # record each step's global state (--critic global)
 
 
 def _stack(obs_map, dim: int) -> tuple[np.ndarray, np.ndarray, list]:
@@ -84,10 +87,13 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
         comm, links = parse_comm(job.comm), {}
     masked = job.edge_dropout > 0 or comm is not None
     counts, obs_l, pos_l, act_l, mean_l, lv_l, ctl_l, rew_l, edge_l = [], [], [], [], [], [], [], [], []
+    global_l = []  # each step's global state, read with its observations
     env_s = policy_s = 0.0
     t0 = time.perf_counter()
     env.reset(job.seed)
     obs_map = env.observations()
+    if job.global_state:
+        global_l.append(env.global_state())
     env_s += time.perf_counter() - t0
     res = None
     while True:
@@ -126,6 +132,8 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
         done = bool(res.done)
         if not done:
             obs_map = env.observations()
+            if job.global_state:
+                global_l.append(env.global_state())
         t2 = time.perf_counter()
         policy_s += t1 - t0
         env_s += t2 - t1
@@ -137,10 +145,11 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
         ff, fp = np.zeros((0, dim), np.float32), np.zeros(0)
     else:
         ff, fp, _ = _stack(env.observations(), dim)
+    final_global = env.global_state() if job.global_state and not terminated else None
     metrics = env.metrics().to_dict()
     env_s += time.perf_counter() - t0
     cat = lambda xs, shape, dt: np.concatenate(xs).astype(dt, copy=False) if xs else np.zeros(shape, dt)  # noqa: E731
-    return Trajectory(
+    traj = Trajectory(
         episode=job.episode, seed=job.seed, counts=np.asarray(counts, np.int32),
         obs=cat(obs_l, (0, dim), np.float32), pos=cat(pos_l, (0,), np.float64),
         actions=cat(act_l, (0,), np.float32), means=cat(mean_l, (0,), np.float32),
@@ -149,6 +158,12 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
         edges=cat(edge_l, (0,), bool) if masked else None,
         terminated=terminated, final_obs=ff, final_pos=fp, metrics=metrics, env_s=env_s, policy_s=policy_s,
     )
+    if job.global_state:
+        traj.global_counts = np.asarray([len(g.vehicles) for g in global_l], np.int32)
+        traj.global_vehicles = np.concatenate([g.vehicles for g in global_l])
+        traj.global_scalars = np.stack([g.scalars for g in global_l])
+        traj.final_global = final_global
+    return traj
 
 
 # -- workers ---------------------------------------------------------------------------------------
@@ -162,8 +177,9 @@ def _build(config_dict, obs_dict):
 
 class RolloutWorker:
     """One rollout worker's state and jobs: a simulation (made at its first episode), a copy of the
-    policy, and the value update's compiled loss kept between iterations. A worker process, the
-    in-process pool (``workers=0``) and a Ray actor (``ray_rollout``) all run one of these."""
+    policy, the centralised critic (made at its first value update with --critic global), and the
+    value update's compiled loss kept between iterations. A worker process, the in-process pool
+    (``workers=0``) and a Ray actor (``ray_rollout``) all run one of these."""
 
     def __init__(self, index: int, env_spec: EnvSpec, config_dict, obs_dict, accel_bounds,
                  threads: int | None = None):
@@ -175,6 +191,7 @@ class RolloutWorker:
         self.net = _build(config_dict, obs_dict)
         self.actor = numpy_actor(self.net)
         self.env = None
+        self.global_critic = None
         self.value_loss = None
 
     def set_weights(self, state_dict: dict) -> None:
@@ -190,10 +207,14 @@ class RolloutWorker:
 
     def value_update(self, job):
         from .compiled import Compiled
-        from .value_update import critic_loss, run_value_update
+        from .value_update import CRITIC_LOSSES, run_value_update
 
-        self.value_loss = self.value_loss or Compiled(critic_loss, job.compile)
-        return run_value_update(self.net, job, self.value_loss)
+        if job.critic == "global" and self.global_critic is None:
+            from .global_critic import GlobalCritic
+
+            self.global_critic = GlobalCritic()  # its weights come with every job
+        self.value_loss = self.value_loss or Compiled(CRITIC_LOSSES[job.critic], job.compile)
+        return run_value_update(self.net if job.critic == "local" else self.global_critic, job, self.value_loss)
 
     def close(self) -> None:
         env, self.env = self.env, None

@@ -92,6 +92,15 @@ class ToyRoad:
             out[i] = ToyObservation(i, f, float(self._pos[i]), v)
         return out
 
+    def global_state(self):
+        """The road as a centralised critic sees it (merge_scenario.global_state): every vehicle,
+        each an AV on the main road; nothing waits to enter."""
+        from merge_scenario.global_state import LANE_CLASSES, encode
+
+        ids = self.av_ids
+        return encode([self._pos[i] for i in ids], [LANE_CLASSES.index("main")] * len(ids),
+                      [self._v[i] for i in ids], [True] * len(ids), [], self.length)
+
     def step(self, actions: dict[str, float]) -> ToyStep:
         lo, hi = ACCEL_BOUNDS
         for i in list(self._pos):

@@ -28,6 +28,11 @@ class Trajectory:
     env_s: float = 0.0          # seconds in env.reset/step/observations
     policy_s: float = 0.0       # seconds in the policy
     worker: int = -1
+    # the global states (merge_scenario.global_state), recorded for --critic global only
+    global_counts: np.ndarray | None = None    # int32 (T,): vehicle rows at each step
+    global_vehicles: np.ndarray | None = None  # float32 (G, C): all vehicle rows of all steps, G = global_counts.sum()
+    global_scalars: np.ndarray | None = None   # float32 (T, K)
+    final_global: Any = None                   # GlobalState after the last step (for bootstrapping), or None
 
     @property
     def steps(self) -> int:

@@ -8,9 +8,12 @@ same minibatches, and give what the joint update gives. On two cores that is wha
 update fast: the two halves cost about the same, and compiled torch code holds the GIL, so two
 threads of one process cannot overlap them.
 
-``ValueJob`` carries everything the half needs (the batch, the minibatch order, the value
-weights and their Adam state); ``run_value_update`` is the one implementation, called in rollout
-worker 0 while the trainer runs the policy's epochs, or in the trainer itself with no workers.
+``ValueJob`` carries everything the half needs (the critic's inputs from the batch, the minibatch
+order, the value weights and their Adam state); ``run_value_update`` is the one implementation,
+called in rollout worker 0 while the trainer runs the policy's epochs, or in the trainer itself
+with no workers. The critic is the policy network's value half (``--critic local``) or the
+centralised critic over the global state (``global``, training/global_critic.py); both name
+their parameters vf*, and the job says which one it updates.
 """
 
 from __future__ import annotations
@@ -20,8 +23,9 @@ from typing import Any
 
 import torch
 
-from .batch import epoch_minibatches
+from .batch import AV_BUCKET, VEHICLE_BUCKET, epoch_minibatches
 from .compiled import Compiled
+from .global_critic import GlobalCritic
 
 VALUE_PREFIX = "vf"  # the value network's parameters are named vf* (trunk and head)
 
@@ -45,17 +49,26 @@ def critic_loss(net, mb: dict, old_v, ret, vf_clip: float | None) -> torch.Tenso
     return value_loss(v, ret, old_v, vf_clip)
 
 
+def global_critic_loss(critic: GlobalCritic, mb: dict, old_v, ret, vf_clip: float | None) -> torch.Tensor:
+    """L_V of the centralised critic on one minibatch of global states, in its normalised units."""
+    v = critic.value(mb["global_vehicles"], mb["global_mask"], mb["global_scalars"], normalised=True)
+    return value_loss(v, ret, old_v, vf_clip)
+
+
+# each --critic's loss
+CRITIC_LOSSES = {"local": critic_loss, "global": global_critic_loss}
+
+
 @dataclass
 class ValueJob:
+    critic: str                            # which critic: --critic local or global
     weights: dict[str, torch.Tensor]       # the value parameters, by name
     adam_state: dict[str, dict]            # their Adam state, by name ({} before the first update)
     adam_group: dict[str, Any]             # lr, betas, eps, ... of the trainer's optimiser
-    obs: torch.Tensor                      # (T, N, D) the padded batch
-    pos: torch.Tensor
-    mask: torch.Tensor
-    graph: tuple | None                    # the value's attention graph (all edges)
-    counts: torch.Tensor                   # (T,) AVs present per step
+    inputs: dict[str, Any]                 # the critic's per-step inputs from the padded batch, by name
+    counts: torch.Tensor                   # (T,) rows per step its minibatches are cut by: AVs, or vehicles
     bucketed: bool                         # minibatch widths rounded up to buckets (compiled loss)
+    bucket: int                            # of this many rows
     old_v: torch.Tensor                    # (T,) normalised
     ret: torch.Tensor                      # (T,) normalised
     perms: torch.Tensor                    # (epochs, T): each epoch's order of the steps
@@ -84,10 +97,10 @@ def run_value_update(net, job: ValueJob, loss_fn: Compiled) -> ValueResult:
         opt.state[params[k]] = {n: t.clone() for n, t in s.items()}
     net.train()
     total = torch.zeros(())
-    tensors = {"obs": job.obs, "pos": job.pos, "mask": job.mask, "vf_graph": job.graph, "old_v": job.old_v,
-               "ret": job.ret}
+    tensors = {**job.inputs, "old_v": job.old_v, "ret": job.ret}
     for perm in job.perms:
-        for mb in epoch_minibatches(tensors, job.counts, perm, job.minibatch_steps, job.minibatches, job.bucketed):
+        for mb in epoch_minibatches(tensors, job.counts, perm, job.minibatch_steps, job.minibatches, job.bucketed,
+                                    job.bucket):
             loss = loss_fn(net, mb, mb["old_v"], mb["ret"], job.vf_clip)
             opt.zero_grad(set_to_none=True)
             (job.vf_coef * loss).backward()
@@ -112,16 +125,22 @@ def _load_weights(net, weights: dict[str, torch.Tensor]) -> dict[str, torch.nn.P
 
 
 def value_job(net, optimizer, batch, old_v, ret, perms, minibatches: int, cfg) -> ValueJob:
-    """The job for the trainer's ``net`` and joint ``optimizer`` on one (padded) batch."""
+    """The job for the trainer's critic ``net`` (``cfg.critic`` local: the policy's network;
+    global: the GlobalCritic) and its ``optimizer`` on one (padded) batch."""
     params = value_parameters(net)
     group = {k: v for k, v in optimizer.param_groups[0].items()
              if k in ("lr", "betas", "eps", "weight_decay", "amsgrad")}
+    if cfg.critic == "global":
+        inputs, counts, bucket = batch.global_tensors(), batch.global_counts, VEHICLE_BUCKET
+    else:
+        inputs = {"obs": batch.obs, "pos": batch.pos, "mask": batch.mask, "vf_graph": batch.vf_graph}
+        counts, bucket = batch.counts, AV_BUCKET
     return ValueJob(
-        weights={k: p.detach().clone() for k, p in params},
+        critic=cfg.critic, weights={k: p.detach().clone() for k, p in params},
         adam_state={k: {n: t.clone() for n, t in optimizer.state[p].items()}
                     for k, p in params if p in optimizer.state},
-        adam_group=group, obs=batch.obs, pos=batch.pos, mask=batch.mask, graph=batch.vf_graph,
-        counts=batch.counts, bucketed=cfg.compile, old_v=old_v, ret=ret, perms=perms, minibatches=minibatches,
+        adam_group=group, inputs=inputs, counts=counts, bucketed=cfg.compile, bucket=bucket, old_v=old_v, ret=ret,
+        perms=perms, minibatches=minibatches,
         minibatch_steps=cfg.minibatch_steps, vf_coef=cfg.vf_coef, vf_clip=cfg.vf_clip,
         max_grad_norm=cfg.max_grad_norm, compile=cfg.compile)
 

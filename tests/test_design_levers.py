@@ -170,6 +170,32 @@ def test_per_agent_gradient_points_where_the_joint_one_does_at_ratio_one():
         torch.testing.assert_close(p * 5 / 2, j)
 
 
+def test_compiled_per_agent_loss_equals_the_eager_one():
+    """policy_loss runs compiled in training; its ratio is a Python string, so each is a graph of its own."""
+    torch.manual_seed(4)
+    net = build_net(PolicyConfig(), ObservationSpec(FEATURE_NAMES))
+    B, N = 16, 5
+    mask = torch.arange(N)[None] < torch.randint(1, N + 1, (B,))[:, None]
+    obs, pos = torch.rand(B, N, 5), torch.rand(B, N, dtype=torch.float64) * 100
+    with torch.no_grad():
+        out0 = net(obs, pos, mask)
+    old_mean, old_lv = torch.where(mask, out0.mean + 0.3 * torch.randn(B, N), 0), torch.where(mask, out0.log_var - 0.1, 0)
+    actions = torch.where(mask, torch.randn(B, N), 0)
+    mb = {"obs": obs, "pos": pos, "mask": mask, "ctl": mask, "actions": actions, "edges": None,
+          "pi_graph": net.graph(pos, mask)}
+    old_logp = ppo.D.joint_log_prob(actions, old_mean, old_lv, mask)
+    adv = torch.randn(B)
+    results = []
+    for f in (ppo.policy_loss, torch.compile(ppo.policy_loss, dynamic=False)):
+        net.zero_grad(set_to_none=True)
+        loss, stats = f(net, mb, old_logp, old_mean, old_lv, adv, torch.tensor(0.2), 0.1, 0.0, "per-agent")
+        loss.backward()
+        results.append([stats] + [p.grad.clone() for p in net.parameters() if p.grad is not None])
+    assert 0 < float(results[0][0][4]) < 1  # some AVs clipped
+    for eager, compiled in zip(*results):
+        torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)
+
+
 # -- --action-mean ----------------------------------------------------------------------------------
 SPEC = ObservationSpec(("a", "b", "c", "d", "e"), shift=(0.1, 0, 0, 0, 0.2), scale=(0.5, 1, 1, 2, 1))
 BOUNDS = [ActionSpec(-1.5, 1.5), ActionSpec(-3.0, 2.0)]

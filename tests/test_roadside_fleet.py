@@ -183,3 +183,13 @@ def test_a_fleet_with_the_roadside_accepts_its_views_and_refuses_a_strangers(spa
         assert stranger.counted[reason] <= n <= stranger.sent[reason], (reason, stranger.counted, stranger.sent)
     assert sum(stranger.counted.values()) > 2 * HORIZON  # the stranger was heard for much of the run
     assert res["commands_missing"] == 0 and res["gather_timeouts"] == 0
+
+
+@pytest.mark.parametrize("options, says", [({"roadside_range": 50.0}, "give --roadside as well"),
+                                           ({"roadside": True, "roadside_range": 0.0}, "roadside-range")])
+def test_a_bad_roadside_option_is_refused_by_name_before_anything_starts(options, says):
+    from fleet_launch import Fleet
+    from fleet_launch.commandline import CommandError
+
+    with pytest.raises(CommandError, match=says):
+        Fleet(horizon=10, **options).start()  # the options are checked before the reaper or any process starts

@@ -14,7 +14,8 @@ Modules: config (parameters, validation), sampling (fields drawn per episode fro
 network (net/route files, cache, what SUMO built), observation (features), reward, metrics,
 simulation (the libsumo loop), export (a plain SUMO config for sumo/sumo-gui), plot (time-space
 diagram), pettingzoo_env (ParallelEnv wrapper), global_state (a step's whole road and queues, what a
-centralised critic sees in training).
+centralised critic sees in training), roadside (the ramps' vehicles a roadside unit at each
+merge sees).
 """
 
 from .config import ACCEL_BOUNDS, SCENARIOS, ScenarioConfig, ScenarioError, get_scenario

@@ -6,7 +6,6 @@ every forgery. The rules by hand are in test_roadside_messages.py."""
 from __future__ import annotations
 
 import json
-import time
 import xml.etree.ElementTree as ET
 from collections import Counter
 
@@ -27,11 +26,12 @@ FLEET = ("--scenario", "merge2", "--set", "ramp_inflow=600", "--horizon", str(HO
 
 class Stranger:
     """A process on the fleet's domain and namespace without its key: for every real view it hears
-    it sends a view of the next step under a key of its own, one without a MAC, the real view with
-    its step changed, the real view of the step before, and a view larger than any the fleet sends
-    (from a participant of its own). ``counted``: what it sent once the fleet's reader was known to
-    have matched it, so that every one of those reaches the reader; until then it probes, every
-    0.1 s, with a view under its own key and an oversized one."""
+    it sends a view of a step past the episode's end under a key of its own, one without a MAC, the
+    real view with its step so changed (were one of them kept, every later real view would be
+    refused as replayed), the real view of the step before, and a view larger than any the fleet sends
+    (from a participant of its own). ``sent``: how many of each, by the reason a receiver gives.
+    What it sends before the fleet's new process has matched its writers is lost in DDS, so a
+    receiver counts at most that many."""
 
     def __init__(self, namespace: str):
         import av_msgs.msg as m
@@ -54,8 +54,7 @@ class Stranger:
         # 24 KB: more vehicles than merge2's road holds (fleet_control.message_bounds)
         self.huge = serialize_message(m.RoadsideView(vehicles=[m.RampVehicle(vehicle_id="v" * 32)] * 320))
         self.key = auth.FleetKeys(auth.new_key())
-        self.sent, self.counted = Counter(), Counter()
-        self.acked = False
+        self.sent = Counter()
         self.last_real = None
         self.real_macs: set[bytes] = set()
         # Raw, so that its own oversized views cost it no deserialization.
@@ -69,8 +68,7 @@ class Stranger:
         self.real_macs.add(tag)
         if v.step >= LAST_STEP:
             return  # too late to be counted before the fleet stops
-        self._check_acked()
-        ahead = {"episode": v.episode, "step": v.step + 1}
+        ahead = {"episode": v.episode, "step": v.step + HORIZON}
         forged = self.m.RoadsideView(header=v.header, range_m=v.range_m, vehicles=list(v.vehicles), **ahead)
         forged.mac = auth.mac(self.key.roadside, auth.roadside_bytes(forged))
         unsigned = self.m.RoadsideView(header=v.header, range_m=v.range_m, vehicles=list(v.vehicles), **ahead)
@@ -81,39 +79,14 @@ class Stranger:
             out.append(("replayed", self.last_real))
         for reason, msg in out:
             self.pub.publish(msg)
-            self._count(reason)
+            self.sent[reason] += 1
         self.flood_pub.publish(self.huge)
-        self._count("oversized")
+        self.sent["oversized"] += 1
         self.last_real = v
 
     def run(self, until):
-        probed = 0.0
         while not until():
             self.executor.spin_once(timeout_sec=0.02)
-            if not self.acked and time.monotonic() - probed > 0.1:
-                self._check_acked()
-                probe = self.m.RoadsideView(range_m=1.0, header=self.m.RoadsideView().header)
-                probe.header.frame_id = "map"
-                probe.mac = auth.mac(self.key.roadside, auth.roadside_bytes(probe))
-                self.pub.publish(probe)
-                self._count("forged")
-                self.flood_pub.publish(self.huge)
-                self._count("oversized")
-                probed = time.monotonic()
-
-    def _count(self, reason):
-        self.sent[reason] += 1
-        if self.acked:
-            self.counted[reason] += 1
-
-    def _check_acked(self):
-        """A reliable writer's messages are acknowledged only by readers that matched it: once the
-        fleet's reader acknowledged those sent so far, it receives every later one."""
-        from rclpy.duration import Duration
-
-        if not self.acked and self.sent and self.pub.get_subscription_count() >= 2 \
-                and self.pub.wait_for_all_acked(Duration()) and self.flood_pub.wait_for_all_acked(Duration()):
-            self.acked = True
 
     def close(self):
         self.executor.shutdown()
@@ -176,12 +149,12 @@ def test_a_fleet_with_the_roadside_accepts_its_views_and_refuses_a_strangers(spa
         position, speed = sumo[v["vehicle_id"]]
         assert v["position"] == pytest.approx(position, abs=1e-5) and v["speed"] == pytest.approx(speed, abs=1e-5)
 
-    # Every forgery that reached it was refused and counted by its reason.
+    # Every forgery that reached it was refused (none was accepted: the counts above are exact), and
+    # counted by its reason; most of what the stranger sent reached it.
     dropped = {k.removeprefix("roadside_"): n for k, n in res["messages_dropped"].items() if k.startswith("roadside_")}
     assert set(dropped) == {"forged", "unauthenticated", "replayed", "oversized"}, res["messages_dropped"]
     for reason, n in dropped.items():
-        assert stranger.counted[reason] <= n <= stranger.sent[reason], (reason, stranger.counted, stranger.sent)
-    assert sum(stranger.counted.values()) > 2 * HORIZON  # the stranger was heard for much of the run
+        assert stranger.sent[reason] / 4 < n <= stranger.sent[reason], (reason, dropped, stranger.sent)
     assert res["commands_missing"] == 0 and res["gather_timeouts"] == 0
 
 

@@ -6,7 +6,8 @@
 Every ``<group>_s<seed>/policy`` under --runs whose group is named in --groups is evaluated
 (deterministic: the Gaussian mean) on each of --scenarios, on traffic seeds seed..seed+episodes-1,
 which no training run used (training seeds start at 10^8); the IDM baseline runs on the same
-seeds. Attention policies decide per vehicle, as the ROS fleet does; the MLP is centralised. Where
+seeds. Attention policies decide per vehicle, as the ROS fleet does; the MLP is centralised, as is
+a global-view policy (the centralised upper bound, ``avfleet train --view global``). Where
 both architectures were trained on a scenario, Welch's t and the Mann-Whitney U test (on ranks:
 one bad seed cannot carry it) compare them over their training seeds, on every measure. Writes
 OUT.md (the table and the tests) and OUT.json (every policy's row).
@@ -116,17 +117,23 @@ def load_entry(what: str):
     """A ControllerSpec or a validated Policy (CommandError with the reason)."""
     from fleet_control.classical import is_spec
     from fleet_launch.drivers import parse_controller
-    from fleet_policy import ActionSpec, CheckpointError, load_checkpoint
+    from fleet_policy import ActionSpec, CheckpointError
     from training.envs import EnvSpec
+    from training.global_view import load_policy
 
     if is_spec(what):
         return parse_controller(what)
     spec = EnvSpec("merge2")  # every merge scenario has the same features and bounds
     try:
-        return load_checkpoint(what, expected_spec=spec.feature_names(),
-                               expected_action=ActionSpec(*spec.accel_bounds()))
+        return load_policy(what, expected_spec=spec.feature_names(), expected_action=ActionSpec(*spec.accel_bounds()))
     except CheckpointError as e:
         raise CommandError(str(e)) from None
+
+
+def decides_alone(policy) -> bool:
+    """Whether each AV decides from what it hears, as the fleet runs it: a local-view attention policy
+    (the MLP and a global-view policy, the centralised upper bound, decide for all AVs at once)."""
+    return policy.arch == "attention" and policy.config.view == "local"
 
 
 def run_entries(args: argparse.Namespace) -> int:
@@ -162,7 +169,7 @@ def run_entries(args: argparse.Namespace) -> int:
                     continue
                 driver = loaded[per[scen]]
                 rule = isinstance(driver, ControllerSpec)
-                fleet = (20, CommConfig()) if rule or driver.arch == "attention" else None
+                fleet = (20, CommConfig()) if rule or decides_alone(driver) else None
                 bar.set_postfix_str(f"{label} on {scen}")
                 r = evaluate(driver, EnvSpec(scen, _horizon(args)), args.episodes, args.seed, fleet=fleet)
                 results["entries"].append({
@@ -198,10 +205,11 @@ def run_groups(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from fleet_control.comms import CommConfig
-    from fleet_policy import ActionSpec, CheckpointError, load_checkpoint
+    from fleet_policy import ActionSpec, CheckpointError
     from merge_scenario import get_scenario, run_idm
     from training.envs import EnvSpec
     from training.evaluate import evaluate
+    from training.global_view import load_policy
 
     groups, scenarios = args.groups.split(","), args.scenarios.split(",")
     fleet_options.check_seeds(args)
@@ -225,11 +233,11 @@ def run_groups(args: argparse.Namespace) -> int:
         for group, train_seed, policy_dir in folders:
             spec = EnvSpec(scenarios[0])  # every merge scenario has the same features and bounds
             try:
-                policy = load_checkpoint(policy_dir, expected_spec=spec.feature_names(),
-                                         expected_action=ActionSpec(*spec.accel_bounds()))
+                policy = load_policy(policy_dir, expected_spec=spec.feature_names(),
+                                     expected_action=ActionSpec(*spec.accel_bounds()))
             except CheckpointError as e:
                 raise CommandError(str(e)) from None
-            fleet = (20, CommConfig()) if policy.arch == "attention" else None
+            fleet = (20, CommConfig()) if decides_alone(policy) else None
             for scen in scenarios:
                 r = evaluate(policy, EnvSpec(scen, _horizon(args)), args.episodes, args.seed, fleet=fleet)
                 results["policies"].append({"group": group, "train_seed": train_seed, "scenario": scen,

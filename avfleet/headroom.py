@@ -1,7 +1,8 @@
 """`avfleet headroom`: what flow control can get at merge2's merge under Poisson arrivals.
 
     avfleet headroom --sumo-output runs/headroom [--seed 5000] [--episodes 10] \\
-        [--out docs/figures/headroom_table.md] [--json docs/figures/headroom_table.json]
+        [--out docs/figures/headroom_table.md] [--json docs/figures/headroom_table.json] \\
+        [--upper-bound runs/merge2_global_view_s0/policy]
 
 For each AV share of merge2's road (0.1, 0.2, 0.333, 0.4), on held-out seeds: IDM alone, IDM under
 the ALINEA ramp meter (the scenario's tuned defaults), the road without the ramp's demand (its
@@ -9,6 +10,11 @@ entrance and the road without the merge's disturbance: the ceiling) and the dema
 over the episodes and each as a ratio to IDM alone (experiments/headroom.py). Every episode's
 system mean speed, mean waiting and arrivals are checked against SUMO's own summary output, which
 is written under --sumo-output; a disagreement above 0.5% fails the command.
+
+The centralised upper bound's row is a global-view policy's (``avfleet train --view global``: the
+attention policy with the whole road in view), given with --upper-bound and evaluated in-process
+(deterministic) on the same seeds and shares, its episodes checked against SUMO's summary alike;
+without it, the row says "not yet trained".
 """
 
 from __future__ import annotations
@@ -31,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="where SUMO's outputs of every episode are written (and checked against)")
     p.add_argument("--out", metavar="MD", help="write the table as Markdown")
     p.add_argument("--json", metavar="PATH", help="also write every row's figures as JSON")
+    p.add_argument("--upper-bound", metavar="CHECKPOINT",
+                   help="a global-view policy (avfleet train --view global) whose in-process evaluation fills the "
+                        "centralised upper bound's row (default: the row says 'not yet trained')")
     p.set_defaults(func=cmd_headroom)
 
 
@@ -45,6 +54,7 @@ def cmd_headroom(args: argparse.Namespace) -> int:
         fleet_options.output_dir(str(Path(args.out).absolute().parent), "--out")
     fleet_options.json_path(args.json)
     seeds = [args.seed + i for i in range(args.episodes)]
+    upper = None if args.upper_bound is None else _upper_bound(args.upper_bound)  # refused before any episode
     results: dict = {}
     for share, label, cfg, sub in headroom.row_configs():
         try:
@@ -53,12 +63,43 @@ def cmd_headroom(args: argparse.Namespace) -> int:
             raise CommandError(str(e)) from None
         results.setdefault(share, {})[label] = row
         print(f"share {share} {label}: {row['outflow_veh_per_hour']:.0f} veh/h", file=sys.stderr, flush=True)
-    lines = headroom.table(results, headroom.demand(), seeds)
+    if upper is not None:
+        for share in headroom.SHARES:
+            try:
+                sub = folder / headroom.folder_of(share, headroom.UPPER_BOUND)
+                row = headroom.measure_policy(upper, share, seeds, sub)
+            except headroom.SummaryMismatch as e:
+                raise CommandError(str(e)) from None
+            results[share][headroom.UPPER_BOUND] = row
+            print(f"share {share} {headroom.UPPER_BOUND}: {row['outflow_veh_per_hour']:.0f} veh/h", file=sys.stderr,
+                  flush=True)
+    lines = headroom.table(results, headroom.demand(), seeds, None if upper is None else upper.policy_hash)
     print("\n".join(lines))
     if args.out:
         Path(args.out).write_text("\n".join(lines) + "\n")
     if args.json:
         report.write_json(args.json, {"seeds": seeds, "alinea": headroom.alinea_settings(),
                                       "results": {str(s): r for s, r in results.items()},
+                                      **({} if upper is None else {"upper_bound": {
+                                          "checkpoint": args.upper_bound, "policy_hash": upper.policy_hash,
+                                          "trained_on": upper.training.get("scenario"),
+                                          "steps": upper.training.get("steps")}}),
                                       "command": " ".join(["avfleet", *sys.argv[1:]])})
     return 0
+
+
+def _upper_bound(path: str):
+    """The global-view policy at ``path``, or a CommandError naming --upper-bound."""
+    from fleet_launch.commandline import CommandError
+    from fleet_policy import ActionSpec, CheckpointError
+    from merge_scenario import ACCEL_BOUNDS, FEATURE_NAMES
+    from training.global_view import load_policy
+
+    try:
+        policy = load_policy(path, expected_spec=FEATURE_NAMES, expected_action=ActionSpec(*ACCEL_BOUNDS))
+    except CheckpointError as e:
+        raise CommandError(f"--upper-bound: {e}") from None
+    if policy.config.view != "global":
+        raise CommandError(f"--upper-bound {path}: a {policy.config.view}-view policy; the centralised upper bound "
+                           "is a global-view one (avfleet train --view global)")
+    return policy

@@ -92,8 +92,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from fleet_contract import report
     from fleet_control.comms import CommConfig
     from fleet_launch.commandline import CommandError
-    from fleet_policy import ActionSpec, CheckpointError, load_checkpoint
+    from fleet_policy import ActionSpec, CheckpointError
     from training.evaluate import evaluate
+    from training.global_view import load_policy
 
     fleet_options.check_seeds(args)
     fleet_options.json_path(args.json)
@@ -107,16 +108,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
         policy = parse_controller(args.controller)
     else:
         try:
-            policy = load_checkpoint(args.policy, expected_spec=spec.feature_names(),
-                                     expected_action=ActionSpec(*spec.accel_bounds()))
+            policy = load_policy(args.policy, expected_spec=spec.feature_names(),
+                                 expected_action=ActionSpec(*spec.accel_bounds()))
         except CheckpointError as e:
             raise CommandError(str(e)) from None
     comm = fleet_options.comm_config(args)
     decentralised = (args.controller is not None
-                     or policy.arch == "attention" and not (spec.is_toy or args.batched or args.stochastic))
+                     or policy.arch == "attention" and policy.config.view == "local"
+                     and not (spec.is_toy or args.batched or args.stochastic))
     if not decentralised and (comm != CommConfig() or args.pool != 20):
         raise CommandError("--pool and the communication options need the decentralised evaluation "
-                           "(an attention policy or a controller, without --batched/--stochastic)")
+                           "(a local-view attention policy or a controller, without --batched/--stochastic)")
     if spec.is_toy and (args.sumo_output or args.vs_idm):
         raise CommandError("--sumo-output and --vs-idm need a SUMO scenario")
     sumo_output = fleet_options.output_dir(args.sumo_output, "--sumo-output")
@@ -131,7 +133,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         what = (f"{policy.kind} controller {policy.policy_hash} ({policy.describe()}"
                 + (f", tuned on {tuned}" if tuned else "") + ")")
     else:
-        what = (f"{policy.arch} policy {policy.policy_hash} (trained on {policy.training.get('scenario')}, "
+        view = "global view, " if policy.config.view == "global" else ""
+        what = (f"{policy.arch} policy {policy.policy_hash} ({view}trained on {policy.training.get('scenario')}, "
                 f"{policy.training.get('steps')} steps)")
     print(f"{what} on {args.scenario}, {args.episodes} episode(s), "
           f"{'stochastic' if args.stochastic else 'deterministic'}, "

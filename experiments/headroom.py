@@ -3,7 +3,9 @@ headroom"): for each AV share of merge2's road, on held-out seeds, IDM alone, ID
 ramp meter (the scenario's tuned defaults), the road without the ramp's demand (`ramp_inflow=0`: its
 entrance and the road without the merge's disturbance, the ceiling) and the demand. Every figure
 counts the whole demand, and every episode's system mean speed, mean waiting and arrivals are
-checked against SUMO's own summary output. The centralised upper bound is a row "not yet trained"."""
+checked against SUMO's own summary output. The centralised upper bound is the row of a global-view
+policy (`avfleet train --view global`, training.global_view) evaluated in-process on the same seeds
+and shares, its episodes checked against SUMO's summary alike, or a row "not yet trained"."""
 
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ from merge_scenario import get_scenario, outputs, run_idm
 
 SHARES = (0.1, 0.2, 0.333, 0.4)  # merge0's share up to 40%; merge2's own is 0.333
 ROWS = {"IDM": {}, "IDM + ALINEA": {"ramp_metering": "alinea"}, "road without the ramp": {"ramp_inflow": 0}}
+UPPER_BOUND = "centralised AV policy (global view)"
 KEYS = ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_waiting", "mean_speed")
 TOLERANCE = 0.005  # of SUMO's figure: the largest disagreement with its summary output
 
@@ -40,16 +43,40 @@ def measure(cfg, seeds: list[int], folder: Path) -> dict:
     """The IDM episodes of ``cfg`` on ``seeds``, checked against SUMO's summary: mean and CI per measure."""
     episodes = run_idm(cfg, seeds, sumo_output=folder)
     check_against_summary(cfg, episodes, folder)
-    result = report.episodes_result(cfg.name, "idm", cfg.to_dict(), episodes)
+    return _row(report.episodes_result(cfg.name, "idm", cfg.to_dict(), episodes))
+
+
+def measure_policy(policy, share: float, seeds: list[int], folder: Path) -> dict:
+    """A policy's episodes at ``share`` (the IDM row's scenario) on ``seeds``, evaluated in-process and
+    deterministic, checked against SUMO's summary: mean and CI per measure."""
+    from training.envs import EnvSpec
+    from training.evaluate import evaluate
+
+    spec = EnvSpec("merge2", scenario_sets(share))
+    result = evaluate(policy, spec, len(seeds), seeds[0], sumo_output=folder)
+    check_against_summary(spec.config(), result["episodes"], folder)
+    return _row(result)
+
+
+def _row(result: dict) -> dict:
     return {k: result[k] for k in KEYS} | {"ci95": {k: result["ci95"][k] for k in KEYS}}
+
+
+def scenario_sets(share: float, **sets) -> dict:
+    """The scenario fields of a row at ``share``: merge2's road under Poisson arrivals."""
+    return {"inflow_process": "poisson", "av_share": share, **sets}
+
+
+def folder_of(share: float, label: str) -> Path:
+    """A row's SUMO output folder, under the command's --sumo-output."""
+    return Path(f"share{share}") / label.replace(" ", "_").replace("+", "plus").replace("(", "").replace(")", "")
 
 
 def row_configs():
     """(share, row label, its scenario, its SUMO output folder name) of every measured row, in table order."""
     for share in SHARES:
         for label, sets in ROWS.items():
-            cfg = get_scenario("merge2", inflow_process="poisson", av_share=share, **sets)
-            yield share, label, cfg, Path(f"share{share}") / label.replace(" ", "_").replace("+", "plus")
+            yield share, label, get_scenario("merge2", **scenario_sets(share, **sets)), folder_of(share, label)
 
 
 def demand() -> float:
@@ -67,9 +94,12 @@ def cell(row: dict, k: str, idm: dict) -> str:
     return f"{row[k]:.{d}f} ± {row['ci95'][k]:.{d}f} ({row[k] / idm[k]:.2f}x)" if idm[k] else f"{row[k]:.{d}f}"
 
 
-def table(results: dict, demand: float, seeds: list[int]) -> list[str]:
-    """The Markdown table; ``results`` maps each share to its rows' measures (as ``measure`` gives)."""
-    lines = [f"Poisson arrivals on merge2's road, seeds {seeds[0]}-{seeds[-1]}, AVs on IDM; mean ± 95% CI over "
+def table(results: dict, demand: float, seeds: list[int], upper_bound: str | None = None) -> list[str]:
+    """The Markdown table; ``results`` maps each share to its rows' measures (as ``measure`` gives),
+    the UPPER_BOUND row among them when a global-view policy was evaluated (``upper_bound`` names it)."""
+    driven = ("AVs on IDM" if upper_bound is None else
+              f"AVs on IDM but in the centralised row ({upper_bound}, evaluated in-process)")
+    lines = [f"Poisson arrivals on merge2's road, seeds {seeds[0]}-{seeds[-1]}, {driven}; mean ± 95% CI over "
              "the episodes, in brackets the ratio to IDM alone at the same share.", "",
              "| AV share | controller | outflow (veh/h) | system speed (m/s) | backlog (veh) | mean waiting | "
              "mean speed (m/s) |", "|---|---|---|---|---|---|---|"]
@@ -77,6 +107,7 @@ def table(results: dict, demand: float, seeds: list[int]) -> list[str]:
         idm = rows["IDM"]
         for label, row in rows.items():
             lines.append(f"| {share} | {label} | " + " | ".join(cell(row, k, idm) for k in KEYS) + " |")
-        lines.append(f"| {share} | centralised AV policy (global view) | not yet trained | | | | |")
+        if UPPER_BOUND not in rows:
+            lines.append(f"| {share} | {UPPER_BOUND} | not yet trained | | | | |")
         lines.append(f"| {share} | the demand | {demand:.0f} | | 0 | 0 | |")
     return lines

@@ -28,7 +28,7 @@ import torch
 
 from .base import ActorCritic
 from .config import ActionSpec, ConfigError, ObservationSpec, PolicyConfig
-from .nets import build_net
+from .nets import BuildNet, build_net
 from .policy import Policy
 from .serialise import (
     FORMAT,
@@ -100,12 +100,14 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def load_checkpoint(path: str | os.PathLike, expected_spec: ObservationSpec | Sequence[str] | None = None,
-                    expected_action: ActionSpec | None = None) -> Policy:
+                    expected_action: ActionSpec | None = None, *, build: BuildNet = build_net) -> Policy:
     """Load and validate a checkpoint; returns a :class:`~fleet_policy.Policy`.
 
     ``expected_spec``: the observation the caller will feed (an ObservationSpec or just the
     feature names, in order); a checkpoint trained on other features, or in another order, is
-    refused. ``expected_action``: refuse a checkpoint whose action bounds differ.
+    refused. ``expected_action``: refuse a checkpoint whose action bounds differ. ``build``: what
+    makes the network from its architecture; the default refuses a global-view policy (its
+    architecture's ``view``), which only the trainer's builder makes (in-process evaluation).
     """
     d = _resolve(Path(path))
     meta = read_metadata(d)
@@ -114,7 +116,10 @@ def load_checkpoint(path: str | os.PathLike, expected_spec: ObservationSpec | Se
     raw = _read_weights(d, meta)
     config, obs_spec, action_spec = _specs(meta, where)
     _check_expected(obs_spec, action_spec, expected_spec, expected_action, where)
-    net = build_net(config, obs_spec, action_spec)
+    try:
+        net = build(config, obs_spec, action_spec)
+    except ConfigError as e:
+        raise CheckpointError(f"{where}: {e}") from None
     net.load_state_dict(_weights_for(net, raw, obs_spec, action_spec, d / WEIGHTS_FILE, where), strict=True)
     net.eval()
     policy = Policy(net, obs_spec, action_spec, training=dict(meta["training"]), code_version=meta["code_version"])

@@ -15,6 +15,11 @@ ARCHS = ("attention", "mlp")
 # How the network's mean output becomes the Gaussian's mean: as it is ('linear'), or squashed into
 # the action bounds ('tanh'; ``ActorCritic.action_mean``).
 ACTION_MEANS = ("linear", "tanh")
+# What the policy reads: each AV its own and its neighbours' observations ('local', what a vehicle can
+# hear), or those plus the whole road's global state ('global': the centralised upper bound of
+# training.global_view, which no vehicle can run: this package builds no such network).
+VIEWS = ("local", "global")
+IN_PROCESS_ONLY = "a global-view policy needs the whole road; it runs in-process only"
 
 
 class ConfigError(ValueError):
@@ -55,6 +60,7 @@ class PolicyConfig:
     mlp_hidden: tuple[int, ...] = (64, 64)
     # both
     action_mean: str = "linear"
+    view: str = "local"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mlp_hidden", tuple(self.mlp_hidden))
@@ -69,6 +75,10 @@ class PolicyConfig:
             raise ConfigError(f"arch must be one of {ARCHS}, got {self.arch!r}")
         if self.action_mean not in ACTION_MEANS:
             raise ConfigError(f"action_mean must be one of {ACTION_MEANS}, got {self.action_mean!r}")
+        if self.view not in VIEWS:
+            raise ConfigError(f"view must be one of {VIEWS}, got {self.view!r}")
+        if self.view != "local" and self.arch != "attention":
+            raise ConfigError(f"view {self.view!r} needs arch 'attention', got {self.arch!r}")
         d = asdict(self)
         _int(d, "obs_dim", 1)
         if self.arch == "attention":
@@ -85,14 +95,16 @@ class PolicyConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Only the fields that matter for this arch (so a hash does not depend on unused ones);
-        ``action_mean`` only when it is not ``linear``, so a linear policy's metadata, and its hash,
-        are those of a policy saved before the field existed."""
+        ``action_mean`` only when it is not ``linear`` and ``view`` only when it is not ``local``, so a
+        linear local policy's metadata, and its hash, are those of a policy saved before the fields existed."""
         if self.arch == "attention":
             keys = ("arch", "obs_dim", "num_heads", "head_dim", "hidden", "max_rel_pos")
         else:
             keys = ("arch", "obs_dim", "num_rl", "mlp_hidden")
         if self.action_mean != "linear":
             keys += ("action_mean",)
+        if self.view != "local":
+            keys += ("view",)
         d = asdict(self)
         out = {k: d[k] for k in keys}
         if "mlp_hidden" in out:
@@ -107,7 +119,7 @@ class PolicyConfig:
         if arch not in ARCHS:
             raise ConfigError(f"architecture config: arch must be one of {ARCHS}, got {arch!r}")
         required = set(cls(arch=arch).to_dict())
-        unknown = set(d) - required - {"action_mean"}  # optional: a config without it is linear
+        unknown = set(d) - required - {"action_mean", "view"}  # optional: without them, linear and local
         if unknown:
             raise ConfigError(f"architecture config has unknown keys for arch {arch!r}: {sorted(unknown)}")
         missing = required - set(d)

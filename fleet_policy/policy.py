@@ -12,7 +12,7 @@ from numpy.typing import ArrayLike
 from . import distributions as D
 from .base import ActorCritic
 from .config import ActionSpec, ObservationSpec, PolicyConfig
-from .nets import build_net
+from .nets import BuildNet, build_net
 from .serialise import HASH_CHARS, serialise
 from .serialise import code_version as current_code_version
 
@@ -52,15 +52,17 @@ class Policy:
 
     @classmethod
     def create(cls, config: PolicyConfig, obs_spec: ObservationSpec | Sequence[str],
-               action_spec: ActionSpec | None = None, seed: int | None = None, **kw) -> Policy:
-        """A freshly initialised policy; ``seed`` makes the initial weights reproducible."""
+               action_spec: ActionSpec | None = None, seed: int | None = None, *,
+               build: BuildNet = build_net, **kw) -> Policy:
+        """A freshly initialised policy; ``seed`` makes the initial weights reproducible. ``build``
+        makes the network (as ``load_checkpoint``'s: the default refuses a global-view config)."""
         obs_spec = ObservationSpec.coerce(obs_spec)
         if seed is None:
-            net = build_net(config, obs_spec, action_spec)
+            net = build(config, obs_spec, action_spec)
         else:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)
-                net = build_net(config, obs_spec, action_spec)
+                net = build(config, obs_spec, action_spec)
         return cls(net, obs_spec, action_spec, **kw)
 
     # -- identity ------------------------------------------------------------------------------

@@ -18,7 +18,7 @@ from .feature_scale import FEATURE_SCALES
 
 # What a run saved before a setting existed was trained with: its saved settings lack the key.
 SAVED_BEFORE = {"reward": "flow", "minibatch_order": "random", "ratio": "joint", "action_mean": "linear",
-                "feature_scale": "network", "critic": "local"}
+                "feature_scale": "network", "critic": "local", "view": "local"}
 
 # PPO's probability ratio: one per step over all its AVs, or one per AV (policy_loss).
 RATIOS = ("joint", "per-agent")
@@ -27,6 +27,10 @@ ACTION_MEANS = ("linear", "tanh")
 # V(s) of the PPO update: the policy's own value network over the AVs, or a critic over the global state
 # (training/global_critic.py), centralised training with decentralised execution.
 CRITICS = ("local", "global")
+# What the actor reads: each AV its own and its neighbours' observations, or those plus the step's global
+# state (training/global_view.py: the centralised upper bound, evaluated in-process only).
+# fleet_policy.config.VIEWS (not imported: it would import torch; tests/test_global_view.py checks they match)
+VIEWS = ("local", "global")
 
 # Training episodes use traffic seeds >= this; evaluations use seeds below it.
 TRAIN_SEED_BASE = 100_000_000
@@ -99,6 +103,10 @@ class PPOConfig:
     critic: str = setting("local", "V(s) of the update: 'local', the policy's value network (attention over the AVs, "
                           "max-pooled), or 'global', a critic over every vehicle and the queues at the entrances, "
                           "used in training only (docs/training.md, 'The centralised critic')", choices=CRITICS)
+    view: str = setting("local", "what the actor reads: 'local', each AV its own and its neighbours' observations "
+                        "(what the fleet runs), or 'global', those plus the whole road and the queues at the "
+                        "entrances: the centralised upper bound, which runs in-process only (docs/training.md, "
+                        "'The centralised upper bound')", choices=VIEWS)
     vf_coef: float = setting(1.0, "value loss coefficient")
     vf_clip: float | None = setting(None, "clip of the value update (RLlib's 10.0 was in return units; the value "
                                     "here is normalised)")
@@ -120,8 +128,8 @@ class PPOConfig:
     # init_from, whose weights only start a run)
     RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "episodes_per_iter",
                    "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "minibatch_order", "clip_coef",
-                   "ratio", "action_mean", "feature_scale", "kl_coef_init", "kl_target", "critic", "vf_coef", "vf_clip",
-                   "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate", "env_overrides")
+                   "ratio", "action_mean", "feature_scale", "kl_coef_init", "kl_target", "critic", "view", "vf_coef",
+                   "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate", "env_overrides")
 
     def __post_init__(self) -> None:
         def need(name: str, ok: bool, what: str) -> None:
@@ -139,6 +147,8 @@ class PPOConfig:
         need("action_mean", self.action_mean in ACTION_MEANS, f"must be one of {', '.join(ACTION_MEANS)}")
         need("feature_scale", self.feature_scale in FEATURE_SCALES, f"must be one of {', '.join(FEATURE_SCALES)}")
         need("critic", self.critic in CRITICS, f"must be one of {', '.join(CRITICS)}")
+        need("view", self.view in VIEWS, f"must be one of {', '.join(VIEWS)}")
+        need("view", not (self.view == "global" and self.arch != "attention"), "global needs --arch attention")
         need("timesteps", self.timesteps > 0, "must be > 0")
         need("edge_dropout", 0.0 <= self.edge_dropout < 1.0, "must be in [0, 1)")
         need("threads", self.threads >= 1, "must be >= 1")

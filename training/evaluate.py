@@ -6,7 +6,8 @@ JSON files can be compared side by side. Any scenario works with any checkpoint 
 and action bounds match: the attention policy is set-based, so a policy trained on merge0 runs
 on merge2 (the paper's cross-context test); the MLP controls its first ``num_rl`` AVs wherever it is.
 A rule-based controller (``fleet_control.classical.ControllerSpec``) evaluates the same way, always
-decentralised, on the road of the scenario it drives.
+decentralised, on the road of the scenario it drives. A global-view policy (training.global_view,
+the centralised upper bound) evaluates only here, batched: it reads each step's global state.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from fleet_control import decentralised
 from fleet_control.classical import ControllerSpec, RuleController, road_of
 
 from .envs import EnvSpec
+from .global_view import global_view_actor
 from .rollout import Job, run_episode, torch_actor
 
 
@@ -41,10 +43,14 @@ def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, determinist
     else:
         import torch
 
+        view = policy.config.view
+        if view == "global" and fleet is not None:
+            raise ValueError("a global-view policy decides from the whole road, not per vehicle: evaluate it "
+                             "batched (no fleet)")
         torch.set_num_threads(1)  # per-step inference on one small set: threads only add overhead
         policy.net.eval()
         env = env_spec.make(sumo_output)
-        actor = torch_actor(policy.net)
+        actor = torch_actor(policy.net) if view == "local" else global_view_actor(policy.net)
         bounds = (policy.action_spec.low, policy.action_spec.high)
     rows = []
     t0 = time.perf_counter()
@@ -56,8 +62,9 @@ def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, determinist
                 pool, comm = fleet
                 ep = decentralised.run_episode(env, policy, pool=pool, comm=comm, seed=seed + i, episode=i)
             else:
-                traj = run_episode(env, actor, Job(i, seed + i, sample_seed + i, deterministic=deterministic), bounds,
-                                   policy.config.obs_dim)
+                job = Job(i, seed + i, sample_seed + i, deterministic=deterministic, global_state=view == "global",
+                          view=view)
+                traj = run_episode(env, actor, job, bounds, policy.config.obs_dim)
                 ep = dict(traj.metrics)
                 ep["policy_s"] = traj.policy_s
             ep["wall_s"] = time.perf_counter() - t

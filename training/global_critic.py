@@ -6,11 +6,12 @@ critic does. The critic is this separate module, which the trainer keeps beside 
 network: the policy checkpoint does not hold it, and the actor's forward pass takes no global
 input, so the deployed policy can neither read nor depend on it.
 
-The network: a shared per-vehicle MLP over the vehicle rows, pooled over the real rows (the mask)
-by their mean and their maximum, concatenated with the scalars, then an MLP to one number. Like
-the policy's value network it predicts in normalised units, (V - value_shift) / value_scale, with
-the same PopArt step (fleet_policy.base.ActorCritic), so ``value()`` is in return units and the
-trainer moves the statistics exactly as it does for the local critic. Every parameter is named
+The network: ``GlobalEncoder`` (a shared per-vehicle MLP over the vehicle rows, pooled over the
+real rows (the mask) by their mean and their maximum, concatenated with the scalars, then a layer),
+then a linear layer to one number. Like the policy's value network it predicts in normalised units,
+(V - value_shift) / value_scale, with the same PopArt step (fleet_policy.base.ActorCritic), so
+``value()`` is in return units and the trainer moves the statistics exactly as it does for the
+local critic. Every parameter is named
 vf*, as the value network's are, so the value half of the update (``value_update``) treats both
 critics alike.
 """
@@ -26,15 +27,39 @@ from merge_scenario.global_state import SCALARS, VEHICLE_COLUMNS
 HIDDEN = 64
 
 
+class GlobalEncoder(nn.Module):
+    """A padded batch of global states to one vector each, (B, hidden): a shared per-vehicle MLP over
+    the vehicle rows, pooled over the real rows by their mean and their maximum, joined with the
+    scalars, then a layer. The critic's input stage, and the global-view actor's
+    (training.global_view), which so sees exactly what the critic sees."""
+
+    def __init__(self, hidden: int = HIDDEN):
+        super().__init__()
+        self.rows = nn.Sequential(nn.Linear(len(VEHICLE_COLUMNS), hidden), nn.ReLU(),
+                                  nn.Linear(hidden, hidden), nn.ReLU())
+        self.mlp = nn.Sequential(nn.Linear(2 * hidden + len(SCALARS), hidden), nn.ReLU())
+
+    def forward(self, vehicles: torch.Tensor, mask: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
+        """``vehicles`` (B, M, len(VEHICLE_COLUMNS)), ``mask`` (B, M) True for real rows, ``scalars``
+        (B, len(SCALARS))."""
+        h = self.rows(vehicles)  # B,M,hidden, >= 0 (ReLU)
+        if h.shape[1] == 0:
+            mean = peak = h.new_zeros(h.shape[0], h.shape[2])
+        else:
+            real = mask[..., None]
+            h = h.masked_fill(~real, 0.0)  # a padded row adds nothing to the sum and, as h >= 0, nothing to the max
+            mean = h.sum(1) / real.sum(1).clamp(min=1)
+            peak = h.max(1).values
+        return self.mlp(torch.cat([mean, peak, scalars], -1))
+
+
 class GlobalCritic(nn.Module):
     """V(s) of a padded batch of global states: ``vehicles`` (B, M, len(VEHICLE_COLUMNS)), ``mask``
     (B, M) True for real rows, ``scalars`` (B, len(SCALARS))."""
 
     def __init__(self, hidden: int = HIDDEN):
         super().__init__()
-        self.vf_rows = nn.Sequential(nn.Linear(len(VEHICLE_COLUMNS), hidden), nn.ReLU(),
-                                     nn.Linear(hidden, hidden), nn.ReLU())
-        self.vf_mlp = nn.Sequential(nn.Linear(2 * hidden + len(SCALARS), hidden), nn.ReLU())
+        self.vf_encoder = GlobalEncoder(hidden)
         self.vf_head = nn.Linear(hidden, 1)
         nn.init.orthogonal_(self.vf_head.weight, gain=1.0)
         nn.init.zeros_(self.vf_head.bias)
@@ -51,16 +76,7 @@ class GlobalCritic(nn.Module):
     def value(self, vehicles: torch.Tensor, mask: torch.Tensor, scalars: torch.Tensor,
               normalised: bool = False) -> torch.Tensor:
         """State value, shape (B,); ``normalised``: the network's raw output (V - shift) / scale."""
-        h = self.vf_rows(vehicles)  # B,M,hidden, >= 0 (ReLU)
-        if h.shape[1] == 0:
-            mean = peak = h.new_zeros(h.shape[0], h.shape[2])
-        else:
-            real = mask[..., None]
-            h = h.masked_fill(~real, 0.0)  # a padded row adds nothing to the sum and, as h >= 0, nothing to the max
-            mean = h.sum(1) / real.sum(1).clamp(min=1)
-            peak = h.max(1).values
-        z = self.vf_mlp(torch.cat([mean, peak, scalars], -1))
-        return self._value_out(self.vf_head(z)[..., 0], normalised)
+        return self._value_out(self.vf_head(self.vf_encoder(vehicles, mask, scalars))[..., 0], normalised)
 
 
 def build_critic(seed: int) -> GlobalCritic:

@@ -43,7 +43,6 @@ from fleet_policy import (
     ObservationSpec,
     Policy,
     PolicyConfig,
-    load_checkpoint,
     read_metadata,
     save_checkpoint,
 )
@@ -57,6 +56,7 @@ from .config import SAVED_BEFORE, TRAIN_SEED_BASE, PPOConfig
 from .envs import EnvSpec
 from .feature_scale import feature_scales
 from .global_critic import GlobalCritic, build_critic, global_values
+from .global_view import batch_global_input, build_policy_net, load_policy
 from .rollout import Job, RolloutPool
 from .trajectory import Trajectory
 from .value_update import VALUE_PREFIX, apply_result, value_job
@@ -147,8 +147,10 @@ def policy_loss(net, mb: dict, old_logp, old_mean, old_lv, adv, kl_coef, clip_co
     returns (loss, stats). Per step, the entropy and KL are sums over the AVs the policy controls, and
     so is the log-ratio under ``ratio`` 'joint' ('per-agent': ``per_agent_surrogate``); the mean is
     over steps. ``ratio`` is a Python string, fixed for a run: compiled, each value is its own graph.
+    A global-view policy (``--view global``) also reads the minibatch's global states.
     The value's half, vf_coef * L_V, is ``value_update.critic_loss``."""
-    out = net(mb["obs"], mb["pos"], mb["mask"], mb["edges"], graph=mb["pi_graph"])
+    view = {"global_state": batch_global_input(mb)} if net.config.view == "global" else {}
+    out = net(mb["obs"], mb["pos"], mb["mask"], mb["edges"], graph=mb["pi_graph"], **view)
     new_logp_i = D.log_prob(mb["actions"], out.mean, out.log_var)  # per AV
     if ratio == "joint":
         pg_loss, approx_kl, clipfrac = joint_surrogate(new_logp_i, old_logp, mb["ctl"], adv, clip_coef)
@@ -367,7 +369,7 @@ def warm_start(policy: Policy, cfg: PPOConfig) -> dict[str, Any]:
     units are the parent's until its first update; the statistics re-fit a new reward's returns
     within a few iterations."""
     try:
-        parent = load_checkpoint(cfg.init_from, expected_spec=policy.obs_spec, expected_action=policy.action_spec)
+        parent = load_policy(cfg.init_from, expected_spec=policy.obs_spec, expected_action=policy.action_spec)
     except CheckpointError as e:
         raise TrainingError(f"--init-from: {e}") from None
     if parent.config.to_dict() != policy.config.to_dict():
@@ -410,9 +412,9 @@ def open_run(cfg: PPOConfig) -> Run:
         raise TrainingError(f"--feature-scale {cfg.feature_scale}: {e}") from None
     bounds = env_spec.accel_bounds()
     policy_cfg = PolicyConfig(arch=cfg.arch, max_rel_pos=cfg.max_rel_pos, num_rl=env_spec.num_rl(),
-                              action_mean=cfg.action_mean)
+                              action_mean=cfg.action_mean, view=cfg.view)
     out.mkdir(parents=True, exist_ok=True)
-    policy = Policy.create(policy_cfg, obs_spec, ActionSpec(*bounds), seed=cfg.seed)
+    policy = Policy.create(policy_cfg, obs_spec, ActionSpec(*bounds), seed=cfg.seed, build=build_policy_net)
     net = policy.net
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     counters = {"kl_coef": cfg.kl_coef_init}
@@ -459,7 +461,7 @@ def collect(run: Run) -> list[Trajectory]:
     cfg, bar = run.cfg, run.bar
     jobs = [Job(episode=e, seed=env_seed(cfg.seed, e), sample_seed=sample_seed(cfg.seed, e),
                 deterministic=False, edge_dropout=cfg.edge_dropout, comm=cfg.comm,
-                global_state=cfg.critic == "global")
+                global_state=cfg.critic == "global" or cfg.view == "global", view=cfg.view)
             for e in range(run.episodes_done, run.episodes_done + cfg.episodes_per_iter)]
     run.pool.set_weights(run.net.state_dict())
     return run.pool.run(jobs, on_result=lambda t: bar.update(min(t.steps, max(cfg.timesteps - bar.n, 0))))
@@ -527,7 +529,7 @@ def ppo_epochs(run: Run, b: Batch, old_logp: torch.Tensor, adv: torch.Tensor, ol
     per_step = {**b.tensors(), "old_logp": old_logp, "adv": adv}
     for perm in perms:
         last_epoch_kl = torch.zeros(())
-        for mb in epoch_minibatches(per_step, b.counts, perm, cfg.minibatch_steps, n_mb, cfg.compile):
+        for mb in policy_minibatches(cfg, b, per_step, perm, n_mb):
             mb_adv = mb["adv"]
             if cfg.norm_adv and len(mb_adv) > 1:
                 mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
@@ -545,6 +547,17 @@ def ppo_epochs(run: Run, b: Batch, old_logp: torch.Tensor, adv: torch.Tensor, ol
     stats = {k: float(v) / (n_mb * cfg.update_epochs) for k, v in zip(POLICY_STATS, stats_sum)}
     stats["value_loss"] = value_result.mean_loss
     return stats, float(last_epoch_kl) / n_mb
+
+
+def policy_minibatches(cfg: PPOConfig, b: Batch, per_step: dict, perm: torch.Tensor, n_mb: int):
+    """One epoch's minibatches of the policy's half; with ``--view global`` each also holds its steps'
+    global states, cut to their own most vehicles (as the centralised critic's are)."""
+    mbs = epoch_minibatches(per_step, b.counts, perm, cfg.minibatch_steps, n_mb, cfg.compile)
+    if cfg.view == "local":
+        return mbs
+    views = epoch_minibatches(b.global_tensors(), b.global_counts, perm, cfg.minibatch_steps, n_mb, cfg.compile,
+                              VEHICLE_BUCKET)
+    return (mb | view for mb, view in zip(mbs, views))
 
 
 def iteration_rows(run: Run, trajs: Sequence[Trajectory], stats: dict, kl_coef_used: float,

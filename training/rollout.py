@@ -10,9 +10,9 @@ A trajectory stores, per control step, the AVs present (features, positions), th
 Gaussian sample of every controlled AV and the Gaussian it was drawn from (mean, log-variance:
 the behaviour policy PPO's ratio and KL are taken against), which AVs were controlled, the kept
 edges when edge dropout is on, and the shared reward; for a centralised critic (``--critic
-global``), also each step's global state (merge_scenario.global_state), which the actor never
-sees. Values are *not* computed here: the trainer computes them in one batched pass with the
-value network it optimises.
+global``) or a global-view actor (``--view global``, training.global_view), also each step's
+global state (merge_scenario.global_state), which a local-view actor never sees. Values are *not*
+computed here: the trainer computes them in one batched pass with the value network it optimises.
 
 Once an iteration's rollouts are in, worker 0 also runs the value network's half of the PPO update
 (``value_update``) while the trainer runs the policy's half.
@@ -42,7 +42,8 @@ class Job:
     deterministic: bool = False
     edge_dropout: float = 0.0
     comm: str | None = None    # a --comm spec: receiver-side loss/range masks the attention edges
-    global_state: bool = False  # record each step's global state (--critic global)
+    global_state: bool = False  # record each step's global state (--critic global, --view global)
+    view: str = "local"        # 'global': the actor also reads each step's global state (training.global_view)
 
 
 def _stack(obs_map, dim: int) -> tuple[np.ndarray, np.ndarray, list]:
@@ -77,7 +78,8 @@ def numpy_actor(net):
 
 def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: int = 5) -> Trajectory:
     """One episode of ``env`` driven by ``actor(features, positions, kept_edges) -> (mean, log_var,
-    controlled)``, recorded as a Trajectory."""
+    controlled)`` (with ``job.view`` 'global', ``actor(..., global_state)``: the step's, which
+    ``job.global_state`` must then record), recorded as a Trajectory."""
     lo, hi = accel_bounds
     rng = np.random.default_rng(job.sample_seed)
     comm = None
@@ -110,7 +112,7 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
                 np.fill_diagonal(keep, True)
             if keep is not None:
                 edge_l.append(keep.reshape(-1))
-            mean, log_var, ctl = actor(f, p, keep)
+            mean, log_var, ctl = actor(f, p, keep) if job.view == "local" else actor(f, p, keep, global_l[-1])
             mean_l.append(mean.astype(np.float32))
             lv_l.append(log_var.astype(np.float32))
             mean = mean.astype(np.float64)
@@ -168,11 +170,23 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
 
 # -- workers ---------------------------------------------------------------------------------------
 def _build(config_dict, obs_dict):
-    from fleet_policy import ObservationSpec, PolicyConfig, build_net
+    from fleet_policy import ObservationSpec, PolicyConfig
 
-    net = build_net(PolicyConfig.from_dict(config_dict), ObservationSpec.from_dict(obs_dict))
+    from .global_view import build_policy_net
+
+    net = build_policy_net(PolicyConfig.from_dict(config_dict), ObservationSpec.from_dict(obs_dict))
     net.eval()
     return net
+
+
+def rollout_actor(net):
+    """The actor a worker samples with: the numpy forward pass, or for a global-view policy torch's
+    (training.global_view says why)."""
+    if net.config.view == "global":
+        from .global_view import global_view_actor
+
+        return global_view_actor(net)
+    return numpy_actor(net)
 
 
 class RolloutWorker:
@@ -189,14 +203,14 @@ class RolloutWorker:
             torch.set_num_threads(threads)
         self.index, self.env_spec, self.accel_bounds = index, env_spec, accel_bounds
         self.net = _build(config_dict, obs_dict)
-        self.actor = numpy_actor(self.net)
+        self.actor = rollout_actor(self.net)
         self.env = None
         self.global_critic = None
         self.value_loss = None
 
     def set_weights(self, state_dict: dict) -> None:
         self.net.load_state_dict(state_dict)
-        self.actor = numpy_actor(self.net)
+        self.actor = rollout_actor(self.net)
 
     def run_job(self, job: Job) -> Trajectory:
         if self.env is None:

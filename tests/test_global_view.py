@@ -31,7 +31,7 @@ from fleet_policy import config as policy_config
 from merge_scenario import ACCEL_BOUNDS, FEATURE_NAMES
 from training import config as training_config
 from training import ppo
-from training.batch import make_batch
+from training.batch import AV_BUCKET, VEHICLE_BUCKET, make_batch, pad_batch, width_of
 from training.global_view import build_policy_net, global_input, global_view_actor, load_policy
 from training.rollout import Job, numpy_actor, run_episode
 from training.toy import ToyRoad
@@ -148,6 +148,30 @@ def test_the_policy_loss_reads_the_global_states_the_workers_acted_on():
     assert float(stats[3]) == pytest.approx(0.0, abs=1e-6)  # approx_kl: the same Gaussians
     loss.backward()
     assert mb["global_vehicles"].grad is not None and mb["global_vehicles"].grad.abs().sum() > 0
+
+
+def test_the_compiled_policy_loss_equals_the_eager_one_on_bucketed_minibatches():
+    """Training compiles the policy's loss; each minibatch's global states are cut to a bucketed width."""
+    net = _global_policy(seed=3, head_gain=20.0).net
+    trajs = [run_episode(ToyRoad(), global_view_actor(net), Job(e, 50 + e, e, global_state=True, view="global"),
+                         ACCEL_BOUNDS) for e in range(2)]
+    b = make_batch(trajs)
+    b.add_graphs(net)
+    b = pad_batch(b, width_of(b.counts, bucketed=True))
+    cfg = ppo.PPOConfig(scenario="toy", timesteps=1, minibatch_steps=32, compile=True, view="global")
+    per_step = {**b.tensors(), "adv": torch.randn(len(b))}
+    mb = next(iter(ppo.policy_minibatches(cfg, b, per_step, torch.randperm(len(b)), 1)))
+    assert mb["global_vehicles"].shape[1] % VEHICLE_BUCKET == 0 and mb["obs"].shape[1] % AV_BUCKET == 0
+    old_logp = ppo.D.joint_log_prob(mb["actions"], mb["old_mean"], mb["old_lv"], mb["ctl"])
+    results = []
+    for f in (ppo.policy_loss, torch.compile(ppo.policy_loss, dynamic=False)):
+        net.zero_grad(set_to_none=True)
+        loss, stats = f(net, mb, old_logp, mb["old_mean"], mb["old_lv"], mb["adv"], torch.tensor(0.2), 0.3, 0.0)
+        loss.backward()
+        results.append([stats] + [p.grad.clone() for p in net.parameters() if p.grad is not None])
+    assert net.pi_global.rows[0].weight.grad is not None
+    for eager, compiled in zip(*results):
+        torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)
 
 
 # -- the checkpoint: the fleet refuses it, in-process evaluation runs it ----------------------------

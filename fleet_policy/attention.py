@@ -81,7 +81,7 @@ class AttentionTrunk(nn.Module):
     def __init__(self, config: PolicyConfig):
         super().__init__()
         width = config.num_heads * config.head_dim
-        self.attn = RelativeMultiHeadAttention(config.obs_dim, config.num_heads, config.head_dim,
+        self.attn = RelativeMultiHeadAttention(config.input_dim, config.num_heads, config.head_dim,
                                                config.num_edge_classes)
         self.norm1 = nn.LayerNorm(width)
         self.fc = nn.Linear(width, config.hidden)
@@ -133,7 +133,7 @@ class AttentionActorCritic(ActorCritic):
         agent_mask = self.default_mask(obs, agent_mask)
         classes, ctx = self.graph(positions, agent_mask, edge_mask) if graph is None else graph
         x = self.normalise(obs)
-        return self._head(self.pi(x, x, classes, ctx), agent_mask)
+        return self._head(self.pi(x, x, classes, ctx), self.controls(obs, agent_mask))
 
     def forward_one(self, obs: torch.Tensor, positions: torch.Tensor) -> PolicyOutput:
         """Only the query's row of the attention is computed (what one vehicle's node does)."""
@@ -143,7 +143,7 @@ class AttentionActorCritic(ActorCritic):
         classes, ctx = self.graph(positions, agent_mask, None)
         x = self.normalise(obs)
         feats = self.pi(x[:, :1], x, classes[:, :1], ctx[:, :1])
-        out = self._head(feats, agent_mask[:, :1])
+        out = self._head(feats, self.controls(obs[:, :1], agent_mask[:, :1]))
         return PolicyOutput(out.mean[0, 0], out.log_var[0, 0], out.controlled[0, 0])
 
     def value_head(self) -> nn.Linear:

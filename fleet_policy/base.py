@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from .config import ActionSpec, ObservationSpec, PolicyConfig
+from .tokens import AV
 
 # What ``ActorCritic.graph`` returns for the attention network: edge classes and context mask, each (B, N, N).
 Graph = tuple[torch.Tensor, torch.Tensor]
@@ -54,7 +55,18 @@ class ActorCritic(nn.Module):
 
     # -- helpers -----------------------------------------------------------------------------
     def normalise(self, obs: torch.Tensor) -> torch.Tensor:
-        return (obs - self.obs_shift) / self.obs_scale
+        """The network's view of its token rows: the features normalised by the observation spec, a
+        token's type (fleet_policy.tokens) as it is."""
+        if self.config.hears == "avs":
+            return (obs - self.obs_shift) / self.obs_scale
+        d = self.config.obs_dim
+        return torch.cat([(obs[..., :d] - self.obs_shift) / self.obs_scale, obs[..., d:]], -1)
+
+    def controls(self, obs: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
+        """The rows the policy acts for: the real ones, and of those only AVs (never a ramp token)."""
+        if self.config.hears == "avs":
+            return agent_mask
+        return agent_mask & (obs[..., -1] == AV)
 
     def action_mean(self, raw: torch.Tensor) -> torch.Tensor:
         """The Gaussian's mean from the network's mean output (``PolicyConfig.action_mean``)."""
@@ -70,8 +82,8 @@ class ActorCritic(nn.Module):
         return agent_mask.to(torch.bool)
 
     def check_inputs(self, obs: torch.Tensor, positions: torch.Tensor) -> None:
-        if obs.dim() != 3 or obs.shape[-1] != self.config.obs_dim:
-            raise ValueError(f"obs must be (B, N, {self.config.obs_dim}), got {tuple(obs.shape)}")
+        if obs.dim() != 3 or obs.shape[-1] != self.config.input_dim:
+            raise ValueError(f"obs must be (B, N, {self.config.input_dim}), got {tuple(obs.shape)}")
         if positions.shape != obs.shape[:2]:
             raise ValueError(f"positions must be {tuple(obs.shape[:2])}, got {tuple(positions.shape)}")
 

@@ -22,6 +22,12 @@ VIEWS = ("local", "global")
 IN_PROCESS_ONLY = "a global-view policy needs the whole road; it runs in-process only"
 
 
+# What an AV attends to (fleet_policy.tokens): the AVs it hears ('avs', the paper's configuration: each
+# AV's 5 features), or those and the ramp vehicles the roadside unit at the merge sees ('avs+roadside':
+# each token one more input, its type, and the ramp's tokens present but never controlled).
+HEARS = ("avs", "avs+roadside")
+
+
 class ConfigError(ValueError):
     """A policy config, observation spec or action bound that cannot be right."""
 
@@ -46,6 +52,8 @@ class PolicyConfig:
     ``mlp``: Flow's centralised baseline; the observations of the first ``num_rl`` AVs (closest
     to the exit first), zero-padded or truncated, through ``mlp_hidden`` tanh layers, to a mean
     and log-variance per slot. AVs beyond ``num_rl`` are not controlled (left to IDM).
+
+    ``hears`` (attention only beyond 'avs'): the token set each AV attends over (``HEARS``).
     """
 
     arch: str = "attention"
@@ -66,9 +74,17 @@ class PolicyConfig:
         object.__setattr__(self, "mlp_hidden", tuple(self.mlp_hidden))
         self.validate()
 
+    hears: str = "avs"
+
     @property
     def num_edge_classes(self) -> int:
         return 2 * self.max_rel_pos + 1
+
+    @property
+    def input_dim(self) -> int:
+        """The width of a token row the network takes: the observation's features, then under
+        'avs+roadside' the token's type (fleet_policy.tokens)."""
+        return self.obs_dim + (self.hears != "avs")
 
     def validate(self) -> None:
         if self.arch not in ARCHS:
@@ -79,6 +95,13 @@ class PolicyConfig:
             raise ConfigError(f"view must be one of {VIEWS}, got {self.view!r}")
         if self.view != "local" and self.arch != "attention":
             raise ConfigError(f"view {self.view!r} needs arch 'attention', got {self.arch!r}")
+        if self.hears not in HEARS:
+            raise ConfigError(f"hears must be one of {HEARS}, got {self.hears!r}")
+        if self.hears != "avs" and self.arch != "attention":
+            raise ConfigError(f"hears {self.hears!r} needs arch 'attention' (the MLP's slots are AVs), "
+                              f"got {self.arch!r}")
+        if self.hears != "avs" and self.view != "local":
+            raise ConfigError(f"hears {self.hears!r} is a local view's: the global view reads the ramp already")
         d = asdict(self)
         _int(d, "obs_dim", 1)
         if self.arch == "attention":
@@ -105,6 +128,8 @@ class PolicyConfig:
             keys += ("action_mean",)
         if self.view != "local":
             keys += ("view",)
+        if self.hears != "avs":  # as action_mean: an 'avs' policy's metadata is what it always was
+            keys += ("hears",)
         d = asdict(self)
         out = {k: d[k] for k in keys}
         if "mlp_hidden" in out:
@@ -119,7 +144,7 @@ class PolicyConfig:
         if arch not in ARCHS:
             raise ConfigError(f"architecture config: arch must be one of {ARCHS}, got {arch!r}")
         required = set(cls(arch=arch).to_dict())
-        unknown = set(d) - required - {"action_mean", "view"}  # optional: without them, linear and local
+        unknown = set(d) - required - {"action_mean", "view", "hears"}  # optional: without them, linear, local, avs
         if unknown:
             raise ConfigError(f"architecture config has unknown keys for arch {arch!r}: {sorted(unknown)}")
         missing = required - set(d)

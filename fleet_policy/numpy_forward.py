@@ -4,7 +4,8 @@ A torch forward of the attention policy on one small set costs ~200 us, almost a
 per-op overhead; the same arithmetic in numpy costs a fraction of that. Rollout workers act
 with this; the trainer recomputes every log-probability with the torch network it optimises,
 so the two agreeing to float32 rounding (tests/test_policy_numpy.py) is all that is needed.
-Float32 throughout, like the torch network.
+Float32 throughout, like the torch network. Its rows are a token set (fleet_policy.tokens): the AVs,
+and under 'avs+roadside' the ramp vehicles too, which it gives no action.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .distributions import LOG_VAR_MAX, LOG_VAR_MIN
+from .tokens import av_rows
 
 if TYPE_CHECKING:
     from .base import ActorCritic
@@ -68,6 +70,9 @@ class NumpyForward:
         self.arch = cfg.arch
         self.cfg = cfg
         self.shift, self.scale = sd["obs_shift"], sd["obs_scale"]
+        if cfg.hears != "avs":  # a token's type is read as it is (ActorCritic.normalise)
+            self.shift = np.append(self.shift, np.float32(0))
+            self.scale = np.append(self.scale, np.float32(1))
         self.squash = None  # the centre and half-width of a tanh mean's bounds (ActorCritic.action_mean)
         if cfg.action_mean == "tanh":
             lo, hi = sd["action_low"], sd["action_high"]
@@ -113,7 +118,12 @@ class NumpyForward:
             cls = np.minimum(np.maximum(off, -self.k), self.k) + self.k
             feats = self.trunk(x, cls, ctx, self.eye_c[cls])
             out = feats @ self.head_w + self.head_b
-            return self._mean(out[:, 0]), np.minimum(np.maximum(out[:, 1], LOG_VAR_MIN), LOG_VAR_MAX), np.ones(n, bool)
+            mean, log_var = self._mean(out[:, 0]), np.minimum(np.maximum(out[:, 1], LOG_VAR_MIN), LOG_VAR_MAX)
+            if self.cfg.hears == "avs":
+                return mean, log_var, np.ones(n, bool)
+            ctl = av_rows(self.cfg, obs)  # a ramp token is never controlled (ActorCritic.controls)
+            zero = np.float32(0)
+            return np.where(ctl, mean, zero), np.where(ctl, log_var, zero), ctl
         r, d = self.cfg.num_rl, self.cfg.obs_dim
         order = np.argsort(positions, kind="stable")
         vec = np.zeros((r, d), np.float32)

@@ -15,6 +15,7 @@ from .config import ActionSpec, ObservationSpec, PolicyConfig
 from .nets import BuildNet, build_net
 from .serialise import HASH_CHARS, serialise
 from .serialise import code_version as current_code_version
+from .tokens import token_rows
 
 
 class Actions(NamedTuple):
@@ -104,14 +105,17 @@ class Policy:
             generator: torch.Generator | None = None) -> Actions:
         """Actions for every AV of a set: ``features`` (N, D) or (B, N, D), ``positions`` (N,) or (B, N).
 
+        The rows are the network's tokens, ``config.input_dim`` wide: a policy that hears the roadside
+        takes them from ``fleet_policy.tokens.token_rows`` (a ramp token gets no action).
+
         Deterministic (the Gaussian mean) by default; ``deterministic=False`` samples, reproducibly
         when a seeded ``torch.Generator`` is given.
         """
         obs = self._as_tensor(features)
         pos = self._as_tensor(positions, torch.float64)
         single = obs.dim() == 2
-        if obs.dim() == 2 and obs.shape[0] == 0 and obs.shape[1] != self.config.obs_dim:
-            obs = obs.reshape(0, self.config.obs_dim)
+        if obs.dim() == 2 and obs.shape[0] == 0 and obs.shape[1] != self.config.input_dim:
+            obs = obs.reshape(0, self.config.input_dim)
         if single:
             obs, pos = obs[None], pos.reshape(1, -1)
             agent_mask = None if agent_mask is None else torch.as_tensor(np.asarray(agent_mask, bool))[None]
@@ -125,9 +129,12 @@ class Policy:
         return Actions(a[0], c[0]) if single else Actions(a, c)
 
     def act_one(self, own_features: ArrayLike, own_position: float, neighbour_features: ArrayLike | None = None,
-                neighbour_positions: ArrayLike | None = None, *, deterministic: bool = True,
+                neighbour_positions: ArrayLike | None = None, ramp_features: ArrayLike | None = None,
+                ramp_positions: ArrayLike | None = None, *, deterministic: bool = True,
                 generator: torch.Generator | None = None) -> float | None:
-        """One AV's acceleration from its own context: itself plus the neighbours it heard.
+        """One AV's acceleration from its own context: itself plus the neighbours it heard, and for a
+        policy that hears the roadside (``config.hears``), the ramp vehicles of the unit's view
+        (features in the observation's order, positions in the AVs' frame; fleet_policy.tokens).
 
         Returns None when the policy does not control this AV (the MLP baseline, beyond num_rl):
         the caller leaves it to IDM.
@@ -139,8 +146,8 @@ class Policy:
         nb_pos = np.zeros(0) if neighbour_positions is None else np.asarray(neighbour_positions, np.float64).reshape(-1)
         if len(nb_pos) != len(nb):
             raise ValueError(f"{len(nb)} neighbour observations but {len(nb_pos)} positions")
-        obs_np = np.concatenate([own, nb])
-        pos_np = np.concatenate([[float(own_position)], nb_pos])
+        obs_np, pos_np = token_rows(self.config, np.concatenate([own, nb]),
+                                    np.concatenate([[float(own_position)], nb_pos]), ramp_features, ramp_positions)
         if deterministic and self.arch == "attention":
             # What a controller node runs every step: the numpy forward pass is ~4x cheaper than
             # torch's per-op overhead on one small set (tests/test_policy_numpy.py: equal to float32).
@@ -168,5 +175,5 @@ class Policy:
             return {}
         feats = np.stack([np.asarray(observations[i].features, np.float32) for i in ids])
         pos = np.array([float(observations[i].position) for i in ids])
-        res = self.act(feats, pos, deterministic=deterministic, generator=generator)
+        res = self.act(*token_rows(self.config, feats, pos), deterministic=deterministic, generator=generator)
         return {i: float(a) for i, a, c in zip(ids, res.accel, res.controlled) if c}

@@ -12,9 +12,13 @@ and a ramp vehicle with the same distance and speed reaches it at the same time.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, NamedTuple
 
+import numpy as np
+
 from .network import NetworkInfo
+from .observation import FEATURE_NAMES, NUM_FEATURES, SPEED_SCALE
 
 if TYPE_CHECKING:
     from .simulation import MergeSimulation
@@ -32,6 +36,20 @@ class RampVehicle(NamedTuple):
     position: float         # m along the road to the network exit (AVObservation.position's frame)
     speed: float            # m/s
     merge_distance: float   # m along its ramp to the merge point (>= 0)
+
+
+def ramp_features(vehicles: Sequence[RampVehicle]) -> tuple[np.ndarray, np.ndarray]:
+    """The ramp vehicles as a policy that hears the roadside takes them (fleet_policy.tokens): features
+    (M, 5) in the AVs' order (observation.FEATURE_NAMES) and positions (M,) in the AVs' frame.
+
+    A ramp vehicle's speed reads as an AV's (v / 30); its leader and follower fields are 0, as the unit
+    measures neither: a 0 adds nothing to the attention's projections (they have no bias), so the
+    token's key and value come from its speed and its type alone, where a "no leader" value would claim
+    an empty road the unit did not see. How far it is from the merge is in its position, which ranks it
+    among the AVs for the edge classes as a neighbour's does."""
+    features = np.zeros((len(vehicles), NUM_FEATURES), np.float32)
+    features[:, FEATURE_NAMES.index("speed")] = [v.speed / SPEED_SCALE for v in vehicles]
+    return features, np.array([v.position for v in vehicles], np.float64)
 
 
 class RoadsideUnit:

@@ -31,6 +31,10 @@ class Heard:
     position: float       # m to the network exit
 
 
+# A roadside view's ramp vehicles as the policy takes them: features (M, 5) and positions (M,).
+RampRows = tuple[np.ndarray, np.ndarray]
+
+
 class BadObservation(ValueError):
     """An observation a controller cannot use; ``reason`` names the rule it breaks."""
 
@@ -79,8 +83,10 @@ class VehicleController:
         self._policy = policy
         self._rule = policy.vehicle() if isinstance(policy, RuleController) else None
 
-    def decide(self, step: int, own: Heard, others: Iterable[Heard]) -> Decision:
-        """``others``: this step's observations of the other vehicles that reached the radio."""
+    def decide(self, step: int, own: Heard, others: Iterable[Heard], ramp: RampRows | None = None) -> Decision:
+        """``others``: this step's observations of the other vehicles that reached the radio; ``ramp``:
+        the ramp vehicles of this step's roadside view (``merge_scenario.roadside.ramp_features``), which
+        a policy that hears the roadside attends to after them (fleet_policy.tokens), and nothing else does."""
         for o in others:
             if o.vehicle_id != self.vehicle_id:
                 self.receiver.offer(o.vehicle_id, step, o, o.position - own.position)
@@ -95,5 +101,5 @@ class VehicleController:
             pos = np.array([o.position for o in heard], np.float64)
         else:
             feats, pos = None, None
-        accel = self.policy.act_one(own.features, own.position, feats, pos)
+        accel = self.policy.act_one(own.features, own.position, feats, pos, *(ramp or ()))
         return Decision(accel, len(heard))

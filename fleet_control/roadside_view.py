@@ -4,7 +4,9 @@ A view is accepted only when it is within the fleet's size bounds (checked first
 grows with the message), carries a valid MAC under the fleet's roadside key, is of a later step
 than the last view accepted (episode, then step: a replayed view is older or the same), and is well
 formed. Refusals are counted by reason (``Drops``, kind ``roadside``); a refused view is never
-kept. The policy does not read the view yet: ``RoadsideHearing.view`` is where a controller would.
+kept. A policy that hears the roadside (``hears`` 'avs+roadside') attends to the ramp vehicles of
+``RoadsideHearing.view`` when it is of the step it decides (``step_rows``), and to the AVs alone when
+it is not: a stale view is never used.
 """
 
 from __future__ import annotations
@@ -13,10 +15,12 @@ import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import numpy as np
+
 from fleet_contract import auth, topics
 from fleet_contract.bounds import Bounds
 from merge_scenario.config import MAX_RAMPS
-from merge_scenario.roadside import RampVehicle
+from merge_scenario.roadside import DEFAULT_RANGE_M, RampVehicle, ramp_features
 
 OVERSIZED, UNAUTHENTICATED, FORGED, REPLAYED, MALFORMED = (
     "oversized", "unauthenticated", "forged", "replayed", "malformed")
@@ -92,3 +96,36 @@ class RoadsideHearing:
     def oversized(self) -> None:
         """A view refused undeserialized, over the bounds' serialized size (``bounds.bounded``)."""
         self._drop("roadside", OVERSIZED)
+
+    def step_rows(self, key: tuple[int, int]) -> tuple[np.ndarray, np.ndarray] | None:
+        """The ramp vehicles of step ``key``'s view as a policy takes them (``ramp_features``), or None
+        when the newest accepted view is of another step, or there is none."""
+        view = self.view
+        if view is None or (view.episode, view.step) != key:
+            return None
+        return ramp_features(view.vehicles)
+
+    def behind(self, key: tuple[int, int]) -> bool:
+        """Whether step ``key``'s view may still come: the newest accepted one is older (a later one
+        accepted means that step's would be refused as replayed)."""
+        return self.view is None or (self.view.episode, self.view.step) < key
+
+
+# Why a controller process refuses a policy that hears the roadside unit when it does not hear it.
+NOT_HEARD = ("the policy hears the roadside unit (hears 'avs+roadside'), which this fleet runs without: "
+             "give --roadside")
+
+
+def hears_roadside(driver: Any) -> bool:
+    """Whether a controller's driver (a Policy, or a rule-based controller, which reads its own
+    observation alone) attends to the roadside unit's view."""
+    config = getattr(getattr(driver, "net", None), "config", None)
+    return config is not None and config.hears != "avs"
+
+
+def trained_range(driver: Any) -> float | None:
+    """The range of the roadside unit a policy that hears it trained with (its checkpoint's
+    hyperparameters; the unit's default where they do not say), None for a driver that does not."""
+    if not hears_roadside(driver):
+        return None
+    return float(driver.training.get("hyperparameters", {}).get("roadside_range", DEFAULT_RANGE_M))

@@ -37,13 +37,20 @@ def token_rows(config: PolicyConfig, features: ArrayLike, positions: ArrayLike, 
     if not hears_roadside(config):
         return features, positions
     ramp = np.zeros((0, d), np.float32) if ramp_features is None else np.asarray(ramp_features, np.float32)
-    ramp = ramp.reshape(-1, d)
-    ramp_pos = np.zeros(0) if ramp_positions is None else np.asarray(ramp_positions, np.float64).reshape(-1)
-    if len(ramp) != len(ramp_pos):
-        raise ValueError(f"{len(ramp)} ramp rows but {len(ramp_pos)} positions")
-    kinds = np.concatenate([np.full(len(features), AV, np.float32), np.full(len(ramp), RAMP, np.float32)])
-    rows = np.concatenate([np.concatenate([features, ramp]), kinds[:, None]], 1)
-    return rows, np.concatenate([positions, ramp_pos])
+    ramp_pos = np.zeros(0) if ramp_positions is None else ramp_positions
+    return with_ramp(features, positions, ramp.reshape(-1, d), ramp_pos)
+
+
+def with_ramp(features: np.ndarray, positions: np.ndarray, ramp_features: np.ndarray,
+              ramp_positions: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """An 'avs+roadside' token set: the AVs' rows (N, obs_dim), then the ramp's (M, obs_dim), each with
+    its type; positions (N + M,)."""
+    ramp_positions = np.asarray(ramp_positions, np.float64).reshape(-1)
+    if len(ramp_features) != len(ramp_positions):
+        raise ValueError(f"{len(ramp_features)} ramp rows but {len(ramp_positions)} positions")
+    kinds = np.concatenate([np.full(len(features), AV, np.float32), np.full(len(ramp_features), RAMP, np.float32)])
+    rows = np.concatenate([np.concatenate([features, ramp_features]).astype(np.float32, copy=False), kinds[:, None]], 1)
+    return rows, np.concatenate([positions, ramp_positions])
 
 
 def av_rows(config: PolicyConfig, rows: np.ndarray) -> np.ndarray:

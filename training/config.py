@@ -5,12 +5,14 @@ No torch here, so that building the CLI stays fast."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
 from fleet_control.comms import CommError, check_trainable, parse_comm
 from merge_scenario.config import DEFAULT_SCENARIO, NAMED_SCENARIOS
 from merge_scenario.reward import REWARDS
+from merge_scenario.roadside import DEFAULT_RANGE_M
 
 from .batch_order import MINIBATCH_ORDERS
 from .envs import MIX
@@ -18,7 +20,8 @@ from .feature_scale import FEATURE_SCALES
 
 # What a run saved before a setting existed was trained with: its saved settings lack the key.
 SAVED_BEFORE = {"reward": "flow", "minibatch_order": "random", "ratio": "joint", "action_mean": "linear",
-                "feature_scale": "network", "critic": "local", "view": "local"}
+                "feature_scale": "network", "critic": "local", "view": "local", "hears": "avs",
+                "roadside_range": DEFAULT_RANGE_M}
 
 # PPO's probability ratio: one per step over all its AVs, or one per AV (policy_loss).
 RATIOS = ("joint", "per-agent")
@@ -31,6 +34,9 @@ CRITICS = ("local", "global")
 # state (training/global_view.py: the centralised upper bound, evaluated in-process only).
 # fleet_policy.config.VIEWS (not imported: it would import torch; tests/test_global_view.py checks they match)
 VIEWS = ("local", "global")
+# What each AV attends to: the AVs it hears (the paper's configuration), or those and the ramp vehicles the
+# roadside unit sees (fleet_policy.tokens). fleet_policy.config.HEARS (tests/test_roadside_training.py checks)
+HEARS = ("avs", "avs+roadside")
 
 # Training episodes use traffic seeds >= this; evaluations use seeds below it.
 TRAIN_SEED_BASE = 100_000_000
@@ -107,6 +113,13 @@ class PPOConfig:
                         "(what the fleet runs), or 'global', those plus the whole road and the queues at the "
                         "entrances: the centralised upper bound, which runs in-process only (docs/training.md, "
                         "'The centralised upper bound')", choices=VIEWS)
+    hears: str = setting("avs", "what each AV's attention reads: 'avs', the AVs it hears (the paper's "
+                         "configuration), or 'avs+roadside', those and the ramp vehicles the roadside unit at each "
+                         "merge sees, present but never controlled (recorded in the policy's architecture; "
+                         "docs/training.md, 'Hearing the roadside unit')", choices=HEARS)
+    roadside_range: float = setting(DEFAULT_RANGE_M, "with --hears avs+roadside: the roadside unit sees the ramp "
+                                    "vehicles at most M metres from their merge point (avfleet run's "
+                                    "--roadside-range has the same default)", metavar="M")
     vf_coef: float = setting(1.0, "value loss coefficient")
     vf_clip: float | None = setting(None, "clip of the value update (RLlib's 10.0 was in return units; the value "
                                     "here is normalised)")
@@ -128,8 +141,9 @@ class PPOConfig:
     # init_from, whose weights only start a run)
     RESUME_KEYS = ("scenario", "arch", "seed", "max_rel_pos", "edge_dropout", "comm", "reward", "episodes_per_iter",
                    "gamma", "gae_lambda", "lr", "update_epochs", "minibatch_steps", "minibatch_order", "clip_coef",
-                   "ratio", "action_mean", "feature_scale", "kl_coef_init", "kl_target", "critic", "view", "vf_coef",
-                   "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate", "env_overrides")
+                   "ratio", "action_mean", "feature_scale", "kl_coef_init", "kl_target", "critic", "view", "hears",
+                   "roadside_range", "vf_coef", "vf_clip", "ent_coef", "max_grad_norm", "norm_adv", "value_stats_rate",
+                   "env_overrides")
 
     def __post_init__(self) -> None:
         def need(name: str, ok: bool, what: str) -> None:
@@ -149,6 +163,14 @@ class PPOConfig:
         need("critic", self.critic in CRITICS, f"must be one of {', '.join(CRITICS)}")
         need("view", self.view in VIEWS, f"must be one of {', '.join(VIEWS)}")
         need("view", not (self.view == "global" and self.arch != "attention"), "global needs --arch attention")
+        need("hears", self.hears in HEARS, f"must be one of {', '.join(HEARS)}")
+        if self.hears != "avs":
+            need("hears", self.arch == "attention", "avs+roadside needs --arch attention (the MLP's slots are AVs)")
+            need("hears", self.scenario != "toy", "avs+roadside needs a SUMO scenario (the toy road has no ramp)")
+            need("hears", self.view == "local", "avs+roadside with --view global: the global view reads the ramp "
+                 "already")
+        need("roadside_range", math.isfinite(self.roadside_range) and self.roadside_range > 0,
+             "must be a finite number of metres > 0")
         need("timesteps", self.timesteps > 0, "must be > 0")
         need("edge_dropout", 0.0 <= self.edge_dropout < 1.0, "must be in [0, 1)")
         need("threads", self.threads >= 1, "must be >= 1")

@@ -135,6 +135,14 @@ class ScenarioMix:
     def observations(self):
         return self.sim.observations()
 
+    @property
+    def net(self):
+        """The episode's road (merge_scenario.network.NetworkInfo), which a roadside unit is built on."""
+        return self.sim.net
+
+    def lane_vehicles(self, lanes):
+        return self.sim.lane_vehicles(lanes)
+
     def global_state(self):
         return self.sim.global_state()
 

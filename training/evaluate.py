@@ -7,7 +7,9 @@ and action bounds match: the attention policy is set-based, so a policy trained 
 on merge2 (the paper's cross-context test); the MLP controls its first ``num_rl`` AVs wherever it is.
 A rule-based controller (``fleet_control.classical.ControllerSpec``) evaluates the same way, always
 decentralised, on the road of the scenario it drives. A global-view policy (training.global_view,
-the centralised upper bound) evaluates only here, batched: it reads each step's global state.
+the centralised upper bound) evaluates only here, batched: it reads each step's global state. A
+policy that hears the roadside unit (``hears`` 'avs+roadside') reads each step's ramp vehicles from
+a unit of the range it trained with (``roadside_range``), batched and decentralised alike.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import Any
 
 from fleet_control import decentralised
 from fleet_control.classical import ControllerSpec, RuleController, road_of
+from fleet_control.roadside_view import trained_range
 
 from .envs import EnvSpec
 from .global_view import global_view_actor
@@ -35,6 +38,7 @@ def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, determinist
 
     from fleet_contract import report
 
+    roadside = None
     if isinstance(policy, ControllerSpec):
         if fleet is None:
             raise ValueError("a rule-based controller decides per vehicle: give fleet=(pool, comm)")
@@ -49,6 +53,9 @@ def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, determinist
                              "batched (no fleet)")
         torch.set_num_threads(1)  # per-step inference on one small set: threads only add overhead
         policy.net.eval()
+        roadside = trained_range(policy)
+        if roadside is not None and env_spec.is_toy:
+            raise ValueError("a policy that hears the roadside unit needs a SUMO scenario: the toy road has no ramp")
         env = env_spec.make(sumo_output)
         actor = torch_actor(policy.net) if view == "local" else global_view_actor(policy.net)
         bounds = (policy.action_spec.low, policy.action_spec.high)
@@ -60,11 +67,12 @@ def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, determinist
             t = time.perf_counter()
             if fleet is not None:
                 pool, comm = fleet
-                ep = decentralised.run_episode(env, policy, pool=pool, comm=comm, seed=seed + i, episode=i)
+                ep = decentralised.run_episode(env, policy, pool=pool, comm=comm, seed=seed + i, episode=i,
+                                               roadside_range=roadside)
             else:
                 job = Job(i, seed + i, sample_seed + i, deterministic=deterministic, global_state=view == "global",
-                          view=view)
-                traj = run_episode(env, actor, job, bounds, policy.config.obs_dim)
+                          view=view, roadside_range=roadside)
+                traj = run_episode(env, actor, job, bounds, policy.config.input_dim)
                 ep = dict(traj.metrics)
                 ep["policy_s"] = traj.policy_s
             ep["wall_s"] = time.perf_counter() - t
@@ -82,4 +90,5 @@ def evaluate(policy, env_spec: EnvSpec, episodes: int, seed: int, *, determinist
         evaluation="batched" if fleet is None else "decentralised",
         policy_training=policy.training,
         **({} if fleet is None else {"pool": fleet[0], "comm": fleet[1].describe()}),
+        **({} if roadside is None else {"roadside_range": roadside}),
     )

@@ -412,7 +412,7 @@ def open_run(cfg: PPOConfig) -> Run:
         raise TrainingError(f"--feature-scale {cfg.feature_scale}: {e}") from None
     bounds = env_spec.accel_bounds()
     policy_cfg = PolicyConfig(arch=cfg.arch, max_rel_pos=cfg.max_rel_pos, num_rl=env_spec.num_rl(),
-                              action_mean=cfg.action_mean, view=cfg.view)
+                              action_mean=cfg.action_mean, view=cfg.view, hears=cfg.hears)
     out.mkdir(parents=True, exist_ok=True)
     policy = Policy.create(policy_cfg, obs_spec, ActionSpec(*bounds), seed=cfg.seed, build=build_policy_net)
     net = policy.net
@@ -461,7 +461,8 @@ def collect(run: Run) -> list[Trajectory]:
     cfg, bar = run.cfg, run.bar
     jobs = [Job(episode=e, seed=env_seed(cfg.seed, e), sample_seed=sample_seed(cfg.seed, e),
                 deterministic=False, edge_dropout=cfg.edge_dropout, comm=cfg.comm,
-                global_state=cfg.critic == "global" or cfg.view == "global", view=cfg.view)
+                global_state=cfg.critic == "global" or cfg.view == "global", view=cfg.view,
+                roadside_range=cfg.roadside_range if cfg.hears != "avs" else None)
             for e in range(run.episodes_done, run.episodes_done + cfg.episodes_per_iter)]
     run.pool.set_weights(run.net.state_dict())
     return run.pool.run(jobs, on_result=lambda t: bar.update(min(t.steps, max(cfg.timesteps - bar.n, 0))))

@@ -44,6 +44,7 @@ class Job:
     comm: str | None = None    # a --comm spec: receiver-side loss/range masks the attention edges
     global_state: bool = False  # record each step's global state (--critic global, --view global)
     view: str = "local"        # 'global': the actor also reads each step's global state (training.global_view)
+    roadside_range: float | None = None  # the policy hears the roadside unit of this range (--hears avs+roadside)
 
 
 def _stack(obs_map, dim: int) -> tuple[np.ndarray, np.ndarray, list]:
@@ -54,6 +55,29 @@ def _stack(obs_map, dim: int) -> tuple[np.ndarray, np.ndarray, list]:
     f = np.stack([o.features for o in vals]).astype(np.float32, copy=False)
     p = np.fromiter((o.position for o in vals), np.float64, len(vals))
     return f, p, ids
+
+
+def _tokens(env, unit, obs_map, dim: int) -> tuple[np.ndarray, np.ndarray, list]:
+    """A step's token rows (``dim`` wide), positions and the AVs' ids: the AVs, in the ids' order, then,
+    with a roadside unit (``unit``, merge_scenario.roadside), the ramp vehicles it sees now, which join a
+    step only when it has AVs (fleet_policy.tokens)."""
+    if unit is None:
+        return _stack(obs_map, dim)
+    from fleet_policy.tokens import with_ramp
+    from merge_scenario.roadside import ramp_features
+
+    f, p, ids = _stack(obs_map, dim - 1)
+    if not ids:
+        return np.zeros((0, dim), np.float32), p, ids
+    return (*with_ramp(f, p, *ramp_features(unit.rows(env))), ids)
+
+
+def _kept_with_ramp(keep: np.ndarray, rows: int) -> np.ndarray:
+    """An AVs' edge mask (N, N) over a step's ``rows`` tokens: every edge to and from a ramp token kept, as
+    the roadside's view arrives whole or not at all, apart from the AVs' messages (comms, edge dropout)."""
+    full = np.ones((rows, rows), bool)
+    full[:len(keep), :len(keep)] = keep
+    return full
 
 
 def torch_actor(net):
@@ -79,7 +103,8 @@ def numpy_actor(net):
 def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: int = 5) -> Trajectory:
     """One episode of ``env`` driven by ``actor(features, positions, kept_edges) -> (mean, log_var,
     controlled)`` (with ``job.view`` 'global', ``actor(..., global_state)``: the step's, which
-    ``job.global_state`` must then record), recorded as a Trajectory."""
+    ``job.global_state`` must then record), recorded as a Trajectory. ``dim``: the width of a token row
+    (``PolicyConfig.input_dim``); with ``job.roadside_range`` each step's rows are the AVs' and the ramp's."""
     lo, hi = accel_bounds
     rng = np.random.default_rng(job.sample_seed)
     comm = None
@@ -93,6 +118,11 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
     env_s = policy_s = 0.0
     t0 = time.perf_counter()
     env.reset(job.seed)
+    unit = None
+    if job.roadside_range is not None:  # the episode's road (a mix changes it from one episode to the next)
+        from merge_scenario.roadside import RoadsideUnit
+
+        unit = RoadsideUnit(env.net, job.roadside_range)
     obs_map = env.observations()
     if job.global_state:
         global_l.append(env.global_state())
@@ -100,16 +130,18 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
     res = None
     while True:
         t0 = time.perf_counter()
-        f, p, ids = _stack(obs_map, dim)
-        n = len(ids)
+        f, p, ids = _tokens(env, unit, obs_map, dim)
+        n, n_av = len(f), len(ids)
         actions: dict = {}
         if n:
             keep = None
             if comm is not None:
-                keep = training_mask(comm, links, ids, p, len(counts), job.episode)
+                keep = training_mask(comm, links, ids, p[:n_av], len(counts), job.episode)
             elif job.edge_dropout > 0:
-                keep = rng.random((n, n)) >= job.edge_dropout
+                keep = rng.random((n_av, n_av)) >= job.edge_dropout
                 np.fill_diagonal(keep, True)
+            if keep is not None and n > n_av:
+                keep = _kept_with_ramp(keep, n)
             if keep is not None:
                 edge_l.append(keep.reshape(-1))
             mean, log_var, ctl = actor(f, p, keep) if job.view == "local" else actor(f, p, keep, global_l[-1])
@@ -146,7 +178,7 @@ def run_episode(env, actor, job: Job, accel_bounds: tuple[float, float], dim: in
     if terminated:
         ff, fp = np.zeros((0, dim), np.float32), np.zeros(0)
     else:
-        ff, fp, _ = _stack(env.observations(), dim)
+        ff, fp, _ = _tokens(env, unit, env.observations(), dim)
     final_global = env.global_state() if job.global_state and not terminated else None
     metrics = env.metrics().to_dict()
     env_s += time.perf_counter() - t0
@@ -215,7 +247,7 @@ class RolloutWorker:
     def run_job(self, job: Job) -> Trajectory:
         if self.env is None:
             self.env = self.env_spec.make()
-        traj = run_episode(self.env, self.actor, job, self.accel_bounds, self.net.config.obs_dim)
+        traj = run_episode(self.env, self.actor, job, self.accel_bounds, self.net.config.input_dim)
         traj.worker = self.index
         return traj
 

@@ -103,7 +103,7 @@ class Neighbourhood(SharedHearing):
 
         self.roadside = hearing = RoadsideHearing(self.keys, self.bounds, self._drop)
         view = av_msgs.msg.RoadsideView
-        node.create_subscription(view, topics.ROADSIDE, bounded(view, self.bounds.roadside_bytes(), hearing.offer,
+        node.create_subscription(view, topics.ROADSIDE, bounded(view, self.bounds.roadside_bytes(), self.on_roadside,
                                                                 hearing.oversized), topics.reader(), raw=True)
         return hearing
 

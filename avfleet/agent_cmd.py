@@ -46,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
     source = drivers.driver_source(args)
     loader = drivers.DriverLoader(fleet_options.scenario_config(args))
     policy = loader.load(source)
+    drivers.refuse_unheard(args, policy)
 
     context = rosenv.init(log_dir=args.log_dir, peers=args.peers)
     executor = EventsExecutor(context=context)
@@ -89,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
                                    "dropped": _merged(c.dropped(), first if i == 0 else {})}
                      for i, c in enumerate(controllers)}
             if hub.roadside is not None:
+                for c in controllers:
+                    stats[str(c.slot)]["roadside_missed"] = c.roadside_missed
                 view = hub.roadside.view
                 stats[str(controllers[0].slot)].update(
                     roadside_accepted=hub.roadside.accepted, roadside_vehicles=hub.roadside.vehicles,

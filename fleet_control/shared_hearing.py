@@ -33,6 +33,8 @@ class Hearer(Protocol):
 
     def neighbour(self, slot: int, msg: Any) -> None: ...
 
+    def roadside_view(self, key: tuple[int, int]) -> None: ...
+
 
 @dataclass
 class _Heard:
@@ -58,7 +60,7 @@ class SharedHearing:
         self._polled = -float("inf")  # perf_counter time of the last poll
         self.due = float("inf")  # perf_counter time of the earliest deadline of its controllers (``spin``)
         # The roadside unit's newest accepted view, when the fleet runs with one (its refusals counted
-        # with the others'); a controller could read it here, the policy does not yet.
+        # with the others'): what a policy that hears the roadside reads of its step.
         self.roadside: RoadsideHearing | None = None
 
     def dropped(self) -> dict[str, int]:
@@ -84,6 +86,14 @@ class SharedHearing:
             return
         self.heard_bridge = time.monotonic()
         self.share(slot, msg)
+
+    def on_roadside(self, msg: Any) -> None:
+        """A roadside view heard: kept when accepted (``RoadsideHearing.offer``), then announced to every
+        bound controller, whose step may wait for it."""
+        if self.roadside.offer(msg):
+            view = self.roadside.view
+            for c in list(self.attached):
+                c.roadside_view((view.episode, view.step))
 
     def share(self, slot: int, msg: Any) -> None:
         """An authentic observation of ``slot``: kept for its step and handed to every bound controller

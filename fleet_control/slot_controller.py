@@ -8,6 +8,11 @@ every step gathers the neighbours the roster says are on the road, up to a gathe
 another vehicle (or a new episode) starts a fresh ``VehicleController``: no state leaks from one
 vehicle to the next. What drives is a policy or a rule-based controller (``fleet_control.classical``),
 and a swap (``PolicySwap``) may replace either with either.
+
+A policy that hears the roadside unit (``hears`` 'avs+roadside') also waits for the step's roadside
+view (up to the same gather timeout) and attends to its ramp vehicles after the neighbours. A step
+decided without its own view (the timeout passed, or the newest view is of another step: a stale
+view is never used) is decided on the AVs alone and counted (``roadside_missed``).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from fleet_control.comms import CommConfig, LinkStats
 from fleet_control.controller import BadObservation, Decision, VehicleController
 from fleet_control.policy_swap import PolicySwap
 from fleet_control.refusals import Drops, refusal
+from fleet_control.roadside_view import NOT_HEARD, hears_roadside
 from fleet_control.shared_hearing import SharedHearing
 from fleet_control.step_gather import REPOLL_S, Key, StepBuffer, StepGather
 
@@ -44,7 +50,10 @@ class SlotController:
         self.gather_timeouts = 0  # steps decided after the timeout without every listed neighbour
         self.rejoin = rejoin
         self._drop = Drops(logger, f"slot {slot}")
-        self.swap = PolicySwap(policy, keys, loader, logger, f"slot {slot}", self._drop)
+        self._loader = loader
+        self.swap = PolicySwap(policy, keys, None if loader is None else self._load, logger, f"slot {slot}",
+                               self._drop)
+        self.roadside_missed = 0  # steps a policy that hears the roadside decided without their view
         self.heard_bridge: float | None = None  # monotonic time of the newest authentic bridge message
         self.link_totals = LinkStats()  # neighbour messages over all the vehicles this slot drove
         self._vehicle: VehicleController | None = None
@@ -54,6 +63,16 @@ class SlotController:
     def send(self, key: Key, own: Any, decision: Decision) -> None:
         """Publish the command ``decision`` for step ``key`` of the vehicle ``own`` observes."""
         raise NotImplementedError("the node this controller runs on publishes its commands")
+
+    def _load(self, path: str) -> Driver:
+        """``loader``'s driver for a swap; one that hears the roadside unit is refused by a process that
+        does not hear it."""
+        driver = self._loader(path)
+        if hears_roadside(driver) and self.hub.roadside is None:
+            from fleet_policy import CheckpointError
+
+            raise CheckpointError(f"{path}: {NOT_HEARD}")
+        return driver
 
     def dropped(self) -> dict[str, int]:
         """Messages dropped as not the bridge's (or not this fleet's), by kind and reason."""
@@ -93,6 +112,13 @@ class SlotController:
         """An authentic observation of another slot (from the process's ``SharedHearing``)."""
         self._take(slot, msg)
 
+    def roadside_view(self, key: Key) -> None:
+        """The roadside view of step ``key`` is in (from the process's ``SharedHearing``): that step may
+        have waited for it."""
+        buf = self.gather.buffers.get(key)
+        if buf is not None and key > self.gather.last_acted:
+            self._try_act(key, buf)
+
     def fleet_state(self, msg: Any) -> None:
         """The bridge's FleetState: the run and the policy the fleet drives."""
         if self.swap.observe(msg):
@@ -129,7 +155,7 @@ class SlotController:
     def _try_act(self, key: Key, buf: StepBuffer, timed_out: bool = False) -> None:
         if buf.own is None:
             return
-        missing = buf.missing(waits_for_state=self.rejoin and not self.swap.has_state)
+        missing = buf.missing(waits_for_state=self.rejoin and not self.swap.has_state) or self._roadside_missing(key)
         if missing and not timed_out:
             return
         if missing:
@@ -137,6 +163,13 @@ class SlotController:
             self._logger.warning(f"episode {key[0]} step {key[1]}: acting after the {self.gather_timeout_s:g} s "
                                  f"gather timeout without {missing}")
         self._act(key, buf)
+
+    def _roadside_missing(self, key: Key) -> str | None:
+        """'the roadside view' while a policy that hears it may still get step ``key``'s."""
+        hearing = self.hub.roadside
+        if hearing is None or not hears_roadside(self.swap.policy) or not hearing.behind(key):
+            return None
+        return "the roadside view"
 
     def check_deadlines(self, now: float) -> float | None:
         """Act on every step whose gather timeout passed; returns the next deadline, if any."""
@@ -188,7 +221,11 @@ class SlotController:
             self._vehicle.policy = swapped
         own = buf.own
         vehicle = self._controller_for(episode, own.vehicle_id)
-        decision = vehicle.decide(step, buf.heard[self.slot], [buf.heard[s] for s in buf.others])
+        ramp = None
+        if hears_roadside(vehicle.policy) and self.hub.roadside is not None:
+            ramp = self.hub.roadside.step_rows(key)
+            self.roadside_missed += ramp is None
+        decision = vehicle.decide(step, buf.heard[self.slot], [buf.heard[s] for s in buf.others], ramp)
         self.gather.answered(key)
         if decision.accel is not None:
             self.send(key, own, decision)

@@ -66,6 +66,16 @@ def check_driver(args: argparse.Namespace):
     return parse_controller(text) if args.controller is not None else load_policy(text)
 
 
+def refuse_unheard(args: argparse.Namespace, driver) -> None:
+    """A policy that hears the roadside unit drives only a fleet that runs with the unit (``--roadside``);
+    without it, a one-line CommandError before anything starts."""
+    from fleet_control.roadside_view import NOT_HEARD, hears_roadside
+    from fleet_launch.commandline import CommandError
+
+    if hears_roadside(driver) and not args.roadside:
+        raise CommandError(f"cannot use {driver_source(args)}: {NOT_HEARD}")
+
+
 class DriverLoader:
     """What a controller node loads, at start-up and for every swap: a checkpoint, or a rule-based
     controller spec on the scenario's road (computed on first use). Raises CheckpointError,

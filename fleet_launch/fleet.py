@@ -63,14 +63,16 @@ def _controller_stats(out: Path) -> tuple[float | None, dict[str, int], int]:
 def _roadside(out: Path, published: dict | None) -> dict | None:
     """The roadside unit's counts (None: the fleet ran without it): what the bridge published, and the
     views the controller processes accepted, summed (each process keeps its newest; refusals are in
-    messages_dropped as roadside_<reason>)."""
+    messages_dropped as roadside_<reason>), and the steps a policy that hears the unit decided without
+    the view of that step (on the AVs alone)."""
     import json
 
     if published is None:
         return None
     slots = [slot for f in out.glob("agent_*_links.json") for slot in json.loads(f.read_text()).values()]
     return {**published, "views_accepted": sum(s.get("roadside_accepted", 0) for s in slots),
-            "vehicles_accepted": sum(s.get("roadside_vehicles", 0) for s in slots)}
+            "vehicles_accepted": sum(s.get("roadside_vehicles", 0) for s in slots),
+            "steps_without_view": sum(s.get("roadside_missed", 0) for s in slots)}
 
 
 def nodes_per_process(args: argparse.Namespace) -> int:
@@ -188,6 +190,7 @@ class Fleet:
         check_processes(args)
         self.cfg = fleet_options.scenario_config(args)
         self.policy = drivers.check_driver(args)  # refuse a bad checkpoint or controller before starting anything
+        drivers.refuse_unheard(args, self.policy)
         self.comm = fleet_options.comm_config(args)
         fleet_options.roadside_range(args)  # --roadside-range without --roadside is refused before anything starts
         self.out = fleet_options.output_dir(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}", "--out")

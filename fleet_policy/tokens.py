@@ -22,10 +22,6 @@ from .config import PolicyConfig
 AV, RAMP = 0.0, 1.0  # the type input of a token (its last column under 'avs+roadside')
 
 
-def hears_roadside(config: PolicyConfig) -> bool:
-    return config.hears == "avs+roadside"
-
-
 def token_rows(config: PolicyConfig, features: ArrayLike, positions: ArrayLike, ramp_features: ArrayLike | None = None,
                ramp_positions: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The network's rows (float32, ``config.input_dim`` wide) and positions (float64) for AVs with
@@ -34,7 +30,7 @@ def token_rows(config: PolicyConfig, features: ArrayLike, positions: ArrayLike, 
     d = config.obs_dim
     features = np.asarray(features, np.float32).reshape(-1, d)
     positions = np.asarray(positions, np.float64).reshape(-1)
-    if not hears_roadside(config):
+    if config.hears == "avs":
         return features, positions
     ramp = np.zeros((0, d), np.float32) if ramp_features is None else np.asarray(ramp_features, np.float32)
     ramp_pos = np.zeros(0) if ramp_positions is None else ramp_positions
@@ -55,6 +51,6 @@ def with_ramp(features: np.ndarray, positions: np.ndarray, ramp_features: np.nda
 
 def av_rows(config: PolicyConfig, rows: np.ndarray) -> np.ndarray:
     """Which of a token set's rows (N, input_dim) are AVs: the rows a policy may control."""
-    if not hears_roadside(config):
+    if config.hears == "avs":
         return np.ones(len(rows), bool)
     return rows[:, -1] == AV

@@ -140,3 +140,37 @@ def test_a_short_training_runs_and_its_policy_evaluates_both_ways(tmp_path):
     assert (dec["evaluation"], bat["evaluation"]) == ("decentralised", "batched")
     assert dec["roadside_range"] == bat["roadside_range"] == 150.0  # the range it trained with
     assert dec["mean_speed"] == pytest.approx(bat["mean_speed"], rel=0.01)
+
+
+def test_the_update_reads_the_rollouts_tokens_compiled_and_eager_alike(sim):
+    """The trainer's padded batch of a roadside rollout gives back the Gaussians the numpy rollout
+    recorded (ratio 1 on every AV, the ramp rows and padding uncontrolled), and the compiled policy
+    loss equals the eager one on it."""
+    from fleet_policy import distributions as D
+    from training import ppo
+    from training.batch import make_batch
+
+    policy = roadside_policy(seed=8)
+    traj = run_episode(sim, numpy_actor(policy.net), Job(0, 9, 10, roadside_range=DEFAULT_RANGE_M), (-1.5, 1.5),
+                       policy.config.input_dim)
+    b = make_batch([traj])
+    b.add_graphs(policy.net)
+    mb = b.minibatch(torch.arange(len(b)))
+    assert int((mb["mask"] & ~mb["ctl"]).sum()) == int((traj.obs[:, -1] == RAMP).sum()) > 0
+    with torch.no_grad():
+        out = policy.net(mb["obs"], mb["pos"], mb["mask"], graph=mb["pi_graph"])
+    assert torch.equal(out.controlled, mb["ctl"])
+    torch.testing.assert_close(out.mean, mb["old_mean"], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(out.log_var, mb["old_lv"], rtol=1e-4, atol=1e-4)
+    old_logp = D.joint_log_prob(mb["actions"], mb["old_mean"], mb["old_lv"], mb["ctl"])
+    adv = torch.randn(len(b), generator=torch.Generator().manual_seed(0))
+    results = []
+    for f in (ppo.policy_loss, torch.compile(ppo.policy_loss, dynamic=False)):
+        policy.net.zero_grad(set_to_none=True)
+        loss, stats = f(policy.net, mb, old_logp, mb["old_mean"], mb["old_lv"], adv, torch.tensor(0.2), 0.3, 0.0,
+                        "joint")
+        loss.backward()
+        results.append([stats] + [p.grad.clone() for p in policy.net.parameters() if p.grad is not None])
+    assert abs(float(results[0][0][3])) < 1e-4  # approx_kl: the rollout's own policy
+    for eager, compiled in zip(*results):
+        torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)

@@ -27,7 +27,7 @@ def _stepper(width: int, half: str, steps: int, eager: bool):
     from fleet_policy import PolicyConfig
     from fleet_policy.attention import AttentionActorCritic
     from fleet_policy.config import ObservationSpec
-    from training import ppo, value_update
+    from training import objective, value_update
     from training.envs import EnvSpec
 
     torch.set_num_threads(1)
@@ -43,7 +43,7 @@ def _stepper(width: int, half: str, steps: int, eager: bool):
           "actions": torch.randn(b, n, generator=g), "edges": None, "pi_graph": graph, "vf_graph": graph}
     vec = lambda: torch.randn(b, generator=g)  # noqa: E731
     if half == "policy":
-        fn = ppo.policy_loss
+        fn = objective.policy_loss
         args = (net, mb, vec(), torch.randn(b, n, generator=g), torch.randn(b, n, generator=g), vec(),
                 torch.tensor(0.2), 0.3, 0.0)
         params = [p for k, p in net.named_parameters() if not k.startswith(value_update.VALUE_PREFIX)]

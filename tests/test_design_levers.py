@@ -32,7 +32,7 @@ from fleet_policy.config import ConfigError as PolicyConfigError
 from fleet_policy.numpy_forward import NumpyForward
 from fleet_policy.serialise import META_FILE, compute_content_hash
 from merge_scenario.observation import FEATURE_NAMES, feature_row
-from training import ppo
+from training import objective, ppo
 from training.config import ACTION_MEANS, SAVED_BEFORE, ConfigError, PPOConfig
 from training.envs import EnvSpec
 from training.feature_scale import UNIT_GAP_M, feature_scales
@@ -52,7 +52,7 @@ CLIP = 0.2
 def test_per_agent_ratio_by_hand():
     new_lp = LOGRATIO - 1.0
     old_lp = torch.full_like(LOGRATIO, -1.0)
-    loss, approx_kl, clipfrac = ppo.per_agent_surrogate(new_lp, old_lp, CTL, ADV, CLIP)
+    loss, approx_kl, clipfrac = objective.per_agent_surrogate(new_lp, old_lp, CTL, ADV, CLIP)
     e = math.exp
     # step 0 (A = 1):  r = e^.1 = 1.105 inside the clip -> 1.105; e^.3 = 1.350 > 1.2 -> 1.2; e^-.4 = 0.670 < 0.8,
     #                  and min(0.670, 0.8) = 0.670 (a low ratio with A > 0 is not clipped)
@@ -65,14 +65,14 @@ def test_per_agent_ratio_by_hand():
     # the masked AV counts nowhere, whatever its numbers
     other = LOGRATIO.clone()
     other[1, 2] = -40.0
-    again = ppo.per_agent_surrogate(other - 1.0, old_lp, CTL, ADV, CLIP)
+    again = objective.per_agent_surrogate(other - 1.0, old_lp, CTL, ADV, CLIP)
     assert [float(x) for x in again] == [float(loss), float(approx_kl), float(clipfrac)]
 
 
 def test_joint_ratio_by_hand():
     new_lp = LOGRATIO - 1.0
     old_joint = torch.tensor([-3.0, -2.0], dtype=torch.float64)  # the controlled AVs' old log-probs, summed
-    loss, approx_kl, clipfrac = ppo.joint_surrogate(new_lp, old_joint, CTL, ADV, CLIP)
+    loss, approx_kl, clipfrac = objective.joint_surrogate(new_lp, old_joint, CTL, ADV, CLIP)
     e = math.exp
     # step 0: log-ratio 0.1 + 0.3 - 0.4 = 0 -> r = 1 -> 1 * 1; step 1: 0.5 - 0.1 = 0.4 -> r = 1.492 > 1.2, A = -2
     # -> min(-2.984, -2.4) = -2.984. The per-agent ratio clipped three AVs of these five; the joint one clips
@@ -101,7 +101,7 @@ def _batch(mask, seed=0):
 def _loss(ratio, net, mb, old_logp, old_mean, old_lv):
     net.zero_grad(set_to_none=True)
     adv = torch.tensor([0.7, -1.3], dtype=torch.float64)
-    loss, stats = ppo.policy_loss(net, mb, old_logp, old_mean, old_lv, adv, torch.tensor(0.2), 0.1, 0.01, ratio)
+    loss, stats = objective.policy_loss(net, mb, old_logp, old_mean, old_lv, adv, torch.tensor(0.2), 0.1, 0.01, ratio)
     loss.backward()
     return loss.detach(), stats, [p.grad.clone() for p in net.parameters() if p.grad is not None]
 
@@ -164,7 +164,7 @@ def test_per_agent_gradient_points_where_the_joint_one_does_at_ratio_one():
     grads = {}
     for ratio in ("joint", "per-agent"):
         net.zero_grad(set_to_none=True)
-        ppo.policy_loss(net, mb, old_logp, old_mean, old_lv, adv, torch.tensor(0.0), 0.1, 0.0, ratio)[0].backward()
+        objective.policy_loss(net, mb, old_logp, old_mean, old_lv, adv, torch.tensor(0.0), 0.1, 0.0, ratio)[0].backward()
         grads[ratio] = [p.grad.clone() for p in net.parameters() if p.grad is not None]
     for j, p in zip(grads["joint"], grads["per-agent"]):
         torch.testing.assert_close(p * 5 / 2, j)
@@ -186,7 +186,7 @@ def test_compiled_per_agent_loss_equals_the_eager_one():
     old_logp = ppo.D.joint_log_prob(actions, old_mean, old_lv, mask)
     adv = torch.randn(B)
     results = []
-    for f in (ppo.policy_loss, torch.compile(ppo.policy_loss, dynamic=False)):
+    for f in (objective.policy_loss, torch.compile(objective.policy_loss, dynamic=False)):
         net.zero_grad(set_to_none=True)
         loss, stats = f(net, mb, old_logp, old_mean, old_lv, adv, torch.tensor(0.2), 0.1, 0.0, "per-agent")
         loss.backward()

@@ -21,7 +21,7 @@ from fleet_policy import ObservationSpec, build_net, load_checkpoint
 from merge_scenario import MergeSimulation, get_scenario
 from merge_scenario.global_state import COUNT_SCALE, SCALARS, VEHICLE_COLUMNS, encode, entrances, lane_classes
 from merge_scenario.network import network_info, scenario_files
-from training import ppo, value_update
+from training import objective, ppo, value_update
 from training.batch import VEHICLE_BUCKET, make_batch
 from training.compiled import Compiled
 from training.config import ConfigError
@@ -220,7 +220,7 @@ def test_the_actor_cannot_reach_the_global_state(tmp_path):
     for k in ("global_vehicles", "global_scalars"):
         mb[k] = mb[k].clone().requires_grad_(True)
     old_logp = ppo.D.joint_log_prob(mb["actions"], mb["old_mean"], mb["old_lv"], mb["ctl"])
-    loss, _ = ppo.policy_loss(net, mb, old_logp, mb["old_mean"], mb["old_lv"], torch.randn(32), torch.tensor(0.2),
+    loss, _ = objective.policy_loss(net, mb, old_logp, mb["old_mean"], mb["old_lv"], torch.randn(32), torch.tensor(0.2),
                               0.3, 0.01)
     loss.backward()
     assert any(p.grad is not None for p in net.parameters())

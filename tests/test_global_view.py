@@ -30,7 +30,7 @@ from fleet_policy import (
 from fleet_policy import config as policy_config
 from merge_scenario import ACCEL_BOUNDS, FEATURE_NAMES
 from training import config as training_config
-from training import ppo
+from training import objective, ppo
 from training.batch import AV_BUCKET, VEHICLE_BUCKET, make_batch, pad_batch, width_of
 from training.global_view import build_policy_net, global_input, global_view_actor, load_policy
 from training.rollout import Job, numpy_actor, run_episode
@@ -143,7 +143,7 @@ def test_the_policy_loss_reads_the_global_states_the_workers_acted_on():
     mb = mbs[0]
     mb["global_vehicles"] = mb["global_vehicles"].clone().requires_grad_(True)
     old_logp = ppo.D.joint_log_prob(mb["actions"], mb["old_mean"], mb["old_lv"], mb["ctl"])
-    loss, stats = ppo.policy_loss(net, mb, old_logp, mb["old_mean"], mb["old_lv"], torch.randn(32),
+    loss, stats = objective.policy_loss(net, mb, old_logp, mb["old_mean"], mb["old_lv"], torch.randn(32),
                                   torch.tensor(0.2), 0.3, 0.0)
     assert float(stats[3]) == pytest.approx(0.0, abs=1e-6)  # approx_kl: the same Gaussians
     loss.backward()
@@ -164,7 +164,7 @@ def test_the_compiled_policy_loss_equals_the_eager_one_on_bucketed_minibatches()
     assert mb["global_vehicles"].shape[1] % VEHICLE_BUCKET == 0 and mb["obs"].shape[1] % AV_BUCKET == 0
     old_logp = ppo.D.joint_log_prob(mb["actions"], mb["old_mean"], mb["old_lv"], mb["ctl"])
     results = []
-    for f in (ppo.policy_loss, torch.compile(ppo.policy_loss, dynamic=False)):
+    for f in (objective.policy_loss, torch.compile(objective.policy_loss, dynamic=False)):
         net.zero_grad(set_to_none=True)
         loss, stats = f(net, mb, old_logp, mb["old_mean"], mb["old_lv"], mb["adv"], torch.tensor(0.2), 0.3, 0.0)
         loss.backward()

@@ -147,7 +147,7 @@ def test_the_update_reads_the_rollouts_tokens_compiled_and_eager_alike(sim):
     recorded (ratio 1 on every AV, the ramp rows and padding uncontrolled), and the compiled policy
     loss equals the eager one on it."""
     from fleet_policy import distributions as D
-    from training import ppo
+    from training import objective
     from training.batch import make_batch
 
     policy = roadside_policy(seed=8)
@@ -165,7 +165,7 @@ def test_the_update_reads_the_rollouts_tokens_compiled_and_eager_alike(sim):
     old_logp = D.joint_log_prob(mb["actions"], mb["old_mean"], mb["old_lv"], mb["ctl"])
     adv = torch.randn(len(b), generator=torch.Generator().manual_seed(0))
     results = []
-    for f in (ppo.policy_loss, torch.compile(ppo.policy_loss, dynamic=False)):
+    for f in (objective.policy_loss, torch.compile(objective.policy_loss, dynamic=False)):
         policy.net.zero_grad(set_to_none=True)
         loss, stats = f(policy.net, mb, old_logp, mb["old_mean"], mb["old_lv"], adv, torch.tensor(0.2), 0.3, 0.0,
                         "joint")

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from fleet_policy import ObservationSpec, PolicyConfig, build_net
-from training import ppo, value_update
+from training import objective, ppo, value_update
 from training.batch import Batch, epoch_minibatches, make_batch, pad_batch
 from training.batch_order import by_width
 from training.compiled import Compiled
@@ -32,13 +32,13 @@ def test_clipped_surrogate_matches_hand_computation():
     logratio = torch.where(mask, new_lp - old_lp, 0).sum(-1)  # [0.3, -0.5]
     ratio = logratio.exp()
     adv = torch.tensor([1.0, -2.0])
-    loss = ppo.clipped_surrogate_loss(ratio, adv, 0.2)
+    loss = objective.clipped_surrogate_loss(ratio, adv, 0.2)
     # step 0: r = e^0.3 = 1.3499 > 1.2, A > 0 -> min(1.3499*1, 1.2*1) = 1.2
     # step 1: r = e^-0.5 = 0.6065 < 0.8, A < 0 -> min(0.6065*-2, 0.8*-2) = -1.6
     assert float(loss.detach()) == pytest.approx(-(1.2 + -1.6) / 2, abs=1e-6)
     # inside the clip range the surrogate is just r*A
     r = torch.tensor([1.1, 0.95])
-    assert float(ppo.clipped_surrogate_loss(r, adv, 0.3)) == pytest.approx(-(1.1 * 1.0 + 0.95 * -2.0) / 2)
+    assert float(objective.clipped_surrogate_loss(r, adv, 0.3)) == pytest.approx(-(1.1 * 1.0 + 0.95 * -2.0) / 2)
 
 
 def test_ppo_loss_on_a_tiny_batch_matches_hand_computation():
@@ -60,7 +60,7 @@ def test_ppo_loss_on_a_tiny_batch_matches_hand_computation():
     old_v = torch.tensor([0.1, 0.0], dtype=torch.float64)
     mb = {"obs": obs, "pos": pos, "mask": mask, "ctl": mask, "actions": actions, "edges": None,
           "pi_graph": None, "vf_graph": None}
-    loss, stats = ppo.policy_loss(net, mb, old_logp, old_mean, old_lv, adv, torch.tensor(0.2), 0.3, 0.01)
+    loss, stats = objective.policy_loss(net, mb, old_logp, old_mean, old_lv, adv, torch.tensor(0.2), 0.3, 0.01)
     v_loss = value_update.critic_loss(net, mb, old_v, ret, None)
     with torch.no_grad():
         out = net(obs, pos, mask)
@@ -115,7 +115,7 @@ def _split_and_joint_updates(iterations: int):
     worker = copy.deepcopy(net)  # rollout worker 0's own copy
     for _ in range(iterations):
         for idx, mb, args in minibatches():
-            loss = ppo.policy_loss(joint, mb, *args)[0] + 0.5 * value_update.critic_loss(joint, mb, old_v[idx], ret[idx], None)
+            loss = objective.policy_loss(joint, mb, *args)[0] + 0.5 * value_update.critic_loss(joint, mb, old_v[idx], ret[idx], None)
             joint_opt.zero_grad()
             loss.backward()
             for params in ([p for k, p in joint.named_parameters() if not k.startswith("vf")],
@@ -124,7 +124,7 @@ def _split_and_joint_updates(iterations: int):
             joint_opt.step()
         job = value_update.value_job(split, split_opt, b, old_v, ret, perms, 2, cfg)
         for _, mb, args in minibatches():
-            loss = ppo.policy_loss(split, mb, *args)[0]
+            loss = objective.policy_loss(split, mb, *args)[0]
             split_opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_([p for k, p in split.named_parameters() if not k.startswith("vf")], 0.5)
@@ -171,7 +171,7 @@ def test_compiled_losses_equal_the_eager_ones():
     mb = b.minibatch(torch.arange(B))
     old_logp = ppo.D.joint_log_prob(b.actions, b.old_mean, b.old_lv, mask)
     adv, ret = torch.randn(B), torch.randn(B)
-    halves = [(ppo.policy_loss, lambda f: f(net, mb, old_logp, b.old_mean, b.old_lv, adv, torch.tensor(0.2), 0.3, 0.01)[0]),
+    halves = [(objective.policy_loss, lambda f: f(net, mb, old_logp, b.old_mean, b.old_lv, adv, torch.tensor(0.2), 0.3, 0.01)[0]),
               (value_update.critic_loss, lambda f: f(net, mb, torch.zeros(B), ret, None))]
     for fn, call in halves:
         grads = []
@@ -227,7 +227,7 @@ def test_gae_matches_hand_computation():
     r = np.array([1.0, 0.0, 2.0])
     v = np.array([0.5, 1.0, 1.5])
     g, lam = 0.9, 0.8
-    adv, ret = ppo.compute_gae(r, v, bootstrap=2.0, gamma=g, lam=lam)
+    adv, ret = objective.compute_gae(r, v, bootstrap=2.0, gamma=g, lam=lam)
     d2 = 2.0 + g * 2.0 - 1.5
     d1 = 0.0 + g * 1.5 - 1.0
     d0 = 1.0 + g * 1.0 - 0.5
@@ -237,14 +237,14 @@ def test_gae_matches_hand_computation():
     np.testing.assert_allclose(adv, [a0, a1, a2])
     np.testing.assert_allclose(ret, adv + v)
     # terminal (bootstrap 0) and lambda = 1 gives discounted returns minus values
-    adv, ret = ppo.compute_gae(r, v, 0.0, g, 1.0)
+    adv, ret = objective.compute_gae(r, v, 0.0, g, 1.0)
     np.testing.assert_allclose(ret, [1 + g * 0 + g * g * 2, 0 + g * 2, 2])
 
 
 def test_adaptive_kl_rule():
-    assert ppo.update_kl_coef(0.2, 0.05, 0.02) == pytest.approx(0.3)
-    assert ppo.update_kl_coef(0.2, 0.005, 0.02) == pytest.approx(0.1)
-    assert ppo.update_kl_coef(0.2, 0.02, 0.02) == 0.2
+    assert objective.update_kl_coef(0.2, 0.05, 0.02) == pytest.approx(0.3)
+    assert objective.update_kl_coef(0.2, 0.005, 0.02) == pytest.approx(0.1)
+    assert objective.update_kl_coef(0.2, 0.02, 0.02) == 0.2
 
 
 # -- rollouts and batches --------------------------------------------------------------------------

@@ -61,7 +61,7 @@ class ConfigError(ValueError):
 @dataclass
 class PPOConfig:
     """One training run: every setting, its default and its `avfleet train --option` (the CLI is
-    generated from these fields). Flow's / the paper's PPO settings are the defaults, but for the update: 5
+    generated from these fields). Flow's / the paper's PPO settings are the defaults, but for the update: 3
     epochs of minibatches by width, where Flow runs 10 of random ones (docs/training.md, "Throughput")."""
 
     scenario: str = setting(DEFAULT_SCENARIO, f"{', '.join(NAMED_SCENARIOS)}, several joined by {MIX} "
@@ -89,7 +89,7 @@ class PPOConfig:
     gamma: float = setting(0.99, "discount")
     gae_lambda: float = setting(0.97, "GAE lambda")
     lr: float = setting(5e-4, "Adam learning rate")
-    update_epochs: int = setting(5, "SGD epochs per iteration (Flow: 10)")
+    update_epochs: int = setting(3, "SGD epochs per iteration (Flow: 10)")
     minibatch_steps: int = setting(128, "steps per SGD minibatch")
     minibatch_order: str = setting("by-width", "which steps share a minibatch: 'by-width' groups steps of about one AV "
                                    "count (less padding: docs/training.md, 'Throughput'), 'random' any steps",

@@ -5,7 +5,6 @@ critic's network and update, that the actor cannot reach the critic's inputs, an
 from __future__ import annotations
 
 import csv
-import dataclasses
 import inspect
 import json
 import subprocess
@@ -238,14 +237,6 @@ def test_a_global_critic_run_resumes_exactly(tmp_path):
     assert resumed["policy_hash"] == whole["policy_hash"]
     with pytest.raises(ppo.TrainingError, match="critic was 'global', now 'local'"):
         ppo.train(ppo.PPOConfig(timesteps=720, out=str(tmp_path / "part"), resume=True, **(base | {"critic": "local"})))
-
-
-def test_a_run_saved_before_the_critic_setting_resumes_only_as_local(tmp_path):
-    cfg = ppo.PPOConfig(scenario="toy", timesteps=10, out=str(tmp_path), resume=True)
-    torch.save({"config": {k: v for k, v in cfg.to_dict().items() if k != "critic"}}, tmp_path / ppo.STATE_FILE)
-    assert ppo.load_state(cfg, tmp_path / ppo.STATE_FILE) is not None
-    with pytest.raises(ppo.TrainingError, match="critic was 'local', now 'global'"):
-        ppo.load_state(dataclasses.replace(cfg, critic="global"), tmp_path / ppo.STATE_FILE)
 
 
 def test_a_bad_critic_is_refused_naming_the_choices(tmp_path):

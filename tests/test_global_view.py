@@ -253,14 +253,6 @@ def test_a_global_view_run_resumes_exactly(tmp_path):
         ppo.train(ppo.PPOConfig(timesteps=720, out=str(tmp_path / "part"), resume=True, **(base | {"view": "local"})))
 
 
-def test_a_run_saved_before_the_view_setting_resumes_only_as_local(tmp_path):
-    cfg = ppo.PPOConfig(scenario="toy", timesteps=10, out=str(tmp_path), resume=True)
-    torch.save({"config": {k: v for k, v in cfg.to_dict().items() if k != "view"}}, tmp_path / ppo.STATE_FILE)
-    assert ppo.load_state(cfg, tmp_path / ppo.STATE_FILE) is not None
-    with pytest.raises(ppo.TrainingError, match="view was 'local', now 'global'"):
-        ppo.load_state(dataclasses.replace(cfg, view="global"), tmp_path / ppo.STATE_FILE)
-
-
 def test_a_short_merge2_training_with_the_global_view_checkpoints_and_resumes(tmp_path):
     out = tmp_path / "gv"
     args = ["train", "--scenario", "merge2", "--view", "global", "--critic", "global", "--episodes-per-iter", "2",

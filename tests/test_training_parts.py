@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from training import objective, ppo, value_update
 from training.batch import Batch, epoch_minibatches, make_batch, pad_batch
 from training.batch_order import by_width
 from training.compiled import Compiled
+from training.config import SAVED_BEFORE
 from training.envs import EnvSpec
 from training.rollout import Job, RolloutPool, numpy_actor, run_episode
 from training.toy import FEATURE_NAMES, ToyRoad
@@ -358,13 +360,20 @@ def test_by_width_minibatches_pad_less_than_random_ones():
     assert padded(by_width(perm, counts, 100, 12, gen)) < 1.1 * real
 
 
-def test_a_run_saved_before_minibatch_orders_resumes_only_as_random(tmp_path):
-    cfg = ppo.PPOConfig(scenario="toy", timesteps=10, out=str(tmp_path), resume=True)
-    state = {"config": {k: v for k, v in cfg.to_dict().items() if k != "minibatch_order"}}
-    torch.save(state, tmp_path / ppo.STATE_FILE)
-    with pytest.raises(ppo.TrainingError, match="minibatch_order was 'random', now 'by-width'"):
-        ppo.load_state(cfg, tmp_path / ppo.STATE_FILE)
-    assert ppo.load_state(dataclasses.replace(cfg, minibatch_order="random"), tmp_path / ppo.STATE_FILE) is not None
+# Every setting a run may have been saved without: (the value it then trained with, another value).
+OTHER_THAN_SAVED_BEFORE = {"reward": "demand", "minibatch_order": "by-width", "ratio": "per-agent", "action_mean": "tanh",
+                           "feature_scale": "unit", "critic": "global", "view": "global", "hears": "avs+roadside",
+                           "roadside_range": 150.0}
+
+
+@pytest.mark.parametrize("name", sorted(SAVED_BEFORE))
+def test_a_run_saved_before_a_setting_resumes_only_as_it_trained(name, tmp_path):
+    cfg = ppo.PPOConfig(scenario="merge2", timesteps=10, out=str(tmp_path), resume=True)
+    torch.save({"config": {k: v for k, v in cfg.to_dict().items() if k != name}}, tmp_path / ppo.STATE_FILE)
+    old, other = SAVED_BEFORE[name], OTHER_THAN_SAVED_BEFORE[name]
+    assert ppo.load_state(dataclasses.replace(cfg, **{name: old}), tmp_path / ppo.STATE_FILE) is not None
+    with pytest.raises(ppo.TrainingError, match=re.escape(f"{name} was {old!r}, now {other!r}")):
+        ppo.load_state(dataclasses.replace(cfg, **{name: other}), tmp_path / ppo.STATE_FILE)
 
 
 def test_worker_pool_gives_the_same_trajectories_as_in_process():

@@ -18,6 +18,8 @@ import tempfile
 import time
 from typing import Any
 
+from benchmarks.sections import shown
+
 ORDERS = ("random", "by-width")
 
 
@@ -97,7 +99,7 @@ def one_batch(trainer, b, old_logp, repeats: int) -> dict:
 def section_update(run, repeats: int) -> dict:
     import torch
 
-    res = {"run": str(run.path), "minibatch_steps": run.config.minibatch_steps, "repeats": repeats}
+    res = {"run": shown(run.path), "minibatch_steps": run.config.minibatch_steps, "repeats": repeats}
     torch.set_num_threads(1)  # as the trainer's policy half (`--threads 1`)
     for name, weights in (("untrained", None), ("trained", run.state["net"])):
         with tempfile.TemporaryDirectory(prefix="avfleet-bench-update-") as work:

@@ -4,9 +4,13 @@ The load average alone cannot tell: the bench's own sections load the machine (t
 controllers, the rollout workers), and a figure is distorted by *other* work competing for the
 cores. So each section first waits (up to ``SETTLE_S``) for the 1-minute load average to fall to the
 cores' count, which the previous section's own processes leave above it for a minute or so; then it
-records the load average before and after it, and samples, twice a second, how many threads outside
-the bench's own process tree (and its Ray actors) are runnable. A section is flagged when the load
-average before it (after that wait), or the mean of those runnable others, is above the cores' count.
+records the load average before and after it, and samples, twice a second, how many threads inside
+and outside the bench's own process tree (and its Ray actors) are runnable. A section is flagged when
+the load average before it (after that wait) is above the cores' count, or when, on average over the
+section, its own runnable threads and the others' together were above the cores' count while the others
+held at least ``CONTENDING`` of them: a program starting beside a section that uses every core (a Ray
+head settling, say) takes a core from it without ever pushing the others alone past the cores' count,
+and the bench's own threads beyond the cores (the fleet's controllers) are its work, not a distortion.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from pathlib import Path
 
 SAMPLE_EVERY_S = 0.5
 SETTLE_S = 120.0  # at most this long for the load average to fall to the cores' count before a section
+CONTENDING = 0.5  # others' mean runnable threads that count as taking cores from a section that wants them all
 
 
 def _stat_fields(path: Path) -> list[str] | None:
@@ -56,20 +61,25 @@ def _named_ours(entry: Path) -> bool:
         return False
 
 
-def runnable_others(root: int) -> int:
-    """Runnable threads (state R) of processes outside ``root``'s tree (and not Ray actors), this
+def runnable(root: int) -> tuple[int, int]:
+    """Runnable threads (state R) inside ``root``'s tree (with the Ray actors) and outside it, this
     sampler's own excluded."""
-    ours = descendants(root)
-    count = 0
+    tree, me = descendants(root), threading.get_native_id()
+    ours = others = 0
     for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) in ours or _named_ours(entry):
+        if not entry.name.isdigit():
             continue
         try:
             tasks = list((entry / "task").iterdir())
         except OSError:
             continue
-        count += sum(1 for t in tasks if (f := _stat_fields(t / "stat")) is not None and f[0] == "R")
-    return count
+        count = sum(1 for t in tasks if int(t.name) != me and (f := _stat_fields(t / "stat")) is not None
+                    and f[0] == "R")
+        if int(entry.name) in tree or _named_ours(entry):
+            ours += count
+        else:
+            others += count
+    return ours, others
 
 
 @dataclass
@@ -80,22 +90,32 @@ class SectionLoad:
     loadavg_before: float
     loadavg_after: float | None = None
     settled_s: float = 0.0  # how long the section waited for the load average to fall first
+    ours_runnable: list[int] = field(default_factory=list)
     others_runnable: list[int] = field(default_factory=list)
 
     @property
+    def ours_mean(self) -> float:
+        return _mean(self.ours_runnable)
+
+    @property
     def others_mean(self) -> float:
-        return sum(self.others_runnable) / len(self.others_runnable) if self.others_runnable else 0.0
+        return _mean(self.others_runnable)
 
     @property
     def loaded(self) -> bool:
         """Whether the section's figures were measured while other work loaded the machine past its cores."""
-        return self.loadavg_before > self.cores or self.others_mean > self.cores
+        contended = self.others_mean >= CONTENDING and self.ours_mean + self.others_mean > self.cores
+        return self.loadavg_before > self.cores or self.others_mean > self.cores or contended
 
     def to_dict(self) -> dict:
         return {"cores": self.cores, "loadavg_before": self.loadavg_before, "loadavg_after": self.loadavg_after,
-                "settled_s": self.settled_s,
+                "settled_s": self.settled_s, "ours_runnable_mean": self.ours_mean,
                 "others_runnable_mean": self.others_mean,
                 "others_runnable_max": max(self.others_runnable, default=0), "loaded": self.loaded}
+
+
+def _mean(xs: list[int]) -> float:
+    return sum(xs) / len(xs) if xs else 0.0
 
 
 def settle(cores: int, max_s: float, poll_s: float = 2.0) -> float:
@@ -120,7 +140,9 @@ class LoadWatch:
 
     def _sample(self) -> None:
         while True:
-            self.load.others_runnable.append(runnable_others(self.root))
+            ours, others = runnable(self.root)
+            self.load.ours_runnable.append(ours)
+            self.load.others_runnable.append(others)
             if self._stop.wait(self.every_s):
                 return
 

@@ -150,9 +150,12 @@ def load_note(res: dict, section: str) -> list[str]:
     line = ((f"After {waited:.0f} s waiting for the load average to fall to the cores' count: " if waited >= 1 else "")
             + f"Load: average {load['loadavg_before']:.2f} before, {load['loadavg_after']:.2f} after; threads of other "
             f"processes runnable: {load['others_runnable_mean']:.1f} on average (at most "
-            f"{load['others_runnable_max']}) on {load['cores']} cores.")
+            f"{load['others_runnable_max']}) on {load['cores']} cores"
+            + (f", beside {load['ours_runnable_mean']:.1f} of the bench's own" if "ours_runnable_mean" in load else "")
+            + ".")
     if load["loaded"]:
-        line += (" **Measured on a loaded machine (above the cores' count): these figures are not results; "
+        line += (" **Measured on a loaded machine (above the cores' count, or other work taking cores the section "
+                 "wanted): these figures are not results; "
                  "rerun on a quiet machine.**")
     return ["", line]
 
@@ -188,7 +191,10 @@ def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ())
              "baseline measured in the same run). Rerun it to refresh this file; `--compare` an earlier run's JSON",
              "gives every headline figure beside that run's, which shows how far they move between runs on this",
              f"machine. The section \"{NOTES_HEADING[3:]}\" at the end is written by",
-             "hand, each figure with its command, and kept when the file is rewritten.", "",
+             "hand, each figure with its command, and kept when the file is rewritten. Under each section, the",
+             "machine's load around it; a section is flagged as measured on a loaded machine when the load average",
+             "before it was above the cores' count, or when its own runnable threads and other processes' together",
+             "were, with the others holding at least half a core (a program starting beside it takes a core).", "",
              f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB; Linux {m['kernel']}; Python "
              f"{m['python']}, SUMO {m['sumo']}, torch {m['torch']}; load average at the start "
              f"{', '.join(f'{x:.2f}' for x in m['loadavg_start'])}, at the end "

@@ -226,6 +226,38 @@ def test_a_quiet_section_is_not_flagged():
     assert load_watch.SectionLoad(cores=2, loadavg_before=0.0, others_runnable=[3, 3]).loaded
 
 
+def test_other_work_taking_a_core_from_a_section_that_wants_them_all_is_flagged():
+    # a section on both cores and one busy program beside it: 3 runnable on 2 cores, a core lost
+    assert load_watch.SectionLoad(cores=2, loadavg_before=0.5, ours_runnable=[2, 2], others_runnable=[1, 1]).loaded
+    # the bench's own threads beyond the cores (the fleet's controllers) are its work, not contention
+    assert not load_watch.SectionLoad(cores=2, loadavg_before=0.5, ours_runnable=[9, 11],
+                                      others_runnable=[0, 0, 1, 0]).loaded
+    # a section on one core beside one other program: the cores hold both
+    assert not load_watch.SectionLoad(cores=2, loadavg_before=0.5, ours_runnable=[1, 1], others_runnable=[1, 1]).loaded
+    assert load_watch.SectionLoad(cores=2, loadavg_before=0.5).to_dict()["ours_runnable_mean"] == 0.0
+
+
+def test_the_watch_counts_the_sections_own_busy_threads_apart_from_others():
+    import signal
+    import sys
+    import time
+
+    cores = os.cpu_count()
+    ours = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(cores)]
+    others = _busy_outside_our_tree(1)
+    try:
+        with load_watch.LoadWatch(every_s=0.1) as load:
+            time.sleep(1.5)
+    finally:
+        for p in ours:
+            p.kill()
+            p.wait()
+        for pid in others:
+            os.kill(pid, signal.SIGKILL)
+    assert load.ours_mean >= cores - 0.5  # the sampler's own thread is not counted
+    assert load.others_mean >= 0.9 and load.loaded
+
+
 def test_the_expected_cluster_rate_adds_the_learners_update_to_the_workers_rollouts():
     # 1,000 steps/s a worker on 4 x 2 workers: 8,000 steps/s of rollouts; an iteration of 15,000
     # steps then takes 15,000 / 8,000 s of rollouts plus the 3 s update: 15,000 / 4.875 steps/s

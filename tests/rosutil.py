@@ -26,6 +26,29 @@ def ros_node(name: str):
         context.try_shutdown()
 
 
+class Stranger:
+    """A stranger on a fleet's domain and namespace: a node (``node``, spun by ``executor``) and a
+    second node on a participant of its own (``flood_node``), so that its oversized messages do not
+    share the first one's shared-memory segment and delay the forgeries counted exactly."""
+
+    def __init__(self, name: str, namespace: str):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.context, self.flood_context = rosenv.init(), rosenv.init()
+        self.node = rclpy.create_node(name, namespace=namespace, context=self.context)
+        self.flood_node = rclpy.create_node(f"{name}_flood", namespace=namespace, context=self.flood_context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.flood_node.destroy_node()
+        self.context.try_shutdown()
+        self.flood_context.try_shutdown()
+
+
 def signed(keys, msg):
     """``msg`` with the MAC its real sender would give it (a command: its slot's key)."""
     from fleet_contract import auth

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from training_util import value_update_here_and_in_worker_0
 
 from fleet_policy import ObservationSpec, build_net, load_checkpoint
 from merge_scenario import MergeSimulation, get_scenario
@@ -24,9 +25,8 @@ from training import objective, ppo, value_update
 from training.batch import VEHICLE_BUCKET, make_batch
 from training.compiled import Compiled
 from training.config import ConfigError
-from training.envs import EnvSpec
 from training.global_critic import build_critic, global_values
-from training.rollout import Job, RolloutPool, numpy_actor, run_episode
+from training.rollout import Job, numpy_actor, run_episode
 from training.toy import FEATURE_NAMES, ToyRoad
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -175,17 +175,7 @@ def test_global_value_update_runs_the_same_in_worker_0():
     cfg = ppo.PPOConfig(minibatch_steps=32, compile=False, critic="global")
     job = value_update.value_job(critic, opt, b, torch.zeros(len(b)), torch.randn(len(b)), perms, len(b) // 32, cfg)
     assert job.critic == "global" and set(job.inputs) == set(GLOBAL_KEYS)
-    results, threads = [], torch.get_num_threads()
-    torch.set_num_threads(1)  # as in a worker: the same reduction order
-    spec = ObservationSpec(FEATURE_NAMES)
-    try:
-        for workers in (0, 1):
-            with RolloutPool(EnvSpec("toy"), net.config.to_dict(), spec.to_dict(), (-1.5, 1.5), workers=workers) as pool:
-                pool.start_value_update(job)
-                results.append(pool.finish_value_update())
-    finally:
-        torch.set_num_threads(threads)
-    local, remote = results
+    local, remote = value_update_here_and_in_worker_0(net, job)
     assert local.mean_loss == remote.mean_loss > 0
     assert set(local.weights) == {k for k, _ in critic.named_parameters()}
     for k, w in local.weights.items():

@@ -10,6 +10,7 @@ import xml.etree.ElementTree as ET
 from collections import Counter
 
 import pytest
+import rosutil
 
 from fleet_contract import auth
 from merge_scenario import get_scenario
@@ -24,7 +25,7 @@ FLEET = ("--scenario", "merge2", "--set", "ramp_inflow=600", "--horizon", str(HO
          "--mode", "threads", "--seed", "3", "--real-time-factor", "20", "--roadside")
 
 
-class Stranger:
+class Stranger(rosutil.Stranger):
     """A process on the fleet's domain and namespace without its key: for every real view it hears
     it sends a view of a step past the episode's end under a key of its own, one without a MAC, the
     real view with its step so changed (were one of them kept, every later real view would be
@@ -35,18 +36,12 @@ class Stranger:
 
     def __init__(self, namespace: str):
         import av_msgs.msg as m
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.serialization import deserialize_message, serialize_message
 
-        from fleet_contract import rosenv, topics
+        from fleet_contract import topics
 
+        super().__init__("stranger", namespace)
         self.m = m
-        self.context, self.flood_context = rosenv.init(), rosenv.init()
-        self.node = rclpy.create_node("stranger", namespace=namespace, context=self.context)
-        self.flood_node = rclpy.create_node("stranger_flood", namespace=namespace, context=self.flood_context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
         deep = topics.reliable()
         deep.depth = 1000
         self.pub = self.node.create_publisher(m.RoadsideView, topics.ROADSIDE, deep)
@@ -87,13 +82,6 @@ class Stranger:
     def run(self, until):
         while not until():
             self.executor.spin_once(timeout_sec=0.02)
-
-    def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.flood_node.destroy_node()
-        self.context.try_shutdown()
-        self.flood_context.try_shutdown()
 
 
 def fcd_ramp_vehicles(fcd, net, time):

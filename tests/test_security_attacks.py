@@ -12,6 +12,7 @@ import subprocess
 import threading
 
 import pytest
+import rosutil
 from fleet_util import AVFLEET, make_policy, run_fleet
 
 from fleet_contract import auth
@@ -36,7 +37,7 @@ REPLAYS = 6
 ATTACKER_DEPTH = 1000
 
 
-class Attacker:
+class Attacker(rosutil.Stranger):
     """A stranger on the fleet's domain and namespace who knows the contract but not the key: for
     every observation it sees it floods the slot with forged commands (none, or its own MAC) and
     oversized messages, replays the real commands it hears and older real observations and rosters,
@@ -45,16 +46,11 @@ class Attacker:
     def __init__(self, namespace: str, pool: int, policy: str, last_step: int):
         import av_msgs.msg as m
         import av_msgs.srv
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
 
-        from fleet_contract import rosenv, topics
+        from fleet_contract import topics
 
+        super().__init__("intruder", namespace)
         self.m, self.policy, self.last_step = m, policy, last_step
-        self.context = rosenv.init()
-        self.node = rclpy.create_node("intruder", namespace=namespace, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
         self.key = auth.FleetKeys(auth.new_key())
         self.sent = {"commands": 0, "replays": 0, "observations": 0, "rosters": 0, "calls": 0,
                      "observation_replays": 0, "roster_replays": 0}
@@ -70,13 +66,10 @@ class Attacker:
         self.obs_pubs = [self.node.create_publisher(m.Observation, topics.observation(s), qos) for s in range(pool)]
         self.roster_pub = self.node.create_publisher(m.FleetRoster, topics.ROSTER, qos)
         # Oversized forgeries (a 240 KB observation, a 20,000-entry roster, a 64 KB command), serialized
-        # once, from a participant of its own: sharing one's shared-memory segment, they delayed the
-        # forgeries counted exactly past the end of the run.
+        # once, sent from the flood node's participant.
         from rclpy.serialization import serialize_message
 
-        self.flood_context = rosenv.init()
-        flood_node = self.flood_node = rclpy.create_node("intruder_flood", namespace=namespace,
-                                                         context=self.flood_context)
+        flood_node = self.flood_node
 
         self.huge = {"observation": serialize_message(m.Observation(features=[0.0] * 60_000, mac=b"x" * 32)),
                      "roster": serialize_message(m.FleetRoster(entries=[m.RosterEntry(vehicle_id=f"rl_highway.{i}")
@@ -216,13 +209,6 @@ class Attacker:
             if self.sent["observations"] >= 20 + called_at * 40 and called_at < 3:
                 self.call_services()
                 called_at += 1
-
-    def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.flood_node.destroy_node()
-        self.context.try_shutdown()
-        self.flood_context.try_shutdown()
 
 
 @pytest.mark.ros

@@ -13,6 +13,7 @@ import re
 import numpy as np
 import pytest
 import torch
+from training_util import value_update_here_and_in_worker_0
 
 from fleet_policy import ObservationSpec, PolicyConfig, build_net
 from training import objective, ppo, value_update
@@ -411,16 +412,7 @@ def test_value_update_runs_the_same_in_worker_0_and_reports_its_failure():
     perms = torch.stack([torch.randperm(len(b), generator=torch.Generator().manual_seed(e)) for e in range(2)])
     cfg = ppo.PPOConfig(minibatch_steps=32, compile=False)
     job = value_update.value_job(net, opt, b, torch.zeros(len(b)), torch.randn(len(b)), perms, len(b) // 32, cfg)
-    results, threads = [], torch.get_num_threads()
-    torch.set_num_threads(1)  # as in a worker: the same reduction order
-    try:
-        for workers in (0, 1):
-            with RolloutPool(EnvSpec("toy"), net.config.to_dict(), spec.to_dict(), (-1.5, 1.5), workers=workers) as pool:
-                pool.start_value_update(job)
-                results.append(pool.finish_value_update())
-    finally:
-        torch.set_num_threads(threads)
-    local, remote = results
+    local, remote = value_update_here_and_in_worker_0(net, job)
     assert local.mean_loss == remote.mean_loss > 0
     for k, w in local.weights.items():
         assert torch.equal(w, remote.weights[k]), k

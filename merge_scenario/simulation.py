@@ -10,7 +10,7 @@ Flow's traps, and what this class does about them:
   sub-step; an AV that left is dropped from the AV set and from the pending actions at once, so
   no later sub-step commands it and no observation is built for it. Observations are only ever
   read, at the end of the step, from vehicles still in the network.
-* State not cleared on reset. Every per-episode container lives in ``_Episode``; ``reset``
+* State not cleared on reset. Every per-episode container lives in ``step_records.Episode``; ``reset``
   builds a new one, so nothing (AV sets, caches, counters) survives from the last episode.
 * Vehicle ids repeat across resets ("rl_highway.0" exists in every episode). Nothing is keyed
   by id across episodes (see above), and StepResult.episode / MergeSimulation.episode count
@@ -36,16 +36,16 @@ import os
 from collections.abc import Callable, Iterable, Mapping
 from functools import cached_property
 from pathlib import Path
-from types import ModuleType, SimpleNamespace
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import global_state as gstate
 from . import network, outputs
 from .config import ACCEL_BOUNDS, MIN_GAP, ScenarioConfig
+from .libsumo_calls import fast_calls
 from .metering import MeterBank
-from .metrics import EpisodeMetrics, MetricsAccumulator
+from .metrics import EpisodeMetrics
 from .observation import AVObservation, compute_features, feature_row
 from .reward import (
     desired_velocity,
@@ -57,46 +57,12 @@ from .reward import (
     system_speed_term,
     time_spent_term,
 )
+from .step_records import Episode, Moved, Snapshot, StepResult
 
 if TYPE_CHECKING:
     from tqdm import tqdm
 
 _owner: MergeSimulation | None = None  # the live simulation of this process, if any
-
-
-# Hot-loop libsumo calls: attribute name -> (libsumo domain, function).
-_FAST = {
-    "ids": ("vehicle", "getIDList"), "speed": ("vehicle", "getSpeed"),
-    "lane": ("vehicle", "getLaneID"), "pos": ("vehicle", "getLanePosition"),
-    "leader": ("vehicle", "getLeader"), "follower": ("vehicle", "getFollower"),
-    "type_id": ("vehicle", "getTypeID"), "set_speed_mode": ("vehicle", "setSpeedMode"),
-    "set_lc_mode": ("vehicle", "setLaneChangeMode"), "slow_down": ("vehicle", "slowDown"),
-    "departed": ("simulation", "getDepartedIDList"), "arrived": ("simulation", "getArrivedIDList"),
-    "colliding": ("simulation", "getCollidingVehiclesNumber"),
-    "collisions": ("simulation", "getCollisions"), "time": ("simulation", "getTime"),
-    "pending": ("simulation", "getPendingVehicles"), "route": ("vehicle", "getRouteID"),
-}
-
-
-def _fast_calls(libsumo: ModuleType) -> SimpleNamespace:
-    """The libsumo functions of the hot loop, bound to libsumo's SWIG core functions.
-
-    libsumo.vehicle.getSpeed(v) is a Python staticmethod that only forwards to
-    libsumo._libsumo.vehicle_getSpeed(v); calling the core directly halves the cost of the
-    ~50-100 calls per step. getLeader's wrapper also turns ("", -1) into None; the core does not.
-    Falls back to the public methods if a future libsumo lays its core out differently."""
-    core = getattr(libsumo, "_libsumo", None)
-    out = {}
-    for attr, (domain, name) in _FAST.items():
-        fn = getattr(core, f"{domain}_{name}", None) if core is not None else None
-        if fn is None:
-            fn = getattr(getattr(libsumo, domain), name)
-            if name == "getLeader":
-                fn = lambda vid, dist, _f=fn: _f(vid, dist) or ("", -1.0)  # noqa: E731
-        out[attr] = fn
-    # simulationStep stays the public one: it also runs libsumo's step listeners.
-    out["step"] = libsumo.simulationStep
-    return SimpleNamespace(**out)
 
 
 def active_simulation() -> MergeSimulation | None:
@@ -106,87 +72,6 @@ def active_simulation() -> MergeSimulation | None:
 
 class SimulationStateError(RuntimeError):
     """The simulation was used out of order (step before reset, step after done, two sims)."""
-
-
-class StepResult(NamedTuple):
-    """What one control step produced. Observations are read with MergeSimulation.observations().
-    (A NamedTuple because one is built per step and a frozen dataclass is several times slower.)"""
-
-    step_index: int            # control steps completed in this episode (1 after the first step)
-    time: float                # simulation time at the end of the step (s)
-    episode: int               # episode counter of this MergeSimulation (increments on reset)
-    reward: float              # shared by all AVs
-    c1: float                  # first term of the scenario's reward (scenario.reward)
-    c2: float                  # AV headway penalty term
-    collided: bool
-    terminated: bool           # ended by a collision
-    truncated: bool            # ended by the horizon
-    done: bool
-    num_vehicles: int
-    waiting: int               # vehicles waiting to enter at the end of the step
-    num_avs: int               # AVs present at the end of the step
-    controlled: tuple[str, ...]       # AVs whose action was applied this step
-    idm_avs: tuple[str, ...]          # AVs present at the start of the step with no action
-    ignored_actions: tuple[str, ...]  # ids in `actions` that were not AVs on the road
-    departed_avs: tuple[str, ...]     # AVs that entered during this step
-    arrived_avs: tuple[str, ...]      # AVs that left during this step (no observation for them)
-    arrivals: int                     # all vehicles that left during this step
-    collisions: int                   # collision events during this step
-
-
-class _Moved(NamedTuple):
-    """What the sub-steps of one control step did to the vehicle set."""
-
-    departed_avs: tuple[str, ...]
-    arrived_avs: tuple[str, ...]
-    arrivals: int
-    collisions: int
-    served_speed: float  # the speeds, at the end of the step before, of the vehicles that left
-
-
-class _Snapshot:
-    """What was read at the end of a step: every vehicle's speed, and one row per AV."""
-
-    __slots__ = ("speeds", "speed_of", "rows", "features", "c2", "global_state")
-
-    def __init__(self, speeds: list[float], speed_of: dict[str, float], rows: list[tuple], c2: float = 0.0):
-        self.speeds = speeds
-        self.speed_of = speed_of  # vehicle id -> speed: the last speed of a vehicle that leaves next step
-        self.c2 = c2  # the reward's headway term, summed while the AV rows were read
-        # (position, id, lane_id, speed, lead_id, lead_gap, lead_speed, follow_id, follow_gap,
-        #  follow_speed, feature_row), closest to the exit first.
-        self.rows = rows
-        self.features: np.ndarray | None = None
-        self.global_state: gstate.GlobalState | None = None  # read when asked for
-
-
-class _Episode:
-    """All per-episode state; replaced wholesale on reset (Flow's stale-list trap)."""
-
-    def __init__(self, index: int, seed: int, meters: MeterBank | None = None):
-        self.index = index
-        self.meters = meters  # the scenario's ramp meters, driven after every SUMO step
-        self.seed = seed
-        self.step_index = 0
-        self.time = 0.0
-        self.avs: set[str] = set()
-        # Vehicles in the network, in departure order, maintained from SUMO's departed/arrived
-        # lists after every sub-step. Cheaper than getIDList() (no new strings to hash each
-        # step); teleporting is off and collisions only warn, so nothing else removes vehicles
-        # (tests check this against getIDList()).
-        self.present: dict[str, None] = {}
-        self.done = False
-        self.terminated = False
-        self.truncated = False
-        self.draw: dict | None = None  # the scenario's sampled fields drawn for this seed (None: none sampled)
-        # The fixed count the reward divides by, from this episode's demand (reward.py): M for
-        # time-spent, F for distance; None for the rewards that need none.
-        self.reward_reference: float | None = None
-        self.metrics = MetricsAccumulator()
-        # Snapshot of the AVs at the end of the last step (sorted closest-to-exit first).
-        self.av_ids: list[str] = []
-        self.snapshot: _Snapshot | None = None
-        self.observations: dict[str, AVObservation] | None = None
 
 
 class MergeSimulation:
@@ -222,7 +107,7 @@ class MergeSimulation:
         self.closed = False
         self._started = False
         self._episode_counter = -1
-        self._ep: _Episode | None = None
+        self._ep: Episode | None = None
         self._exit_distance = dict(self.net.exit_distance)
         _owner = self
         import libsumo
@@ -230,7 +115,7 @@ class MergeSimulation:
         self._ls = libsumo
         self._V = libsumo.vehicle
         self._S = libsumo.simulation
-        self._fast = _fast_calls(libsumo)
+        self._fast = fast_calls(libsumo)
         # lane id -> (edge id, lane index), so observations need no string parsing per step
         self._lane_split = {lane: (lane.rpartition('_')[0], int(lane.rpartition('_')[2]))
                             for lane in self.net.lane_length}
@@ -288,8 +173,8 @@ class MergeSimulation:
             self._ls.start(["sumo"] + args)
             self._started = True
         self._episode_counter += 1
-        self._ep = _Episode(self._episode_counter, seed, MeterBank.of(self.cfg, self._ls))
-        self._ep.snapshot = _Snapshot([], {}, [])
+        self._ep = Episode(self._episode_counter, seed, MeterBank.of(self.cfg, self._ls))
+        self._ep.snapshot = Snapshot([], {}, [])
         self._ep.draw = draw
         self._ep.reward_reference = self._reward_reference(episode_cfg)
         if routes is not None:  # the last episode's routes are no longer read
@@ -344,7 +229,7 @@ class MergeSimulation:
 
     # ------------------------------------------------------------------ state
 
-    def _episode(self) -> _Episode:
+    def _episode(self) -> Episode:
         if self._ep is None:
             raise SimulationStateError("call reset() before using the simulation")
         return self._ep
@@ -432,7 +317,7 @@ class MergeSimulation:
                           tuple(ignored), moved.departed_avs, moved.arrived_avs, moved.arrivals, moved.collisions)
 
     @staticmethod
-    def _pending_actions(ep: _Episode, actions: Mapping[str, float] | None) -> tuple[dict[str, float], list[str]]:
+    def _pending_actions(ep: Episode, actions: Mapping[str, float] | None) -> tuple[dict[str, float], list[str]]:
         """The actions for AVs on the road, clipped to ACCEL_BOUNDS, and the ids that are not."""
         pending: dict[str, float] = {}
         ignored: list[str] = []
@@ -449,7 +334,7 @@ class MergeSimulation:
                 pending[vid] = lo if a < lo else hi if a > hi else a
         return pending, ignored
 
-    def _advance(self, ep: _Episode, pending: dict[str, float]) -> _Moved:
+    def _advance(self, ep: Episode, pending: dict[str, float]) -> Moved:
         """The SUMO sub-steps of one control step: apply the actions at each, then track who
         entered (setting their speed and lane-change modes) and who left; stop on a collision."""
         f = self._fast
@@ -501,9 +386,9 @@ class MergeSimulation:
                 break  # Flow stops sub-stepping on a crash
         m.arrivals += arrivals
         m.collisions += collisions
-        return _Moved(tuple(departed_avs), tuple(arrived_avs), arrivals, collisions, served_speed)
+        return Moved(tuple(departed_avs), tuple(arrived_avs), arrivals, collisions, served_speed)
 
-    def _read_snapshot(self, present: dict[str, None], avs: set[str]) -> _Snapshot:
+    def _read_snapshot(self, present: dict[str, None], avs: set[str]) -> Snapshot:
         """Read everything the reward and the observations need, once, at the end of a step."""
         f = self._fast
         get_lane, get_pos, get_leader, get_follower = f.lane, f.pos, f.leader, f.follower
@@ -534,7 +419,7 @@ class MergeSimulation:
                          feature_row(v, lead_speed, lead_gap, follow_speed, follow_gap, L)))
         # Closest to the exit first; ties by id, so the order does not depend on set order.
         rows.sort()  # by position; ties by id (ids are unique, so later fields never compare)
-        return _Snapshot(speeds, speed_of, rows, c2)
+        return Snapshot(speeds, speed_of, rows, c2)
 
     # ------------------------------------------------------------------ observations
 
@@ -579,7 +464,7 @@ class MergeSimulation:
             ep.snapshot.global_state = self._read_global_state(ep.present, ep.snapshot)
         return ep.snapshot.global_state
 
-    def _read_global_state(self, present: dict[str, None], snap: _Snapshot) -> gstate.GlobalState:
+    def _read_global_state(self, present: dict[str, None], snap: Snapshot) -> gstate.GlobalState:
         """The vehicles' lanes and positions (the AVs' from the snapshot), the speeds the snapshot
         read, and the pending vehicles by the entrance of their route."""
         f = self._fast

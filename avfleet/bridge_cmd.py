@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     if record is not None:
         from sumo_bridge_node.recorder import Recorder
 
-        recorder = Recorder(context, node.get_namespace(), options.pool, record)
+        recorder = Recorder(context, node.get_namespace(), options.pool, record, roadside=roadside is not None)
         executor.add_node(recorder.node)
     episodes = []
     results = {}
@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
             "roadside": roadside.counters() if roadside is not None else None,
         }
         if recorder is not None:
-            recorder.drain(executor, bridge.traffic)
+            views = {} if roadside is None else {topics.ROADSIDE: roadside.views}
+            recorder.drain(executor, {**bridge.traffic, **views})
     except (KeyboardInterrupt, ExternalShutdownException):
         print("bridge: interrupted", file=sys.stderr)
         return 130

@@ -19,7 +19,9 @@ DRAIN_TIMEOUT_S = 30.0
 
 
 class Recorder:
-    def __init__(self, context, namespace: str, pool: int, path):
+    """``roadside``: the fleet runs a roadside unit, whose views are recorded too."""
+
+    def __init__(self, context, namespace: str, pool: int, path, roadside: bool = False):
         import av_msgs.msg
         import rclpy
         import rosgraph_msgs.msg
@@ -32,6 +34,8 @@ class Recorder:
         # Every topic of the fleet is reliable, the clock included (a reliable reader misses no tick).
         qos = topics.reliable()
         wanted = [(topics.ROSTER, av_msgs.msg.FleetRoster), (topics.CLOCK, rosgraph_msgs.msg.Clock)]
+        if roadside:
+            wanted.append((topics.ROADSIDE, av_msgs.msg.RoadsideView))
         for s in range(pool):
             wanted += [(topics.observation(s), av_msgs.msg.Observation), (topics.accel_cmd(s), av_msgs.msg.AccelCmd)]
         self.resolved: dict[str, str] = {}

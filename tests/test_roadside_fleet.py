@@ -104,7 +104,7 @@ def test_a_fleet_with_the_roadside_accepts_its_views_and_refuses_a_strangers(spa
     stranger = Stranger(ns)  # in place before the fleet starts
     out = tmp_path / "run"
     proc = spawn("avfleet.cli", "run", "--out", str(out), "--sumo-output", str(tmp_path / "sumo"), *FLEET,
-                 "--namespace", ns, name="fleet")
+                 "--namespace", ns, "--record", str(tmp_path / "bag"), name="fleet")
     try:
         stranger.run(until=lambda: proc.poll() is not None)
     finally:
@@ -144,6 +144,18 @@ def test_a_fleet_with_the_roadside_accepts_its_views_and_refuses_a_strangers(spa
     for reason, n in dropped.items():
         assert stranger.sent[reason] / 4 < n <= stranger.sent[reason], (reason, dropped, stranger.sent)
     assert res["commands_missing"] == 0 and res["gather_timeouts"] == 0
+
+    # The bag holds the views as they were on the wire: every real one (each step's, under its real
+    # MAC), and the stranger's beside them; the last real one is the view the controller accepted.
+    from fleet_bags import read_messages
+
+    topic = f"{ns}/roadside/view"
+    recorded = [m for _, _, m in read_messages(tmp_path / "bag", {topic})]
+    real = {(v.episode, v.step, bytes(v.mac)): v for v in recorded if v.step < HORIZON and len(v.mac)}
+    assert sorted(k[1] for k in real) == list(range(HORIZON))  # one real view a step: forgeries step past it
+    assert len(recorded) > HORIZON
+    (final,) = [v for k, v in real.items() if k[1] == HORIZON - 1]
+    assert [r.vehicle_id for r in final.vehicles] == [v["vehicle_id"] for v in last["vehicles"]]
 
 
 @pytest.mark.parametrize("options, says", [({"roadside_range": 50.0}, "give --roadside as well"),

@@ -1,7 +1,7 @@
 """A real fleet with the roadside unit (`avfleet run --roadside`), and a stranger on its domain and
 namespace who forges, tampers with and replays roadside views: the controller process accepts every
 real view, whose vehicles are SUMO's own ramp vehicles (its fcd output), and refuses and counts
-every forgery. The rules by hand are in test_roadside_messages.py."""
+every forgery; the run's bag (`--record`) holds every real view. The rules by hand are in test_roadside_messages.py."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """`avfleet headroom`: what flow control can get at merge2's merge under Poisson arrivals.
 
     avfleet headroom --sumo-output runs/headroom [--seed 5000] [--episodes 10] \\
-        [--out docs/figures/headroom_table.md] [--json docs/figures/headroom_table.json] \\
+        [--out runs/headroom/table.md] [--json runs/headroom/headroom.json] \\
         [--upper-bound runs/merge2_global_view_s0/policy]
 
 For each AV share of merge2's road (0.1, 0.2, 0.333, 0.4), on held-out seeds: IDM alone, IDM under
@@ -14,7 +14,8 @@ is written under --sumo-output; a disagreement above 0.5% fails the command.
 The centralised upper bound's row is a global-view policy's (``avfleet train --view global``: the
 attention policy with the whole road in view), given with --upper-bound and evaluated in-process
 (deterministic) on the same seeds and shares, its episodes checked against SUMO's summary alike;
-without it, the row says "not yet trained".
+without it, the row says "not yet trained". A study's [headroom] runs this command and makes its
+table (docs/RESULTS.md's is studies/ablation.toml's).
 """
 
 from __future__ import annotations

@@ -72,6 +72,19 @@ def sweep_current(study: Study, run: str, have: str | None) -> dict | None:
     return res
 
 
+def headroom_path(study: Study) -> Path:
+    return study.folder / "headroom" / f"{study.headroom.name}.json"
+
+
+def headroom_current(study: Study, upper_hash: str | None) -> dict | None:
+    """The study folder's headroom JSON if it is of the spec's seeds and its centralised row is of the
+    policy whose hash is ``upper_hash`` (None: it has none)."""
+    res = read_json(headroom_path(study))
+    if res is None or res.get("seeds") != study.headroom.seeds:
+        return None
+    return res if res.get("upper_bound", {}).get("policy_hash") == upper_hash else None
+
+
 def eval_current(study: Study, path: Path, want_hash: str | None, ev: HeldOutTraffic | None = None,
                  scenario: str | None = None) -> bool:
     """Whether an evaluation JSON is of these held-out seeds (and horizon), of ``scenario``'s fields

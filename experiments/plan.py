@@ -13,8 +13,11 @@ from experiments.folder import (
     eval_current,
     eval_path,
     finished_hash,
+    headroom_current,
+    headroom_path,
     logged_run,
     reached,
+    read_json,
     sweep_current,
     sweep_path,
     write_files,
@@ -67,6 +70,18 @@ def sweep_task(study: Study, run: str) -> dict:
             "outputs": {str(sweep_path(study, run).relative_to(study.folder)): "{tmp}/sweep.json"}}
 
 
+def headroom_task(study: Study, upper_run: str | None) -> dict:
+    """`avfleet headroom` on the spec's seeds; with ``upper_run`` (a finished global-view run), its
+    final policy fills the centralised row."""
+    hr = study.headroom
+    upper = [] if upper_run is None else ["--upper-bound", "{tmp}/policy"]
+    return {"kind": "headroom", "name": "headroom" + (f" with {upper_run}" if upper_run else ""), "cpus": 1,
+            "inputs": {} if upper_run is None else _policy_inputs(study, upper_run),
+            "argv": ["headroom", "--seed", str(hr.seed), "--episodes", str(hr.episodes), "--sumo-output",
+                     "{tmp}/sumo", "--json", "{tmp}/headroom.json", *upper],
+            "outputs": {str(headroom_path(study).relative_to(study.folder)): "{tmp}/headroom.json"}}
+
+
 def followups_per_run(study: Study) -> int:
     """The tasks each finished training is followed by: its evaluations and its loss sweep."""
     return (len(study.evaluation.scenarios) if study.evaluation else 0) + (1 if study.sweep else 0)
@@ -82,6 +97,8 @@ def pending_followups(study: Study, run: str) -> list[dict]:
                  if not eval_current(study, eval_path(study, scen, run), have, scenario=scen)]
     if study.sweep is not None and sweep_current(study, run, have) is None:
         todo.append(sweep_task(study, run))
+    if run == study.upper_bound_run() and headroom_current(study, have) is None:
+        todo.append(headroom_task(study, run))
     return todo
 
 
@@ -111,6 +128,13 @@ def plan(study: Study, runs_dir: Path) -> tuple[list[dict], list[str], int]:
     if sw is not None and not eval_current(study, sweep_path(study, "idm"), None, sw):
         idms.append(idm_task(study, sw, sw.scenario, sweep_path(study, "idm"),
                              f"IDM on {sw.scenario}, the sweep's seeds"))
+    if study.headroom is not None:
+        upper = study.upper_bound_run()
+        # before the upper bound is trained, the rows of IDM, ALINEA and the road without the ramp
+        res = read_json(headroom_path(study))
+        of_seeds = res is not None and res.get("seeds") == study.headroom.seeds
+        if (upper is None and headroom_current(study, None) is None) or (upper in later and not of_seeds):
+            idms.append(headroom_task(study, None))
     per_run = followups_per_run(study)
     later = later if per_run else []
     total = len(trains) + len(idms) + len(follow) + len(later) * per_run

@@ -14,6 +14,7 @@ from experiments.folder import (
     eval_current,
     eval_path,
     finished_hash,
+    headroom_path,
     logged_run,
     reached,
     read_json,
@@ -240,6 +241,27 @@ def render_loss_figure(study: Study, lf: LossFigure) -> tuple[bytes, str] | None
     return png, "\n".join(text) + "\n"
 
 
+def render_headroom(study: Study) -> str | None:
+    """The headroom table (Markdown) from the study folder's `avfleet headroom` JSON (None: none of
+    the spec's seeds yet)."""
+    from experiments import headroom
+
+    hr = study.headroom
+    res = read_json(headroom_path(study))
+    if res is None or res.get("seeds") != hr.seeds:
+        return None
+    upper = res.get("upper_bound")
+    source = (f"its centralised row the final policy of `{study.upper_bound_run()}` ({upper['policy_hash']})"
+              if upper else f"no centralised row yet (`{hr.upper_bound}` not trained)" if hr.upper_bound else
+              "no centralised row (the spec names no upper_bound)")
+    lines = [f"# The headroom: {study.title}", "",
+             f"`avfleet headroom --seed {hr.seed} --episodes {hr.episodes}` as the study's [headroom] runs it "
+             f"(`{headroom_path(study).relative_to(study.folder)}`), {source}. Every episode's system mean speed, "
+             "mean waiting and arrivals agree with SUMO's own summary output (the command fails otherwise).", ""]
+    lines += headroom.table(res["results"], headroom.demand(), hr.seeds, upper["policy_hash"] if upper else None)
+    return "\n".join(lines) + "\n"
+
+
 def regenerate(study: Study) -> dict[str, list[str]]:
     """Every figure and table of the study from its folder; returns what was written, unchanged or
     left out (no finished run yet)."""
@@ -255,6 +277,13 @@ def regenerate(study: Study) -> dict[str, list[str]]:
         path = study.folder / "tables" / f"{table.name}.md"
         changed = write_if_changed(path, render_table(study, table).encode())
         out["written" if changed else "unchanged"].append(str(path))
+    if study.headroom is not None:
+        path = study.folder / "tables" / f"{study.headroom.name}.md"
+        text = render_headroom(study)
+        if text is None:
+            out["empty"].append(str(path))
+        else:
+            out["written" if write_if_changed(path, text.encode()) else "unchanged"].append(str(path))
     made_by = [(lf.name, lambda lf=lf: render_loss_figure(study, lf)) for lf in study.loss_figures]
     made_by += [(tt.name, lambda tt=tt: time_to_quality.render(study, tt)) for tt in study.time_tos]
     for name, render in made_by:
@@ -281,6 +310,6 @@ def summary(study: Study, runs_dir: Path, results: list[dict], made: dict) -> di
         runs.append({"run": name, "group": group.name, "seed": seed, "budget": group.budget, "steps": steps,
                      "state": state, "policy_hash": have["policy_hash"]})
     failed = [{"task": r["name"], "output": r["tail"]} for r in results if r["state"] == "failed"]
-    evals = [r["name"] for r in results if r["kind"] in ("eval", "idm", "sweep") and r["state"] == "done"]
+    evals = [r["name"] for r in results if r["kind"] in ("eval", "idm", "sweep", "headroom") and r["state"] == "done"]
     return {"spec": str(study.spec), "folder": str(study.folder), "runs_dir": str(runs_dir), "runs": runs,
             "tasks_run": len(results), "evaluated": evals, "failed": failed, **made}

@@ -163,6 +163,21 @@ class TimeTo:
 
 
 @dataclasses.dataclass(frozen=True)
+class Headroom:
+    """`avfleet headroom` on held-out seeds (experiments.headroom), written to the table ``name``; its
+    centralised row is the final policy of group ``upper_bound`` (its first seed, a global-view
+    policy) once that run is trained, "not yet trained" before."""
+    name: str
+    seed: int
+    episodes: int
+    upper_bound: str | None
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.seed, self.seed + self.episodes))
+
+
+@dataclasses.dataclass(frozen=True)
 class Study:
     spec: Path
     title: str
@@ -175,9 +190,17 @@ class Study:
     sweep: Sweep | None = None
     loss_figures: tuple[LossFigure, ...] = ()
     time_tos: tuple[TimeTo, ...] = ()
+    headroom: Headroom | None = None
 
     def group(self, name: str) -> Group:
         return next(g for g in self.groups if g.name == name)
+
+    def upper_bound_run(self) -> str | None:
+        """The run whose final policy fills the headroom's centralised row (its group's first seed)."""
+        hr = self.headroom
+        if hr is None or hr.upper_bound is None:
+            return None
+        return f"{hr.upper_bound}_s{self.group(hr.upper_bound).seeds[0]}"
 
     def runs(self) -> list[tuple[Group, int]]:
         """Every run: the [[runs]] tables in their order, each seed by seed (so that an unfinished
@@ -387,6 +410,25 @@ def _sweep(sw) -> Sweep | None:
                  model=picked["model"], via=picked["via"], horizon=horizon)
 
 
+def _headroom(hr, groups: list[Group]) -> Headroom | None:
+    if hr is None:
+        return None
+    from training.config import TRAIN_SEED_BASE
+
+    _table("headroom", hr, ("name", "seed", "episodes", "upper_bound"))
+    name = _str("headroom.name", hr.get("name", "headroom"), FILE_NAME)
+    episodes = _int("headroom.episodes", hr.get("episodes", 10), 1)
+    seed = _int("headroom.seed", hr.get("seed", 5000), 0, TRAIN_SEED_BASE - episodes)  # below every training seed
+    upper = hr.get("upper_bound")
+    if upper is not None:
+        (upper,) = _names("headroom.upper_bound", [upper], [g.name for g in groups])
+        group = next(g for g in groups if g.name == upper)
+        if group.options.get("view", ppo_default("view")) != "global":
+            raise SpecError("headroom.upper_bound", f"group {upper!r} is not a global-view policy: the centralised "
+                                                    'upper bound trains with view = "global"')
+    return Headroom(name, seed, episodes, upper)
+
+
 def load_spec(path: str, runs_dir: str | None = None) -> Study:
     """The study of a spec file, every field checked (a SpecError names the first bad one)."""
     from training.ppo import PROGRESS_FIELDS
@@ -405,7 +447,8 @@ def load_spec(path: str, runs_dir: str | None = None) -> Study:
 
 
 def _study(spec: Path, raw: dict, runs_dir: str | None, progress_fields: list[str]) -> Study:
-    _table("", raw, ("study", "train", "runs", "eval", "sweep", "figure", "table", "loss_figure", "time_to"))
+    _table("", raw, ("study", "train", "runs", "eval", "sweep", "figure", "table", "loss_figure", "time_to",
+                     "headroom"))
     head = _table("study", raw.get("study", {}), ("title", "out", "runs_dir"))
     title = _str("study.title", head.get("title", spec.stem))
     folder = spec.parent / _str("study.out", head.get("out", spec.stem))
@@ -414,8 +457,10 @@ def _study(spec: Path, raw: dict, runs_dir: str | None, progress_fields: list[st
     names = [g.name for g in groups]
     evaluation = _evaluation(raw.get("eval"))
     sweep = _sweep(raw.get("sweep"))
+    headroom = _headroom(raw.get("headroom"), groups)
     metrics = [f for f in progress_fields if f not in ("iteration", "timesteps", "episodes", "policy_hash")]
-    figures, tables, loss_figures, time_tos, files = [], [], [], [], set()
+    figures, tables, loss_figures, time_tos = [], [], [], []
+    files = set() if headroom is None else {("table", headroom.name)}
     for kind, entries in (("figure", raw.get("figure", [])), ("table", raw.get("table", [])),
                           ("loss_figure", raw.get("loss_figure", [])), ("time_to", raw.get("time_to", []))):
         if not isinstance(entries, list):
@@ -466,4 +511,4 @@ def _study(spec: Path, raw: dict, runs_dir: str | None, progress_fields: list[st
                 training = _names(f"{where}.training", t.get("training", list(DEFAULT_METRICS)), metrics)
                 tables.append(Table(name, title_t, in_groups, scen, training))
     return Study(spec, title, folder, runs, tuple(groups), evaluation, tuple(figures), tuple(tables), sweep,
-                 tuple(loss_figures), tuple(time_tos))
+                 tuple(loss_figures), tuple(time_tos), headroom)

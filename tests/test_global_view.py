@@ -278,7 +278,7 @@ def test_a_short_merge2_training_with_the_global_view_checkpoints_and_resumes(tm
 
 # -- the headroom table's upper bound --------------------------------------------------------------
 def test_the_upper_bound_row_replaces_not_yet_trained():
-    committed = json.loads((ROOT / "docs" / "figures" / "headroom_table.json").read_text())
+    committed = json.loads((ROOT / "studies" / "ablation" / "headroom" / "headroom.json").read_text())
     results = {share: dict(rows) for share, rows in committed["results"].items()}
     for rows in results.values():
         rows[headroom.UPPER_BOUND] = rows["road without the ramp"]

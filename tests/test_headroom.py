@@ -1,5 +1,6 @@
-"""`avfleet headroom` and `avfleet tune-alinea`: the committed headroom table is what the command
-writes of its figures, bad input is refused with one line, and short real runs."""
+"""`avfleet headroom` and `avfleet tune-alinea`: the committed headroom ran today's ALINEA defaults
+(its table is regenerated from its JSON by test_results_docs.py), bad input is refused with one
+line, and short real runs."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from experiments import alinea_grid, headroom
 
 REPO = Path(__file__).resolve().parents[1]
 FIGURES = REPO / "docs" / "figures"
+HEADROOM = REPO / "studies" / "ablation" / "headroom"  # the design-lever study's [headroom]
 
 
 def _avfleet(*args: str) -> subprocess.CompletedProcess:
@@ -21,11 +23,10 @@ def _avfleet(*args: str) -> subprocess.CompletedProcess:
                           timeout=900)
 
 
-def test_the_committed_headroom_table_is_what_the_command_writes_of_its_figures():
-    committed = json.loads((FIGURES / "headroom_table.json").read_text())
-    lines = headroom.table(committed["results"], headroom.demand(), committed["seeds"])
-    assert "\n".join(lines) + "\n" == (FIGURES / "headroom_table.md").read_text()
+def test_the_committed_headroom_ran_the_alinea_defaults_of_today():
+    committed = json.loads((HEADROOM / "headroom.json").read_text())
     assert committed["alinea"] == headroom.alinea_settings()  # the metered rows ran the defaults of today
+    assert committed["seeds"] == list(range(5000, 5010))
 
 
 def test_the_alinea_defaults_are_the_best_of_the_committed_grids():

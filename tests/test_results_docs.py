@@ -10,7 +10,7 @@ gives today.
 - `study: SPEC, table: NAME`: `tables/NAME.md` as `avfleet study SPEC --figures-only` writes it,
   regenerated here from a copy of the committed study folder without its figures and tables (so
   from the committed logs alone);
-- `file: PATH`: a committed output of another command (e.g. docs/figures/headroom_table.md, written
+- `file: PATH`: a committed output of another command (e.g. docs/figures/targets.md, written
   by the command its page names), compared against that file;
 - `part: N` (default 1): the N-th Markdown table of that output;
 - `where: COLUMN=V1|V2|...` (optional): only the rows whose cell in COLUMN is one of the values

@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -21,6 +22,7 @@ import experiments.folder
 import experiments.plan
 import experiments.render
 import experiments.spec
+from experiments import headroom
 from fleet_launch.commandline import CommandError
 
 # -- figures and tables from the logs alone -------------------------------------------------------
@@ -343,3 +345,97 @@ def test_bad_spec_exits_2_with_one_line(tmp_path):
         assert res.stderr.count("\n") == 1 and res.stderr.startswith(f"avfleet study: error: {path}: ")
         assert message in res.stderr
     assert not (tmp_path / "runs").exists()
+
+
+# -- the headroom ([headroom]: `avfleet headroom`, its centralised row from a global-view group) -----
+
+HEADROOM = """
+[[runs]]
+name = "ub"
+label = "upper bound"
+view = "global"
+
+[headroom]
+seed = 5000
+episodes = 1
+upper_bound = "ub"
+"""
+
+
+def _headroom_study(tmp_path, text: str = HEADROOM):
+    spec = tmp_path / "hr.toml"
+    spec.write_text(HAND.format(runs=tmp_path / "runs").replace("\n[eval]", text.split("[headroom]")[0] + "\n[eval]")
+                    + "\n[headroom]" + text.split("[headroom]")[1])
+    return experiments.spec.load_spec(str(spec))
+
+
+def _finish(study, run: str, content_hash: str) -> None:
+    """A finished run in the study folder, by hand: its policy's hash and a progress row at its budget."""
+    from training.ppo import PROGRESS_FIELDS
+
+    d = study.folder / "logs" / run
+    (d / "policy").mkdir(parents=True, exist_ok=True)
+    (d / "policy" / "policy.json").write_text(json.dumps({"content_hash": content_hash}))
+    with open(d / "progress.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, PROGRESS_FIELDS, restval="0")
+        w.writeheader()
+        w.writerow({"iteration": 1, "timesteps": study.group(run.rsplit("_s", 1)[0]).budget})
+
+
+def test_the_headroom_is_measured_at_once_and_again_with_the_upper_bound_once_trained(tmp_path):
+    study = _headroom_study(tmp_path)
+    assert study.headroom == experiments.spec.Headroom("headroom", 5000, 1, "ub") and study.upper_bound_run() == "ub_s0"
+    queue, later, _ = experiments.plan.plan(study, tmp_path / "runs")
+    (first,) = [t for t in queue if t["kind"] == "headroom"]
+    assert "ub_s0" in later and "--upper-bound" not in first["argv"] and first["inputs"] == {}
+    assert first["argv"][:5] == ["headroom", "--seed", "5000", "--episodes", "1"]
+    # the real command on one episode per row: its JSON goes to the study folder, the table follows
+    res = experiments.executors.execute(first)
+    assert res["state"] == "done", res.get("tail")
+    experiments.folder.write_files(study.folder, res["files"])
+    made = experiments.render.regenerate(study)
+    table = (study.folder / "tables" / "headroom.md").read_text()
+    assert str(study.folder / "tables" / "headroom.md") in made["written"]
+    assert "no centralised row yet (`ub` not trained)" in table
+    assert table.count("not yet trained | | | | |") == 4 and "| 0.333 | the demand | 2100 | | 0 | 0 | |" in table
+    for share in headroom.SHARES:
+        assert f"| {share} | IDM | " in table and f"| {share} | road without the ramp | " in table
+    queue, _, _ = experiments.plan.plan(study, tmp_path / "runs")
+    assert not [t for t in queue if t["kind"] == "headroom"]  # measured: not again while ub trains
+    # ub trained: the headroom again, with its final policy as the input of --upper-bound
+    _finish(study, "ub_s0", "a" * 16)
+    (again,) = [t for t in experiments.plan.pending_followups(study, "ub_s0") if t["kind"] == "headroom"]
+    assert again["name"] == "headroom with ub_s0" and again["argv"][-2:] == ["--upper-bound", "{tmp}/policy"]
+    assert list(again["inputs"]) == ["policy/policy.json"]
+    queue, _, _ = experiments.plan.plan(study, tmp_path / "runs")
+    assert [t["name"] for t in queue if t["kind"] == "headroom"] == ["headroom with ub_s0"]
+    # its JSON with that policy's row is current; a retrained ub (another hash) makes it stale
+    path = experiments.folder.headroom_path(study)
+    res = json.loads(path.read_text())
+    results = {s: {**rows, "centralised AV policy (global view)": rows["road without the ramp"]}
+               for s, rows in res["results"].items()}
+    path.write_text(json.dumps({**res, "results": results, "upper_bound": {"policy_hash": "a" * 16}}))
+    assert not [t for t in experiments.plan.pending_followups(study, "ub_s0") if t["kind"] == "headroom"]
+    experiments.render.regenerate(study)
+    table = (study.folder / "tables" / "headroom.md").read_text()
+    assert "its centralised row the final policy of `ub_s0` (aaaaaaaaaaaaaaaa)" in table
+    assert "not yet trained" not in table
+    _finish(study, "ub_s0", "b" * 16)
+    assert [t["name"] for t in experiments.plan.pending_followups(study, "ub_s0")
+            if t["kind"] == "headroom"] == ["headroom with ub_s0"]
+    # other seeds in the spec: the folder's JSON is not theirs, so no table and the rows again
+    other = _headroom_study(tmp_path, HEADROOM.replace("seed = 5000", "seed = 6000"))
+    assert experiments.render.render_headroom(other) is None
+
+
+@pytest.mark.parametrize("edit, message", [
+    (('upper_bound = "ub"', 'upper_bound = "k1"'), "headroom.upper_bound: group 'k1' is not a global-view policy"),
+    (('upper_bound = "ub"', 'upper_bound = "nope"'), "headroom.upper_bound: unknown 'nope'"),
+    (("episodes = 1\n", "episodes = 0\n"), "headroom.episodes: must be an integer >= 1, got 0"),
+    (("seed = 5000", "seed = 100000000"), "headroom.seed: must be an integer in [0, 99999999]"),
+    (("seed = 5000", 'name = "table"'), "table[0].name: a second figure or table named 'table'"),
+    (("seed = 5000", "sed = 5000"), "headroom.sed: unknown key"),
+])
+def test_bad_headroom_names_the_field(tmp_path, edit, message):
+    with pytest.raises(CommandError, match=re.escape(message)):
+        _headroom_study(tmp_path, HEADROOM.replace(*edit))

@@ -2,6 +2,8 @@
 
     avfleet check [--seed 5000] [--episodes 10] [--via eval,run] [--merge2 CKPT] [--merge0 CKPT] \\
         [--set FIELD=VALUE ...] [--horizon STEPS] [--out docs/figures/targets] [--json PATH]
+    avfleet check --traffic random [--merge2 CKPT] [--reference CKPT] [--headroom JSON] \\
+        [--seed 5000] [--episodes 10] [--via eval,run] [--out docs/figures/traffic_targets] [--json PATH]
 
 Each default runs on its own scenario with `avfleet eval` (in-process, each AV deciding alone as the
 fleet does) and `avfleet run` (the ROS fleet, lockstep, no loss), and on the other scenarios
@@ -10,6 +12,12 @@ seeds. `--set` changes a field of every scenario, policy and IDM alike (`--set i
 Poisson arrivals instead of Flow's periodic inflows). Prints every target with its measured value
 and PASS or FAIL (the targets: experiments/targets.py); `--out PREFIX` writes PREFIX.md and
 PREFIX.json. Exits 0 when every target is met, 1 when one is missed.
+
+`--traffic random` checks the merge2 policy against the targets on random traffic instead
+(experiments/traffic_targets.py): Poisson arrivals at AV shares 0.1, 0.2, 0.333 and 0.4 against IDM,
+with at least half of the centralised upper bound's gain over IDM at each share (its row of the
+`avfleet headroom` JSON given with --headroom, measured on the same seeds), and Flow's periodic
+merge2 no worse than --reference (the default before it).
 """
 
 from __future__ import annotations
@@ -22,6 +30,8 @@ from experiments import targets
 from fleet_launch import fleet_options
 
 CHECKPOINTS = fleet_options.DEFAULT_POLICY.parent
+REFERENCE = CHECKPOINTS / "demand" / "merge2_attention_s0" / "policy"  # the merge2 default until random traffic
+HEADROOM = CHECKPOINTS.parent / "studies" / "ablation" / "headroom" / "headroom.json"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -39,6 +49,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the merge0 default (default checkpoints/merge0_attention)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="a scenario field of every run, e.g. inflow_process=poisson")
+    p.add_argument("--traffic", choices=("periodic", "random"), default="periodic",
+                   help="periodic: every default against its own targets (default); random: the merge2 policy "
+                        "against the targets on random traffic")
+    p.add_argument("--reference", default=str(REFERENCE), metavar="CKPT",
+                   help="with --traffic random: the policy the merge2 policy must match on Flow's periodic merge2 "
+                        f"(default {REFERENCE.relative_to(CHECKPOINTS.parent)}, the default before it)")
+    p.add_argument("--headroom", default=str(HEADROOM), metavar="JSON",
+                   help="with --traffic random: the avfleet headroom JSON whose upper-bound rows the gains are "
+                        f"measured against (default {HEADROOM.relative_to(CHECKPOINTS.parent)})")
     p.add_argument("--out", metavar="PREFIX", help="write PREFIX.md (the table) and PREFIX.json")
     p.add_argument("--json", metavar="PATH", help="also write every check as JSON")
     p.set_defaults(func=cmd_check)
@@ -72,6 +91,8 @@ def cmd_check(args: argparse.Namespace) -> int:
     from fleet_contract import report
     from fleet_launch.commandline import CommandError
 
+    if args.traffic == "random":
+        return cmd_check_random(args)
     via, traffic, out = checked_options(args)
     runs = targets.runs({"merge2": args.merge2, "merge0": args.merge0}, via)
     checks = []
@@ -89,3 +110,52 @@ def cmd_check(args: argparse.Namespace) -> int:
     if args.json:
         report.write_json(args.json, result)
     return 1 if targets.missed(checks) else 0
+
+
+def cmd_check_random(args: argparse.Namespace) -> int:
+    """`--traffic random`: the merge2 policy against the targets on random traffic."""
+    import json
+
+    from tqdm import tqdm
+
+    from experiments import traffic_targets
+    from experiments.targets import CheckError
+    from fleet_contract import report
+    from fleet_launch.commandline import CommandError
+    from fleet_launch.drivers import load_policy
+
+    if args.set:
+        raise CommandError("--set: --traffic random sets the arrivals and AV shares itself")
+    if args.merge0 != str(CHECKPOINTS / "merge0_attention"):
+        raise CommandError("--merge0: --traffic random checks the merge2 policy only")
+    via = [v.strip() for v in args.via.split(",") if v.strip()]
+    if not via or set(via) - set(traffic_targets.VIAS):
+        raise CommandError(f"--via {args.via}: give eval, run or eval,run")
+    fleet_options.check_seeds(args)
+    load_policy(args.merge2), load_policy(args.reference)
+    held = traffic_targets.Held(args.seed, args.episodes, args.horizon)
+    try:
+        res = json.loads(Path(args.headroom).read_text())
+    except FileNotFoundError:
+        res = None  # no upper bound measured: its gain rows are missed
+    except (OSError, ValueError) as e:
+        raise CommandError(f"--headroom {args.headroom}: {e}") from None
+    out = Path(args.out) if args.out else None
+    if out:
+        fleet_options.output_dir(str(out.absolute().parent), "--out")
+    fleet_options.json_path(args.json)
+    try:
+        upper = traffic_targets.upper_bounds(res, held)
+        with tqdm(total=len(traffic_targets.runs(via)), desc="check", unit="run", file=sys.stderr) as bar:
+            result = traffic_targets.check(args.merge2, args.reference, via, held, upper, bar.update)
+    except CheckError as e:
+        raise CommandError(str(e)) from None
+    result["headroom"] = report.shown_path(args.headroom) if res is not None else None
+    lines = traffic_targets.markdown(result)
+    print("\n".join(lines))
+    if out:
+        out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+        report.write_json(out.with_suffix(".json"), result)
+    if args.json:
+        report.write_json(args.json, result)
+    return 1 if traffic_targets.missed(result) else 0

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments import targets
+from experiments import targets, traffic_targets
 
 REPO = Path(__file__).resolve().parents[1]
 FIGURES = REPO / "docs" / "figures"
@@ -74,3 +74,88 @@ def test_a_short_check_in_process_writes_its_table_and_exits_by_the_targets(tmp_
     table = (tmp_path / "t.md").read_text()
     assert table in proc.stdout + "\n" and "60 control steps per episode" in table
     assert f"{sum(not row['ok'] for row in rows)} of {len(rows)} targets missed." in table
+
+
+# -- --traffic random (experiments/traffic_targets.py) ---------------------------------------------
+
+def _result(outflow, speed, idm_outflow=1600.0, idm_speed=5.0, collisions=0):
+    return {"outflow_veh_per_hour": outflow, "system_mean_speed": speed, "collisions": collisions,
+            "idm": {"outflow_veh_per_hour": idm_outflow, "system_mean_speed": idm_speed},
+            "x_idm": {"outflow_veh_per_hour": outflow / idm_outflow, "system_mean_speed": speed / idm_speed}}
+
+
+def _ok(rows):
+    return {row["measure"]: row["ok"] for row in rows}
+
+
+def test_the_random_traffic_rows_by_hand():
+    upper = {"outflow_veh_per_hour": 1800.0, "system_mean_speed": 9.0}  # gains over IDM: 200 veh/h, 4 m/s
+    # at a share other than merge2's: >= 1.00x IDM, and half the upper bound's gain: 100 veh/h, 2 m/s
+    rows = traffic_targets.share_rows(_result(1700.0, 7.0), 0.2, upper)
+    assert _ok(rows) == {"outflow_veh_per_hour": True, "system_mean_speed": True, "outflow_veh_per_hour gain": True,
+                         "system_mean_speed gain": True, "collisions": True}
+    gain = {r["measure"]: r for r in rows}["system_mean_speed gain"]
+    assert (gain["value"], gain["against"], gain["ratio"]) == (2.0, 4.0, 0.5)
+    assert _ok(traffic_targets.share_rows(_result(1699.0, 6.9), 0.2, upper)) == {
+        "outflow_veh_per_hour": True, "system_mean_speed": True, "outflow_veh_per_hour gain": False,
+        "system_mean_speed gain": False, "collisions": True}
+    # merge2's own share adds 1.05x and 1.20x: 1700/1600 = 1.0625 passes, 7/5 = 1.4 passes; 1.04x fails
+    own = _ok(traffic_targets.share_rows(_result(1664.0, 7.0), 0.333, upper))
+    assert own["outflow_veh_per_hour"] is False and own["system_mean_speed"] is True
+    # under IDM fails at any share; a collision fails; no upper bound measured: its gain cannot be shown
+    assert _ok(traffic_targets.share_rows(_result(1599.0, 5.0), 0.1, upper))["outflow_veh_per_hour"] is False
+    assert _ok(traffic_targets.share_rows(_result(1700.0, 7.0, collisions=1), 0.1, upper))["collisions"] is False
+    blind = traffic_targets.share_rows(_result(1900.0, 10.0), 0.4, None)
+    assert [r["ok"] for r in blind if r["measure"].endswith("gain")] == [False, False]
+    assert all(r["against"] is None for r in blind if r["measure"].endswith("gain"))
+    # Flow's periodic merge2: no lower than the reference on each measure
+    ref = _result(1788.0, 7.8)
+    assert _ok(traffic_targets.periodic_rows(_result(1788.0, 7.8), ref)) == {
+        "outflow_veh_per_hour": True, "system_mean_speed": True, "collisions": True}
+    assert not _ok(traffic_targets.periodic_rows(_result(1790.0, 7.7), ref))["system_mean_speed"]
+
+
+def test_the_upper_bound_is_read_only_from_a_headroom_of_the_same_seeds():
+    from experiments import headroom
+
+    held = traffic_targets.Held(5000, 2)
+    row = {"outflow_veh_per_hour": 1800.0, "system_mean_speed": 9.0}
+    res = {"seeds": [5000, 5001], "results": {"0.1": {"IDM": {}, headroom.UPPER_BOUND: row}, "0.2": {"IDM": {}}}}
+    assert traffic_targets.upper_bounds(res, held) == {0.1: row}
+    assert traffic_targets.upper_bounds(None, held) == {}
+    for other in (traffic_targets.Held(5000, 3), traffic_targets.Held(5000, 2, horizon=60)):
+        with pytest.raises(targets.CheckError, match="the headroom was measured on seeds"):
+            traffic_targets.upper_bounds(res, other)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--set", "av_share=0.2"], "--set: --traffic random sets the arrivals"),
+    (["--merge0", "checkpoints/demand/merge0_attention_s0/policy"], "--merge0: --traffic random checks"),
+    (["--via", "fleet"], "--via fleet"),
+    (["--reference", "/nonexistent/ckpt"], "cannot use policy /nonexistent/ckpt"),
+    (["--headroom", str(REPO / "README.md")], "--headroom"),
+    (["--episodes", "3"], "the headroom was measured on seeds"),
+])
+def test_bad_random_traffic_input_is_refused_with_one_line(args, says):
+    proc = _check("--traffic", "random", *args)
+    assert proc.returncode == 2, proc.stderr
+    assert says in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.slow
+def test_a_short_random_traffic_check_writes_its_table_and_exits_by_the_targets(tmp_path):
+    proc = _check("--traffic", "random", "--via", "eval", "--episodes", "1", "--horizon", "60",
+                  "--headroom", str(tmp_path / "none.json"), "--out", str(tmp_path / "t"))
+    assert proc.returncode == 1, proc.stderr  # no upper bound measured: its gains cannot be shown
+    result = json.loads((tmp_path / "t.json").read_text())
+    assert [(c["traffic"], c["av_share"], c["via"]) for c in result["checks"]] == [
+        ("poisson", 0.1, "eval"), ("poisson", 0.2, "eval"), ("poisson", 0.333, "eval"), ("poisson", 0.4, "eval"),
+        ("periodic", None, "eval")]
+    assert result["headroom"] is None and result["upper_bound_shares"] == []
+    assert result["reference_hash"] == result["checks"][-1]["policy_hash"]  # the bundled default is the reference
+    rows = result["checks"][-1]["rows"]
+    assert [r["ratio"] for r in rows[:2]] == [1.0, 1.0] and all(r["ok"] for r in rows)  # itself, on the same seeds
+    n = sum(len(c["rows"]) for c in result["checks"])
+    assert n == 4 * 5 + 3  # per share 2 bounds (at merge2's own share the higher ones), 2 gains, collisions
+    table = (tmp_path / "t.md").read_text()
+    assert table in proc.stdout + "\n" and f"{traffic_targets.missed(result)} of {n} targets missed." in table

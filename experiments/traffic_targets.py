@@ -1,0 +1,145 @@
+"""A merge2 policy against the targets on random traffic (`avfleet check --traffic random`): on held-out
+seeds under Poisson arrivals at every AV share of the headroom table, in-process (`avfleet eval`) and
+through the ROS fleet (`avfleet run`), each against IDM on the same seeds, and on Flow's periodic
+merge2 against a reference policy (the default before it) on the same seeds.
+
+The targets:
+- at merge2's own share (1/3): outflow >= 1.05x IDM's, system mean speed >= 1.20x, no collisions;
+- at every share: outflow and system mean speed >= 1.00x IDM's, and at least half of the
+  centralised upper bound's gain over IDM (its row of the headroom JSON, measured on the same seeds);
+  a share whose upper bound is not measured cannot meet it;
+- on Flow's periodic merge2: outflow and system mean speed no lower than the reference's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from experiments import headroom
+from experiments.targets import CheckError, avfleet_json
+
+OWN_SHARE = 0.333
+OWN = (("outflow_veh_per_hour", 1.05), ("system_mean_speed", 1.20))
+EVERY = (("outflow_veh_per_hour", 1.00), ("system_mean_speed", 1.00))
+GAIN_SHARE = 0.5  # of the upper bound's gain over IDM
+PERIODIC = ("outflow_veh_per_hour", "system_mean_speed")
+VIAS = ("eval", "run")
+
+
+@dataclass(frozen=True)
+class Held:
+    """The held-out seeds, and the control steps per episode (None: merge2's)."""
+    seed: int
+    episodes: int
+    horizon: int | None = None
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.seed, self.seed + self.episodes))
+
+    def argv(self) -> list[str]:
+        return ["--seed", str(self.seed), "--episodes", str(self.episodes),
+                *(["--horizon", str(self.horizon)] if self.horizon is not None else [])]
+
+
+def upper_bounds(res: dict | None, held: Held) -> dict[float, dict]:
+    """share -> the upper bound's row of a headroom JSON (``avfleet headroom --json``), or {} when
+    there is none; refused when the JSON is of other seeds, whose IDM is not the check's."""
+    if res is None:
+        return {}
+    if res.get("seeds") != held.seeds or held.horizon is not None:
+        raise CheckError(f"the headroom was measured on seeds {res.get('seeds')} of full episodes; this check "
+                         f"runs seeds {held.seeds}" + (f" of {held.horizon} steps" if held.horizon else ""))
+    return {float(s): rows[headroom.UPPER_BOUND] for s, rows in res["results"].items() if headroom.UPPER_BOUND in rows}
+
+
+def _row(measure: str, value: float, against: float, target: str, ok: bool, ratio: float | None) -> dict:
+    return {"measure": measure, "value": value, "against": against, "ratio": ratio, "target": target, "ok": ok}
+
+
+def share_rows(r: dict, share: float, upper: dict | None) -> list[dict]:
+    """The rows of one run at ``share``: the bounds on the ratio to IDM, the half-gain, collisions."""
+    rows = []
+    bounds = dict(EVERY) | (dict(OWN) if share == OWN_SHARE else {})
+    for k, lo in bounds.items():
+        ratio = r["x_idm"][k]
+        rows.append(_row(k, r[k], r["idm"][k], f">= {lo:.2f}x IDM", ratio is not None and ratio >= lo, ratio))
+    for k, _ in EVERY:
+        idm = r["idm"][k]
+        if upper is None:  # not measured: the target cannot be shown
+            rows.append(_row(f"{k} gain", r[k] - idm, None, f">= {GAIN_SHARE:g} of the upper bound's", False, None))
+            continue
+        need = GAIN_SHARE * (upper[k] - idm)
+        rows.append(_row(f"{k} gain", r[k] - idm, upper[k] - idm, f">= {GAIN_SHARE:g} of the upper bound's",
+                         r[k] - idm >= need, None if upper[k] == idm else (r[k] - idm) / (upper[k] - idm)))
+    rows.append(_row("collisions", r["collisions"], 0, "0", r["collisions"] == 0, None))
+    return rows
+
+
+def periodic_rows(r: dict, ref: dict) -> list[dict]:
+    """Flow's periodic merge2: each measure no lower than the reference policy's on the same seeds."""
+    rows = [_row(k, r[k], ref[k], ">= the reference's", r[k] >= ref[k], r[k] / ref[k] if ref[k] else None)
+            for k in PERIODIC]
+    return [*rows, _row("collisions", r["collisions"], 0, "0", r["collisions"] == 0, None)]
+
+
+def runs(via: list[str]) -> list[tuple[str, float | None, str]]:
+    """(what, share or None for Flow's periodic merge2, via) of every run, in the order of the table."""
+    return [("policy", s, v) for s in headroom.SHARES for v in via] + [("policy", None, v) for v in via] + [
+        ("reference", None, "eval")]
+
+
+def run_one(policy: str, share: float | None, via: str, held: Held) -> dict:
+    """One `avfleet eval` or `avfleet run` of ``policy`` with IDM on the same seeds."""
+    command = ["eval", "--no-progress"] if via == "eval" else ["run"]
+    sets = [] if share is None else ["--set", "inflow_process=poisson", "--set", f"av_share={share}"]
+    return avfleet_json([*command, "--scenario", "merge2", "--policy", policy, *sets, *held.argv(), "--vs-idm"])
+
+
+def check(policy: str, reference: str, via: list[str], held: Held, upper: dict[float, dict], progress=None) -> dict:
+    """Every run and its rows; ``progress(n)`` after each run."""
+    checks, ref = [], None
+    for what, share, how in runs(via):
+        r = run_one(reference if what == "reference" else policy, share, how, held)
+        if what == "reference":
+            ref = r
+        else:
+            checks.append({"traffic": "periodic" if share is None else "poisson", "av_share": share, "via": how,
+                           "policy_hash": r["policy_hash"], "result": r})
+        if progress is not None:
+            progress(1)
+    for c in checks:
+        r = c.pop("result")
+        c["rows"] = (periodic_rows(r, ref) if c["av_share"] is None
+                     else share_rows(r, c["av_share"], upper.get(c["av_share"])))
+    return {"seed": held.seed, "episodes": held.episodes, **({} if held.horizon is None else {"horizon": held.horizon}),
+            "reference_hash": ref["policy_hash"], "upper_bound_shares": sorted(upper), "checks": checks}
+
+
+def missed(result: dict) -> int:
+    return sum(not row["ok"] for c in result["checks"] for row in c["rows"])
+
+
+def _num(v: float | None) -> str:
+    return "" if v is None else f"{v:.2f}"
+
+
+def markdown(result: dict) -> list[str]:
+    """The table: every target with its value, what it is against, the ratio and PASS or FAIL."""
+    lines = [f"merge2's road, traffic seeds {result['seed']}..{result['seed'] + result['episodes'] - 1} (never used "
+             "in training), deterministic policies; Poisson arrivals at each AV share against IDM on the same seeds "
+             "(a gain row: the policy's gain over IDM against the centralised upper bound's, from the headroom), "
+             f"and Flow's periodic merge2 against the reference policy {result['reference_hash']}; mean over the "
+             "episodes" + (f"; {result['horizon']} control steps per episode" if "horizon" in result else "") + ".",
+             "", "| policy | traffic | AV share | via | measure | value | against | ratio | target | |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for c in result["checks"]:
+        share = "" if c["av_share"] is None else f"{c['av_share']:g}"
+        for row in c["rows"]:
+            against = "no upper bound measured" if row["against"] is None else _num(row["against"])
+            ratio = "" if row["ratio"] is None else f"{row['ratio']:.2f}x"
+            lines.append(f"| {c['policy_hash']} | {c['traffic']} | {share} | {c['via']} | {row['measure']} | "
+                         f"{_num(row['value'])} | {against} | {ratio} | {row['target']} | "
+                         f"{'PASS' if row['ok'] else 'FAIL'} |")
+    total = sum(len(c["rows"]) for c in result["checks"])
+    return [*lines, "", f"{missed(result)} of {total} targets missed."]

@@ -67,13 +67,26 @@ def check_driver(args: argparse.Namespace):
 
 
 def refuse_unheard(args: argparse.Namespace, driver) -> None:
-    """A policy that hears the roadside unit drives only a fleet that runs with the unit (``--roadside``);
-    without it, a one-line CommandError before anything starts."""
-    from fleet_control.roadside_view import NOT_HEARD, hears_roadside
+    """A policy that hears the roadside unit drives only a fleet that runs with the unit (``--roadside``),
+    and one whose unit sees as far as the unit it trained with: a part that runs the unit (it takes
+    --roadside-range) gets that range when none is given. Otherwise a one-line CommandError before
+    anything starts."""
+    from fleet_control.roadside_view import NOT_HEARD, hears_roadside, trained_range
     from fleet_launch.commandline import CommandError
 
-    if hears_roadside(driver) and not args.roadside:
+    if not hears_roadside(driver):
+        return
+    if not args.roadside:
         raise CommandError(f"cannot use {driver_source(args)}: {NOT_HEARD}")
+    if not hasattr(args, "roadside_range"):
+        return  # a controller: the views say their range
+    trained = trained_range(driver)
+    if args.roadside_range is None:
+        args.roadside_range = trained
+    elif args.roadside_range != trained:
+        raise CommandError(f"--roadside-range {args.roadside_range:g}: {driver_source(args)} trained with a roadside "
+                           f"unit of {trained:g} m and would decide on views it never saw; give --roadside-range "
+                           f"{trained:g} or leave it out")
 
 
 class DriverLoader:

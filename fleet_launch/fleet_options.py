@@ -239,12 +239,13 @@ def add_roadside(p: argparse.ArgumentParser, *, unit: bool) -> None:
 
     p.add_argument("--roadside", action="store_true",
                    help="run with the roadside unit at the merges: it publishes the ramps' vehicles each step on "
-                        "roadside/view, signed, and every controller process keeps the newest view it accepts "
-                        "(the policy does not read it yet; default off)")
+                        "roadside/view, signed, and every controller process keeps the newest view it accepts, "
+                        "which a policy trained with --hears avs+roadside attends to (default off)")
     if unit:
         p.add_argument("--roadside-range", type=positive_float, metavar="M",
                        help=f"with --roadside: the ramp vehicles the unit sees are at most M metres from their "
-                            f"merge point (default {DEFAULT_RANGE_M:g})")
+                            f"merge point (default: the range a policy that hears the unit trained with, else "
+                            f"{DEFAULT_RANGE_M:g})")
 
 
 def roadside_range(args: argparse.Namespace) -> float | None:

@@ -136,7 +136,7 @@ def plan(study: Study, runs_dir: Path) -> tuple[list[dict], list[str], int]:
         if (upper is None and headroom_current(study, None) is None) or (upper in later and not of_seeds):
             idms.append(headroom_task(study, None))
     per_run = followups_per_run(study)
-    later = later if per_run else []
+    later = later if per_run or study.upper_bound_run() else []  # what follows a training
     total = len(trains) + len(idms) + len(follow) + len(later) * per_run
     return idms + follow + trains, later, total
 

@@ -88,6 +88,12 @@ def _ok(rows):
     return {row["measure"]: row["ok"] for row in rows}
 
 
+def test_the_committed_random_traffic_table_is_what_the_command_writes_of_its_checks():
+    committed = json.loads((FIGURES / "traffic_targets.json").read_text())
+    assert "\n".join(traffic_targets.markdown(committed)) + "\n" == (FIGURES / "traffic_targets.md").read_text()
+    assert traffic_targets.missed(committed) == sum(not r["ok"] for c in committed["checks"] for r in c["rows"]) > 0
+
+
 def test_the_random_traffic_rows_by_hand():
     upper = {"outflow_veh_per_hour": 1800.0, "system_mean_speed": 9.0}  # gains over IDM: 200 veh/h, 4 m/s
     # at a share other than merge2's: >= 1.00x IDM, and half the upper bound's gain: 100 veh/h, 2 m/s

@@ -100,6 +100,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         f"{SWAP_POLICY.relative_to(REPO)})")
     p.add_argument("--domain-id", type=fleet_options.bounded_int(0, fleet_options.DOMAIN_ID_MAX),
                    help="ROS_DOMAIN_ID of the fleet runs (default: the environment's, else 0)")
+    p.add_argument("--settle", type=float, default=SETTLE_S, metavar="SECONDS",
+                   help=f"before each section, wait at most this long for the 1-minute load average to fall to the "
+                        f"cores' count (default {SETTLE_S:g}; 0: no wait, and a loaded section is flagged as such)")
     p.add_argument("--ray-address", metavar="HOST:PORT",
                    help="the Ray cluster of the ray section (rollouts with 1, 2 and 4 Ray actors; not in the default "
                         "sections)")
@@ -170,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
         }
         for name in sections:
             bar.set_postfix_str(name)
-            with LoadWatch(settle_s=SETTLE_S) as load:
+            with LoadWatch(settle_s=args.settle) as load:
                 res[name] = sections_run[name]()
             res.setdefault("load", {})[name] = load.to_dict()
             bar.update()

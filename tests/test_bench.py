@@ -21,8 +21,8 @@ def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
     md, js = tmp_path / "B.md", tmp_path / "b.json"
     notes = f"{results.NOTES_HEADING}\n\nWritten by hand, kept.\n"
     md.write_text("# Benchmarks\n\nold figures\n\n" + notes)
-    r = subprocess.run([str(AVFLEET), "bench", "--quick", "--sections", "sim", "--out", str(md), "--json", str(js)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run([str(AVFLEET), "bench", "--settle", "0", "--quick", "--sections", "sim", "--out", str(md),
+                        "--json", str(js)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     res = json.loads(js.read_text())
     raw, idm = res["sim"]["libsumo"], res["sim"]["idm"]
@@ -31,11 +31,12 @@ def test_the_simulation_section_writes_the_report_and_its_json(tmp_path):
     assert {r["arrivals"] for r in raw["runs"]} == {r["arrivals"] for r in idm["runs"]}
     assert raw["steps_per_s"] == pytest.approx(750 / raw["wall_s"])
     text = md.read_text()
-    assert f"Written by `avfleet bench --quick --sections sim --out {md} --json {js}`" in text
+    assert f"Written by `avfleet bench --settle 0 --quick --sections sim --out {md} --json {js}`" in text
     assert f"{raw['steps_per_s']:.0f}" in text and "SUMO 1.28.0" in text
     assert res["targets"] == []  # no section with a target ran
     load = res["load"]["sim"]
     assert load["cores"] == os.cpu_count() and load["loadavg_after"] >= 0
+    assert load["settled_s"] < 1  # --settle 0: no wait for the load average, loaded or not
     assert f"Load: average {load['loadavg_before']:.2f} before" in text
     assert text.endswith(notes) and "old figures" not in text
 
@@ -55,8 +56,8 @@ def test_compare_puts_every_headline_figure_beside_the_earlier_runs(tmp_path):
     assert "Of 2 figures, half moved less than 60%, and the most 100%." in text
     js, md = tmp_path / "earlier.json", tmp_path / "B.md"
     js.write_text(json.dumps(then))
-    r = subprocess.run([str(AVFLEET), "bench", "--quick", "--sections", "sim", "--out", str(md), "--compare", str(js)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run([str(AVFLEET), "bench", "--settle", "0", "--quick", "--sections", "sim", "--out", str(md),
+                        "--compare", str(js)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert f"## Against an earlier run ({js})" in md.read_text() and "| simulation: libsumo steps/s |" in r.stdout
     (tmp_path / "bad.json").write_text('{"sim": 3}')

@@ -16,8 +16,10 @@ from fleet_contract import topics
 
 
 def _bench(*args: str, env: dict | None = None, timeout: float = 900, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run([str(AVFLEET), "bench", *args], capture_output=True, text=True, timeout=timeout, env=env,
-                          cwd=cwd)
+    # --settle 0: beside other tests the load average stays above the cores, and each section would
+    # wait its 120 s for it to fall (what these tests check holds on a loaded machine too)
+    return subprocess.run([str(AVFLEET), "bench", "--settle", "0", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=cwd)
 
 
 def test_the_cost_sections_are_not_in_the_default_run():

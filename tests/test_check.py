@@ -165,3 +165,17 @@ def test_a_short_random_traffic_check_writes_its_table_and_exits_by_the_targets(
     assert n == 4 * 5 + 3  # per share 2 bounds (at merge2's own share the higher ones), 2 gains, collisions
     table = (tmp_path / "t.md").read_text()
     assert table in proc.stdout + "\n" and f"{traffic_targets.missed(result)} of {n} targets missed." in table
+
+
+@pytest.mark.slow
+@pytest.mark.ros
+def test_the_random_traffic_check_through_the_fleet_gives_the_inprocess_figures(tmp_path, ros_env):
+    proc = _check("--traffic", "random", "--via", "eval,run", "--episodes", "1", "--horizon", "30",
+                  "--headroom", str(tmp_path / "none.json"), "--json", str(tmp_path / "r.json"))
+    assert proc.returncode == 1, proc.stderr  # os.environ is ros_env's: its domain and log folder
+    by = {}
+    for c in json.loads((tmp_path / "r.json").read_text())["checks"]:
+        by.setdefault((c["traffic"], c["av_share"]), {})[c["via"]] = [(r["measure"], r["value"]) for r in c["rows"]]
+    assert len(by) == 5 and all(set(v) == {"eval", "run"} for v in by.values())
+    for where, v in by.items():
+        assert v["eval"] == v["run"], where  # lockstep, no loss: the fleet decides as the in-process fleet

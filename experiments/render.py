@@ -304,9 +304,10 @@ def summary(study: Study, runs_dir: Path, results: list[dict], made: dict) -> di
         name = f"{group.name}_s{seed}"
         have = logged_run(study, name)
         res = states.get(name)
+        # an unfinished run's steps: its run folder's, or where it has none here, the logged trainer state's
+        steps = have["steps"] if have["policy_hash"] else max(have["steps"], reached(runs_dir / name / "progress.csv"))
         state = res["state"] if res else ("done" if have["policy_hash"] and have["steps"] >= group.budget
-                                          else "not started")
-        steps = have["steps"] if have["policy_hash"] else reached(runs_dir / name / "progress.csv")
+                                          else "unfinished" if steps else "not started")
         runs.append({"run": name, "group": group.name, "seed": seed, "budget": group.budget, "steps": steps,
                      "state": state, "policy_hash": have["policy_hash"]})
     failed = [{"task": r["name"], "output": r["tail"]} for r in results if r["state"] == "failed"]

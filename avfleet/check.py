@@ -69,9 +69,7 @@ def checked_options(args: argparse.Namespace) -> tuple[list[str], targets.Traffi
     from fleet_launch.drivers import load_policy
     from merge_scenario import ScenarioError, get_scenario
 
-    via = [v.strip() for v in args.via.split(",") if v.strip()]
-    if not via or set(via) - set(targets.VIAS):
-        raise CommandError(f"--via {args.via}: give eval, run or eval,run")
+    via = _vias(args.via)
     fleet_options.check_seeds(args)
     try:
         get_scenario("merge2", **parse_sets(args.set))
@@ -101,14 +99,7 @@ def cmd_check(args: argparse.Namespace) -> int:
             checks.append(targets.run_check(trained, policy, scenario, how, traffic, report.shown_path(policy)))
         except targets.CheckError as e:
             raise CommandError(str(e)) from None
-    lines = targets.markdown(checks, traffic)
-    print("\n".join(lines))
-    result = targets.result_json(checks, traffic)
-    if out:
-        out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-        report.write_json(out.with_suffix(".json"), result)
-    if args.json:
-        report.write_json(args.json, result)
+    _report(targets.markdown(checks, traffic), targets.result_json(checks, traffic), out, args.json)
     return 1 if targets.missed(checks) else 0
 
 
@@ -128,9 +119,7 @@ def cmd_check_random(args: argparse.Namespace) -> int:
         raise CommandError("--set: --traffic random sets the arrivals and AV shares itself")
     if args.merge0 != str(CHECKPOINTS / "merge0_attention"):
         raise CommandError("--merge0: --traffic random checks the merge2 policy only")
-    via = [v.strip() for v in args.via.split(",") if v.strip()]
-    if not via or set(via) - set(traffic_targets.VIAS):
-        raise CommandError(f"--via {args.via}: give eval, run or eval,run")
+    via = _vias(args.via)
     fleet_options.check_seeds(args)
     load_policy(args.merge2), load_policy(args.reference)
     held = traffic_targets.Held(args.seed, args.episodes, args.horizon)
@@ -151,11 +140,27 @@ def cmd_check_random(args: argparse.Namespace) -> int:
     except CheckError as e:
         raise CommandError(str(e)) from None
     result["headroom"] = report.shown_path(args.headroom) if res is not None else None
-    lines = traffic_targets.markdown(result)
+    _report(traffic_targets.markdown(result), result, out, args.json)
+    return 1 if traffic_targets.missed(result) else 0
+
+
+def _vias(text: str) -> list[str]:
+    """--via: eval, run or both, or a CommandError."""
+    from fleet_launch.commandline import CommandError
+
+    via = [v.strip() for v in text.split(",") if v.strip()]
+    if not via or set(via) - set(targets.VIAS):
+        raise CommandError(f"--via {text}: give eval, run or eval,run")
+    return via
+
+
+def _report(lines: list[str], result: dict, out: Path | None, json_path: str | None) -> None:
+    """Print the table; write it and the JSON to --out's PREFIX.md and PREFIX.json, the JSON to --json."""
+    from fleet_contract import report
+
     print("\n".join(lines))
     if out:
         out.with_suffix(".md").write_text("\n".join(lines) + "\n")
         report.write_json(out.with_suffix(".json"), result)
-    if args.json:
-        report.write_json(args.json, result)
-    return 1 if traffic_targets.missed(result) else 0
+    if json_path:
+        report.write_json(json_path, result)

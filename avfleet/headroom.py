@@ -6,7 +6,8 @@
 
 For each AV share of merge2's road (0.1, 0.2, 0.333, 0.4), on held-out seeds: IDM alone, IDM under
 the ALINEA ramp meter (the scenario's tuned defaults), the road without the ramp's demand (its
-entrance and the road without the merge's disturbance: the ceiling) and the demand, mean ± 95% CI
+entrance and the road without the merge's disturbance: the ceiling), every AV on the bounded IDM
+(`--controller bounded-idm`: IDM's model within the AV's action bounds) and the demand, mean ± 95% CI
 over the episodes and each as a ratio to IDM alone (experiments/headroom.py). Every episode's
 system mean speed, mean waiting and arrivals are checked against SUMO's own summary output, which
 is written under --sumo-output; a disagreement above 0.5% fails the command.
@@ -29,7 +30,7 @@ from fleet_launch import fleet_options
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("headroom", help="the headroom at merge2's merge under Poisson arrivals: IDM, IDM + "
-                                        "ALINEA, the road without the ramp, the demand",
+                                        "ALINEA, the road without the ramp, the bounded IDM, the demand",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seed", type=fleet_options.bounded_int(0, fleet_options.SEED_MAX), default=5000,
                    help="first held-out traffic seed (default 5000)")
@@ -47,7 +48,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_headroom(args: argparse.Namespace) -> int:
     from experiments import headroom
     from fleet_contract import report
-    from fleet_launch.commandline import CommandError
 
     fleet_options.check_seeds(args)
     folder = fleet_options.output_dir(args.sumo_output, "--sumo-output")
@@ -58,22 +58,14 @@ def cmd_headroom(args: argparse.Namespace) -> int:
     upper = None if args.upper_bound is None else _upper_bound(args.upper_bound)  # refused before any episode
     results: dict = {}
     for share, label, cfg, sub in headroom.row_configs():
-        try:
-            row = headroom.measure(cfg, seeds, folder / sub)
-        except headroom.SummaryMismatch as e:
-            raise CommandError(str(e)) from None
-        results.setdefault(share, {})[label] = row
-        print(f"share {share} {label}: {row['outflow_veh_per_hour']:.0f} veh/h", file=sys.stderr, flush=True)
+        _put(results, share, label, headroom.measure, cfg, seeds, folder / sub)
+    for share in headroom.SHARES:
+        _put(results, share, headroom.BOUNDED_IDM, headroom.measure_bounded_idm, share, seeds,
+             folder / headroom.folder_of(share, headroom.BOUNDED_IDM))
     if upper is not None:
         for share in headroom.SHARES:
-            try:
-                sub = folder / headroom.folder_of(share, headroom.UPPER_BOUND)
-                row = headroom.measure_policy(upper, share, seeds, sub)
-            except headroom.SummaryMismatch as e:
-                raise CommandError(str(e)) from None
-            results[share][headroom.UPPER_BOUND] = row
-            print(f"share {share} {headroom.UPPER_BOUND}: {row['outflow_veh_per_hour']:.0f} veh/h", file=sys.stderr,
-                  flush=True)
+            _put(results, share, headroom.UPPER_BOUND, headroom.measure_policy, upper, share, seeds,
+                 folder / headroom.folder_of(share, headroom.UPPER_BOUND))
     lines = headroom.table(results, headroom.demand(), seeds, None if upper is None else upper.policy_hash)
     print("\n".join(lines))
     if args.out:
@@ -87,6 +79,19 @@ def cmd_headroom(args: argparse.Namespace) -> int:
                                           "steps": upper.training.get("steps")}}),
                                       "command": " ".join(["avfleet", *sys.argv[1:]])})
     return 0
+
+
+def _put(results: dict, share: float, label: str, measure, *args) -> None:
+    """One row, ``measure(*args)``, into ``results``; a figure SUMO's summary disagrees with fails the command."""
+    from experiments import headroom
+    from fleet_launch.commandline import CommandError
+
+    try:
+        row = measure(*args)
+    except headroom.SummaryMismatch as e:
+        raise CommandError(str(e)) from None
+    results.setdefault(share, {})[label] = row
+    print(f"share {share} {label}: {row['outflow_veh_per_hour']:.0f} veh/h", file=sys.stderr, flush=True)
 
 
 def _upper_bound(path: str):

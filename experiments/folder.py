@@ -77,10 +77,15 @@ def headroom_path(study: Study) -> Path:
 
 
 def headroom_current(study: Study, upper_hash: str | None) -> dict | None:
-    """The study folder's headroom JSON if it is of the spec's seeds and its centralised row is of the
-    policy whose hash is ``upper_hash`` (None: it has none)."""
+    """The study folder's headroom JSON if it is of the spec's seeds, has every row `avfleet headroom`
+    measures today at every share, and its centralised row is of the policy whose hash is ``upper_hash``
+    (None: it has none)."""
+    from experiments import headroom
+
     res = read_json(headroom_path(study))
     if res is None or res.get("seeds") != study.headroom.seeds:
+        return None
+    if any(set(headroom.MEASURED) - set(rows) for rows in res.get("results", {}).values()):
         return None
     return res if res.get("upper_bound", {}).get("policy_hash") == upper_hash else None
 

@@ -1,7 +1,9 @@
 """The headroom at merge2's merge under Poisson arrivals (`avfleet headroom`; docs/RESULTS.md, "The
 headroom"): for each AV share of merge2's road, on held-out seeds, IDM alone, IDM under the ALINEA
 ramp meter (the scenario's tuned defaults), the road without the ramp's demand (`ramp_inflow=0`: its
-entrance and the road without the merge's disturbance, the ceiling) and the demand. Every figure
+entrance and the road without the merge's disturbance, the ceiling), every AV on the bounded IDM (the
+humans' own model computed from its observation and acted within its ±1.5 m/s², what a policy that
+learned to drive like IDM reaches) and the demand. Every figure
 counts the whole demand, and every episode's system mean speed, mean waiting and arrivals are
 checked against SUMO's own summary output. The centralised upper bound is the row of a global-view
 policy (`avfleet train --view global`, training.global_view) evaluated in-process on the same seeds
@@ -16,7 +18,12 @@ from merge_scenario import get_scenario, outputs, run_idm
 
 SHARES = (0.1, 0.2, 0.333, 0.4)  # merge0's share up to 40%; merge2's own is 0.333
 ROWS = {"IDM": {}, "IDM + ALINEA": {"ramp_metering": "alinea"}, "road without the ramp": {"ramp_inflow": 0}}
+BOUNDED_IDM = "AVs on IDM within their bounds (bounded-idm)"
+# Enough controller slots for every AV on the road at once (at most 33 at the densest draw of merge2's
+# road), so that none is left to SUMO's IDM, whose accelerations the bounds do not limit.
+BOUNDED_IDM_POOL = 64
 UPPER_BOUND = "centralised AV policy (global view)"
+MEASURED = (*ROWS, BOUNDED_IDM)  # the rows of every share without a policy
 KEYS = ("outflow_veh_per_hour", "system_mean_speed", "insertion_backlog", "mean_waiting", "mean_speed")
 TOLERANCE = 0.005  # of SUMO's figure: the largest disagreement with its summary output
 
@@ -54,6 +61,21 @@ def measure_policy(policy, share: float, seeds: list[int], folder: Path) -> dict
 
     spec = EnvSpec("merge2", scenario_sets(share))
     result = evaluate(policy, spec, len(seeds), seeds[0], sumo_output=folder)
+    check_against_summary(spec.config(), result["episodes"], folder)
+    return _row(result)
+
+
+def measure_bounded_idm(share: float, seeds: list[int], folder: Path) -> dict:
+    """Every AV on the bounded IDM (fleet_control.classical) at ``share`` on ``seeds``, each deciding alone
+    as in the fleet, checked against SUMO's summary: mean and CI per measure."""
+    from fleet_control.classical import ControllerSpec
+    from fleet_control.comms import CommConfig
+    from training.envs import EnvSpec
+    from training.evaluate import evaluate
+
+    spec = EnvSpec("merge2", scenario_sets(share))
+    result = evaluate(ControllerSpec.build("bounded-idm"), spec, len(seeds), seeds[0], sumo_output=folder,
+                      fleet=(BOUNDED_IDM_POOL, CommConfig()))
     check_against_summary(spec.config(), result["episodes"], folder)
     return _row(result)
 
@@ -97,8 +119,11 @@ def cell(row: dict, k: str, idm: dict) -> str:
 def table(results: dict, demand: float, seeds: list[int], upper_bound: str | None = None) -> list[str]:
     """The Markdown table; ``results`` maps each share to its rows' measures (as ``measure`` gives),
     the UPPER_BOUND row among them when a global-view policy was evaluated (``upper_bound`` names it)."""
-    driven = ("AVs on IDM" if upper_bound is None else
-              f"AVs on IDM but in the centralised row ({upper_bound}, evaluated in-process)")
+    rows = (["the bounded-IDM row (every AV on it, each deciding alone)"]
+            if any(BOUNDED_IDM in r for r in results.values()) else [])
+    if upper_bound is not None:
+        rows.append(f"the centralised row ({upper_bound}, evaluated in-process)")
+    driven = "AVs on SUMO's IDM" + (f" but in {' and '.join(rows)}" if rows else "")
     lines = [f"Poisson arrivals on merge2's road, seeds {seeds[0]}-{seeds[-1]}, {driven}; mean ± 95% CI over "
              "the episodes, in brackets the ratio to IDM alone at the same share.", "",
              "| AV share | controller | outflow (veh/h) | system speed (m/s) | backlog (veh) | mean waiting | "

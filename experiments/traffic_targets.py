@@ -9,6 +9,11 @@ The targets:
   centralised upper bound's gain over IDM (its row of the headroom JSON, measured on the same seeds);
   a share whose upper bound is not measured cannot meet it;
 - on Flow's periodic merge2: outflow and system mean speed no lower than the reference's.
+
+A ratio target that the upper bound itself misses at its share is above the measured headroom: its row
+says so (``above_headroom``, with the upper bound's ratio), as does a gain target where the upper bound
+gains nothing over IDM (half of a loss is no target to aim at; the >= 1.00x rows then hold the policy to
+IDM, the most that was measured).
 """
 
 from __future__ import annotations
@@ -53,8 +58,12 @@ def upper_bounds(res: dict | None, held: Held) -> dict[float, dict]:
     return {float(s): rows[headroom.UPPER_BOUND] for s, rows in res["results"].items() if headroom.UPPER_BOUND in rows}
 
 
-def _row(measure: str, value: float, against: float, target: str, ok: bool, ratio: float | None) -> dict:
-    return {"measure": measure, "value": value, "against": against, "ratio": ratio, "target": target, "ok": ok}
+def _row(measure: str, value: float, against: float, target: str, ok: bool, ratio: float | None,
+         above_headroom: float | None = None) -> dict:
+    """``above_headroom``: the upper bound's own ratio to IDM (or, for a gain, its gain) where the target is
+    above it; None where the target is within the headroom or no headroom was measured."""
+    return {"measure": measure, "value": value, "against": against, "ratio": ratio, "target": target, "ok": ok,
+            "above_headroom": above_headroom}
 
 
 def share_rows(r: dict, share: float, upper: dict | None) -> list[dict]:
@@ -62,16 +71,19 @@ def share_rows(r: dict, share: float, upper: dict | None) -> list[dict]:
     rows = []
     bounds = dict(EVERY) | (dict(OWN) if share == OWN_SHARE else {})
     for k, lo in bounds.items():
-        ratio = r["x_idm"][k]
-        rows.append(_row(k, r[k], r["idm"][k], f">= {lo:.2f}x IDM", ratio is not None and ratio >= lo, ratio))
+        ratio, idm = r["x_idm"][k], r["idm"][k]
+        reach = None if upper is None or not idm else upper[k] / idm
+        rows.append(_row(k, r[k], idm, f">= {lo:.2f}x IDM", ratio is not None and ratio >= lo, ratio,
+                         reach if reach is not None and reach < lo else None))
     for k, _ in EVERY:
         idm = r["idm"][k]
         if upper is None:  # not measured: the target cannot be shown
             rows.append(_row(f"{k} gain", r[k] - idm, None, f">= {GAIN_SHARE:g} of the upper bound's", False, None))
             continue
-        need = GAIN_SHARE * (upper[k] - idm)
-        rows.append(_row(f"{k} gain", r[k] - idm, upper[k] - idm, f">= {GAIN_SHARE:g} of the upper bound's",
-                         r[k] - idm >= need, None if upper[k] == idm else (r[k] - idm) / (upper[k] - idm)))
+        gain = upper[k] - idm
+        need = GAIN_SHARE * gain
+        rows.append(_row(f"{k} gain", r[k] - idm, gain, f">= {GAIN_SHARE:g} of the upper bound's",
+                         r[k] - idm >= need, (r[k] - idm) / gain if gain > 0 else None, gain if gain <= 0 else None))
     rows.append(_row("collisions", r["collisions"], 0, "0", r["collisions"] == 0, None))
     return rows
 
@@ -120,6 +132,22 @@ def missed(result: dict) -> int:
     return sum(not row["ok"] for c in result["checks"] for row in c["rows"])
 
 
+def above_headroom(result: dict) -> int:
+    """The missed targets that the centralised upper bound misses too."""
+    return sum(not row["ok"] and row.get("above_headroom") is not None for c in result["checks"] for row in c["rows"])
+
+
+def _verdict(row: dict) -> str:
+    if row["ok"]:
+        return "PASS"
+    reach = row.get("above_headroom")
+    if reach is None:
+        return "FAIL"
+    if row["measure"].endswith("gain"):
+        return f"FAIL (above the headroom: the upper bound gains {reach:+.2f})"
+    return f"FAIL (above the headroom: the upper bound is at {reach:.2f}x)"
+
+
 def _num(v: float | None) -> str:
     return "" if v is None else f"{v:.2f}"
 
@@ -139,7 +167,9 @@ def markdown(result: dict) -> list[str]:
             against = "no upper bound measured" if row["against"] is None else _num(row["against"])
             ratio = "" if row["ratio"] is None else f"{row['ratio']:.2f}x"
             lines.append(f"| {c['policy_hash']} | {c['traffic']} | {share} | {c['via']} | {row['measure']} | "
-                         f"{_num(row['value'])} | {against} | {ratio} | {row['target']} | "
-                         f"{'PASS' if row['ok'] else 'FAIL'} |")
+                         f"{_num(row['value'])} | {against} | {ratio} | {row['target']} | {_verdict(row)} |")
     total = sum(len(c["rows"]) for c in result["checks"])
-    return [*lines, "", f"{missed(result)} of {total} targets missed."]
+    above = above_headroom(result)
+    return [*lines, "", f"{missed(result)} of {total} targets missed"
+            + (f", {above} of them above the measured headroom (the centralised upper bound misses them too)."
+               if above else ".")]

@@ -1,5 +1,7 @@
-"""Rule-based AV controllers (Stern et al. 2018, arXiv 1705.01693): the FollowerStopper and the PI
-controller with saturation, as controllers that drive wherever a policy drives.
+"""Rule-based AV controllers that drive wherever a policy drives: the FollowerStopper and the PI
+controller with saturation (Stern et al. 2018, arXiv 1705.01693), and the bounded IDM, the humans'
+own driver model computed by the AV from what it observes and acted through the AV's bounds (what a
+policy that learned to drive like IDM can do at most).
 
     spec = parse_spec("follower-stopper:v_des=12")     # or "pi-saturation", or a .toml/.json file
     spec.policy_hash                                   # 16 hex digits, what results and AccelCmd carry
@@ -7,11 +9,11 @@ controller with saturation, as controllers that drive wherever a policy drives.
     rule = driver.vehicle()                            # one vehicle's state (new vehicle: new state)
     accel = rule.act(own_features)                     # m/s^2, within the road's action bounds
 
-Both controllers command a speed from what the AV itself observes (docs/controllers.md has the
+Every controller commands a speed from what the AV itself observes (docs/controllers.md has the
 equations): its speed v, its leader's speed and the bumper-to-bumper gap to it. The observation
 (merge_scenario.observation) carries the leader's speed as a difference and the gap divided by
 the network length L, so ``sensed`` adds v back and multiplies by L; without a leader the
-observation says a leader at 30 m/s, L metres ahead, which both controllers read as a free road.
+observation says a leader at 30 m/s, L metres ahead, which every controller reads as a free road.
 The commanded speed becomes the acceleration that reaches it in one control step,
 a = (v_cmd - v) / dt, clipped to the action bounds.
 
@@ -33,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
+from merge_scenario.config import IDM_ACCEL, IDM_DECEL, IDM_DELTA, IDM_TAU, MIN_GAP
 from merge_scenario.observation import FEATURE_NAMES, SPEED_SCALE
 
 if TYPE_CHECKING:
@@ -73,7 +76,9 @@ def _check_pi_saturation(p: Mapping[str, float]) -> None:
 
 # The paper's values are the defaults (Stern et al. 2018; Flow ships the same ones), except the
 # FollowerStopper's desired speed, which the paper sets per experiment (Flow's default is 15 m/s).
-KINDS: dict[str, tuple[dict[str, Param], Any]] = {
+# The bounded IDM's defaults are the scenario's vehicle type (merge_scenario.config), the desired
+# speed every vehicle's maxSpeed.
+KINDS: dict[str, tuple[dict[str, Param], Any]] = {  # kind -> (its parameters, a check across them or None)
     "follower-stopper": ({
         "v_des": Param(15.0, 0.0, 40.0, "m/s", "desired speed r"),
         "dx1_0": Param(4.5, 0.0, 100.0, "m", "gap of band 1 (command 0 below it) at zero closing speed"),
@@ -90,6 +95,14 @@ KINDS: dict[str, tuple[dict[str, Param], Any]] = {
         "g_u": Param(30.0, 0.0, 500.0, "m", "gap above which all of v_catch is added"),
         "gamma": Param(2.0, 0.01, 100.0, "m", "width of the saturation ramp above the safe gap"),
     }, _check_pi_saturation),
+    "bounded-idm": ({
+        "v0": Param(SPEED_SCALE, 1.0, 40.0, "m/s", "desired speed"),
+        "T": Param(IDM_TAU, 0.0, 10.0, "s", "desired time headway"),
+        "s0": Param(MIN_GAP, 0.0, 20.0, "m", "gap kept at a standstill"),
+        "a": Param(IDM_ACCEL, 0.1, 10.0, "m/s^2", "maximum acceleration"),
+        "b": Param(IDM_DECEL, 0.1, 10.0, "m/s^2", "comfortable deceleration"),
+        "delta": Param(IDM_DELTA, 1.0, 10.0, "", "acceleration exponent"),
+    }, None),  # its ranges are all it needs: positive a, b, v0 and delta
 }
 
 
@@ -129,7 +142,8 @@ class ControllerSpec:
             raise ControllerSpecError(f"{kind}: unknown parameter {unknown[0]!r}; it has {', '.join(table)}")
         values = {name: _number(kind, name, given[name]) if name in given else p.default
                   for name, p in table.items()}
-        check(values)
+        if check is not None:
+            check(values)
         return cls(kind, values, dict(tuned or {}), source or kind)
 
     @property
@@ -292,6 +306,18 @@ def follower_stopper_speed(p: Mapping[str, float], v: float, v_lead: float, gap:
     return r
 
 
+def idm_acceleration(p: Mapping[str, float], v: float, v_lead: float, gap: float) -> float:
+    """IDM (Treiber et al. 2000): a (1 - (v/v0)^delta - (s*/s)^2), with the desired gap
+    s* = s0 + max(0, v T + v (v - v_lead) / (2 sqrt(a b)))."""
+    s_star = p["s0"] + max(0.0, v * p["T"] + v * (v - v_lead) / (2.0 * math.sqrt(p["a"] * p["b"])))
+    return p["a"] * (1.0 - (v / p["v0"]) ** p["delta"] - (s_star / max(gap, GAP_FLOOR)) ** 2)
+
+
+# A gap below this is read as this (the observation's gap is never 0 between vehicles that have not
+# collided, but the IDM's term divides by it).
+GAP_FLOOR = 0.1
+
+
 class PIState:
     """The PI controller with saturation for one vehicle: its speed history and its last command."""
 
@@ -329,6 +355,8 @@ class VehicleRule:
     def command(self, s: Sensed) -> float:
         if self._pi is not None:
             return self._pi.speed(*s)
+        if self.spec.kind == "bounded-idm":  # the speed that IDM's acceleration reaches in one step
+            return s.v + idm_acceleration(self.spec.params, *s) * self.road.control_dt
         return follower_stopper_speed(self.spec.params, *s)
 
     def act(self, features: Sequence[float]) -> float:

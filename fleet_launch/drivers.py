@@ -12,7 +12,7 @@ def add_controller(p: argparse._ActionsContainer) -> None:
     """--controller, wherever a policy can drive (run, agent, eval, swap, sweep-loss, compare's entries)."""
     p.add_argument("--controller", metavar="SPEC",
                    help="drive with a rule-based controller instead of a policy: follower-stopper[:v_des=12,...], "
-                        "pi-saturation[:...] or a .toml/.json spec file, e.g. "
+                        "pi-saturation[:...], bounded-idm[:...] or a .toml/.json spec file, e.g. "
                         "checkpoints/classical/merge2_follower_stopper.toml (docs/controllers.md)")
 
 

@@ -43,6 +43,13 @@ ACCEL_BOUNDS = (-1.5, 1.5)
 VEHICLE_LENGTH = 5.0
 MIN_GAP = 2.5
 
+# The one driver model of humans and AVs: SUMO's IDM with these parameters (network.vtypes_xml; the
+# exponent is SUMO's default, which the file leaves unset); every maxSpeed is 30 m/s (observation.SPEED_SCALE).
+IDM_ACCEL = 2.6  # m/s^2
+IDM_DECEL = 4.5  # m/s^2
+IDM_TAU = 1.0    # s, the desired time headway
+IDM_DELTA = 4.0
+
 
 class ScenarioError(ValueError):
     """An invalid scenario parameter. ``field`` names the offending field."""

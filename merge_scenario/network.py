@@ -27,7 +27,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import NamedTuple
 
-from .config import MAX_RAMPS, MIN_GAP, VEHICLE_LENGTH, ScenarioConfig
+from .config import IDM_ACCEL, IDM_DECEL, IDM_TAU, MAX_RAMPS, MIN_GAP, VEHICLE_LENGTH, ScenarioConfig
 
 # The first merge's ids are Flow's, so Flow users recognise the network. Merge k >= 2 repeats them
 # with k appended: edges left2, center2, inflow_merge2, bottom2, node right2 at the end of center2.
@@ -207,7 +207,8 @@ def types_xml(cfg: ScenarioConfig) -> str:
 
 def vtypes_xml(cfg: ScenarioConfig) -> str:
     """The additional file: the two vehicle types (identical driving, different ids/colours)."""
-    common = (f'vClass="passenger" carFollowModel="IDM" accel="2.6" decel="4.5" tau="1.0" '
+    common = (f'vClass="passenger" carFollowModel="IDM" accel="{_fmt(IDM_ACCEL)}" decel="{_fmt(IDM_DECEL)}" '
+              f'tau="{_fmt(IDM_TAU)}" '
               f'minGap="{_fmt(MIN_GAP)}" maxSpeed="30" speedFactor="normc(1,0.1,0.2,2)" '
               f'length="{_fmt(VEHICLE_LENGTH)}"')
     return ("<additional>\n"

@@ -121,6 +121,34 @@ def test_the_random_traffic_rows_by_hand():
     assert not _ok(traffic_targets.periodic_rows(_result(1790.0, 7.7), ref))["system_mean_speed"]
 
 
+def test_a_target_the_upper_bound_misses_too_is_marked_above_the_headroom():
+    # the upper bound at merge2's share: 1.02x IDM's outflow (1632/1600), 0.96x its system speed (4.8/5)
+    upper = {"outflow_veh_per_hour": 1632.0, "system_mean_speed": 4.8}
+    rows = {r["measure"]: r for r in traffic_targets.share_rows(_result(1620.0, 4.9), 0.333, upper)}
+    # 1.05x outflow and 1.20x speed are above it; its outflow clears 1.00x, its speed does not
+    assert rows["outflow_veh_per_hour"]["above_headroom"] == pytest.approx(1.02)
+    assert rows["system_mean_speed"]["above_headroom"] == pytest.approx(0.96)
+    # a positive gain keeps its ratio (20 of 32 veh/h); the speed gain of -0.2 m/s is no headroom to aim at
+    assert (rows["outflow_veh_per_hour gain"]["ratio"], rows["outflow_veh_per_hour gain"]["above_headroom"]) == (
+        0.625, None)
+    speed_gain = rows["system_mean_speed gain"]
+    assert speed_gain["ratio"] is None and speed_gain["above_headroom"] == pytest.approx(-0.2)
+    assert speed_gain["ok"] is True  # -0.1 m/s against half of -0.2: the >= 1.00x row is what fails
+    assert rows["system_mean_speed"]["ok"] is False
+    # within the headroom, nothing is marked, and at another share only the 1.00x bounds count
+    assert all(r["above_headroom"] is None
+               for r in traffic_targets.share_rows(_result(1620.0, 4.9), 0.2, {"outflow_veh_per_hour": 1700.0,
+                                                                               "system_mean_speed": 6.0}))
+    result = {"seed": 5000, "episodes": 1, "reference_hash": "r",
+              "checks": [{"traffic": "poisson", "av_share": 0.333, "via": "eval", "policy_hash": "p",
+                          "rows": list(rows.values())}]}
+    table = "\n".join(traffic_targets.markdown(result))
+    assert "FAIL (above the headroom: the upper bound is at 0.96x)" in table
+    assert traffic_targets.missed(result) == 2 and traffic_targets.above_headroom(result) == 2
+    assert table.endswith("2 of 5 targets missed, 2 of them above the measured headroom (the centralised upper "
+                          "bound misses them too).")
+
+
 def test_the_upper_bound_is_read_only_from_a_headroom_of_the_same_seeds():
     from experiments import headroom
 
@@ -164,7 +192,7 @@ def test_a_short_random_traffic_check_writes_its_table_and_exits_by_the_targets(
     n = sum(len(c["rows"]) for c in result["checks"])
     assert n == 4 * 5 + 3  # per share 2 bounds (at merge2's own share the higher ones), 2 gains, collisions
     table = (tmp_path / "t.md").read_text()
-    assert table in proc.stdout + "\n" and f"{traffic_targets.missed(result)} of {n} targets missed." in table
+    assert table in proc.stdout + "\n" and f"{traffic_targets.missed(result)} of {n} targets missed" in table
 
 
 @pytest.mark.slow

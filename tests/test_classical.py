@@ -22,6 +22,7 @@ from fleet_control.classical import (
     Road,
     RuleController,
     follower_stopper_speed,
+    idm_acceleration,
     is_spec,
     parse_spec,
     road_for,
@@ -90,6 +91,44 @@ def test_observations_are_read_back_in_metres_and_metres_per_second():
     s = sensed(features(13.7, 9.2, 41.3), L)
     assert s.v == pytest.approx(13.7, abs=1e-5) and s.v_lead == pytest.approx(9.2, abs=1e-5)
     assert s.gap == pytest.approx(41.3, abs=1e-3)
+
+
+# -- the bounded IDM ----------------------------------------------------------------------------
+
+IDM = parse_spec("bounded-idm").params
+
+
+def test_the_bounded_idm_by_hand():
+    # v = 20 behind a leader at 15, 30 m ahead: s* = 2.5 + 20 * 1 + 20 * 5 / (2 sqrt(2.6 * 4.5)) = 37.1176,
+    # a = 2.6 (1 - (20/30)^4 - (37.1176/30)^2) = -1.8937
+    assert idm_acceleration(IDM, 20.0, 15.0, 30.0) == pytest.approx(-1.8937, abs=1e-4)
+    # at v0 on a free road the drive and the wish cancel: a = -2.6 (s0 + v0 T)^2 / L^2, almost 0
+    assert idm_acceleration(IDM, 30.0, 30.0, L) == pytest.approx(-2.6 * (32.5 / L) ** 2)
+    # standing far behind a standing leader: a = 2.6 (1 - (2.5 / 500)^2)
+    assert idm_acceleration(IDM, 0.0, 0.0, 500.0) == pytest.approx(2.6 * (1 - (2.5 / 500) ** 2))
+    # a leader pulling away 15 m/s faster: v T + v dv / (2 sqrt(a b)) = 10 - 21.9 < 0, so s* is s0 alone
+    assert idm_acceleration(IDM, 10.0, 25.0, 40.0) == pytest.approx(2.6 * (1 - (1 / 3) ** 4 - (2.5 / 40) ** 2))
+    # the AV acts it within its bounds: -1.8937 clipped to -1.5, 2.6 to 1.5; within them as it is
+    rule = RuleController(parse_spec("bounded-idm"), ROAD).vehicle()
+    assert rule.act(features(20.0, 15.0, 30.0)) == -1.5
+    assert rule.act(features(0.0, 0.0, 500.0)) == 1.5
+    assert rule.act(features(25.0, 25.0, 60.0)) == pytest.approx(
+        idm_acceleration(IDM, 25.0, 25.0, 60.0), abs=1e-3)  # float32 features
+    # 2.6 (1 - (25/30)^4 - (27.5/60)^2) = 0.80 m/s^2: inside the bounds
+    assert idm_acceleration(IDM, 25.0, 25.0, 60.0) == pytest.approx(2.6 * (1 - (5 / 6) ** 4 - (27.5 / 60) ** 2))
+    assert 0.79 < idm_acceleration(IDM, 25.0, 25.0, 60.0) < 0.81
+
+
+def test_the_bounded_idm_is_the_vehicle_type_of_the_scenario():
+    import xml.etree.ElementTree as ET
+
+    from merge_scenario import get_scenario, network
+
+    vtype = ET.fromstring(network.vtypes_xml(get_scenario("merge2"))).find("vType").attrib
+    assert vtype["carFollowModel"] == "IDM" and "delta" not in vtype  # SUMO's default exponent: 4
+    assert {k: float(vtype[k]) for k in ("accel", "decel", "tau", "minGap", "maxSpeed")} == {
+        "accel": IDM["a"], "decel": IDM["b"], "tau": IDM["T"], "minGap": IDM["s0"], "maxSpeed": IDM["v0"]}
+    assert IDM["delta"] == 4.0
 
 
 # -- PI with saturation -------------------------------------------------------------------------
@@ -190,7 +229,7 @@ def test_what_names_a_controller_and_what_names_a_checkpoint():
 
 @pytest.mark.parametrize("text, says", [
     ("", "empty controller spec"),
-    ("bang-bang", "unknown controller 'bang-bang'; known: follower-stopper, pi-saturation"),
+    ("bang-bang", "unknown controller 'bang-bang'; known: follower-stopper, pi-saturation, bounded-idm"),
     ("follower-stopper:", "no parameters after ':'"),
     ("follower-stopper:v_des", "'v_des' is not NAME=VALUE"),
     ("follower-stopper:v_des=fast", "v_des='fast' is not a number"),
@@ -213,7 +252,7 @@ def test_bad_specs_are_refused_in_one_line(text, says):
     (None, "No such file or directory"),
     ("controller = ", "not valid TOML"),
     ('controller = "follower-stopper"\nv_des = 3\n', "unknown key 'v_des'; a spec file has controller, params, tuned"),
-    ("[params]\nv_des = 3\n", "needs controller = one of follower-stopper, pi-saturation"),
+    ("[params]\nv_des = 3\n", "needs controller = one of follower-stopper, pi-saturation, bounded-idm"),
     ('controller = "follower-stopper"\nparams = 3\n', "params must be a table"),
     ('controller = "follower-stopper"\n[params]\nv_des = "x"\n', "v_des='x' is not a number"),
     ('controller = "follower-stopper"\n[params]\nv_des = true\n', "v_des must be a finite number, got True"),

@@ -69,8 +69,9 @@ def test_one_episode_of_each_row_writes_the_table_and_checks_sumo(tmp_path):
     assert res["command"].startswith("avfleet headroom")
     assert (tmp_path / "h.md").read_text() == "\n".join(
         headroom.table(res["results"], headroom.demand(), res["seeds"])) + "\n"
+    assert all(list(rows) == list(headroom.MEASURED) for rows in res["results"].values())
     summaries = list((tmp_path / "sumo").rglob("summary.xml"))
-    assert len(summaries) == len(headroom.SHARES) * len(headroom.ROWS)
+    assert len(summaries) == len(headroom.SHARES) * len(headroom.MEASURED)
 
 
 @pytest.mark.slow

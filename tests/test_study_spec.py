@@ -416,6 +416,14 @@ def test_the_headroom_is_measured_at_once_and_again_with_the_upper_bound_once_tr
                for s, rows in res["results"].items()}
     path.write_text(json.dumps({**res, "results": results, "upper_bound": {"policy_hash": "a" * 16}}))
     assert not [t for t in experiments.plan.pending_followups(study, "ub_s0") if t["kind"] == "headroom"]
+    # a JSON without a row the command measures today (one written before the bounded IDM) is stale
+    current = path.read_text()
+    older = json.loads(current)
+    del older["results"]["0.2"][headroom.BOUNDED_IDM]
+    path.write_text(json.dumps(older))
+    assert [t["name"] for t in experiments.plan.pending_followups(study, "ub_s0")
+            if t["kind"] == "headroom"] == ["headroom with ub_s0"]
+    path.write_text(current)
     experiments.render.regenerate(study)
     table = (study.folder / "tables" / "headroom.md").read_text()
     assert "its centralised row the final policy of `ub_s0` (aaaaaaaaaaaaaaaa)" in table

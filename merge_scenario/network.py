@@ -207,8 +207,8 @@ def types_xml(cfg: ScenarioConfig) -> str:
 
 def vtypes_xml(cfg: ScenarioConfig) -> str:
     """The additional file: the two vehicle types (identical driving, different ids/colours)."""
-    common = (f'vClass="passenger" carFollowModel="IDM" accel="{_fmt(IDM_ACCEL)}" decel="{_fmt(IDM_DECEL)}" '
-              f'tau="{_fmt(IDM_TAU)}" '
+    # str() of the IDM constants, not _fmt: the file stays Flow's byte for byte (tau="1.0").
+    common = (f'vClass="passenger" carFollowModel="IDM" accel="{IDM_ACCEL}" decel="{IDM_DECEL}" tau="{IDM_TAU}" '
               f'minGap="{_fmt(MIN_GAP)}" maxSpeed="30" speedFactor="normc(1,0.1,0.2,2)" '
               f'length="{_fmt(VEHICLE_LENGTH)}"')
     return ("<additional>\n"

@@ -289,7 +289,7 @@ def test_the_upper_bound_row_replaces_not_yet_trained():
         (line,) = [x for x in lines if x.startswith(f"| {share} | {headroom.UPPER_BOUND} |")]
         assert line.split(" | ")[2] == headroom.cell(rows[headroom.UPPER_BOUND], "outflow_veh_per_hour", rows["IDM"])
         order = [x.split(" | ")[1] for x in lines if x.startswith(f"| {share} |")]
-        assert order == [*headroom.ROWS, headroom.UPPER_BOUND, "the demand"]
+        assert order == [*headroom.MEASURED, headroom.UPPER_BOUND, "the demand"]
 
 
 def test_headroom_refuses_an_upper_bound_that_is_not_a_global_view_policy(tmp_path):

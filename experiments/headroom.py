@@ -116,6 +116,48 @@ def cell(row: dict, k: str, idm: dict) -> str:
     return f"{row[k]:.{d}f} ± {row['ci95'][k]:.{d}f} ({row[k] / idm[k]:.2f}x)" if idm[k] else f"{row[k]:.{d}f}"
 
 
+# The figure's rows (all but IDM, the reference line at 1): marker and colour each.
+FIGURE_ROWS = {"IDM + ALINEA": ("s", "tab:green"), "road without the ramp": ("^", "tab:grey"),
+               BOUNDED_IDM: ("o", "tab:orange"), UPPER_BOUND: ("D", "tab:blue")}
+FIGURE_MEASURES = (("outflow_veh_per_hour", "outflow"), ("system_mean_speed", "system mean speed"))
+# The top of the ratio axis: the road without the ramp's system speed (about 3x) sits on it, its value written.
+FIGURE_TOP = 1.3
+
+
+def render_png(results: dict, seeds: list[int]) -> bytes:
+    """Each row's outflow and system mean speed as the ratio of its mean to IDM's at each share (the
+    table's brackets), beside IDM's 1.0 line; a ratio above FIGURE_TOP sits on the top edge with its
+    value written. No intervals: the JSON has each row's own, not the paired ratio's over the seeds."""
+    from experiments.png import png_bytes, pyplot
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    shares = [float(s) for s in results]
+    for ax, (k, name) in zip(axes, FIGURE_MEASURES):
+        ax.axhline(1.0, color="black", lw=1, label="IDM")
+        for label, (marker, colour) in FIGURE_ROWS.items():
+            points = [(float(share), rows[label][k] / rows["IDM"][k]) for share, rows in results.items()
+                      if label in rows]
+            if not points:
+                continue
+            ax.plot([x for x, _ in points], [min(y, FIGURE_TOP) for _, y in points], marker=marker, color=colour,
+                    lw=1, label=label, clip_on=False)
+            for x, y in points:
+                if y > FIGURE_TOP:
+                    ax.annotate(f"{y:.1f}x", (x, FIGURE_TOP), textcoords="offset points", xytext=(0, -13),
+                                ha="center", fontsize=8, color=colour)
+        ax.set_xticks(shares, [f"{s:g}" for s in shares])
+        ax.set_ylim(0.85, FIGURE_TOP)
+        ax.set_xlabel("AV share")
+        ax.set_ylabel(f"{name}, ratio to IDM's")
+        ax.grid(alpha=0.3)
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=5, fontsize=8, frameon=False)
+    fig.suptitle(f"The headroom at merge2's merge under Poisson arrivals, seeds {seeds[0]}-{seeds[-1]}: the ratio "
+                 "of each row's mean to IDM's", fontsize=10)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    return png_bytes(fig)
+
+
 def table(results: dict, demand: float, seeds: list[int], upper_bound: str | None = None) -> list[str]:
     """The Markdown table; ``results`` maps each share to its rows' measures (as ``measure`` gives),
     the UPPER_BOUND row among them when a global-view policy was evaluated (``upper_bound`` names it)."""

@@ -241,9 +241,9 @@ def render_loss_figure(study: Study, lf: LossFigure) -> tuple[bytes, str] | None
     return png, "\n".join(text) + "\n"
 
 
-def render_headroom(study: Study) -> str | None:
-    """The headroom table (Markdown) from the study folder's `avfleet headroom` JSON (None: none of
-    the spec's seeds yet)."""
+def render_headroom(study: Study) -> tuple[bytes, str] | None:
+    """The headroom figure (PNG bytes) and table (Markdown) from the study folder's `avfleet headroom`
+    JSON (None: none of the spec's seeds yet)."""
     from experiments import headroom
 
     hr = study.headroom
@@ -259,7 +259,8 @@ def render_headroom(study: Study) -> str | None:
              f"(`{headroom_path(study).relative_to(study.folder)}`), {source}. Every episode's system mean speed, "
              "mean waiting and arrivals agree with SUMO's own summary output (the command fails otherwise).", ""]
     lines += headroom.table(res["results"], headroom.demand(), hr.seeds, upper["policy_hash"] if upper else None)
-    return "\n".join(lines) + "\n"
+    lines += ["", f"![the headroom](../figures/{hr.name}.png)"]
+    return headroom.render_png(res["results"], hr.seeds), "\n".join(lines) + "\n"
 
 
 def regenerate(study: Study) -> dict[str, list[str]]:
@@ -277,14 +278,8 @@ def regenerate(study: Study) -> dict[str, list[str]]:
         path = study.folder / "tables" / f"{table.name}.md"
         changed = write_if_changed(path, render_table(study, table).encode())
         out["written" if changed else "unchanged"].append(str(path))
-    if study.headroom is not None:
-        path = study.folder / "tables" / f"{study.headroom.name}.md"
-        text = render_headroom(study)
-        if text is None:
-            out["empty"].append(str(path))
-        else:
-            out["written" if write_if_changed(path, text.encode()) else "unchanged"].append(str(path))
     made_by = [(lf.name, lambda lf=lf: render_loss_figure(study, lf)) for lf in study.loss_figures]
+    made_by += [(study.headroom.name, lambda: render_headroom(study))] if study.headroom is not None else []
     made_by += [(tt.name, lambda tt=tt: time_to_quality.render(study, tt)) for tt in study.time_tos]
     for name, render in made_by:
         paths = (study.folder / "figures" / f"{name}.png", study.folder / "tables" / f"{name}.md")

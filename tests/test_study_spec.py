@@ -396,6 +396,9 @@ def test_the_headroom_is_measured_at_once_and_again_with_the_upper_bound_once_tr
     made = experiments.render.regenerate(study)
     table = (study.folder / "tables" / "headroom.md").read_text()
     assert str(study.folder / "tables" / "headroom.md") in made["written"]
+    assert str(study.folder / "figures" / "headroom.png") in made["written"]
+    assert (study.folder / "figures" / "headroom.png").read_bytes().startswith(b"\x89PNG")
+    assert table.endswith("![the headroom](../figures/headroom.png)\n")
     assert "no centralised row yet (`ub` not trained)" in table
     assert table.count("not yet trained | | | | |") == 4 and "| 0.333 | the demand | 2100 | | 0 | 0 | |" in table
     for share in headroom.SHARES:

@@ -120,10 +120,11 @@ class AttentionActorCritic(ActorCritic):
         classes = rank_offsets(positions.to(torch.float64), ctx).clamp(-k, k) + k
         return classes, ctx
 
-    def _head(self, feats: torch.Tensor, controlled: torch.Tensor) -> PolicyOutput:
+    def _head(self, feats: torch.Tensor, controlled: torch.Tensor, obs: torch.Tensor) -> PolicyOutput:
+        """Each row's Gaussian from its features; ``obs``: the raw token rows of the same agents."""
         out = self.pi_head(feats)
         zero = torch.zeros((), dtype=out.dtype, device=out.device)
-        mean = torch.where(controlled, self.action_mean(out[..., 0]), zero)
+        mean = torch.where(controlled, self.action_mean(out[..., 0], obs), zero)
         log_var = torch.where(controlled, out[..., 1].clamp(LOG_VAR_MIN, LOG_VAR_MAX), zero)
         return PolicyOutput(mean, log_var, controlled)
 
@@ -133,7 +134,7 @@ class AttentionActorCritic(ActorCritic):
         agent_mask = self.default_mask(obs, agent_mask)
         classes, ctx = self.graph(positions, agent_mask, edge_mask) if graph is None else graph
         x = self.normalise(obs)
-        return self._head(self.pi(x, x, classes, ctx), self.controls(obs, agent_mask))
+        return self._head(self.pi(x, x, classes, ctx), self.controls(obs, agent_mask), obs)
 
     def forward_one(self, obs: torch.Tensor, positions: torch.Tensor) -> PolicyOutput:
         """Only the query's row of the attention is computed (what one vehicle's node does)."""
@@ -143,7 +144,7 @@ class AttentionActorCritic(ActorCritic):
         classes, ctx = self.graph(positions, agent_mask, None)
         x = self.normalise(obs)
         feats = self.pi(x[:, :1], x, classes[:, :1], ctx[:, :1])
-        out = self._head(feats, self.controls(obs[:, :1], agent_mask[:, :1]))
+        out = self._head(feats, self.controls(obs[:, :1], agent_mask[:, :1]), obs[:, :1])
         return PolicyOutput(out.mean[0, 0], out.log_var[0, 0], out.controlled[0, 0])
 
     def value_head(self) -> nn.Linear:

@@ -7,6 +7,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from . import idm_base
 from .config import ActionSpec, ObservationSpec, PolicyConfig
 from .tokens import AV
 
@@ -48,6 +49,11 @@ class ActorCritic(nn.Module):
             action_spec = action_spec or ActionSpec()
             self.register_buffer("action_low", torch.tensor(action_spec.low, dtype=torch.float32))
             self.register_buffer("action_high", torch.tensor(action_spec.high, dtype=torch.float32))
+        if config.action_mean == "idm":
+            # IDM's parameters and the features' scales travel with the weights; NaN until the trainer
+            # fills them from its scenario (set_idm_base), and a policy left so is refused on save and load.
+            self.idm_features = idm_base.feature_indices(obs_spec.feature_names)
+            self.register_buffer("idm_base", torch.full((len(idm_base.IDM_PARAMS),), float("nan")))
         # The value network predicts (V - value_shift) / value_scale; the trainer keeps these at
         # running statistics of the returns (PopArt), so value() is always in return units.
         self.register_buffer("value_shift", torch.zeros((), dtype=torch.float32))
@@ -68,12 +74,22 @@ class ActorCritic(nn.Module):
             return agent_mask
         return agent_mask & (obs[..., -1] == AV)
 
-    def action_mean(self, raw: torch.Tensor) -> torch.Tensor:
-        """The Gaussian's mean from the network's mean output (``PolicyConfig.action_mean``)."""
+    def action_mean(self, raw: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """The Gaussian's mean from the network's mean output (``PolicyConfig.action_mean``); ``obs``
+        the raw token rows of those agents (read by 'idm' only)."""
         if self.config.action_mean == "linear":
             return raw
+        if self.config.action_mean == "idm":
+            return idm_base.idm_torch(obs, self.idm_base, self.idm_features) + raw
         mid, half = (self.action_high + self.action_low) / 2, (self.action_high - self.action_low) / 2
         return mid + half * torch.tanh((raw - mid) / half)
+
+    @torch.no_grad()
+    def set_idm_base(self, **params: float) -> None:
+        """Fill the 'idm' mean's parameters (every name of ``idm_base.IDM_PARAMS``)."""
+        if set(params) != set(idm_base.IDM_PARAMS):
+            raise ValueError(f"set_idm_base takes {', '.join(idm_base.IDM_PARAMS)}, got {', '.join(sorted(params))}")
+        self.idm_base.copy_(torch.tensor([float(params[k]) for k in idm_base.IDM_PARAMS]))
 
     @staticmethod
     def default_mask(obs: torch.Tensor, agent_mask: torch.Tensor | None) -> torch.Tensor:

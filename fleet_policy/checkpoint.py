@@ -54,6 +54,9 @@ def save_checkpoint(path: str | os.PathLike, policy: Policy, *, training: Mappin
     path = Path(path)
     if path.exists() and not overwrite:
         raise CheckpointError(f"{path} already exists (pass overwrite=True to replace it)")
+    base = getattr(policy.net, "idm_base", None)
+    if base is not None and not bool(torch.isfinite(base).all()):  # never set (ActorCritic.set_idm_base)
+        raise CheckpointError(f"{path}: tensor idm_base holds non-finite values; not saved")
     weights, meta = serialise(policy, training)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.tmp-"))

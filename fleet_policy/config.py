@@ -12,9 +12,10 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 ARCHS = ("attention", "mlp")
-# How the network's mean output becomes the Gaussian's mean: as it is ('linear'), or squashed into
-# the action bounds ('tanh'; ``ActorCritic.action_mean``).
-ACTION_MEANS = ("linear", "tanh")
+# How the network's mean output becomes the Gaussian's mean: as it is ('linear'), squashed into the
+# action bounds ('tanh'), or added to IDM's acceleration from the AV's own features within the bounds
+# ('idm': a residual on the humans' driver model, fleet_policy.idm_base; attention only).
+ACTION_MEANS = ("linear", "tanh", "idm")
 # What the policy reads: each AV its own and its neighbours' observations ('local', what a vehicle can
 # hear), or those plus the whole road's global state ('global': the centralised upper bound of
 # training.global_view, which no vehicle can run: this package builds no such network).
@@ -95,6 +96,9 @@ class PolicyConfig:
             raise ConfigError(f"view must be one of {VIEWS}, got {self.view!r}")
         if self.view != "local" and self.arch != "attention":
             raise ConfigError(f"view {self.view!r} needs arch 'attention', got {self.arch!r}")
+        if self.action_mean == "idm" and self.arch != "attention":
+            raise ConfigError(f"action_mean 'idm' needs arch 'attention' (the MLP's slots are not its AVs' own rows), "
+                              f"got {self.arch!r}")
         if self.hears not in HEARS:
             raise ConfigError(f"hears must be one of {HEARS}, got {self.hears!r}")
         if self.hears != "avs" and self.arch != "attention":

@@ -68,7 +68,7 @@ class MLPActorCritic(ActorCritic):
         per_agent = torch.gather(out, 1, rank[..., None].expand(b, n, 2))
         controlled = agent_mask & (rank < r)
         zero = torch.zeros((), dtype=out.dtype, device=out.device)
-        mean = torch.where(controlled, self.action_mean(per_agent[..., 0]), zero)
+        mean = torch.where(controlled, self.action_mean(per_agent[..., 0], obs), zero)
         log_var = torch.where(controlled, per_agent[..., 1].clamp(LOG_VAR_MIN, LOG_VAR_MAX), zero)
         return PolicyOutput(mean, log_var, controlled)
 

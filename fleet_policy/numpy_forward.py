@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .distributions import LOG_VAR_MAX, LOG_VAR_MIN
+from .idm_base import idm_numpy
 from .tokens import av_rows
 
 if TYPE_CHECKING:
@@ -77,6 +78,9 @@ class NumpyForward:
         if cfg.action_mean == "tanh":
             lo, hi = sd["action_low"], sd["action_high"]
             self.squash = ((hi + lo) / np.float32(2), (hi - lo) / np.float32(2))
+        self.idm = None  # the 'idm' mean's parameters and the features it reads (fleet_policy.idm_base)
+        if cfg.action_mean == "idm":
+            self.idm = (sd["idm_base"], net.idm_features)
         self._ones: dict[int, np.ndarray] = {}
         if cfg.arch == "attention":
             self.trunk = _Trunk(sd, "pi", cfg.num_heads, cfg.head_dim)
@@ -87,7 +91,9 @@ class NumpyForward:
             layers = sorted({int(k.split(".")[1]) for k in sd if k.startswith("pi.")})
             self.layers = [(sd[f"pi.{i}.weight"].T.copy(), sd[f"pi.{i}.bias"]) for i in layers]
 
-    def _mean(self, raw: np.ndarray) -> np.ndarray:
+    def _mean(self, raw: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        if self.idm is not None:
+            return idm_numpy(obs, *self.idm) + raw
         if self.squash is None:
             return raw
         mid, half = self.squash
@@ -118,7 +124,7 @@ class NumpyForward:
             cls = np.minimum(np.maximum(off, -self.k), self.k) + self.k
             feats = self.trunk(x, cls, ctx, self.eye_c[cls])
             out = feats @ self.head_w + self.head_b
-            mean, log_var = self._mean(out[:, 0]), np.minimum(np.maximum(out[:, 1], LOG_VAR_MIN), LOG_VAR_MAX)
+            mean, log_var = self._mean(out[:, 0], obs), np.minimum(np.maximum(out[:, 1], LOG_VAR_MIN), LOG_VAR_MAX)
             if self.cfg.hears == "avs":
                 return mean, log_var, np.ones(n, bool)
             ctl = av_rows(self.cfg, obs)  # a ramp token is never controlled (ActorCritic.controls)
@@ -138,7 +144,7 @@ class NumpyForward:
         mean = np.zeros(n, np.float32)
         lv = np.zeros(n, np.float32)
         ctl = np.zeros(n, bool)
-        mean[take] = self._mean(h[: len(take), 0])
+        mean[take] = self._mean(h[: len(take), 0], obs[take])
         lv[take] = np.minimum(np.maximum(h[: len(take), 1], LOG_VAR_MIN), LOG_VAR_MAX)
         ctl[take] = True
         return mean, lv, ctl

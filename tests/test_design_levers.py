@@ -219,13 +219,13 @@ def test_tanh_mean_by_hand():
     raw = torch.tensor([0.3, 0.0, 40.0, -40.0])
     sym = build_net(PolicyConfig(action_mean="tanh"), SPEC, ActionSpec(-1.5, 1.5))
     # a_max tanh(raw / a_max): slope 1 at 0, the bounds at the ends
-    torch.testing.assert_close(sym.action_mean(raw), torch.tensor([1.5 * math.tanh(0.2), 0.0, 1.5, -1.5]))
+    torch.testing.assert_close(sym.action_mean(raw, None), torch.tensor([1.5 * math.tanh(0.2), 0.0, 1.5, -1.5]))
     # bounds [-3, 2]: centre -0.5, half-width 2.5
     asym = build_net(PolicyConfig(action_mean="tanh"), SPEC, ActionSpec(-3.0, 2.0))
-    torch.testing.assert_close(asym.action_mean(torch.tensor([1.0, -0.5, 40.0, -40.0])),
+    torch.testing.assert_close(asym.action_mean(torch.tensor([1.0, -0.5, 40.0, -40.0]), None),
                                torch.tensor([-0.5 + 2.5 * math.tanh(0.6), -0.5, 2.0, -3.0]))
     lin = build_net(PolicyConfig(), SPEC, ActionSpec(-1.5, 1.5))
-    assert torch.equal(lin.action_mean(raw), raw)
+    assert torch.equal(lin.action_mean(raw, None), raw)
 
 
 @pytest.mark.parametrize("spec", BOUNDS, ids=["symmetric", "asymmetric"])
@@ -305,6 +305,100 @@ def test_policy_config_reads_action_mean_as_optional():
     assert PolicyConfig.from_dict(tanh.to_dict()) == tanh
     with pytest.raises(PolicyConfigError, match="action_mean must be one of"):
         PolicyConfig.from_dict({**d, "action_mean": "sigmoid"})
+
+
+# -- --action-mean idm: a residual on the bounded IDM ----------------------------------------------------
+MERGE2 = EnvSpec("merge2")
+
+
+def idm_policy(silent: bool, seed: int = 0) -> Policy:
+    """An attention policy with the 'idm' mean, its base filled from merge2; ``silent``: its head's mean
+    output is 0 (a fresh policy's is near it), so that its mean is the base alone."""
+    pol = Policy.create(PolicyConfig(action_mean="idm"), ObservationSpec(FEATURE_NAMES), ActionSpec(-1.5, 1.5), seed=seed)
+    pol.net.set_idm_base(**MERGE2.idm_base())
+    with torch.no_grad():
+        if silent:
+            pol.net.pi_head.weight[0].zero_()
+            pol.net.pi_head.bias[0].zero_()
+        else:
+            pol.net.pi_head.weight[0].normal_(0.0, 0.5)
+    return pol
+
+
+def road_features(rng, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """n AVs' features as the scenario computes them (speeds, leaders, gaps of a real road), and positions."""
+    L = MERGE2.feature_length()
+    rows = [feature_row(v, None if k == 0 else float(rng.uniform(0, 30)), None if k == 0 else float(rng.uniform(1, 150)),
+                        None, None, L) for k, v in enumerate(rng.uniform(0, 30, n))]
+    return np.asarray(rows, np.float32), np.sort(rng.random(n) * 900)
+
+
+def test_a_silent_idm_policy_drives_as_the_bounded_idm():
+    from fleet_control.classical import RuleController, parse_spec, road_for
+
+    pol = idm_policy(silent=True)
+    rule = RuleController(parse_spec("bounded-idm"), road_for(MERGE2.config()))
+    obs, pos = road_features(np.random.default_rng(4), 12)
+    want = np.array([rule.vehicle().act(f) for f in obs])
+    assert np.abs(want).max() == 1.5 and (np.abs(want) < 1.5).any()  # some clipped, some not
+    np.testing.assert_allclose(pol.act(obs, pos).accel, want, atol=1e-4)  # torch, batched
+    np.testing.assert_allclose(NumpyForward(pol.net)(obs, pos)[0], want, atol=1e-4)
+    one = [pol.act_one(obs[k], pos[k], np.delete(obs, k, 0), np.delete(pos, k)) for k in range(12)]
+    np.testing.assert_allclose(one, want, atol=1e-4)  # the numpy forward of a controller node
+
+
+def test_the_idm_mean_is_the_base_plus_the_network():
+    pol = idm_policy(silent=False)
+    lin = Policy.create(PolicyConfig(), ObservationSpec(FEATURE_NAMES), ActionSpec(-1.5, 1.5))
+    lin.net.load_state_dict({k: v for k, v in pol.net.state_dict().items() if k != "idm_base"})
+    silent = idm_policy(silent=True)
+    obs, pos = road_features(np.random.default_rng(5), 9)
+    x, p = torch.from_numpy(obs)[None], torch.from_numpy(pos)[None]
+    with torch.no_grad():
+        residual = pol.net(x, p).mean - silent.net(x, p).mean
+        torch.testing.assert_close(residual, lin.net(x, p).mean, rtol=1e-5, atol=1e-5)
+        assert residual.abs().max() > 0.1  # the network moves it
+        np.testing.assert_allclose(NumpyForward(pol.net)(obs, pos)[0], pol.net(x, p).mean[0].numpy(), atol=1e-4)
+
+
+def test_an_idm_checkpoint_round_trips_and_an_unfilled_one_is_refused(tmp_path):
+    pol = idm_policy(silent=False)
+    pol.training = {"scenario": "merge2", "steps": 1, "seed": 0}
+    save_checkpoint(tmp_path / "ckpt", pol)
+    loaded = load_checkpoint(tmp_path / "ckpt", expected_spec=FEATURE_NAMES, expected_action=ActionSpec(-1.5, 1.5))
+    assert loaded.config.action_mean == "idm" and loaded.policy_hash == pol.policy_hash
+    torch.testing.assert_close(loaded.net.idm_base, pol.net.idm_base)
+    obs, pos = road_features(np.random.default_rng(6), 7)
+    assert np.array_equal(loaded.act(obs, pos).accel, pol.act(obs, pos).accel)
+    unfilled = Policy.create(PolicyConfig(action_mean="idm"), ObservationSpec(FEATURE_NAMES), seed=0)
+    with pytest.raises(CheckpointError, match="tensor idm_base holds non-finite values; not saved"):
+        save_checkpoint(tmp_path / "unfilled", unfilled)
+    assert not (tmp_path / "unfilled").exists()
+    with pytest.raises(ValueError, match="set_idm_base takes"):
+        unfilled.net.set_idm_base(v0=30.0)
+
+
+def test_the_idm_mean_needs_attention_and_the_features_it_reads():
+    with pytest.raises(PolicyConfigError, match="action_mean 'idm' needs arch 'attention'"):
+        PolicyConfig(arch="mlp", action_mean="idm")
+    with pytest.raises(PolicyConfigError, match="the observation lacks lead_gap"):
+        build_net(PolicyConfig(action_mean="idm"), SPEC.__class__(("speed", "lead_speed_diff", "x", "y", "z")))
+
+
+def test_a_toy_run_with_the_idm_mean_fills_its_base_and_resumes(tmp_path):
+    cfg = dict(scenario="toy", arch="attention", timesteps=240, seed=3, workers=0, episodes_per_iter=4,
+               minibatch_steps=64, update_epochs=2, progress=False, threads=1, action_mean="idm")
+    out = tmp_path / "run"
+    ppo.train(PPOConfig(out=str(out), **cfg))
+    pol = load_checkpoint(out / "policy")
+    assert pol.config.action_mean == "idm" and pol.training["hyperparameters"]["action_mean"] == "idm"
+    base = dict(zip(("v0", "T", "s0", "a", "b", "delta", "speed_scale", "gap_scale", "low", "high"),
+                    pol.net.idm_base.tolist()))
+    assert base == pytest.approx(EnvSpec("toy").idm_base()) and base["gap_scale"] == 400.0  # the toy road
+    res = ppo.train(PPOConfig(out=str(out), resume=True, **{**cfg, "timesteps": 480}))
+    assert res["iterations"] == 2
+    with pytest.raises(ppo.TrainingError, match="action_mean was 'idm', now 'linear'"):
+        ppo.train(PPOConfig(out=str(out), resume=True, **{**cfg, "timesteps": 720, "action_mean": "linear"}))
 
 
 # -- --feature-scale --------------------------------------------------------------------------------

@@ -26,7 +26,7 @@ SAVED_BEFORE = {"reward": "flow", "minibatch_order": "random", "ratio": "joint",
 # PPO's probability ratio: one per step over all its AVs, or one per AV (policy_loss).
 RATIOS = ("joint", "per-agent")
 # fleet_policy.config.ACTION_MEANS (not imported: it would import torch; tests/test_design_levers.py checks they match)
-ACTION_MEANS = ("linear", "tanh")
+ACTION_MEANS = ("linear", "tanh", "idm")
 # V(s) of the PPO update: the policy's own value network over the AVs, or a critic over the global state
 # (training/global_critic.py), centralised training with decentralised execution.
 CRITICS = ("local", "global")
@@ -98,9 +98,10 @@ class PPOConfig:
     ratio: str = setting("joint", "PPO's probability ratio: 'joint', one per step (the sum of its AVs' log-ratios), "
                          "or 'per-agent', each AV's own, clipped on its own (MAPPO; docs/training.md, 'Design "
                          "levers')", choices=RATIOS)
-    action_mean: str = setting("linear", "the Gaussian's mean: 'linear', the network's output as it is, or 'tanh', "
-                               "squashed into the action bounds (recorded in the policy's architecture)",
-                               choices=ACTION_MEANS)
+    action_mean: str = setting("linear", "the Gaussian's mean: 'linear', the network's output as it is, 'tanh', "
+                               "squashed into the action bounds, or 'idm', added to IDM's acceleration from the AV's "
+                               "own features within the bounds (a residual on the bounded IDM; attention only); "
+                               "recorded in the policy's architecture", choices=ACTION_MEANS)
     feature_scale: str = setting("network", "how the policy normalises the gap features: 'network', as they come "
                                  "(gap / network length), or 'unit', to gap / 100 m (recorded in the policy's "
                                  "observation spec)", choices=FEATURE_SCALES)

@@ -84,6 +84,16 @@ class EnvSpec:
                              f"({', '.join(f'{x:.2f} m' for x in sorted(lengths))})")
         return lengths.pop()
 
+    def idm_base(self) -> dict[str, float]:
+        """The 'idm' action mean's parameters (fleet_policy.idm_base): the scenario's vehicle type (the
+        bounded IDM's defaults, fleet_control.classical), the features' scales and the action bounds."""
+        from merge_scenario.config import IDM_ACCEL, IDM_DECEL, IDM_DELTA, IDM_TAU, MIN_GAP
+        from merge_scenario.observation import SPEED_SCALE
+
+        low, high = self.accel_bounds()
+        return {"v0": SPEED_SCALE, "T": IDM_TAU, "s0": MIN_GAP, "a": IDM_ACCEL, "b": IDM_DECEL, "delta": IDM_DELTA,
+                "speed_scale": SPEED_SCALE, "gap_scale": self.feature_length(), "low": low, "high": high}
+
     def accel_bounds(self) -> tuple[float, float]:
         if self.is_toy:
             from .toy import ACCEL_BOUNDS

@@ -69,7 +69,7 @@ class GlobalViewActorCritic(AttentionActorCritic):
         feats = self.pi(x, x, classes, ctx)  # B,N,hidden
         context = self.pi_global(*global_state)  # B,hidden
         feats = torch.cat([feats, context[:, None].expand(-1, feats.shape[1], -1)], -1)
-        return self._head(feats, agent_mask)
+        return self._head(feats, agent_mask, obs)
 
     def forward_one(self, obs: torch.Tensor, positions: torch.Tensor) -> PolicyOutput:
         raise ValueError("a global-view policy decides from the whole road, not from one vehicle's context")

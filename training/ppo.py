@@ -327,6 +327,8 @@ def open_run(cfg: PPOConfig) -> Run:
     out.mkdir(parents=True, exist_ok=True)
     policy = Policy.create(policy_cfg, obs_spec, ActionSpec(*bounds), seed=cfg.seed, build=build_policy_net)
     net = policy.net
+    if cfg.action_mean == "idm":
+        net.set_idm_base(**env_spec.idm_base())
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     counters = {"kl_coef": cfg.kl_coef_init}
     init_from = warm_start(policy, cfg) if cfg.init_from else None

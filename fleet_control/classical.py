@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
+from fleet_policy import idm_base
 from merge_scenario.config import IDM_ACCEL, IDM_DECEL, IDM_DELTA, IDM_TAU, MIN_GAP
 from merge_scenario.observation import FEATURE_NAMES, SPEED_SCALE
 
@@ -307,15 +308,10 @@ def follower_stopper_speed(p: Mapping[str, float], v: float, v_lead: float, gap:
 
 
 def idm_acceleration(p: Mapping[str, float], v: float, v_lead: float, gap: float) -> float:
-    """IDM (Treiber et al. 2000): a (1 - (v/v0)^delta - (s*/s)^2), with the desired gap
-    s* = s0 + max(0, v T + v (v - v_lead) / (2 sqrt(a b)))."""
-    s_star = p["s0"] + max(0.0, v * p["T"] + v * (v - v_lead) / (2.0 * math.sqrt(p["a"] * p["b"])))
-    return p["a"] * (1.0 - (v / p["v0"]) ** p["delta"] - (s_star / max(gap, GAP_FLOOR)) ** 2)
-
-
-# A gap below this is read as this (the observation's gap is never 0 between vehicles that have not
-# collided, but the IDM's term divides by it).
-GAP_FLOOR = 0.1
+    """IDM's acceleration under the bounded IDM's parameters ``p`` (fleet_policy.idm_base.idm: the
+    formula the 'idm' action mean computes too); a gap below idm_base.GAP_FLOOR is read as it."""
+    return idm_base.idm(v, v - v_lead, max(gap, idm_base.GAP_FLOOR), p["v0"], p["T"], p["s0"], p["a"], p["b"],
+                        p["delta"], lambda x: max(x, 0.0))
 
 
 class PIState:

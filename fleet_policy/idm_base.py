@@ -10,7 +10,8 @@ into m/s and metres (merge_scenario.observation: speed / 30, gap / L).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -19,7 +20,7 @@ from .config import ConfigError
 
 IDM_PARAMS = ("v0", "T", "s0", "a", "b", "delta", "speed_scale", "gap_scale", "low", "high")
 IDM_FEATURES = ("speed", "lead_speed_diff", "lead_gap")
-GAP_FLOOR = 0.1  # m: the smallest gap the s*/s term divides by (as the bounded IDM's)
+GAP_FLOOR = 0.1  # m: the smallest gap the s*/s term divides by (the bounded IDM's too)
 
 
 def feature_indices(feature_names: Sequence[str]) -> tuple[int, int, int]:
@@ -31,14 +32,26 @@ def feature_indices(feature_names: Sequence[str]) -> tuple[int, int, int]:
     return tuple(list(feature_names).index(n) for n in IDM_FEATURES)  # type: ignore[return-value]
 
 
+# A float, a numpy array or a tensor: the formula is the same arithmetic on each.
+Values = TypeVar("Values", float, np.ndarray, torch.Tensor)
+
+
+def idm(v: Values, closing: Values, gap: Values, v0: Values, T: Values, s0: Values, a: Values, b: Values,
+        delta: Values, positive: Callable[[Values], Values]) -> Values:
+    """IDM's acceleration (Treiber et al. 2000), one formula for floats, numpy arrays and tensors:
+    a (1 - (v/v0)^delta - (s*/gap)^2), s* = s0 + max(0, v T + v closing / (2 sqrt(a b))), with
+    ``closing`` = v - v_lead and ``positive`` max(x, 0) in the arrays' own library."""
+    s_star = s0 + positive(v * T + v * closing / (2.0 * (a * b) ** 0.5))
+    return a * (1.0 - (v / v0) ** delta - (s_star / gap) ** 2)
+
+
 def idm_torch(obs: torch.Tensor, p: torch.Tensor, idx: tuple[int, int, int]) -> torch.Tensor:
-    """(..., N) accelerations from raw features (..., N, D) and the ``idm_base`` buffer ``p``."""
+    """(..., N) accelerations within the bounds, from raw features (..., N, D) and the ``idm_base`` buffer ``p``."""
     v0, t, s0, a, b, delta, speed_scale, gap_scale, low, high = p.unbind()
     v = obs[..., idx[0]] * speed_scale
-    dv = -obs[..., idx[1]] * speed_scale  # v - v_lead
+    closing = -obs[..., idx[1]] * speed_scale
     gap = (obs[..., idx[2]] * gap_scale).clamp(min=GAP_FLOOR)
-    s_star = s0 + (v * t + v * dv / (2.0 * torch.sqrt(a * b))).clamp(min=0.0)
-    acc = a * (1.0 - (v / v0) ** delta - (s_star / gap) ** 2)
+    acc = idm(v, closing, gap, v0, t, s0, a, b, delta, lambda x: x.clamp(min=0.0))
     return torch.minimum(torch.maximum(acc, low), high)
 
 
@@ -46,8 +59,7 @@ def idm_numpy(obs: np.ndarray, p: np.ndarray, idx: tuple[int, int, int]) -> np.n
     """``idm_torch`` in numpy (the controller node's forward pass), float32."""
     v0, t, s0, a, b, delta, speed_scale, gap_scale, low, high = p
     v = obs[..., idx[0]] * speed_scale
-    dv = -obs[..., idx[1]] * speed_scale
+    closing = -obs[..., idx[1]] * speed_scale
     gap = np.maximum(obs[..., idx[2]] * gap_scale, np.float32(GAP_FLOOR))
-    s_star = s0 + np.maximum(v * t + v * dv / (np.float32(2) * np.sqrt(a * b)), np.float32(0))
-    acc = a * (np.float32(1) - (v / v0) ** delta - (s_star / gap) ** 2)
+    acc = idm(v, closing, gap, v0, t, s0, a, b, delta, lambda x: np.maximum(x, np.float32(0)))
     return np.minimum(np.maximum(acc, low), high).astype(np.float32)

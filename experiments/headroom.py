@@ -56,13 +56,7 @@ def measure(cfg, seeds: list[int], folder: Path) -> dict:
 def measure_policy(policy, share: float, seeds: list[int], folder: Path) -> dict:
     """A policy's episodes at ``share`` (the IDM row's scenario) on ``seeds``, evaluated in-process and
     deterministic, checked against SUMO's summary: mean and CI per measure."""
-    from training.envs import EnvSpec
-    from training.evaluate import evaluate
-
-    spec = EnvSpec("merge2", scenario_sets(share))
-    result = evaluate(policy, spec, len(seeds), seeds[0], sumo_output=folder)
-    check_against_summary(spec.config(), result["episodes"], folder)
-    return _row(result)
+    return _evaluated(policy, share, seeds, folder)
 
 
 def measure_bounded_idm(share: float, seeds: list[int], folder: Path) -> dict:
@@ -70,12 +64,17 @@ def measure_bounded_idm(share: float, seeds: list[int], folder: Path) -> dict:
     as in the fleet, checked against SUMO's summary: mean and CI per measure."""
     from fleet_control.classical import ControllerSpec
     from fleet_control.comms import CommConfig
+
+    return _evaluated(ControllerSpec.build("bounded-idm"), share, seeds, folder, (BOUNDED_IDM_POOL, CommConfig()))
+
+
+def _evaluated(driver, share: float, seeds: list[int], folder: Path, fleet: tuple | None = None) -> dict:
+    """``avfleet eval``'s episodes of ``driver`` at ``share`` on ``seeds``, checked against SUMO's summary."""
     from training.envs import EnvSpec
     from training.evaluate import evaluate
 
     spec = EnvSpec("merge2", scenario_sets(share))
-    result = evaluate(ControllerSpec.build("bounded-idm"), spec, len(seeds), seeds[0], sumo_output=folder,
-                      fleet=(BOUNDED_IDM_POOL, CommConfig()))
+    result = evaluate(driver, spec, len(seeds), seeds[0], sumo_output=folder, fleet=fleet)
     check_against_summary(spec.config(), result["episodes"], folder)
     return _row(result)
 

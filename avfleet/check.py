@@ -17,7 +17,9 @@ PREFIX.json. Exits 0 when every target is met, 1 when one is missed.
 (experiments/traffic_targets.py): Poisson arrivals at AV shares 0.1, 0.2, 0.333 and 0.4 against IDM,
 with at least half of the centralised upper bound's gain over IDM at each share (its row of the
 `avfleet headroom` JSON given with --headroom, measured on the same seeds), and Flow's periodic
-merge2 no worse than --reference (the default before it).
+merge2 no worse than --reference (the default before it). A target that no AV control of that JSON
+meets (the upper bound, the bounded IDM) is marked above the headroom and aimed at the headroom
+instead: the policy's ratio against the best of them.
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         f"(default {REFERENCE.relative_to(CHECKPOINTS.parent)}, the default before it)")
     p.add_argument("--headroom", default=str(HEADROOM), metavar="JSON",
                    help="with --traffic random: the avfleet headroom JSON whose upper-bound rows the gains are "
-                        f"measured against (default {HEADROOM.relative_to(CHECKPOINTS.parent)})")
+                        "measured against, and whose AV-control rows (upper bound, bounded IDM) say which "
+                        f"targets are above the headroom (default {HEADROOM.relative_to(CHECKPOINTS.parent)})")
     p.add_argument("--out", metavar="PREFIX", help="write PREFIX.md (the table) and PREFIX.json")
     p.add_argument("--json", metavar="PATH", help="also write every check as JSON")
     p.set_defaults(func=cmd_check)
@@ -134,9 +137,9 @@ def cmd_check_random(args: argparse.Namespace) -> int:
         fleet_options.output_dir(str(out.absolute().parent), "--out")
     fleet_options.json_path(args.json)
     try:
-        upper = traffic_targets.upper_bounds(res, held)
+        measured = traffic_targets.headroom_rows(res, held)
         with tqdm(total=len(traffic_targets.runs(via)), desc="check", unit="run", file=sys.stderr) as bar:
-            result = traffic_targets.check(args.merge2, args.reference, via, held, upper, bar.update)
+            result = traffic_targets.check(args.merge2, args.reference, via, held, measured, bar.update)
     except CheckError as e:
         raise CommandError(str(e)) from None
     result["headroom"] = report.shown_path(args.headroom) if res is not None else None

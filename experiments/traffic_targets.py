@@ -10,10 +10,13 @@ The targets:
   a share whose upper bound is not measured cannot meet it;
 - on Flow's periodic merge2: outflow and system mean speed no lower than the reference's.
 
-A ratio target that the upper bound itself misses at its share is above the measured headroom: its row
-says so (``above_headroom``, with the upper bound's ratio), as does a gain target where the upper bound
-gains nothing over IDM (half of a loss is no target to aim at; the >= 1.00x rows then hold the policy to
-IDM, the most that was measured).
+A ratio target that no AV control measured at its share meets (the best of the headroom's AV rows:
+the centralised upper bound and the bounded IDM) is above the measured headroom: its row says so
+(``above_headroom``, that best ratio, and ``headroom_by``, whose it is) and aims at the headroom
+instead (``at_headroom``: the policy's ratio at least that best one, to the two decimals the table
+shows; a difference under 0.5% is well inside the 95% interval of ten episodes). A gain target where the
+upper bound gains nothing over IDM is above the headroom too (half of a loss is no target to aim at;
+the ratio rows then hold the policy to the headroom).
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ EVERY = (("outflow_veh_per_hour", 1.00), ("system_mean_speed", 1.00))
 GAIN_SHARE = 0.5  # of the upper bound's gain over IDM
 PERIODIC = ("outflow_veh_per_hour", "system_mean_speed")
 VIAS = ("eval", "run")
+# The headroom's rows that AV control drives, and the names the table gives them.
+AV_CONTROL = {headroom.UPPER_BOUND: "the upper bound", headroom.BOUNDED_IDM: "the bounded IDM"}
 
 
 @dataclass(frozen=True)
@@ -47,34 +52,51 @@ class Held:
                 *(["--horizon", str(self.horizon)] if self.horizon is not None else [])]
 
 
-def upper_bounds(res: dict | None, held: Held) -> dict[float, dict]:
-    """share -> the upper bound's row of a headroom JSON (``avfleet headroom --json``), or {} when
-    there is none; refused when the JSON is of other seeds, whose IDM is not the check's."""
+def headroom_rows(res: dict | None, held: Held) -> dict[float, dict[str, dict]]:
+    """share -> its AV-control rows (``AV_CONTROL``) of a headroom JSON (``avfleet headroom --json``), or
+    {} when there is none; refused when the JSON is of other seeds, whose IDM is not the check's."""
     if res is None:
         return {}
     if res.get("seeds") != held.seeds or held.horizon is not None:
         raise CheckError(f"the headroom was measured on seeds {res.get('seeds')} of full episodes; this check "
                          f"runs seeds {held.seeds}" + (f" of {held.horizon} steps" if held.horizon else ""))
-    return {float(s): rows[headroom.UPPER_BOUND] for s, rows in res["results"].items() if headroom.UPPER_BOUND in rows}
+    return {float(s): {k: rows[k] for k in AV_CONTROL if k in rows}
+            for s, rows in res["results"].items() if any(k in rows for k in AV_CONTROL)}
 
 
 def _row(measure: str, value: float, against: float, target: str, ok: bool, ratio: float | None,
-         above_headroom: float | None = None) -> dict:
-    """``above_headroom``: the upper bound's own ratio to IDM (or, for a gain, its gain) where the target is
-    above it; None where the target is within the headroom or no headroom was measured."""
+         above_headroom: float | None = None, headroom_by: str | None = None) -> dict:
+    """``above_headroom``: the best ratio to IDM that AV control reached (for a gain, the upper bound's
+    gain) where the target is above it, else None; ``headroom_by``: whose ratio that is, and
+    ``at_headroom``: whether the policy reaches it (None where the target is not above the headroom,
+    or for a gain, whose aim is its ratio row's)."""
+    at = None if headroom_by is None else round(ratio, 2) >= round(above_headroom, 2)
     return {"measure": measure, "value": value, "against": against, "ratio": ratio, "target": target, "ok": ok,
-            "above_headroom": above_headroom}
+            "above_headroom": above_headroom, "headroom_by": headroom_by, "at_headroom": at}
 
 
-def share_rows(r: dict, share: float, upper: dict | None) -> list[dict]:
-    """The rows of one run at ``share``: the bounds on the ratio to IDM, the half-gain, collisions."""
+def reach(measured: dict[str, dict], measure: str, idm: float) -> tuple[float | None, str | None]:
+    """The best ratio to IDM of ``measure`` among the AV-control rows measured, and whose it is."""
+    ratios = {name: row[measure] / idm for name, row in measured.items() if idm}
+    if not ratios:
+        return None, None
+    best = max(ratios, key=ratios.get)
+    return ratios[best], best
+
+
+def share_rows(r: dict, share: float, measured: dict[str, dict] | None) -> list[dict]:
+    """The rows of one run at ``share`` (``measured``: its AV-control rows of the headroom, or None): the
+    bounds on the ratio to IDM, the half-gain, collisions."""
     rows = []
+    measured = measured or {}
+    upper = measured.get(headroom.UPPER_BOUND)
     bounds = dict(EVERY) | (dict(OWN) if share == OWN_SHARE else {})
     for k, lo in bounds.items():
         ratio, idm = r["x_idm"][k], r["idm"][k]
-        reach = None if upper is None or not idm else upper[k] / idm
+        best, by = reach(measured, k, idm)
+        above = best is not None and best < lo
         rows.append(_row(k, r[k], idm, f">= {lo:.2f}x IDM", ratio is not None and ratio >= lo, ratio,
-                         reach if reach is not None and reach < lo else None))
+                         best if above else None, by if above else None))
     for k, _ in EVERY:
         idm = r["idm"][k]
         if upper is None:  # not measured: the target cannot be shown
@@ -108,8 +130,10 @@ def run_one(policy: str, share: float | None, via: str, held: Held) -> dict:
     return avfleet_json([*command, "--scenario", "merge2", "--policy", policy, *sets, *held.argv(), "--vs-idm"])
 
 
-def check(policy: str, reference: str, via: list[str], held: Held, upper: dict[float, dict], progress=None) -> dict:
-    """Every run and its rows; ``progress(n)`` after each run."""
+def check(policy: str, reference: str, via: list[str], held: Held, measured: dict[float, dict[str, dict]],
+          progress=None) -> dict:
+    """Every run and its rows (``measured``: the headroom's AV-control rows per share); ``progress(n)``
+    after each run."""
     checks, ref = [], None
     for what, share, how in runs(via):
         r = run_one(reference if what == "reference" else policy, share, how, held)
@@ -123,9 +147,11 @@ def check(policy: str, reference: str, via: list[str], held: Held, upper: dict[f
     for c in checks:
         r = c.pop("result")
         c["rows"] = (periodic_rows(r, ref) if c["av_share"] is None
-                     else share_rows(r, c["av_share"], upper.get(c["av_share"])))
+                     else share_rows(r, c["av_share"], measured.get(c["av_share"])))
     return {"seed": held.seed, "episodes": held.episodes, **({} if held.horizon is None else {"horizon": held.horizon}),
-            "reference_hash": ref["policy_hash"], "upper_bound_shares": sorted(upper), "checks": checks}
+            "reference_hash": ref["policy_hash"],
+            "upper_bound_shares": sorted(s for s, rows in measured.items() if headroom.UPPER_BOUND in rows),
+            "checks": checks}
 
 
 def missed(result: dict) -> int:
@@ -133,19 +159,27 @@ def missed(result: dict) -> int:
 
 
 def above_headroom(result: dict) -> int:
-    """The missed targets that the centralised upper bound misses too."""
+    """The missed targets that no AV control measured meets either."""
     return sum(not row["ok"] and row.get("above_headroom") is not None for c in result["checks"] for row in c["rows"])
+
+
+def aimed(result: dict) -> tuple[int, int]:
+    """The missed targets aimed at the headroom instead: how many the policy reaches, of how many."""
+    at = [row["at_headroom"] for c in result["checks"] for row in c["rows"]
+          if not row["ok"] and row["at_headroom"] is not None]
+    return sum(at), len(at)
 
 
 def _verdict(row: dict) -> str:
     if row["ok"]:
         return "PASS"
-    reach = row.get("above_headroom")
-    if reach is None:
+    best = row["above_headroom"]
+    if best is None:
         return "FAIL"
     if row["measure"].endswith("gain"):
-        return f"FAIL (above the headroom: the upper bound gains {reach:+.2f})"
-    return f"FAIL (above the headroom: the upper bound is at {reach:.2f}x)"
+        return f"FAIL (above the headroom: the upper bound gains {best:+.2f})"
+    return (f"FAIL (above the headroom: {AV_CONTROL[row['headroom_by']]} is at {best:.3f}x); "
+            f"at the headroom: {'PASS' if row['at_headroom'] else 'FAIL'}")
 
 
 def _num(v: float | None) -> str:
@@ -170,6 +204,7 @@ def markdown(result: dict) -> list[str]:
                          f"{_num(row['value'])} | {against} | {ratio} | {row['target']} | {_verdict(row)} |")
     total = sum(len(c["rows"]) for c in result["checks"])
     above = above_headroom(result)
+    met, of = aimed(result)
     return [*lines, "", f"{missed(result)} of {total} targets missed"
-            + (f", {above} of them above the measured headroom (the centralised upper bound misses them too)."
-               if above else ".")]
+            + (f", {above} of them above the measured headroom (no AV control measured meets them)" if above else "")
+            + (f"; aimed at the headroom instead, {met} of {of} met." if of else ".")]

@@ -94,8 +94,15 @@ def test_the_committed_random_traffic_table_is_what_the_command_writes_of_its_ch
     assert traffic_targets.missed(committed) == sum(not r["ok"] for c in committed["checks"] for r in c["rows"]) > 0
 
 
+def _measured(upper=None, bounded=None):
+    """A share's AV-control rows of the headroom."""
+    from experiments import headroom
+
+    return {k: v for k, v in ((headroom.UPPER_BOUND, upper), (headroom.BOUNDED_IDM, bounded)) if v is not None}
+
+
 def test_the_random_traffic_rows_by_hand():
-    upper = {"outflow_veh_per_hour": 1800.0, "system_mean_speed": 9.0}  # gains over IDM: 200 veh/h, 4 m/s
+    upper = _measured({"outflow_veh_per_hour": 1800.0, "system_mean_speed": 9.0})  # gains: 200 veh/h, 4 m/s
     # at a share other than merge2's: >= 1.00x IDM, and half the upper bound's gain: 100 veh/h, 2 m/s
     rows = traffic_targets.share_rows(_result(1700.0, 7.0), 0.2, upper)
     assert _ok(rows) == {"outflow_veh_per_hour": True, "system_mean_speed": True, "outflow_veh_per_hour gain": True,
@@ -123,43 +130,72 @@ def test_the_random_traffic_rows_by_hand():
 
 def test_a_target_the_upper_bound_misses_too_is_marked_above_the_headroom():
     # the upper bound at merge2's share: 1.02x IDM's outflow (1632/1600), 0.96x its system speed (4.8/5)
-    upper = {"outflow_veh_per_hour": 1632.0, "system_mean_speed": 4.8}
+    upper = _measured({"outflow_veh_per_hour": 1632.0, "system_mean_speed": 4.8})
     rows = {r["measure"]: r for r in traffic_targets.share_rows(_result(1620.0, 4.9), 0.333, upper)}
     # 1.05x outflow and 1.20x speed are above it; its outflow clears 1.00x, its speed does not
     assert rows["outflow_veh_per_hour"]["above_headroom"] == pytest.approx(1.02)
     assert rows["system_mean_speed"]["above_headroom"] == pytest.approx(0.96)
+    # aimed at the headroom instead: 1620/1600 = 1.01x under 1.02x, 4.9/5 = 0.98x over 0.96x
+    assert (rows["outflow_veh_per_hour"]["at_headroom"], rows["system_mean_speed"]["at_headroom"]) == (False, True)
     # a positive gain keeps its ratio (20 of 32 veh/h); the speed gain of -0.2 m/s is no headroom to aim at
     assert (rows["outflow_veh_per_hour gain"]["ratio"], rows["outflow_veh_per_hour gain"]["above_headroom"]) == (
         0.625, None)
     speed_gain = rows["system_mean_speed gain"]
     assert speed_gain["ratio"] is None and speed_gain["above_headroom"] == pytest.approx(-0.2)
+    assert speed_gain["at_headroom"] is None  # its aim is the ratio row's
     assert speed_gain["ok"] is True  # -0.1 m/s against half of -0.2: the >= 1.00x row is what fails
     assert rows["system_mean_speed"]["ok"] is False
     # within the headroom, nothing is marked, and at another share only the 1.00x bounds count
-    assert all(r["above_headroom"] is None
-               for r in traffic_targets.share_rows(_result(1620.0, 4.9), 0.2, {"outflow_veh_per_hour": 1700.0,
-                                                                               "system_mean_speed": 6.0}))
+    assert all(r["above_headroom"] is None and r["at_headroom"] is None
+               for r in traffic_targets.share_rows(_result(1620.0, 4.9), 0.2, _measured(
+                   {"outflow_veh_per_hour": 1700.0, "system_mean_speed": 6.0})))
     result = {"seed": 5000, "episodes": 1, "reference_hash": "r",
               "checks": [{"traffic": "poisson", "av_share": 0.333, "via": "eval", "policy_hash": "p",
                           "rows": list(rows.values())}]}
     table = "\n".join(traffic_targets.markdown(result))
-    assert "FAIL (above the headroom: the upper bound is at 0.96x)" in table
+    assert ("FAIL (above the headroom: the upper bound is at 0.960x); at the headroom: PASS" in table
+            and "FAIL (above the headroom: the upper bound is at 1.020x); at the headroom: FAIL" in table)
     assert traffic_targets.missed(result) == 2 and traffic_targets.above_headroom(result) == 2
-    assert table.endswith("2 of 5 targets missed, 2 of them above the measured headroom (the centralised upper "
-                          "bound misses them too).")
+    assert traffic_targets.aimed(result) == (1, 2)
+    assert table.endswith("2 of 5 targets missed, 2 of them above the measured headroom (no AV control measured "
+                          "meets them); aimed at the headroom instead, 1 of 2 met.")
 
 
-def test_the_upper_bound_is_read_only_from_a_headroom_of_the_same_seeds():
+def test_the_headroom_is_the_best_av_control_measured():
+    # the bounded IDM above the upper bound on speed (0.99x against 0.96x), under it on outflow
+    measured = _measured({"outflow_veh_per_hour": 1632.0, "system_mean_speed": 4.8},
+                         {"outflow_veh_per_hour": 1584.0, "system_mean_speed": 4.95})
+    rows = {r["measure"]: r for r in traffic_targets.share_rows(_result(1616.0, 4.93), 0.2, measured)}
+    speed, outflow = rows["system_mean_speed"], rows["outflow_veh_per_hour"]
+    assert (speed["headroom_by"], speed["above_headroom"]) == (traffic_targets.headroom.BOUNDED_IDM,
+                                                              pytest.approx(0.99))
+    assert speed["ok"] is False and speed["at_headroom"] is True  # 0.986 shows as 0.99x: at the headroom
+    assert "the bounded IDM is at 0.990x); at the headroom: PASS" in traffic_targets._verdict(speed)
+    assert outflow["ok"] is True and outflow["above_headroom"] is None  # 1.01x: 1.00x is within the headroom
+    # the gain still counts against the upper bound alone (+32 veh/h: 16 needed, 16 reached)
+    assert rows["outflow_veh_per_hour gain"]["ok"] is True
+    # with only the bounded IDM measured, no gain can be shown
+    alone = {r["measure"]: r for r in traffic_targets.share_rows(
+        _result(1616.0, 4.93), 0.2, _measured(bounded={"outflow_veh_per_hour": 1584.0, "system_mean_speed": 4.95}))}
+    assert alone["system_mean_speed gain"]["against"] is None and not alone["system_mean_speed gain"]["ok"]
+    assert alone["system_mean_speed"]["headroom_by"] == traffic_targets.headroom.BOUNDED_IDM
+
+
+def test_the_headroom_is_read_only_from_a_headroom_of_the_same_seeds():
     from experiments import headroom
 
     held = traffic_targets.Held(5000, 2)
-    row = {"outflow_veh_per_hour": 1800.0, "system_mean_speed": 9.0}
-    res = {"seeds": [5000, 5001], "results": {"0.1": {"IDM": {}, headroom.UPPER_BOUND: row}, "0.2": {"IDM": {}}}}
-    assert traffic_targets.upper_bounds(res, held) == {0.1: row}
-    assert traffic_targets.upper_bounds(None, held) == {}
+    row, bounded = {"outflow_veh_per_hour": 1800.0, "system_mean_speed": 9.0}, {"outflow_veh_per_hour": 1700.0}
+    res = {"seeds": [5000, 5001], "results": {
+        "0.1": {"IDM": {}, headroom.UPPER_BOUND: row, headroom.BOUNDED_IDM: bounded},
+        "0.2": {"IDM": {}, "IDM + ALINEA": row}, "0.4": {"IDM": {}, headroom.BOUNDED_IDM: bounded}}}
+    # the meter is no AV control: a share with none of it has no headroom rows
+    assert traffic_targets.headroom_rows(res, held) == {
+        0.1: {headroom.UPPER_BOUND: row, headroom.BOUNDED_IDM: bounded}, 0.4: {headroom.BOUNDED_IDM: bounded}}
+    assert traffic_targets.headroom_rows(None, held) == {}
     for other in (traffic_targets.Held(5000, 3), traffic_targets.Held(5000, 2, horizon=60)):
         with pytest.raises(targets.CheckError, match="the headroom was measured on seeds"):
-            traffic_targets.upper_bounds(res, other)
+            traffic_targets.headroom_rows(res, other)
 
 
 @pytest.mark.parametrize("args, says", [

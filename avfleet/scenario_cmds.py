@@ -59,6 +59,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = plot.add_parser("queue", help="vehicles in the network and waiting to enter over time, runs overlaid")
     _plot_sources(p, "summary", "a summary.xml written with --sumo-output")
     p.set_defaults(func=cmd_queue)
+    p = plot.add_parser("contexts", help="a run's training episodes by the traffic each ran (a mix's context, "
+                                         "drawn arrivals), runs side by side")
+    p.add_argument("runs", nargs="+", metavar="RUN", help="a folder written by avfleet train (its config.json "
+                                                          "and episodes.csv)")
+    p.add_argument("--window", type=fleet_options.bounded_int(1), default=20,
+                   help="iterations per point (default 20)")
+    p.add_argument("--out", required=True, metavar="PNG")
+    p.add_argument("--json", metavar="PATH", help="also write the summary as JSON")
+    p.set_defaults(func=cmd_contexts)
 
 
 def _plot_sources(p: argparse.ArgumentParser, kind: str, file_help: str) -> None:
@@ -233,6 +242,33 @@ def cmd_timespace(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CommandError(str(e)) from None
     print(f"wrote {out}")
+    return 0
+
+
+def cmd_contexts(args: argparse.Namespace) -> int:
+    from experiments import contexts
+    from fleet_contract import report
+    from fleet_launch.commandline import CommandError
+
+    fleet_options.output_dir(str(Path(args.out).absolute().parent), "--out")
+    fleet_options.json_path(args.json)
+    names = [Path(r).name for r in args.runs]
+    if len(set(names)) != len(names):
+        raise CommandError(f"RUN: two runs named alike ({', '.join(names)}): the figure tells them by name")
+    try:
+        runs = {name: contexts.windows(contexts.traffic(Path(r)), args.window) for name, r in zip(names, args.runs)}
+    except (contexts.ContextsError, KeyError, ValueError) as e:
+        raise CommandError(f"{e}") from None
+    rows = contexts.summary(runs)
+    print(f"{'run':>28}  {'traffic':>22}  {'episodes':>8}  outflow veh/h first -> last  system speed m/s first -> last")
+    for r in rows:
+        print(f"{r['run']:>28}  {r['traffic']:>22}  {r['episodes']:>8}  "
+              f"{r['first']['outflow_veh_per_hour']:>13.0f} -> {r['last']['outflow_veh_per_hour']:<6.0f}"
+              f"  {r['first']['system_mean_speed']:>16.2f} -> {r['last']['system_mean_speed']:.2f}")
+    Path(args.out).write_bytes(contexts.plot(runs, args.window))
+    if args.json:
+        report.write_json(args.json, {"window": args.window, "runs": rows})
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -17,6 +17,11 @@ TOY = "toy"
 MIX = "+"  # joins the scenarios of a cross-context training: "merge0+merge1+merge2"
 
 
+def context_index(seed: int, contexts: int) -> int:
+    """Which of a mix's ``contexts`` scenarios the episode of traffic seed ``seed`` runs."""
+    return int(seed) % contexts
+
+
 @dataclass(frozen=True)
 class EnvSpec:
     scenario: str
@@ -136,7 +141,7 @@ class ScenarioMix:
     def reset(self, seed: int) -> None:
         from merge_scenario import MergeSimulation
 
-        cfg = self.configs[int(seed) % len(self.configs)]
+        cfg = self.configs[context_index(seed, len(self.configs))]
         if self.sim is None or self.sim.cfg is not cfg:
             self.close()
             self.sim = MergeSimulation(cfg)

@@ -257,7 +257,7 @@ def cmd_contexts(args: argparse.Namespace) -> int:
         raise CommandError(f"RUN: two runs named alike ({', '.join(names)}): the figure tells them by name")
     try:
         runs = {name: contexts.windows(contexts.traffic(Path(r)), args.window) for name, r in zip(names, args.runs)}
-    except (contexts.ContextsError, KeyError, ValueError) as e:
+    except (contexts.ContextsError, ValueError) as e:  # ValueError: a config.json or a figure that is no number
         raise CommandError(f"{e}") from None
     rows = contexts.summary(runs)
     print(f"{'run':>28}  {'traffic':>22}  {'episodes':>8}  outflow veh/h first -> last  system speed m/s first -> last")

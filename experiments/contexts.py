@@ -17,6 +17,7 @@ from training.envs import EnvSpec, context_index
 
 MEASURES = (("outflow_veh_per_hour", "outflow (veh/h)"), ("system_mean_speed", "system mean speed (m/s)"))
 FILES = ("config.json", "episodes.csv")
+COLUMNS = ("iteration", "seed", *(k for k, _ in MEASURES))
 
 
 class ContextsError(ValueError):
@@ -31,7 +32,11 @@ def traffic(run: Path) -> list[tuple[int, str, dict[str, float]]]:
     contexts = EnvSpec(json.loads((run / "config.json").read_text())["scenario"]).contexts
     episodes = []
     with open(run / "episodes.csv", newline="") as f:
-        for row in csv.DictReader(f):
+        rows = csv.DictReader(f)
+        lacks = [k for k in COLUMNS if k not in (rows.fieldnames or [])]
+        if lacks:
+            raise ContextsError(f"{run}/episodes.csv: no column {', '.join(lacks)}")
+        for row in rows:
             name = contexts[context_index(int(row["seed"]), len(contexts))] if len(contexts) > 1 else ""
             draw = json.loads(row.get("scenario_draw") or "{}")
             kind = ", ".join(k for k in (name, draw.get("inflow_process", "")) if k) or contexts[0]

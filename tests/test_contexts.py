@@ -76,8 +76,14 @@ def test_the_command_writes_the_figure_and_its_summary(tmp_path):
     (["/nonexistent/run"], "no config.json or episodes.csv"),
     ([str(REPO / "studies" / "ablation" / "logs" / "base_s0")], "no episodes.csv"),
     ([str(DRAWN), str(DRAWN)], "two runs named alike"),
+    (["cut"], "episodes.csv: no column outflow_veh_per_hour, system_mean_speed"),
 ])
 def test_bad_input_is_refused_with_one_line(tmp_path, runs, says):
+    if runs == ["cut"]:  # a log without its measures
+        (tmp_path / "cut").mkdir()
+        (tmp_path / "cut" / "config.json").write_text('{"scenario": "merge2"}')
+        (tmp_path / "cut" / "episodes.csv").write_text("iteration,seed\n1,7\n")
+        runs = [str(tmp_path / "cut")]
     proc = _plot(*runs, "--out", str(tmp_path / "c.png"))
     assert proc.returncode == 2, proc.stderr
     assert says in proc.stderr and "Traceback" not in proc.stderr

@@ -14,9 +14,10 @@ A ratio target that no AV control measured at its share meets (the best of the h
 the centralised upper bound and the bounded IDM) is above the measured headroom: its row says so
 (``above_headroom``, that best ratio, and ``headroom_by``, whose it is) and aims at the headroom
 instead (``at_headroom``: the policy's ratio at least that best one, to the two decimals the table
-shows; a difference under 0.5% is well inside the 95% interval of ten episodes). A gain target where the
-upper bound gains nothing over IDM is above the headroom too (half of a loss is no target to aim at;
-the ratio rows then hold the policy to the headroom).
+shows; a difference under 0.5% is well inside the 95% interval of ten episodes). Where the upper bound
+gains nothing over IDM, half of its loss is no target: the gain target is then IDM's level (a gain of
+at least 0), above the headroom when no AV control measured gains that, and aimed at the best gain
+measured instead.
 """
 
 from __future__ import annotations
@@ -65,14 +66,17 @@ def headroom_rows(res: dict | None, held: Held) -> dict[float, dict[str, dict]]:
 
 
 def _row(measure: str, value: float, against: float, target: str, ok: bool, ratio: float | None,
-         above_headroom: float | None = None, headroom_by: str | None = None) -> dict:
-    """``above_headroom``: the best ratio to IDM that AV control reached (for a gain, the upper bound's
-    gain) where the target is above it, else None; ``headroom_by``: whose ratio that is, and
-    ``at_headroom``: whether the policy reaches it (None where the target is not above the headroom,
-    or for a gain, whose aim is its ratio row's)."""
-    at = None if headroom_by is None else round(ratio, 2) >= round(above_headroom, 2)
+         above_headroom: float | None = None, headroom_by: str | None = None, at_headroom: bool | None = None) -> dict:
+    """``above_headroom``: the best figure that AV control reached (a ratio to IDM, or a gain over it)
+    where the target is above it, else None; ``headroom_by``: whose figure that is, and ``at_headroom``:
+    whether the policy reaches it."""
     return {"measure": measure, "value": value, "against": against, "ratio": ratio, "target": target, "ok": ok,
-            "above_headroom": above_headroom, "headroom_by": headroom_by, "at_headroom": at}
+            "above_headroom": above_headroom, "headroom_by": headroom_by, "at_headroom": at_headroom}
+
+
+def _at(value: float, best: float) -> bool:
+    """At the headroom: a ratio to IDM at least the headroom's, to the two decimals the table shows."""
+    return round(value, 2) >= round(best, 2)
 
 
 def reach(measured: dict[str, dict], measure: str, idm: float) -> tuple[float | None, str | None]:
@@ -96,16 +100,19 @@ def share_rows(r: dict, share: float, measured: dict[str, dict] | None) -> list[
         best, by = reach(measured, k, idm)
         above = best is not None and best < lo
         rows.append(_row(k, r[k], idm, f">= {lo:.2f}x IDM", ratio is not None and ratio >= lo, ratio,
-                         best if above else None, by if above else None))
+                         *((best, by, _at(ratio, best)) if above else ())))
     for k, _ in EVERY:
-        idm = r["idm"][k]
+        idm, value = r["idm"][k], r[k] - r["idm"][k]
         if upper is None:  # not measured: the target cannot be shown
-            rows.append(_row(f"{k} gain", r[k] - idm, None, f">= {GAIN_SHARE:g} of the upper bound's", False, None))
+            rows.append(_row(f"{k} gain", value, None, f">= {GAIN_SHARE:g} of the upper bound's", False, None))
             continue
         gain = upper[k] - idm
-        need = GAIN_SHARE * gain
-        rows.append(_row(f"{k} gain", r[k] - idm, gain, f">= {GAIN_SHARE:g} of the upper bound's",
-                         r[k] - idm >= need, (r[k] - idm) / gain if gain > 0 else None, gain if gain <= 0 else None))
+        need = GAIN_SHARE * max(gain, 0.0)  # half of a loss is no target: where it gains nothing, IDM's level
+        best, by = max((row[k] - idm, name) for name, row in measured.items())
+        # at the headroom as a ratio to IDM, to the same two decimals as the ratio rows
+        at = _at(r[k] / idm, (idm + best) / idm) if idm else value >= best
+        rows.append(_row(f"{k} gain", value, gain, f">= {GAIN_SHARE:g} of the upper bound's", value >= need,
+                         value / gain if gain > 0 else None, *((best, by, at) if best < need else ())))
     rows.append(_row("collisions", r["collisions"], 0, "0", r["collisions"] == 0, None))
     return rows
 
@@ -166,7 +173,7 @@ def above_headroom(result: dict) -> int:
 def aimed(result: dict) -> tuple[int, int]:
     """The missed targets aimed at the headroom instead: how many the policy reaches, of how many."""
     at = [row["at_headroom"] for c in result["checks"] for row in c["rows"]
-          if not row["ok"] and row["at_headroom"] is not None]
+          if not row["ok"] and row["above_headroom"] is not None]
     return sum(at), len(at)
 
 
@@ -176,9 +183,8 @@ def _verdict(row: dict) -> str:
     best = row["above_headroom"]
     if best is None:
         return "FAIL"
-    if row["measure"].endswith("gain"):
-        return f"FAIL (above the headroom: the upper bound gains {best:+.2f})"
-    return (f"FAIL (above the headroom: {AV_CONTROL[row['headroom_by']]} is at {best:.3f}x); "
+    figure = f"gains {best:+.2f}" if row["measure"].endswith("gain") else f"is at {best:.3f}x"
+    return (f"FAIL (above the headroom: {AV_CONTROL[row['headroom_by']]} {figure}); "
             f"at the headroom: {'PASS' if row['at_headroom'] else 'FAIL'}")
 
 

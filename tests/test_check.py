@@ -88,9 +88,10 @@ def _ok(rows):
     return {row["measure"]: row["ok"] for row in rows}
 
 
-def test_the_committed_random_traffic_table_is_what_the_command_writes_of_its_checks():
-    committed = json.loads((FIGURES / "traffic_targets.json").read_text())
-    assert "\n".join(traffic_targets.markdown(committed)) + "\n" == (FIGURES / "traffic_targets.md").read_text()
+@pytest.mark.parametrize("name", ["traffic_targets", "traffic_targets_mean_idm"])
+def test_the_committed_random_traffic_table_is_what_the_command_writes_of_its_checks(name):
+    committed = json.loads((FIGURES / f"{name}.json").read_text())
+    assert "\n".join(traffic_targets.markdown(committed)) + "\n" == (FIGURES / f"{name}.md").read_text()
     assert traffic_targets.missed(committed) == sum(not r["ok"] for c in committed["checks"] for r in c["rows"]) > 0
 
 
@@ -137,13 +138,13 @@ def test_a_target_the_upper_bound_misses_too_is_marked_above_the_headroom():
     assert rows["system_mean_speed"]["above_headroom"] == pytest.approx(0.96)
     # aimed at the headroom instead: 1620/1600 = 1.01x under 1.02x, 4.9/5 = 0.98x over 0.96x
     assert (rows["outflow_veh_per_hour"]["at_headroom"], rows["system_mean_speed"]["at_headroom"]) == (False, True)
-    # a positive gain keeps its ratio (20 of 32 veh/h); the speed gain of -0.2 m/s is no headroom to aim at
+    # a positive gain keeps its ratio (20 of 32 veh/h); the upper bound's speed gain of -0.2 m/s is no gain to
+    # take half of: the target is IDM's level, which -0.1 m/s misses, aimed at the -0.2 that AV control reached
     assert (rows["outflow_veh_per_hour gain"]["ratio"], rows["outflow_veh_per_hour gain"]["above_headroom"]) == (
         0.625, None)
     speed_gain = rows["system_mean_speed gain"]
     assert speed_gain["ratio"] is None and speed_gain["above_headroom"] == pytest.approx(-0.2)
-    assert speed_gain["at_headroom"] is None  # its aim is the ratio row's
-    assert speed_gain["ok"] is True  # -0.1 m/s against half of -0.2: the >= 1.00x row is what fails
+    assert (speed_gain["ok"], speed_gain["at_headroom"]) == (False, True)
     assert rows["system_mean_speed"]["ok"] is False
     # within the headroom, nothing is marked, and at another share only the 1.00x bounds count
     assert all(r["above_headroom"] is None and r["at_headroom"] is None
@@ -155,10 +156,14 @@ def test_a_target_the_upper_bound_misses_too_is_marked_above_the_headroom():
     table = "\n".join(traffic_targets.markdown(result))
     assert ("FAIL (above the headroom: the upper bound is at 0.960x); at the headroom: PASS" in table
             and "FAIL (above the headroom: the upper bound is at 1.020x); at the headroom: FAIL" in table)
-    assert traffic_targets.missed(result) == 2 and traffic_targets.above_headroom(result) == 2
-    assert traffic_targets.aimed(result) == (1, 2)
-    assert table.endswith("2 of 5 targets missed, 2 of them above the measured headroom (no AV control measured "
-                          "meets them); aimed at the headroom instead, 1 of 2 met.")
+    assert "FAIL (above the headroom: the upper bound gains -0.20); at the headroom: PASS" in table
+    assert traffic_targets.missed(result) == 3 and traffic_targets.above_headroom(result) == 3
+    assert traffic_targets.aimed(result) == (2, 3)
+    assert table.endswith("3 of 5 targets missed, 3 of them above the measured headroom (no AV control measured "
+                          "meets them); aimed at the headroom instead, 2 of 3 met.")
+    # a policy under IDM no longer passes half of a loss, however near IDM (-0.01 m/s against -0.2)
+    near = {r["measure"]: r for r in traffic_targets.share_rows(_result(1620.0, 4.99), 0.333, upper)}
+    assert near["system_mean_speed gain"]["ok"] is False and near["system_mean_speed gain"]["at_headroom"] is True
 
 
 def test_the_headroom_is_the_best_av_control_measured():
@@ -174,6 +179,11 @@ def test_the_headroom_is_the_best_av_control_measured():
     assert outflow["ok"] is True and outflow["above_headroom"] is None  # 1.01x: 1.00x is within the headroom
     # the gain still counts against the upper bound alone (+32 veh/h: 16 needed, 16 reached)
     assert rows["outflow_veh_per_hour gain"]["ok"] is True
+    # the upper bound loses speed (-0.2 m/s), the bounded IDM less (-0.05): the gain's aim is the bounded IDM's
+    speed_gain = rows["system_mean_speed gain"]
+    assert (speed_gain["ok"], speed_gain["headroom_by"]) == (False, traffic_targets.headroom.BOUNDED_IDM)
+    assert speed_gain["above_headroom"] == pytest.approx(-0.05)
+    assert speed_gain["at_headroom"] is True  # -0.07 m/s against -0.05: 0.99x IDM's, as the bounded IDM's
     # with only the bounded IDM measured, no gain can be shown
     alone = {r["measure"]: r for r in traffic_targets.share_rows(
         _result(1616.0, 4.93), 0.2, _measured(bounded={"outflow_veh_per_hour": 1584.0, "system_mean_speed": 4.95}))}

@@ -79,13 +79,9 @@ def _at(value: float, best: float) -> bool:
     return round(value, 2) >= round(best, 2)
 
 
-def reach(measured: dict[str, dict], measure: str, idm: float) -> tuple[float | None, str | None]:
-    """The best ratio to IDM of ``measure`` among the AV-control rows measured, and whose it is."""
-    ratios = {name: row[measure] / idm for name, row in measured.items() if idm}
-    if not ratios:
-        return None, None
-    best = max(ratios, key=ratios.get)
-    return ratios[best], best
+def reach(measured: dict[str, dict], measure: str) -> tuple[float, str] | None:
+    """The best figure of ``measure`` among the AV-control rows measured, and whose it is (None: none)."""
+    return max(((row[measure], name) for name, row in measured.items()), default=None)
 
 
 def share_rows(r: dict, share: float, measured: dict[str, dict] | None) -> list[dict]:
@@ -97,10 +93,10 @@ def share_rows(r: dict, share: float, measured: dict[str, dict] | None) -> list[
     bounds = dict(EVERY) | (dict(OWN) if share == OWN_SHARE else {})
     for k, lo in bounds.items():
         ratio, idm = r["x_idm"][k], r["idm"][k]
-        best, by = reach(measured, k, idm)
-        above = best is not None and best < lo
+        best = reach(measured, k) if idm else None
+        above = best is not None and best[0] / idm < lo
         rows.append(_row(k, r[k], idm, f">= {lo:.2f}x IDM", ratio is not None and ratio >= lo, ratio,
-                         *((best, by, _at(ratio, best)) if above else ())))
+                         *((best[0] / idm, best[1], _at(ratio, best[0] / idm)) if above else ())))
     for k, _ in EVERY:
         idm, value = r["idm"][k], r[k] - r["idm"][k]
         if upper is None:  # not measured: the target cannot be shown
@@ -108,9 +104,10 @@ def share_rows(r: dict, share: float, measured: dict[str, dict] | None) -> list[
             continue
         gain = upper[k] - idm
         need = GAIN_SHARE * max(gain, 0.0)  # half of a loss is no target: where it gains nothing, IDM's level
-        best, by = max((row[k] - idm, name) for name, row in measured.items())
+        figure, by = reach(measured, k)
+        best = figure - idm
         # at the headroom as a ratio to IDM, to the same two decimals as the ratio rows
-        at = _at(r[k] / idm, (idm + best) / idm) if idm else value >= best
+        at = _at(r[k] / idm, figure / idm) if idm else value >= best
         rows.append(_row(f"{k} gain", value, gain, f">= {GAIN_SHARE:g} of the upper bound's", value >= need,
                          value / gain if gain > 0 else None, *((best, by, at) if best < need else ())))
     rows.append(_row("collisions", r["collisions"], 0, "0", r["collisions"] == 0, None))

@@ -8,9 +8,10 @@ BIN := $(VENV)/bin
 setup:
 	@scripts/setup_venv.sh
 
-# A full decentralised fleet episode on merge2 with the bundled trained policy.
+# A full decentralised fleet episode on merge2 with the bundled trained policy, on random traffic
+# (Poisson arrivals, what it was trained for); 30 slots, for the most AVs the episode puts on the road.
 run: setup
-	$(BIN)/avfleet run --scenario merge2 --vs-idm --out runs/make-run
+	$(BIN)/avfleet run --scenario merge2 --set inflow_process=poisson --pool 30 --vs-idm --out runs/make-run
 
 # The lint gate first (ruff, configured in pyproject.toml), then the suite in two pytest-xdist
 # workers (most of its time is waiting on real processes, so two workers on two cores nearly halve it).

@@ -7,7 +7,7 @@ measured in the same run):
    IDM baseline through ``MergeSimulation`` (observations read every step, as a policy would);
 2. evaluation: ``avfleet eval`` of the bundled policy per vehicle (each AV alone, as the fleet decides)
    and batched (one forward over all AVs), against the IDM baseline;
-3. training: PPO iterations of a copy of the bundled default's training run against libsumo in one
+3. training: PPO iterations of a copy of the periodic default's training run against libsumo in one
    process and in one process per core side by side;
 4. the fleet per mode (processes, threads, hybrid) on merge2 in lockstep against the per-vehicle
    evaluation of the same episode: wall time and ratio, parity, control latency p50/p99, fleet ready
@@ -93,7 +93,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="controller slots of the eval, fleet, fault, record and swap sections, and the roster bound "
                         "of the flood section (default 20, as avfleet run)")
     p.add_argument("--training-run", default=str(TRAINING_RUN), metavar="DIR",
-                   help="the training run whose copy the train section times (default the bundled default's, "
+                   help="the training run whose copy the train section times (default the periodic default's, "
                         f"{TRAINING_RUN.relative_to(REPO)})")
     p.add_argument("--swap-policy", default=str(SWAP_POLICY), metavar="CKPT",
                    help="the swap section swaps between --policy and this one (default "

@@ -5,15 +5,18 @@
     avfleet check --traffic random [--merge2 CKPT] [--reference CKPT] [--headroom JSON] \\
         [--seed 5000] [--episodes 10] [--via eval,run] [--out docs/figures/traffic_targets] [--json PATH]
 
-Each default runs on its own scenario with `avfleet eval` (in-process, each AV deciding alone as the
-fleet does) and `avfleet run` (the ROS fleet, lockstep, no loss), and on the other scenarios
-(cross-context) with `avfleet eval`; every result carries `--vs-idm`, the IDM baseline on the same
-seeds. `--set` changes a field of every scenario, policy and IDM alike (`--set inflow_process=poisson`:
-Poisson arrivals instead of Flow's periodic inflows). Prints every target with its measured value
-and PASS or FAIL (the targets: experiments/targets.py); `--out PREFIX` writes PREFIX.md and
-PREFIX.json. Exits 0 when every target is met, 1 when one is missed.
+The periodic check (the default) holds the policies trained on Flow's periodic inflows to their own
+targets: the periodic merge2 default (checkpoints/demand/merge2_attention_s0/policy, the bundled
+default before random traffic) and the merge0 default. Each runs on its own scenario with `avfleet
+eval` (in-process, each AV deciding alone as the fleet does) and `avfleet run` (the ROS fleet,
+lockstep, no loss), and on the other scenarios (cross-context) with `avfleet eval`; every result
+carries `--vs-idm`, the IDM baseline on the same seeds. `--set` changes a field of every scenario,
+policy and IDM alike (`--set inflow_process=poisson`: Poisson arrivals instead of Flow's periodic
+inflows). Prints every target with its measured value and PASS or FAIL (the targets:
+experiments/targets.py); `--out PREFIX` writes PREFIX.md and PREFIX.json. Exits 0 when every target
+is met, 1 when one is missed.
 
-`--traffic random` checks the merge2 policy against the targets on random traffic instead
+`--traffic random` checks the bundled default (or --merge2) against the targets on random traffic instead
 (experiments/traffic_targets.py): Poisson arrivals at AV shares 0.1, 0.2, 0.333 and 0.4 against IDM,
 with at least half of the centralised upper bound's gain over IDM at each share (its row of the
 `avfleet headroom` JSON given with --headroom, measured on the same seeds), and Flow's periodic
@@ -32,7 +35,9 @@ from experiments import targets
 from fleet_launch import fleet_options
 
 CHECKPOINTS = fleet_options.DEFAULT_POLICY.parent
-REFERENCE = CHECKPOINTS / "demand" / "merge2_attention_s0" / "policy"  # the merge2 default until random traffic
+# The merge2 default until random traffic: Flow's periodic targets are its own, and the bundled default
+# must match it on Flow's periodic merge2.
+PERIODIC = CHECKPOINTS / "demand" / "merge2_attention_s0" / "policy"
 HEADROOM = CHECKPOINTS.parent / "studies" / "ablation" / "headroom" / "headroom.json"
 
 
@@ -45,8 +50,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     fleet_options.add_horizon(p)
     p.add_argument("--via", default=",".join(targets.VIAS),
                    help="how each default runs on its own scenario: eval, run or both (default eval,run)")
-    p.add_argument("--merge2", default=str(CHECKPOINTS / "merge2_attention"), metavar="CKPT",
-                   help="the merge2 default (default checkpoints/merge2_attention)")
+    p.add_argument("--merge2", metavar="CKPT",
+                   help="the merge2 policy (default: with --traffic periodic the periodic default "
+                        f"{PERIODIC.relative_to(CHECKPOINTS.parent)}, trained on Flow's periodic merge2; with "
+                        "--traffic random the bundled default checkpoints/merge2_attention)")
     p.add_argument("--merge0", default=str(CHECKPOINTS / "merge0_attention"), metavar="CKPT",
                    help="the merge0 default (default checkpoints/merge0_attention)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -54,9 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--traffic", choices=("periodic", "random"), default="periodic",
                    help="periodic: every default against its own targets (default); random: the merge2 policy "
                         "against the targets on random traffic")
-    p.add_argument("--reference", default=str(REFERENCE), metavar="CKPT",
+    p.add_argument("--reference", default=str(PERIODIC), metavar="CKPT",
                    help="with --traffic random: the policy the merge2 policy must match on Flow's periodic merge2 "
-                        f"(default {REFERENCE.relative_to(CHECKPOINTS.parent)}, the default before it)")
+                        f"(default {PERIODIC.relative_to(CHECKPOINTS.parent)}, the default before it)")
     p.add_argument("--headroom", default=str(HEADROOM), metavar="JSON",
                    help="with --traffic random: the avfleet headroom JSON whose upper-bound rows the gains are "
                         "measured against, and whose AV-control rows (upper bound, bounded IDM) say which "
@@ -93,7 +100,9 @@ def cmd_check(args: argparse.Namespace) -> int:
     from fleet_launch.commandline import CommandError
 
     if args.traffic == "random":
+        args.merge2 = args.merge2 or str(CHECKPOINTS / "merge2_attention")
         return cmd_check_random(args)
+    args.merge2 = args.merge2 or str(PERIODIC)
     via, traffic, out = checked_options(args)
     runs = targets.runs({"merge2": args.merge2, "merge0": args.merge0}, via)
     checks = []

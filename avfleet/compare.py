@@ -22,7 +22,7 @@ compared with IDM and each other over the episodes (one row each, mean ± 95% CI
 
     avfleet compare --scenarios merge0,merge1,merge2 --seed 5000 --episodes 10 \
         --entry "FollowerStopper=checkpoints/classical/{scenario}_follower_stopper.toml" \
-        --entry "attention default=checkpoints/merge2_attention" \
+        --entry "attention default=checkpoints/demand/merge2_attention_s0/policy" \
         --entry "attention default@merge0=checkpoints/merge0_attention" \
         --default "attention default" --out docs/figures/classical_table
 

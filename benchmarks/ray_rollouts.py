@@ -1,7 +1,7 @@
 """Rollouts across a Ray cluster for `avfleet bench --sections ray --ray-address HOST:PORT`.
 
 The rollout half of training (``training.ray_rollout``) with 1, 2 and 4 Ray actors on the cluster,
-each the bundled default's training run's policy on its scenario: environment steps per second,
+each the periodic default's training run's policy on its scenario: environment steps per second,
 and from the one-actor figure the cost of one worker, which gives the rollout rate to expect on a
 cluster of N nodes of C cores (N x C workers, each at that cost) and the training rate once the
 PPO update (which stays on the learner) is added.
@@ -56,7 +56,7 @@ def section_ray(address: str, run, episodes: int, update_s: float | None) -> dic
 
 def markdown(r: dict) -> list[str]:
     lines = [f"## Rollouts on a Ray cluster ({r['address']})", "",
-             "Ray actors running the bundled default's training policy on its scenario, after one warm-up "
+             "Ray actors running the periodic default's training policy on its scenario, after one warm-up "
              "episode each.", "",
              "| actors | episodes | env steps/s | per actor | vs 1 actor |", "|---|---|---|---|---|"]
     one = r["rates"][0]["steps_per_s"]

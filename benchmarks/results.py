@@ -222,7 +222,7 @@ def markdown(res: dict, command: str, notes: str = "", compared: list[str] = ())
     if "train" in res:
         t = res["train"]
         lines += ["## Training throughput", "",
-                  f"PPO iterations of a copy of `{t['run']}` (the bundled default's run: its weights, optimiser",
+                  f"PPO iterations of a copy of `{t['run']}` (the periodic default's run: its weights, optimiser",
                   f"state and settings), {t['train']['steady_iterations']} timed after one warm-up iteration, against",
                   f"libsumo stepping {t['scenario']} with every AV on IDM (`benchmarks.libsumo_episodes`), in one",
                   f"process and in {t['cores']} at once (every core).", "",

@@ -20,7 +20,8 @@ from fleet_launch import fleet_options
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = REPO / "docs" / "BENCHMARKS.md"
-# The bundled default's own training run: its weights, optimiser state and settings.
+# The periodic default's own training run (the bundled default's is a study's logs): its weights,
+# optimiser state and settings.
 TRAINING_RUN = REPO / "checkpoints" / "demand" / "merge2_attention_s0"
 SCALING = ("merge2", "merge2-x2", "merge2-x4", "merge2-x8")
 

@@ -67,7 +67,7 @@ def test_a_short_check_in_process_writes_its_table_and_exits_by_the_targets(tmp_
     assert [(c["trained_on"], c["scenario"], c["via"]) for c in result["checks"]] == [
         ("merge2", "merge2", "eval"), ("merge2", "merge0", "eval"), ("merge2", "merge1", "eval"),
         ("merge0", "merge0", "eval"), ("merge0", "merge1", "eval"), ("merge0", "merge2", "eval")]
-    assert result["checks"][0]["policy"] == "checkpoints/merge2_attention"  # no machine path
+    assert result["checks"][0]["policy"] == "checkpoints/demand/merge2_attention_s0/policy"  # no machine path
     rows = [row for c in result["checks"] for row in c["rows"]]
     assert len(rows) == 5 + 3 + 3 + 4 + 3 + 3
     assert proc.returncode == (1 if any(not row["ok"] for row in rows) else 0)
@@ -88,7 +88,7 @@ def _ok(rows):
     return {row["measure"]: row["ok"] for row in rows}
 
 
-@pytest.mark.parametrize("name", ["traffic_targets", "traffic_targets_mean_idm"])
+@pytest.mark.parametrize("name", ["traffic_targets", "traffic_targets_periodic_default"])
 def test_the_committed_random_traffic_table_is_what_the_command_writes_of_its_checks(name):
     committed = json.loads((FIGURES / f"{name}.json").read_text())
     assert "\n".join(traffic_targets.markdown(committed)) + "\n" == (FIGURES / f"{name}.md").read_text()
@@ -225,14 +225,16 @@ def test_bad_random_traffic_input_is_refused_with_one_line(args, says):
 @pytest.mark.slow
 def test_a_short_random_traffic_check_writes_its_table_and_exits_by_the_targets(tmp_path):
     proc = _check("--traffic", "random", "--via", "eval", "--episodes", "1", "--horizon", "60",
-                  "--headroom", str(tmp_path / "none.json"), "--out", str(tmp_path / "t"))
+                  "--headroom", str(tmp_path / "none.json"), "--out", str(tmp_path / "t"),
+                  "--reference", "checkpoints/merge2_attention")
     assert proc.returncode == 1, proc.stderr  # no upper bound measured: its gains cannot be shown
     result = json.loads((tmp_path / "t.json").read_text())
     assert [(c["traffic"], c["av_share"], c["via"]) for c in result["checks"]] == [
         ("poisson", 0.1, "eval"), ("poisson", 0.2, "eval"), ("poisson", 0.333, "eval"), ("poisson", 0.4, "eval"),
         ("periodic", None, "eval")]
     assert result["headroom"] is None and result["upper_bound_shares"] == []
-    assert result["reference_hash"] == result["checks"][-1]["policy_hash"]  # the bundled default is the reference
+    # the bundled default is checked by default; here it is its own reference
+    assert result["reference_hash"] == result["checks"][-1]["policy_hash"] == "da7ce6c9a9974515"
     rows = result["checks"][-1]["rows"]
     assert [r["ratio"] for r in rows[:2]] == [1.0, 1.0] and all(r["ok"] for r in rows)  # itself, on the same seeds
     n = sum(len(c["rows"]) for c in result["checks"])

@@ -38,7 +38,7 @@ from training.envs import EnvSpec
 from training.feature_scale import UNIT_GAP_M, feature_scales
 
 ROOT = Path(__file__).resolve().parents[1]
-BUNDLED = ROOT / "checkpoints" / "merge2_attention"
+PERIODIC = ROOT / "checkpoints" / "demand" / "merge2_attention_s0" / "policy"  # saved before the option
 
 
 # -- --ratio ----------------------------------------------------------------------------------------
@@ -289,13 +289,24 @@ def test_a_tanh_checkpoint_round_trips(tmp_path):
         load_checkpoint(tmp_path / "ckpt")
 
 
-def test_the_bundled_checkpoint_loads_as_linear_with_its_hash():
-    meta = read_metadata(BUNDLED)
+def test_a_checkpoint_saved_before_the_option_loads_as_linear_with_its_hash():
+    meta = read_metadata(PERIODIC)
     assert "action_mean" not in meta["architecture"]
-    pol = load_checkpoint(BUNDLED)  # checks its recorded content hash is reproduced
+    pol = load_checkpoint(PERIODIC)  # checks its recorded content hash is reproduced
     assert pol.config.action_mean == "linear"
     assert pol.content_hash == meta["content_hash"] and pol.policy_hash == "ba3cd5c5c7d911e3"
     assert "action_low" not in pol.net.state_dict()
+
+
+def test_the_bundled_default_is_the_residual_on_idm_trained_on_random_traffic():
+    """checkpoints/merge2_attention is the ablation's `mean_idm` run, the one every default-facing
+    figure in the docs was measured with (its hash is in them)."""
+    meta = read_metadata(ROOT / "checkpoints" / "merge2_attention")
+    pol = load_checkpoint(ROOT / "checkpoints" / "merge2_attention")
+    assert pol.config.action_mean == "idm" and pol.policy_hash == "da7ce6c9a9974515"
+    assert meta["training"]["scenario"] == "merge2-random" and meta["training"]["steps"] == 2_400_000
+    assert (ROOT / "studies/ablation/logs/mean_idm_s0/policy/weights.safetensors").read_bytes() == (
+        ROOT / "checkpoints/merge2_attention/weights.safetensors").read_bytes()
 
 
 def test_policy_config_reads_action_mean_as_optional():

@@ -38,7 +38,7 @@ from training.toy import ToyRoad
 
 ROOT = Path(__file__).resolve().parents[1]
 AVFLEET = str(Path(sys.executable).with_name("avfleet"))
-BUNDLED = ROOT / "checkpoints" / "merge2_attention"
+PERIODIC = ROOT / "checkpoints" / "demand" / "merge2_attention_s0" / "policy"  # saved before the option
 
 
 def _cli(*args, timeout=600, env=None):
@@ -196,10 +196,10 @@ def test_the_fleet_refuses_a_global_view_checkpoint_and_in_process_loading_keeps
 
 def test_a_local_checkpoint_loads_as_before():
     """The marker is absent from a local policy's architecture, so its metadata and hash are unchanged."""
-    meta = json.loads((BUNDLED / "policy.json").read_text())
+    meta = json.loads((PERIODIC / "policy.json").read_text())
     assert "view" not in meta["architecture"]
     for load in (load_checkpoint, load_policy):
-        policy = load(BUNDLED)
+        policy = load(PERIODIC)
         assert policy.policy_hash == "ba3cd5c5c7d911e3" and policy.config.view == "local"
         assert "view" not in policy.config.to_dict()
 
@@ -293,7 +293,7 @@ def test_the_upper_bound_row_replaces_not_yet_trained():
 
 
 def test_headroom_refuses_an_upper_bound_that_is_not_a_global_view_policy(tmp_path):
-    for path, says in ((BUNDLED, "a local-view policy"), (tmp_path / "none", "no such checkpoint")):
+    for path, says in ((PERIODIC, "a local-view policy"), (tmp_path / "none", "no such checkpoint")):
         r = _cli("headroom", "--sumo-output", str(tmp_path / "sumo"), "--upper-bound", str(path), timeout=120)
         assert r.returncode == 2 and "--upper-bound" in r.stderr and says in r.stderr, r.stderr
         assert not list((tmp_path / "sumo").rglob("summary.xml"))  # refused before any episode

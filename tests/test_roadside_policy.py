@@ -139,9 +139,9 @@ def test_a_roadside_checkpoint_round_trips(tmp_path):
     assert loaded.act_one(*args) == policy.act_one(*args)
 
 
-def test_the_bundled_checkpoint_loads_with_its_hash_and_acts_as_before():
-    meta = json.loads(open("checkpoints/merge2_attention/policy.json").read())
-    policy = load_checkpoint("checkpoints/merge2_attention", expected_spec=FEATURE_NAMES)
+def test_a_checkpoint_saved_before_the_option_loads_with_its_hash_and_acts_as_before():
+    meta = json.loads(open("checkpoints/demand/merge2_attention_s0/policy/policy.json").read())
+    policy = load_checkpoint("checkpoints/demand/merge2_attention_s0/policy", expected_spec=FEATURE_NAMES)
     assert policy.config.hears == "avs" and "hears" not in meta["architecture"]
     assert policy.content_hash == meta["content_hash"] == (
         "ba3cd5c5c7d911e3b53cd30b04d17a4178707c39fb47f3cd373ddf28f72b5815")

@@ -34,7 +34,8 @@ from pathlib import Path
 from experiments import targets
 from fleet_launch import fleet_options
 
-CHECKPOINTS = fleet_options.DEFAULT_POLICY.parent
+BUNDLED = fleet_options.DEFAULT_POLICY
+CHECKPOINTS = BUNDLED.parent
 # The merge2 default until random traffic: Flow's periodic targets are its own, and the bundled default
 # must match it on Flow's periodic merge2.
 PERIODIC = CHECKPOINTS / "demand" / "merge2_attention_s0" / "policy"
@@ -53,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--merge2", metavar="CKPT",
                    help="the merge2 policy (default: with --traffic periodic the periodic default "
                         f"{PERIODIC.relative_to(CHECKPOINTS.parent)}, trained on Flow's periodic merge2; with "
-                        "--traffic random the bundled default checkpoints/merge2_attention)")
+                        f"--traffic random the bundled default {BUNDLED.relative_to(CHECKPOINTS.parent)})")
     p.add_argument("--merge0", default=str(CHECKPOINTS / "merge0_attention"), metavar="CKPT",
                    help="the merge0 default (default checkpoints/merge0_attention)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -100,7 +101,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     from fleet_launch.commandline import CommandError
 
     if args.traffic == "random":
-        args.merge2 = args.merge2 or str(CHECKPOINTS / "merge2_attention")
+        args.merge2 = args.merge2 or str(BUNDLED)
         return cmd_check_random(args)
     args.merge2 = args.merge2 or str(PERIODIC)
     via, traffic, out = checked_options(args)

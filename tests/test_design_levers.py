@@ -16,6 +16,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from fleet_launch.fleet_options import DEFAULT_POLICY
 from fleet_policy import (
     ActionSpec,
     CheckpointError,
@@ -301,12 +302,12 @@ def test_a_checkpoint_saved_before_the_option_loads_as_linear_with_its_hash():
 def test_the_bundled_default_is_the_residual_on_idm_trained_on_random_traffic():
     """checkpoints/merge2_attention is the ablation's `mean_idm` run, the one every default-facing
     figure in the docs was measured with (its hash is in them)."""
-    meta = read_metadata(ROOT / "checkpoints" / "merge2_attention")
-    pol = load_checkpoint(ROOT / "checkpoints" / "merge2_attention")
+    meta = read_metadata(DEFAULT_POLICY)
+    pol = load_checkpoint(DEFAULT_POLICY)
     assert pol.config.action_mean == "idm" and pol.policy_hash == "da7ce6c9a9974515"
     assert meta["training"]["scenario"] == "merge2-random" and meta["training"]["steps"] == 2_400_000
     assert (ROOT / "studies/ablation/logs/mean_idm_s0/policy/weights.safetensors").read_bytes() == (
-        ROOT / "checkpoints/merge2_attention/weights.safetensors").read_bytes()
+        DEFAULT_POLICY / "weights.safetensors").read_bytes()
 
 
 def test_policy_config_reads_action_mean_as_optional():

@@ -92,7 +92,8 @@ def test_bad_input_is_refused_with_one_line(tmp_path, runs, says):
 
 def test_the_committed_figure_is_what_the_command_writes(tmp_path):
     logs = REPO / "studies" / "ablation" / "logs"
-    runs = [str(logs / r) for r in ("benchmark_and_random_s0", "mixed_from_default_s0", "mixed_arrivals_s0")]
+    names = ("benchmark_and_random_s0", "idm_benchmark_and_random_s0", "mixed_from_default_s0", "mixed_arrivals_s0")
+    runs = [str(logs / r) for r in names]
     proc = _plot(*runs, "--out", str(tmp_path / "c.png"), "--json", str(tmp_path / "c.json"))
     assert proc.returncode == 0, proc.stderr
     figures = REPO / "docs" / "figures"

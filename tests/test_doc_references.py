@@ -22,7 +22,14 @@ def _plain(text: str) -> str:
 
 
 def headings(page: Path) -> list[str]:
-    return [_plain(line.lstrip("#")) for line in page.read_text().split("\n") if line.startswith("#")]
+    """The page's headings; a `#` line inside a fenced code block is a shell comment, not one."""
+    found, fenced = [], False
+    for line in page.read_text().split("\n"):
+        if line.startswith("```"):
+            fenced = not fenced
+        elif line.startswith("#") and not fenced:
+            found.append(_plain(line.lstrip("#")))
+    return found
 
 
 def citations(page: Path) -> list[tuple[str, str]]:
@@ -47,7 +54,7 @@ def test_every_cited_section_exists(page):
 
 
 def test_the_citation_pattern(tmp_path):
-    (tmp_path / "a.md").write_text("# Title\n\n## Figure 1c: lossy communication\n")
+    (tmp_path / "a.md").write_text("# Title\n\n## Figure 1c: lossy communication\n\n```bash\n# Results so far\n```\n")
     page = tmp_path / "b.md"
     page.write_text('See [a.md](a.md), "Figure 1c" and a.md, "Figure\n1c: lossy", but a.md, "Results so far".\n')
     found = citations(page)

@@ -37,8 +37,9 @@ if TYPE_CHECKING:
 class SlotController:
     """The controller of ``slot`` in a pool of ``pool``; ``send`` is what publishes its decisions.
 
-    A controller that replaces a dead one (``rejoin``) waits for the fleet's state before it acts, so
-    that its first command comes from the policy the fleet drives now, a swapped one included."""
+    A controller that replaces a dead one (``rejoin``) answers no step before it has heard the fleet's
+    state, so that its first command comes from the policy the fleet drives now, a swapped one
+    included; the bridge's IDM drives the steps it leaves unanswered."""
 
     def __init__(self, slot: int, pool: int, policy: Driver, comm: CommConfig, keys: auth.FleetKeys,
                  hub: SharedHearing, logger: Any, gather_timeout_s: float = 0.2,
@@ -54,6 +55,7 @@ class SlotController:
         self.swap = PolicySwap(policy, keys, None if loader is None else self._load, logger, f"slot {slot}",
                                self._drop)
         self.roadside_missed = 0  # steps a policy that hears the roadside decided without their view
+        self.steps_without_state = 0  # steps a rejoining controller left to the bridge, waiting for the state
         self.heard_bridge: float | None = None  # monotonic time of the newest authentic bridge message
         self.link_totals = LinkStats()  # neighbour messages over all the vehicles this slot drove
         self._vehicle: VehicleController | None = None
@@ -155,7 +157,11 @@ class SlotController:
     def _try_act(self, key: Key, buf: StepBuffer, timed_out: bool = False) -> None:
         if buf.own is None:
             return
-        missing = buf.missing(waits_for_state=self.rejoin and not self.swap.has_state) or self._roadside_missing(key)
+        if self.rejoin and not self.swap.has_state:
+            if timed_out:
+                self._unanswered_without_state(key)
+            return
+        missing = buf.missing() or self._roadside_missing(key)
         if missing and not timed_out:
             return
         if missing:
@@ -163,6 +169,15 @@ class SlotController:
             self._logger.warning(f"episode {key[0]} step {key[1]}: acting after the {self.gather_timeout_s:g} s "
                                  f"gather timeout without {missing}")
         self._act(key, buf)
+
+    def _unanswered_without_state(self, key: Key) -> None:
+        """A rejoining controller's step timed out before the fleet's state came: the policy it started
+        with may be one the fleet swapped away from, so it does not drive (the bridge's IDM does)."""
+        self.gather.answered(key)
+        self.steps_without_state += 1
+        if self.steps_without_state == 1:  # once: under load the state may take several steps to match
+            self._logger.warning(f"episode {key[0]} step {key[1]}: no fleet state within the "
+                                 f"{self.gather_timeout_s:g} s gather timeout; not driving until it is heard")
 
     def _roadside_missing(self, key: Key) -> str | None:
         """'the roadside view' while a policy that hears it may still get step ``key``'s."""

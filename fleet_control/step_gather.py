@@ -28,11 +28,8 @@ class StepBuffer:
     deadline: float | None = None          # perf_counter time to act regardless
     next_poll: float | None = None         # perf_counter time to poll the subscriptions
 
-    def missing(self, waits_for_state: bool = False) -> str | None:
-        """What the step still waits for (``waits_for_state``: the fleet's state too), or None when
-        it is complete."""
-        if waits_for_state:
-            return "the fleet's state"
+    def missing(self) -> str | None:
+        """What the step still waits for, or None when it is complete."""
         if self.expected is None:
             return "the roster"
         absent = self.expected - self.others.keys()

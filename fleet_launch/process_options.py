@@ -38,8 +38,8 @@ def add_agent_arguments(p: argparse.ArgumentParser) -> None:
                         "(default 10 s; a killed bridge stays visible for its 20 s DDS lease first)")
     p.add_argument("--log-dir", help="ROS_LOG_DIR for this process")
     p.add_argument("--rejoin", action="store_true",
-                   help="this process replaces a controller that died: wait for the fleet's signed state (up to the "
-                        "gather timeout) before the first command, so as to drive the policy the fleet drives now, "
+                   help="this process replaces a controller that died: send no command before the fleet's signed state "
+                        "is heard (IDM drives its vehicle meanwhile), so as to drive the policy the fleet drives now, "
                         "a swapped one included (avfleet run restarts controllers with it)")
     fleet_options.add_network(p)
     fleet_options.add_roadside(p, unit=False)

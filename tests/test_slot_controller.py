@@ -175,12 +175,21 @@ def test_a_rejoining_controller_waits_for_the_fleet_state():
     assert ctrl.sent == []
     ctrl.fleet_state(fleet_state())
     assert [key for key, *_ in ctrl.sent] == [(0, 0)] and ctrl.gather_timeouts == 0
-    # a step that times out without it says so
+    # a step that times out without it is left to the bridge (said once), not driven by the policy the
+    # controller started with, which the fleet may have swapped away from
     late = Controller(1, hearing((1,)), rejoin=True)
     late.hub._on_roster(roster(0, (1,)))
-    late.own_observation(observation(1, 0))
+    for step in (0, 1):
+        late.own_observation(observation(1, step))
+        late.check_deadlines(time.perf_counter() + GATHER_S)
+    assert late.sent == [] and late.steps_without_state == 2 and late.gather_timeouts == 0
+    assert [line for _, line in late._logger.lines if "no fleet state" in line] == [
+        "episode 0 step 0: no fleet state within the 0.5 s gather timeout; not driving until it is heard"]
+    late.own_observation(observation(1, 2))
+    late.fleet_state(fleet_state())  # the state comes: the step waits for its roster as any step does
+    assert late.sent == []
     late.check_deadlines(time.perf_counter() + GATHER_S)
-    assert late._logger.lines[-1][1].endswith("without the fleet's state") and late.gather_timeouts == 1
+    assert [key for key, *_ in late.sent] == [(0, 2)] and late.gather_timeouts == 1
 
 
 # -- what a process shares ---------------------------------------------------------------------

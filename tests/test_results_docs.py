@@ -7,9 +7,9 @@ gives today.
     ...
     <!-- end -->
 
-- `study: SPEC, table: NAME`: `tables/NAME.md` as `avfleet study SPEC --figures-only` writes it,
-  regenerated here from a copy of the committed study folder without its figures and tables (so
-  from the committed logs alone);
+- `study: SPEC, table: NAME`: the study folder's committed `tables/NAME.md`, which
+  `avfleet study SPEC --figures-only` writes (tests/test_study_runs.py regenerates every committed
+  table from the committed logs alone and checks it is byte for byte the same);
 - `file: PATH`: a committed output of another command (e.g. docs/figures/targets.md, written
   by the command its page names), compared against that file;
 - `part: N` (default 1): the N-th Markdown table of that output;
@@ -23,15 +23,11 @@ Any other table in these pages fails the test, except the reference tables named
 from __future__ import annotations
 
 import re
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-AVFLEET = str(Path(sys.executable).with_name("avfleet"))
 PAGES = ["docs/RESULTS.md", "README.md"]
 MARK = re.compile(r"^<!-- ((?:study|file): .*?) -->$")
 END = "<!-- end -->"
@@ -103,35 +99,21 @@ def excerpt(markdown: str, mark: dict[str, str]) -> str:
 
 
 MARKED = {page: blocks(page) for page in PAGES}
-STUDIES = sorted({m["study"] for page in PAGES for _, m, _ in MARKED[page][0] if "study" in m})
 
 
-@pytest.fixture(scope="module")
-def regenerated(tmp_path_factory) -> dict[str, Path]:
-    """spec -> the folder `avfleet study SPEC --figures-only` regenerated from a copy of the committed
-    study folder (its logs, evaluations and sweeps; no figure, no table)."""
+def study_folder(spec: str) -> Path:
     import experiments.spec
 
-    out = {}
-    for spec in STUDIES:
-        study = experiments.spec.load_spec(str(ROOT / spec))
-        tmp = tmp_path_factory.mktemp(Path(spec).stem)
-        shutil.copy(ROOT / spec, tmp / Path(spec).name)
-        shutil.copytree(study.folder, tmp / study.folder.name, ignore=shutil.ignore_patterns("figures", "tables"))
-        res = subprocess.run([AVFLEET, "study", str(tmp / Path(spec).name), "--figures-only", "--no-progress"],
-                             cwd=ROOT, capture_output=True, text=True, timeout=300)
-        assert res.returncode == 0, res.stdout + res.stderr
-        out[spec] = tmp / study.folder.name
-    return out
+    return experiments.spec.load_spec(str(ROOT / spec)).folder
 
 
 CASES = [(page, line, mark, text) for page in PAGES for line, mark, text in MARKED[page][0]]
 
 
 @pytest.mark.parametrize("page, line, mark, text", CASES, ids=[f"{p}:{n}" for p, n, _, _ in CASES])
-def test_each_table_is_what_its_source_gives(regenerated, page, line, mark, text):
+def test_each_table_is_what_its_source_gives(page, line, mark, text):
     if "study" in mark:
-        source = regenerated[mark["study"]] / "tables" / f"{mark['table']}.md"
+        source = study_folder(mark["study"]) / "tables" / f"{mark['table']}.md"
         assert source.exists(), f"{page}:{line}: `avfleet study {mark['study']} --figures-only` writes no {source.name}"
     else:
         source = ROOT / mark["file"]

@@ -25,7 +25,9 @@ echo "setup: installing into $VENV (dependency hash ${want:0:12})"
 [[ -x "$VENV/bin/python" ]] || "$PY" -m venv "$VENV"
 # A venv created from another venv's python must not inherit the ROS wheels' bootstrap state.
 unset LD_LIBRARY_PATH _ROS_WHEELS_BOOTSTRAP_COMPLETE
-"$VENV/bin/python" -m pip install --quiet --disable-pip-version-check -r requirements.txt
+# --no-compile: compiling every installed module (torch's, ray's) costs a third of the install;
+# Python compiles the ones a run imports, once, on first import.
+"$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-compile -r requirements.txt
 # av_msgs: the ROS 2 interface package, generated with rosidl and installed into the venv prefix.
 "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-build-isolation ./msgs_schema
 "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-build-isolation --no-deps -e .

@@ -23,7 +23,9 @@ def _source(dirname: str, names: list[str]) -> list[str]:
 
 
 def _pip(python: Path, *args: str, env: dict) -> None:
-    r = subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--disable-pip-version-check", *args],
+    # --no-compile as scripts/setup_venv.sh: byte-compiling every installed module is a third of the time
+    r = subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--disable-pip-version-check", "--no-compile",
+                        *args],
                        env=env, capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, r.stdout + r.stderr
 

@@ -13,7 +13,9 @@ import pytest
 from merge_scenario import get_scenario, run_idm
 from merge_scenario.config import DENSE_SCENARIOS
 
-pytestmark = pytest.mark.slow
+# One worker runs both tests: under `make test`'s two workers each would otherwise run the fixture's
+# 40 episodes of IDM for itself.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("dense_presets")]
 
 SEEDS = range(10)
 SIZE = {"merge2-x2": 2, "merge2-x4": 4, "merge2-x8": 8}
